@@ -1,0 +1,3 @@
+from activemocap.cli import main
+
+raise SystemExit(main())

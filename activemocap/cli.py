@@ -1,0 +1,65 @@
+"""The ``activemocap`` command: one sub-command per feature, registered by its own module.
+
+Each module in ``COMMAND_MODULES`` exposes ``register(subparsers)``, which adds its
+parser(s) and sets ``func`` to a handler ``(args) -> int``. Handlers import their heavy
+dependencies themselves so that ``activemocap --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+from activemocap import __version__
+
+COMMAND_MODULES = (
+    "service.fuse_cli",
+    "service.eval_cli",
+    "flightmodel.cli",
+    "sim_bridge.cli",
+    "service.daemon.cli",
+    "perception.cli",
+)
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="activemocap",
+        description="Active human motion capture: fuse 3D poses and fly a PX4 drone to the best viewpoints.",
+    )
+    parser.add_argument("--version", action="version", version=f"activemocap {__version__}")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="log level of the structured log lines on stderr (default INFO)")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name.rpartition(".")[0]) is None:
+            continue
+        if importlib.util.find_spec(name) is None:
+            continue
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    logging.basicConfig(
+        level=getattr(logging, args.log_level),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"activemocap {args.command}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,1 @@
+"""The alpha-blended drone flight model: prediction, casadi fit, log readers, flight candidates."""

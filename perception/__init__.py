@@ -1,0 +1,1 @@
+"""The detector node: camera frames in, 15-joint observations out."""

@@ -1,0 +1,1 @@
+"""Pose fusion, next-best-view planning and the daemon that flies the drone."""
