@@ -1,0 +1,99 @@
+"""Shared test fixtures: paths to ../shared, free loopback ports, and a guard on global state."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DIR = (REPO_ROOT / ".." / "shared").resolve()
+SHARED_DATA = SHARED_DIR / "data"
+CMU_DIR = SHARED_DATA / "cmu"
+PX4_SIH_DIR = SHARED_DATA / "px4_sih"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``shared_data`` skip with a reason where ../shared/data is absent."""
+    if SHARED_DATA.is_dir():
+        return
+    skip = pytest.mark.skip(reason=f"shared data not found at {SHARED_DATA}")
+    for item in items:
+        if "shared_data" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def shared_data_dir() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data not found at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def cmu_dir(shared_data_dir) -> Path:
+    return shared_data_dir / "cmu"
+
+
+@pytest.fixture(scope="session")
+def px4_sih_dir(shared_data_dir) -> Path:
+    return shared_data_dir / "px4_sih"
+
+
+def free_udp_port() -> int:
+    """A currently free UDP port on 127.0.0.1 (never PX4's default offboard port)."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in (14540, 14550):
+            return port
+
+
+def free_tcp_port() -> int:
+    """A currently free TCP port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def udp_port() -> int:
+    return free_udp_port()
+
+
+@pytest.fixture
+def tcp_port() -> int:
+    return free_tcp_port()
+
+
+@pytest.fixture(autouse=True)
+def _global_state_unchanged():
+    """Tests leave numpy's global RNG, the working directory, the environment and threads as they found them."""
+    rng_state = np.random.get_state()
+    cwd = os.getcwd()
+    env = dict(os.environ)
+    threads_before = {t.ident for t in threading.enumerate()}
+    yield
+    assert os.getcwd() == cwd, "test changed the working directory"
+    after = np.random.get_state()
+    assert after[0] == rng_state[0] and np.array_equal(after[1], rng_state[1]) and after[2:] == rng_state[2:], (
+        "test used numpy's global random state; pass a seeded Generator instead"
+    )
+    changed = {
+        k for k in set(env) | set(os.environ)
+        if env.get(k) != os.environ.get(k) and k != "PYTEST_CURRENT_TEST"
+    }
+    assert not changed, f"test changed environment variables: {sorted(changed)}"
+    leftover = [
+        t for t in threading.enumerate()
+        if t.ident not in threads_before and t.is_alive() and not t.daemon
+    ]
+    for t in leftover:
+        t.join(timeout=2.0)
+    still = [t.name for t in leftover if t.is_alive()]
+    assert not still, f"test left non-daemon threads running: {still}"
