@@ -1,0 +1,140 @@
+"""Motion sources: the subject's 15 joints over time in the NED world, from CMU mocap files or procedurally.
+
+``load_motion(spec, ...)`` is the one entry point; see docs/motion.md for specs, joint mappings and frames.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .clip import MotionClip
+from .errors import MotionError
+from .kinematics import Y_UP_TO_NED, ArticulatedMotion, facing_yaw_rad, place
+from .procedural import DEFAULT_DURATION_S, PROCEDURAL_MOTIONS, PROCEDURAL_OPTIONS, generate
+
+__all__ = [
+    "MotionClip",
+    "MotionError",
+    "PROCEDURAL_MOTIONS",
+    "PROCEDURAL_OPTIONS",
+    "DEFAULT_DURATION_S",
+    "Y_UP_TO_NED",
+    "facing_yaw_rad",
+    "load_motion",
+    "read_articulated",
+]
+
+MAX_RATE_HZ = 1000.0
+_AMC_WITH_ASF = re.compile(r"^(?P<amc>.+\.amc):(?P<asf>.+\.asf)$", re.IGNORECASE)
+
+
+def _check_args(rate_hz, start_time_s, position_m, heading_rad, num_frames) -> tuple[float, float]:
+    if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not (0 < rate_hz <= MAX_RATE_HZ):
+        raise MotionError(f"load_motion: rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz!r}")
+    if not isinstance(start_time_s, (int, float)) or not math.isfinite(start_time_s):
+        raise MotionError(f"load_motion: start_time_s must be finite, got {start_time_s!r}")
+    try:
+        north, east = (float(v) for v in position_m)
+    except (TypeError, ValueError):
+        raise MotionError(f"load_motion: position_m must be (north, east) in metres, got {position_m!r}") from None
+    if not (math.isfinite(north) and math.isfinite(east)):
+        raise MotionError(f"load_motion: position_m must be finite, got {position_m!r}")
+    if not isinstance(heading_rad, (int, float)) or not math.isfinite(heading_rad):
+        raise MotionError(f"load_motion: heading_rad must be finite, got {heading_rad!r}")
+    if num_frames is not None and (isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)) or num_frames < 1):
+        raise MotionError(f"load_motion: num_frames must be a positive integer or None, got {num_frames!r}")
+    return north, east
+
+
+def _parse_procedural(spec: str) -> tuple[str, dict[str, float]] | None:
+    name, _, opts = spec.partition(":")
+    if name not in PROCEDURAL_MOTIONS:
+        return None
+    options: dict[str, float] = {}
+    for item in filter(None, (o.strip() for o in opts.split(","))):
+        key, eq, value = item.partition("=")
+        try:
+            if not eq:
+                raise ValueError
+            options[key.strip()] = float(value)
+        except ValueError:
+            raise MotionError(f"motion spec {spec!r}: option {item!r} must be key=number") from None
+        if not math.isfinite(options[key.strip()]):
+            raise MotionError(f"motion spec {spec!r}: option {key.strip()} must be finite")
+    return name, options
+
+
+def read_articulated(spec: str) -> ArticulatedMotion:
+    """The motion of a file spec (``x.amc``, ``x.amc:y.asf`` or ``x.bvh``) in angle space, at the file's own rate."""
+    match = _AMC_WITH_ASF.match(spec)
+    if match:
+        from .asf_amc import read_asf_amc
+
+        return read_asf_amc(Path(match["amc"]), Path(match["asf"]))
+    path = Path(spec)
+    suffix = path.suffix.lower()
+    if suffix == ".amc":
+        from .asf_amc import default_asf_path, read_asf_amc
+
+        return read_asf_amc(path, default_asf_path(path))
+    if suffix == ".bvh":
+        from .bvh import read_bvh
+
+        return read_bvh(path)
+    raise MotionError(
+        f"motion spec {spec!r}: not a procedural motion ({', '.join(PROCEDURAL_MOTIONS)}) nor a .amc/.bvh file"
+    )
+
+
+def load_motion(
+    spec: str | os.PathLike,
+    *,
+    rate_hz: float = 5.0,
+    start_time_s: float = 0.0,
+    position_m: tuple[float, float] = (0.0, 0.0),
+    heading_rad: float = 0.0,
+    num_frames: int | None = None,
+    seed: int = 0,
+) -> MotionClip:
+    """A motion clip placed in the NED world and sampled at ``rate_hz``.
+
+    spec: a procedural motion (``"walk"``, ``"run_circle"``, ``"dance"``, ``"stand"``, optionally
+        with options, ``"run_circle:radius_m=5"``), or a ``.amc`` file (its skeleton is the
+        ``.asf`` beside it named by subject, ``07_05.amc`` -> ``07.asf``; or ``"x.amc:y.asf"``), or a ``.bvh`` file.
+    rate_hz: output frame rate; frames at ``start_time_s + k / rate_hz``.
+    position_m: (north, east) of the pelvis at the first frame; heading_rad: the way the subject
+        faces at the first frame (NED yaw, 0 = north). The feet stand on the ground d = 0.
+    num_frames: frame count; None = the whole file, or DEFAULT_DURATION_S of a procedural motion.
+    seed: varies a procedural motion's phase, amplitude and cadence (files ignore it).
+    Raises MotionError (a ValueError) naming the file and line or the field.
+    """
+    if isinstance(spec, os.PathLike):
+        spec = os.fspath(spec)
+    if not isinstance(spec, str) or not spec:
+        raise MotionError(f"load_motion: spec must be a non-empty string, got {spec!r}")
+    north, east = _check_args(rate_hz, start_time_s, position_m, heading_rad, num_frames)
+    dt_s = 1.0 / float(rate_hz)
+    procedural = _parse_procedural(spec)
+    if procedural is not None:
+        name, options = procedural
+        n = num_frames if num_frames is not None else int(math.floor(DEFAULT_DURATION_S / dt_s + 1e-9)) + 1
+        rel_t = dt_s * np.arange(n)
+        joints = generate(name, rel_t, seed=seed, **options)
+        placed = place(joints, ground_d_m=0.0, position_m=(north, east), heading_rad=heading_rad, facing_yaw_rad_at_start=0.0)
+        return MotionClip(spec, start_time_s + rel_t, placed)
+    motion = read_articulated(spec)
+    available = int(math.floor(float(motion.times_s[-1]) / dt_s + 1e-9)) + 1
+    if num_frames is not None and num_frames > available:
+        raise MotionError(
+            f"load_motion: num_frames={num_frames} exceeds the {available} frames of {spec!r} at {rate_hz:g} Hz"
+        )
+    n = available if num_frames is None else num_frames
+    rel_t = dt_s * np.arange(n)
+    joints = motion.resampled(rel_t).joints_ned()
+    placed = place(joints, ground_d_m=motion.ground_d_m(), position_m=(north, east), heading_rad=heading_rad)
+    return MotionClip(Path(spec.split(":")[0] if _AMC_WITH_ASF.match(spec) else spec).name, start_time_s + rel_t, placed)

@@ -1,0 +1,99 @@
+"""MotionClip: validation, read-only arrays, sampling, still prefix, slicing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.skeleton import AVERAGE_BONE_LENGTHS_M
+from sim_bridge.motion import MotionClip, MotionError, load_motion
+
+
+@pytest.fixture
+def walk() -> MotionClip:
+    return load_motion("walk", rate_hz=5.0, num_frames=20, start_time_s=3.0)
+
+
+def test_fields_and_properties(walk):
+    assert walk.num_frames == 20
+    assert walk.rate_hz == pytest.approx(5.0)
+    assert walk.duration_s == pytest.approx(19 / 5.0)
+    assert walk.start_time_s == 3.0
+    assert walk.pelvis_m.shape == (20, 3)
+    np.testing.assert_array_equal(walk.pelvis_m, walk.joints_m[:, 14])
+    np.testing.assert_allclose(walk.bone_lengths_m, AVERAGE_BONE_LENGTHS_M, rtol=1e-12)
+
+
+def test_arrays_are_read_only_copies():
+    times = np.arange(3.0)
+    joints = np.zeros((3, 15, 3))
+    joints[:, 0, 2] = -1.0
+    clip = MotionClip("x", times, joints)
+    times[0] = -5.0
+    assert clip.times_s[0] == 0.0
+    with pytest.raises(ValueError):
+        clip.joints_m[0, 0, 0] = 1.0
+    with pytest.raises(ValueError):
+        clip.times_s[0] = 1.0
+
+
+@pytest.mark.parametrize(
+    "times, joints, field",
+    [
+        (np.array([0.0, 0.0]), np.zeros((2, 15, 3)), "times_s"),
+        (np.array([1.0, 0.0]), np.zeros((2, 15, 3)), "times_s"),
+        (np.array([0.0, np.nan]), np.zeros((2, 15, 3)), "times_s"),
+        (np.zeros((0,)), np.zeros((0, 15, 3)), "times_s"),
+        (np.arange(2.0), np.zeros((2, 14, 3)), "joints_m"),
+        (np.arange(2.0), np.full((2, 15, 3), np.inf), "joints_m"),
+    ],
+)
+def test_validation_names_the_field(times, joints, field):
+    with pytest.raises(MotionError, match=field):
+        MotionClip("bad", times, joints)
+
+
+def test_empty_name_rejected():
+    with pytest.raises(MotionError, match="name"):
+        MotionClip("", np.arange(2.0), np.zeros((2, 15, 3)))
+
+
+def test_pose_at_own_times_is_exact_and_interpolates_between(walk):
+    for i, t in enumerate(walk.times_s):
+        np.testing.assert_array_equal(walk.pose_at(t), walk.joints_m[i])
+    np.testing.assert_array_equal(walk.pose_at(walk.times_s), walk.joints_m)
+    mid = 0.5 * (walk.times_s[4] + walk.times_s[5])
+    np.testing.assert_allclose(walk.pose_at(mid), 0.5 * (walk.joints_m[4] + walk.joints_m[5]), atol=1e-12)
+    assert walk.pose_at(np.array([3.1, 3.3])).shape == (2, 15, 3)
+
+
+def test_pose_at_outside_range_raises(walk):
+    with pytest.raises(MotionError, match="t_s outside"):
+        walk.pose_at(2.9)
+    with pytest.raises(MotionError, match="t_s outside"):
+        walk.pose_at(walk.end_time_s + 0.01)
+
+
+def test_with_still_prefix(walk):
+    clip = walk.with_still_prefix(2.0)
+    assert clip.num_frames == walk.num_frames + 10
+    assert clip.start_time_s == walk.start_time_s
+    np.testing.assert_allclose(np.diff(clip.times_s), 0.2, atol=1e-12)
+    for k in range(10):
+        np.testing.assert_array_equal(clip.joints_m[k], walk.joints_m[0])
+    np.testing.assert_array_equal(clip.joints_m[10:], walk.joints_m)
+    np.testing.assert_allclose(clip.times_s[10:], walk.times_s + 2.0)
+    assert walk.with_still_prefix(0.0) is walk
+    with pytest.raises(MotionError, match="duration_s"):
+        walk.with_still_prefix(-1.0)
+
+
+def test_slice_frames(walk):
+    part = walk.slice_frames(5, start=2)
+    np.testing.assert_array_equal(part.joints_m, walk.joints_m[2:7])
+    np.testing.assert_array_equal(part.times_s, walk.times_s[2:7])
+    assert walk.slice_frames(3).num_frames == 3
+    with pytest.raises(MotionError, match="slice_frames"):
+        walk.slice_frames(21)
+    with pytest.raises(MotionError, match="slice_frames"):
+        walk.slice_frames(0)
