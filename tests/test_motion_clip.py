@@ -97,3 +97,27 @@ def test_slice_frames(walk):
         walk.slice_frames(21)
     with pytest.raises(MotionError, match="slice_frames"):
         walk.slice_frames(0)
+
+
+def test_mirrored_to_plays_back_and_forth_with_real_poses():
+    from sim_bridge.motion import load_motion
+
+    clip = load_motion("walk", num_frames=5)
+    long = clip.mirrored_to(12)
+    assert long.num_frames == 12
+    np.testing.assert_allclose(np.diff(long.times_s), 0.2)
+    expected = [0, 1, 2, 3, 4, 3, 2, 1, 0, 1, 2, 3]
+    np.testing.assert_array_equal(long.joints_m, clip.joints_m[expected])
+    assert clip.mirrored_to(3).num_frames == 3
+
+
+@pytest.mark.shared_data
+def test_load_motion_extends_a_short_file_only_when_asked(cmu_dir):
+    from sim_bridge.motion import MotionError, load_motion
+
+    with pytest.raises(MotionError, match="exceeds"):
+        load_motion(cmu_dir / "09_06.amc", num_frames=120)
+    clip = load_motion(cmu_dir / "09_06.amc", num_frames=120, extend="mirror")
+    assert clip.num_frames == 120
+    with pytest.raises(MotionError, match="extend"):
+        load_motion("walk", extend="loop")

@@ -23,6 +23,7 @@ __all__ = [
     "PROCEDURAL_MOTIONS",
     "PROCEDURAL_OPTIONS",
     "DEFAULT_DURATION_S",
+    "EXTEND_MODES",
     "Y_UP_TO_NED",
     "facing_yaw_rad",
     "load_motion",
@@ -30,6 +31,7 @@ __all__ = [
 ]
 
 MAX_RATE_HZ = 1000.0
+EXTEND_MODES = ("error", "mirror")
 _AMC_WITH_ASF = re.compile(r"^(?P<amc>.+\.amc):(?P<asf>.+\.asf)$", re.IGNORECASE)
 
 
@@ -100,6 +102,7 @@ def load_motion(
     heading_rad: float = 0.0,
     num_frames: int | None = None,
     seed: int = 0,
+    extend: str = "error",
 ) -> MotionClip:
     """A motion clip placed in the NED world and sampled at ``rate_hz``.
 
@@ -111,6 +114,8 @@ def load_motion(
         faces at the first frame (NED yaw, 0 = north). The feet stand on the ground d = 0.
     num_frames: frame count; None = the whole file, or DEFAULT_DURATION_S of a procedural motion.
     seed: varies a procedural motion's phase, amplitude and cadence (files ignore it).
+    extend: what a file does when ``num_frames`` exceeds its length: ``"error"`` (the default)
+        raises, ``"mirror"`` plays it back and forth (see ``MotionClip.mirrored_to``).
     Raises MotionError (a ValueError) naming the file and line or the field.
     """
     if isinstance(spec, os.PathLike):
@@ -118,6 +123,8 @@ def load_motion(
     if not isinstance(spec, str) or not spec:
         raise MotionError(f"load_motion: spec must be a non-empty string, got {spec!r}")
     north, east = _check_args(rate_hz, start_time_s, position_m, heading_rad, num_frames)
+    if extend not in EXTEND_MODES:
+        raise MotionError(f"load_motion: extend must be one of {', '.join(EXTEND_MODES)}, got {extend!r}")
     dt_s = 1.0 / float(rate_hz)
     procedural = _parse_procedural(spec)
     if procedural is not None:
@@ -129,12 +136,13 @@ def load_motion(
         return MotionClip(spec, start_time_s + rel_t, placed)
     motion = read_articulated(spec)
     available = int(math.floor(float(motion.times_s[-1]) / dt_s + 1e-9)) + 1
-    if num_frames is not None and num_frames > available:
+    if num_frames is not None and num_frames > available and extend == "error":
         raise MotionError(
             f"load_motion: num_frames={num_frames} exceeds the {available} frames of {spec!r} at {rate_hz:g} Hz"
         )
-    n = available if num_frames is None else num_frames
+    n = available if num_frames is None else min(num_frames, available)
     rel_t = dt_s * np.arange(n)
     joints = motion.resampled(rel_t).joints_ned()
     placed = place(joints, ground_d_m=motion.ground_d_m(), position_m=(north, east), heading_rad=heading_rad)
-    return MotionClip(Path(spec.split(":")[0] if _AMC_WITH_ASF.match(spec) else spec).name, start_time_s + rel_t, placed)
+    clip = MotionClip(Path(spec.split(":")[0] if _AMC_WITH_ASF.match(spec) else spec).name, start_time_s + rel_t, placed)
+    return clip if num_frames is None or num_frames <= available else clip.mirrored_to(num_frames)

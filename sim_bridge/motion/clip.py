@@ -131,3 +131,23 @@ class MotionClip:
                 f"motion clip {self.name!r}: slice_frames start={start!r}, n={n} exceeds the clip's {self.num_frames} frames"
             )
         return MotionClip(self.name, self.times_s[start : start + n], self.joints_m[start : start + n])
+
+    def mirrored_to(self, num_frames: int) -> "MotionClip":
+        """The clip played forwards, backwards, forwards ... until it has ``num_frames`` frames at its rate.
+
+        Short mocap clips (the CMU run is 1.2 s) cannot fill a 120-frame episode; playing them
+        back and forth keeps every pose a real captured pose and the trajectory continuous (no
+        jump at the seams), at the cost of reversing the motion at each end.
+        """
+        if not isinstance(num_frames, (int, np.integer)) or num_frames < 1:
+            raise MotionError(f"motion clip {self.name!r}: mirrored_to num_frames must be a positive integer, got {num_frames!r}")
+        if num_frames <= self.num_frames:
+            return self.slice_frames(int(num_frames))
+        if self.num_frames < 2:
+            raise MotionError(f"motion clip {self.name!r}: mirrored_to needs a clip of at least 2 frames")
+        period = 2 * (self.num_frames - 1)
+        k = np.arange(num_frames) % period
+        index = np.where(k < self.num_frames, k, period - k)
+        times = self.start_time_s + np.arange(num_frames) / self.rate_hz
+        return MotionClip(self.name, times, self.joints_m[index])
+
