@@ -1,0 +1,183 @@
+"""Flight-model parameters: a frozen dataclass with units, and its TOML file (the one the daemon reads).
+
+The model (see :mod:`flightmodel.model`) has one blend factor and one input strength for the
+horizontal axes (north, east) and one pair for the vertical axis (down):
+
+* ``kind = "gain"``: ``a_input = gain * (v_cmd - v)``, gains in 1/s (the input acceleration
+  is proportional to the velocity error, like the P term of PX4's velocity loop);
+* ``kind = "magnitude"``: ``a_input = magnitude * v_cmd / top_speed``, magnitudes in m/s^2
+  (the paper's fixed-magnitude acceleration along the commanded direction).
+
+For both kinds the vertical command is first clamped to the autopilot's vertical speed
+limits (``max_climb_m_s``, ``max_descent_m_s``; PX4 clamps only the vertical component,
+MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN). They are airframe settings, not fitted. The default
+parameters are the joint fit to the PX4 SITL (SIH quadrotor) logs (docs/flightmodel.md).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import tomllib
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+KINDS = ("gain", "magnitude")
+
+FILE_VERSION = 1
+"""Version of the parameter file layout (``[flightmodel]`` table, plus optional ``[fit]``)."""
+
+
+class FlightModelParamsError(ValueError):
+    """A parameter value or parameter file is wrong; the message names the field or file."""
+
+
+@dataclass(frozen=True)
+class FlightModelParams:
+    """Parameters of the alpha-blended acceleration model, SI units.
+
+    ``input_xy`` / ``input_z`` are gains (1/s) for ``kind="gain"`` and magnitudes (m/s^2)
+    for ``kind="magnitude"``; :attr:`input_unit` names it.
+    """
+
+    kind: str = "gain"
+    alpha_xy: float = 0.567
+    alpha_z: float = 0.820
+    input_xy: float = 0.974
+    input_z: float = 2.388
+    dt_s: float = 0.2
+    top_speed_m_s: float = 4.0
+    max_climb_m_s: float = 3.0
+    max_descent_m_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise FlightModelParamsError(f"flight model: kind must be one of {KINDS}, got {self.kind!r}")
+        for f in fields(self):
+            if f.name == "kind":
+                continue
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise FlightModelParamsError(f"flight model: {f.name} must be a finite number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+        for name in ("alpha_xy", "alpha_z"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise FlightModelParamsError(f"flight model: {name} must lie in (0, 1], got {getattr(self, name)}")
+        for name in ("input_xy", "input_z", "dt_s", "top_speed_m_s", "max_climb_m_s", "max_descent_m_s"):
+            if getattr(self, name) <= 0.0:
+                raise FlightModelParamsError(f"flight model: {name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def input_unit(self) -> str:
+        return "1/s" if self.kind == "gain" else "m/s^2"
+
+    def with_values(self, **changes: Any) -> "FlightModelParams":
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any], source: str = "<mapping>") -> "FlightModelParams":
+        """From a ``[flightmodel]``-style table; unknown keys are an error naming ``source``."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - names - _IGNORED_KEYS)
+        if unknown:
+            raise FlightModelParamsError(f"{source}: unknown flight-model key(s) {unknown}")
+        try:
+            return cls(**{k: v for k, v in table.items() if k in names})
+        except FlightModelParamsError as exc:
+            raise FlightModelParamsError(f"{source}: {exc}") from None
+
+    @classmethod
+    def from_config(cls, section: Mapping[str, Any]) -> "FlightModelParams":
+        """From the ``[flightmodel]`` config table: the file at ``params_path`` if set, else the table's values."""
+        path = str(section.get("params_path", "") or "")
+        if path:
+            return load_params(path)
+        return cls.from_mapping({k: v for k, v in section.items() if k in {f.name for f in fields(cls)}}, "[flightmodel]")
+
+
+# A key a [flightmodel]-style table may carry besides the parameters: a parameter file to read instead.
+_IGNORED_KEYS = frozenset({"params_path"})
+
+
+def load_params(path: str | Path) -> FlightModelParams:
+    """Read the ``[flightmodel]`` table of a parameter file written by :func:`save_params`."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise FlightModelParamsError(f"{path}: flight-model parameter file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise FlightModelParamsError(f"{path}: not valid TOML: {exc}") from None
+    table = data.get("flightmodel")
+    if not isinstance(table, dict):
+        raise FlightModelParamsError(f"{path}: no [flightmodel] table")
+    return FlightModelParams.from_mapping(table, str(path))
+
+
+def load_fit_metadata(path: str | Path) -> dict[str, Any]:
+    """The optional ``[fit]`` table of a parameter file (fit provenance, two-stage parameters); {} when absent."""
+    with Path(path).open("rb") as fh:
+        return dict(tomllib.load(fh).get("fit", {}))
+
+
+def save_params(path: str | Path, params: FlightModelParams, fit: Mapping[str, Any] | None = None) -> None:
+    """Write ``params`` (and an optional flat-or-nested ``[fit]`` table) atomically: temp file + rename."""
+    lines = [
+        f"# activemocap flight-model parameters, file version {FILE_VERSION}",
+        f"# kind = {params.kind!r}: input_xy/input_z in {params.input_unit}",
+        "[flightmodel]",
+    ]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in params.as_dict().items()]
+    if fit:
+        lines += _toml_table("fit", fit)
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same folder and an atomic rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _toml_table(name: str, table: Mapping[str, Any]) -> list[str]:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, Mapping)}
+    lines = ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
+    for key, value in table.items():
+        if isinstance(value, Mapping):
+            lines += _toml_table(f"{name}.{key}", value)
+    return lines
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise FlightModelParamsError(f"cannot write non-finite value {value} to TOML")
+        return repr(value)
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        return f'"{escaped}"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise FlightModelParamsError(f"cannot write {type(value).__name__} to TOML")
