@@ -126,6 +126,19 @@ def limit_velocity_setpoint(velocity_sp_ned_m_s: np.ndarray, ctrl: ControllerPar
     return v
 
 
+def delayed_velocity_setpoint(airframe: AirframeParams, velocity_at, time_s) -> np.ndarray:
+    """The velocity setpoint ``(..., 3)`` PX4's controller acts on at ``time_s``.
+
+    ``velocity_at(t)`` returns the setpoint that had arrived by time ``t`` (``(..., 3)``). The
+    horizontal components come ``airframe.command_delay_s`` back (the attitude cascade's
+    dead time), the vertical one ``airframe.vertical_command_delay_s`` back (thrust only).
+    """
+    horizontal = np.array(velocity_at(time_s - airframe.command_delay_s), dtype=float)
+    vertical = np.asarray(velocity_at(time_s - airframe.vertical_command_delay_s), dtype=float)
+    horizontal[..., 2] = vertical[..., 2]
+    return horizontal
+
+
 def _limit_tilt(body_z: np.ndarray, tilt_max_rad: float) -> np.ndarray:
     """Rotate unit ``body_z`` (..., 3) towards down so its angle to down is at most ``tilt_max_rad``."""
     cos_tilt = np.clip(body_z[..., 2], -1.0, 1.0)

@@ -25,9 +25,13 @@ class AirframeParams:
     """The airframe and the emulator's timing. Defaults: PX4 SIH quadrotor, calibrated to PX4 SITL.
 
     The physical values are SIH's defaults (``SIH_MASS`` 1 kg, ``SIH_T_MAX`` 5 N per rotor,
-    ``SIH_KDV`` 1 N per m/s). The time constants and delays are not PX4 parameters: they stand
-    for PX4's attitude loop, EKF and uORB latency and were fitted to PX4 SITL step responses
-    (see docs/emulator.md).
+    ``SIH_KDV`` 1 N per m/s, ``SIH_T_TAU`` 0.05 s motor lag). The two paths from a velocity
+    setpoint to an acceleration have different latencies on PX4, as its ULogs show: the
+    vertical one only goes through the motors (collective thrust, ``SIH_T_TAU``), the
+    horizontal one must first tilt the airframe through the attitude and rate loops
+    (``MC_ROLL_P`` 4, rate PID, rotor torques, inertia), which the tilt lag and the longer
+    horizontal delay stand for. Those two are not PX4 parameters; they were fitted to the
+    PX4 SITL logs (see docs/emulator.md).
     """
 
     mass_kg: float = 1.0
@@ -37,12 +41,16 @@ class AirframeParams:
     """SIH_KDV: drag force = -linear_drag * (velocity - wind)."""
     tilt_time_constant_s: float = 0.12
     """First-order lag of the thrust axis behind the controller's attitude setpoint."""
-    thrust_time_constant_s: float = 0.03
-    """First-order lag of the collective thrust (motor spin-up)."""
+    thrust_time_constant_s: float = 0.05
+    """First-order lag of the collective thrust (motor spin-up): SIH_T_TAU."""
     yaw_rate_time_constant_s: float = 0.05
     """First-order lag of the yaw rate behind the attitude controller's yaw-rate setpoint."""
     command_delay_s: float = 0.1
-    """Latency from a setpoint's arrival to the velocity controller (EKF, uORB, 50 Hz loop)."""
+    """Latency from a setpoint's arrival to the horizontal response (and yaw): uORB, the 50 Hz
+    position loop and the dead time of the attitude/rate cascade before the airframe tilts."""
+    vertical_command_delay_s: float = 0.02
+    """Latency from a setpoint's arrival to the collective thrust: uORB and the 50 Hz position
+    loop only (PX4's thrust setpoint moves within one loop period of the new setpoint)."""
     velocity_derivative_cutoff_hz: float = 5.0
     """MPC_VELD_LP: low-pass on the velocity derivative used by the D term."""
     ground_down_m: float = 0.0
@@ -62,7 +70,7 @@ class AirframeParams:
                 raise ValueError(f"AirframeParams.{name} must be finite and > 0, got {value!r}")
         if self.rotor_count < 1:
             raise ValueError(f"AirframeParams.rotor_count must be >= 1, got {self.rotor_count!r}")
-        for name in ("linear_drag_n_per_m_s", "command_delay_s"):
+        for name in ("linear_drag_n_per_m_s", "command_delay_s", "vertical_command_delay_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"AirframeParams.{name} must be finite and >= 0, got {value!r}")
@@ -147,7 +155,7 @@ PX4_PARAMETERS: dict[str, Px4Param] = {
         _p("MPC_THR_MAX", "REAL32", 1.0, 0.0, 1.0, "norm", "maximum collective thrust"),
         _p("MPC_THR_XY_MARG", "REAL32", 0.3, 0.0, 0.5, "norm", "horizontal thrust margin kept when vertical thrust saturates"),
         _p("MPC_SPOOLUP_TIME", "REAL32", 1.0, 0.0, 30.0, "s", "motor spool-up time after arming before takeoff"),
-        _p("MPC_YAWRAUTO_MAX", "REAL32", 45.0, 5.0, 360.0, "deg/s", "yaw rate limit in auto modes"),
+        _p("MPC_YAWRAUTO_MAX", "REAL32", 60.0, 5.0, 360.0, "deg/s", "yaw rate limit in auto modes"),
         _p("MC_YAW_P", "REAL32", 2.8, 0.0, 5.0, "1/s", "yaw attitude P gain"),
         _p("MC_YAWRATE_MAX", "REAL32", 200.0, 0.0, 1800.0, "deg/s", "maximum yaw rate"),
         _p("NAV_ACC_RAD", "REAL32", 2.0, 0.05, 200.0, "m", "acceptance radius of auto waypoints (home in Return)"),
@@ -193,7 +201,7 @@ class ControllerParams:
     thrust_xy_margin: float = 0.3
     yaw_p: float = 2.8
     yaw_rate_max_rad_s: float = math.radians(200.0)
-    yaw_rate_auto_max_rad_s: float = math.radians(45.0)
+    yaw_rate_auto_max_rad_s: float = math.radians(60.0)
 
 
 def controller_params(values: Mapping[str, float] | None = None) -> ControllerParams:

@@ -6,8 +6,9 @@ is :func:`read_px4_csv`, which reads the CSV format of ``../shared/data/px4_sih`
 cmd_yaw_deg``).
 
 Each horizon starts from the logged position, velocity and yaw at a command change and runs
-the logged commands (delayed by the airframe's ``command_delay_s``, since the ``cmd_*`` columns
-date a setpoint by its arrival in PX4). The controller's hidden state (tilt, integrator, D
+the logged commands (delayed by the airframe's ``command_delay_s`` horizontally and
+``vertical_command_delay_s`` vertically, since the ``cmd_*`` columns date a setpoint by its
+arrival in PX4). The controller's hidden state (tilt, integrator, D
 filter) is not in the log: a *cold* start takes it level and trimmed; a *warm* start first
 runs the controller for ``warmup_s`` with position and velocity pinned to the log, so the
 hidden state is what these commands and this motion would have built up.
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bridge.emulator.dynamics import MulticopterState, step
+from sim_bridge.emulator.dynamics import MulticopterState, delayed_velocity_setpoint, step
 from sim_bridge.emulator.params import AirframeParams, ControllerParams
 
 OFFBOARD_PHASES = ("offboard_start", "reposition", "hold", "random_segments", "orbit", "brake")
@@ -108,6 +109,13 @@ def _command_at(log: Px4Log, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return vel, yaw
 
 
+def _delayed_command(log: Px4Log, airframe: AirframeParams, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The logged setpoint as the controller sees it at ``times_s``: horizontal and yaw delayed by
+    ``command_delay_s``, vertical by ``vertical_command_delay_s``."""
+    velocity = delayed_velocity_setpoint(airframe, lambda t: _command_at(log, t)[0], times_s)
+    return velocity, _command_at(log, times_s - airframe.command_delay_s)[1]
+
+
 def _interp(log_t: np.ndarray, values: np.ndarray, times: np.ndarray) -> np.ndarray:
     """Linear interpolation of ``values (T, k)`` at ``times (...)`` -> ``(..., k)``."""
     flat = times.ravel()
@@ -168,7 +176,7 @@ def replay(
     armed = np.ones(len(starts), dtype=bool)
     t = start_times.copy()
     for _ in range(n_warm):
-        vel_sp, yaw_sp = _command_at(log, t - airframe.command_delay_s)
+        vel_sp, yaw_sp = _delayed_command(log, airframe, t)
         state = step(state, vel_sp, yaw_sp, armed, airframe, ctrl, dt_s)
         t = t + dt_s
         state = replace(
@@ -180,7 +188,7 @@ def replay(
     sample_every = max(1, n_run // samples)
     times, preds = [], []
     for k in range(1, n_run + 1):
-        vel_sp, yaw_sp = _command_at(log, t - airframe.command_delay_s)
+        vel_sp, yaw_sp = _delayed_command(log, airframe, t)
         state = step(state, vel_sp, yaw_sp, armed, airframe, ctrl, dt_s)
         t = t + dt_s
         if k % sample_every == 0:

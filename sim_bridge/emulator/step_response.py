@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_bridge.emulator.dynamics import MulticopterState, step
+from sim_bridge.emulator.dynamics import MulticopterState, delayed_velocity_setpoint, step
 from sim_bridge.emulator.params import AirframeParams, ControllerParams
 
 PX4_SITL_TARGETS = {
@@ -22,7 +22,8 @@ PX4_SITL_TARGETS = {
     "n3_t63_s": "1.06",
     "n3_t90_s": "6.3",
     "climb_max_m_s": "2.74 (saturates)",
-    "climb_t63_s": "0.84",
+    "climb_t63_s": "0.84 (issue 5; the ULogs' thrust-limited climb gives 0.3-0.4)",
+    "climb_at_1_2s_m_s": "2.62 (ULog, -4 m/s command from a 1.35 m/s descent)",
     "descent_m_s": "1.46",
 }
 """The measured PX4 SITL response (issue 5), by figure name."""
@@ -34,7 +35,7 @@ def _trace(af: AirframeParams, ctrl: ControllerParams, command, duration_s: floa
     af = AirframeParams(**{**af.__dict__, "ground_down_m": 1e6})
     rows, t = [], 0.0
     for _ in range(int(round(duration_s / dt_s))):
-        s = step(s, command(t - af.command_delay_s), 0.0, True, af, ctrl, dt_s)
+        s = step(s, delayed_velocity_setpoint(af, command, t), 0.0, True, af, ctrl, dt_s)
         t += dt_s
         rows.append((t, *s.velocity_ned_m_s))
     return np.array(rows)
@@ -74,5 +75,6 @@ def step_response_figures(af: AirframeParams = AirframeParams(), ctrl: Controlle
         "n3_t90_s": _first_time(n3, 1, 0.9 * 3.0),
         "climb_max_m_s": climb_max,
         "climb_t63_s": _first_time(up, 3, -0.63 * climb_max),
+        "climb_at_1_2s_m_s": -_at(up, 3, 1.2),
         "descent_m_s": _at(down, 3, 5.0),
     }

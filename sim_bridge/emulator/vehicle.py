@@ -44,6 +44,7 @@ from sim_bridge.emulator.dynamics import (
     wrap_pi,
 )
 from sim_bridge.emulator.params import (
+    GRAVITY_M_S2,
     PX4_PARAMETERS,
     AirframeParams,
     ControllerParams,
@@ -198,9 +199,9 @@ class VehicleConfig:
     ``start_position_ned_m`` / ``start_yaw_rad``: where the vehicle boots (on the ground);
     ``ready_after_s``: time after boot until the pre-arm checks pass (EKF ready);
     ``rc_link``: whether an RC link is present (SITL: no); ``physics_dt_s``: the fixed step;
-    ``takeoff_ramp_s``: time for the takeoff climb rate to ramp up (PX4's MPC_TKO_RAMP_T);
-    ``takeoff_delay_s``: time on the ground after the takeoff command beyond MPC_SPOOLUP_TIME
-    (PX4 SITL waited about 3.5 s in all before climbing);
+    ``takeoff_ramp_s``: time of the takeoff velocity ramp (PX4's MPC_TKO_RAMP_T);
+    ``takeoff_delay_s``: extra time on the ground after the takeoff command beyond
+    MPC_SPOOLUP_TIME (PX4: none; its wait before lift-off is the thrust ramp);
     ``land_detect_s``: time on the ground before PX4's land detector says landed;
     ``failsafe_reaction_s``: PX4's extra delay after COM_OF_LOSS_T before it acts.
     """
@@ -215,7 +216,7 @@ class VehicleConfig:
     rc_link: bool = False
     physics_dt_s: float = 0.004
     takeoff_ramp_s: float = 3.0
-    takeoff_delay_s: float = 4.0
+    takeoff_delay_s: float = 0.0
     land_detect_s: float = 1.5
     failsafe_reaction_s: float = 0.05
     offboard_min_rate_hz: float = 2.0
@@ -331,8 +332,10 @@ class Vehicle:
         self._rtl_xy = np.zeros(2)
         self._ground_since_s: float | None = 0.0
         self._landed = True
-        n_delay = int(round(self.airframe.command_delay_s / config.physics_dt_s))
-        self._delay: deque[tuple[np.ndarray, float]] = deque([(np.zeros(3), config.start_yaw_rad)] * n_delay)
+        self._delay_xy_steps = int(round(self.airframe.command_delay_s / config.physics_dt_s))
+        self._delay_z_steps = int(round(self.airframe.vertical_command_delay_s / config.physics_dt_s))
+        n_delay = max(self._delay_xy_steps, self._delay_z_steps) + 1
+        self._delay: deque[tuple[np.ndarray, float]] = deque([(np.zeros(3), config.start_yaw_rad)] * n_delay, maxlen=n_delay)
 
     # ---------------------------------------------------------------- parameters
     @property
@@ -592,8 +595,9 @@ class Vehicle:
             self._home = np.array(self._state.position_ned_m, dtype=float)  # PX4: home once the EKF is valid
         self._check_offboard_loss()
         vel_sp, yaw_sp, yaw_rate_limit = self._guidance(h)
-        self._delay.append((vel_sp, yaw_sp))
-        vel_sp, yaw_sp = self._delay.popleft()
+        self._delay.append((np.asarray(vel_sp, dtype=float), yaw_sp))
+        horizontal, yaw_sp = self._delay[-1 - self._delay_xy_steps]
+        vel_sp = np.array([horizontal[0], horizontal[1], self._delay[-1 - self._delay_z_steps][0][2]])
         self._state = dynamics_step(
             self._state, vel_sp, yaw_sp, self._armed, self.airframe, self.controller, h,
             wind_ned_m_s=self._wind.step(h), yaw_rate_limit_rad_s=yaw_rate_limit,
@@ -662,9 +666,15 @@ class Vehicle:
             since = self._time_s - self._mode_entered_s
             if since < spool:
                 return np.zeros(3), self._target_yaw_rad, auto_rate
+            # PX4's takeoff ramp: the vertical velocity setpoint starts at +g / MPC_Z_VEL_P_ACC
+            # (zero thrust) and ramps to -MPC_TKO_SPEED over MPC_TKO_RAMP_T; the vehicle lifts
+            # off once the setpoint asks for more than hover thrust.
             ramp = 1.0 if self.config.takeoff_ramp_s <= 0 else min(1.0, (since - spool) / self.config.takeoff_ramp_s)
-            climb = max(ctrl.takeoff_speed_m_s * ramp, 0.05)
-            vel = self._position_loop(self._target, h, ctrl.xy_cruise_m_s, climb, ctrl.z_v_auto_dn_m_s)
+            ramp_start_m_s = GRAVITY_M_S2 / ctrl.z_vel_p_acc
+            ramp_vz = ramp_start_m_s + (-ctrl.takeoff_speed_m_s - ramp_start_m_s) * ramp
+            vel = np.array(self._position_loop(self._target, h, ctrl.xy_cruise_m_s, ctrl.takeoff_speed_m_s, ctrl.z_v_auto_dn_m_s))
+            vel[2] = max(vel[2], ramp_vz)
+            self._auto_vel_sp = vel
             if abs(p[2] - self._target[2]) < 0.05 and not self._landed:
                 self._say(6, "Takeoff complete, holding")
                 self._enter(HOLD)
