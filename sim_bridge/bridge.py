@@ -1,0 +1,186 @@
+"""The simulation bridge: films the world from the vehicle's pose at the frame rate and publishes over Zenoh.
+
+Per frame it publishes, under the drone's :class:`~service.messages.Keys`:
+
+* ``{prefix}/observation``: the :class:`~service.messages.ObservationMsg` (noisy ground truth);
+* ``{prefix}/ground_truth``: the :class:`~service.messages.GroundTruthMsg` (evaluation only);
+* ``{prefix}/frame``: with ``render``, a JPEG :class:`~service.messages.FrameMsg` of the scene;
+
+and once a second ``{prefix}/health`` (:class:`~service.messages.HealthMsg`, source "sim_bridge").
+
+The vehicle is any :class:`~sim_bridge.world.PoseSource`: the UDP emulator running in this
+process, or an external PX4 read over MAVLink (:mod:`sim_bridge.external`). A frame is skipped
+(and counted) while the source has no pose or only one older than ``max_pose_age_s``.
+:meth:`Bridge.publish_capture` also serves the lockstep driver, which makes captures itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from dataclasses import dataclass, field, replace
+
+from service.messages import FrameMsg, HealthMsg, Keys, ObservationMsg
+from service.zenoh_io import Publisher, close_quietly
+from sim_bridge.lockstep import Clock, RealClock
+from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
+
+log = logging.getLogger(__name__)
+
+MAX_EXTRAPOLATION_S = 0.2
+"""The vehicle's pose is extrapolated with its velocity to the frame's instant by at most this, seconds."""
+
+
+@dataclass
+class BridgeCounters:
+    """What the bridge did, for its health message and the CLI's exit line."""
+
+    frames: int = 0
+    observations: int = 0
+    ground_truths: int = 0
+    rendered: int = 0
+    skipped_no_pose: int = 0
+    skipped_stale_pose: int = 0
+    render_errors: int = 0
+    late_frames: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, int]:
+        out = {
+            "frame.published": self.frames,
+            "observation.published": self.observations,
+            "ground_truth.published": self.ground_truths,
+            "frame.rendered": self.rendered,
+            "frame.skipped_no_pose": self.skipped_no_pose,
+            "frame.skipped_stale_pose": self.skipped_stale_pose,
+            "frame.render_errors": self.render_errors,
+            "frame.late": self.late_frames,
+        }
+        out.update(self.extra)
+        return out
+
+
+def extrapolate(pose: VehiclePose, t_s: float) -> VehiclePose:
+    """The pose moved along its velocity to ``t_s`` (by at most :data:`MAX_EXTRAPOLATION_S`; never backwards)."""
+    dt = min(max(t_s - pose.time_s, 0.0), MAX_EXTRAPOLATION_S)
+    if dt == 0.0:
+        return pose
+    return replace(pose, time_s=pose.time_s + dt, position_m=pose.position_m + dt * pose.velocity_m_s)
+
+
+class Bridge:
+    """Publishes a :class:`World` seen from a vehicle over an open Zenoh ``session``."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        world: World,
+        *,
+        render: bool = False,
+        jpeg_quality: int = 85,
+        health_period_s: float = 1.0,
+    ) -> None:
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise WorldError(f"sim.jpeg_quality: must be in [1, 100], got {jpeg_quality}")
+        self.keys = keys
+        self.world = world
+        self.render = bool(render)
+        self.jpeg_quality = int(jpeg_quality)
+        self.health_period_s = float(health_period_s)
+        self.counters = BridgeCounters()
+        self._observation = Publisher(session, keys.observation)
+        self._ground_truth = Publisher(session, keys.ground_truth)
+        self._frame = Publisher(session, keys.frame) if self.render else None
+        self._health = Publisher(session, keys.health)
+        self._last_health_s = -math.inf
+
+    def has_subscribers(self) -> bool:
+        """Whether someone subscribes to the observation, ground-truth (and, rendering, frame) keys (for tests and start-up)."""
+        frames = self._frame is None or self._frame.has_subscribers
+        return self._observation.has_subscribers and self._ground_truth.has_subscribers and frames
+
+    def publish_capture(self, capture: Capture) -> None:
+        """Publish one capture's observation, ground truth and (with ``render``) its JPEG."""
+        self._observation.publish(ObservationMsg.from_observation(capture.observation, source=self.world.source))
+        self.counters.observations += 1
+        self._ground_truth.publish(capture.ground_truth)
+        self.counters.ground_truths += 1
+        if self._frame is not None:
+            try:
+                from sim_bridge.render import encode_jpeg, render_frame
+
+                image = encode_jpeg(render_frame(capture.joints_m, capture.camera, self.world.intrinsics), self.jpeg_quality)
+                k = self.world.intrinsics
+                self._frame.publish(FrameMsg(
+                    frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s, encoding="jpeg",
+                    width_px=k.width_px, height_px=k.height_px, image=image, intrinsics=k, camera=capture.camera,
+                    source=self.world.source,
+                ))
+                self.counters.rendered += 1
+            except Exception:  # noqa: BLE001 - a rendering problem must not stop the observations
+                self.counters.render_errors += 1
+                log.exception("sim bridge: rendering frame %d failed", capture.frame_id)
+        self.counters.frames += 1
+
+    def publish_health(self, now_s: float, force: bool = False) -> None:
+        if force or now_s - self._last_health_s >= self.health_period_s:
+            self._health.publish(HealthMsg(now_s, "sim_bridge", self.counters.as_dict()))
+            self._last_health_s = now_s
+
+    async def run(
+        self,
+        vehicle: PoseSource,
+        *,
+        rate_hz: float = 5.0,
+        clock: Clock | None = None,
+        stop: asyncio.Event | None = None,
+        max_frames: int | None = None,
+        max_pose_age_s: float = 1.0,
+    ) -> BridgeCounters:
+        """Capture and publish at ``rate_hz`` until ``stop`` is set or ``max_frames`` frames were published.
+
+        Frame ``k`` is due at ``start + k / rate_hz`` on ``clock`` (default :class:`RealClock`); its
+        episode time is the clock time since the start, and its timestamp the clock time. A frame
+        whose slot passed while the bridge was busy is not made up for (counted as late).
+        """
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
+        clock = clock or RealClock()
+        period = 1.0 / rate_hz
+        start = clock.now_s()
+        slot = 0
+        frame_id = 0
+        while (stop is None or not stop.is_set()) and (max_frames is None or frame_id < max_frames):
+            due = start + slot * period
+            await clock.sleep_until(due)
+            if stop is not None and stop.is_set():
+                break
+            now = clock.now_s()
+            pose = vehicle.latest_pose()
+            if pose is None:
+                self.counters.skipped_no_pose += 1
+            elif now - pose.time_s > max_pose_age_s:
+                self.counters.skipped_stale_pose += 1
+                if self.counters.skipped_stale_pose == 1:
+                    log.warning("sim bridge: vehicle pose is %.2f s old; skipping frames until it is fresh", now - pose.time_s)
+            else:
+                capture = self.world.capture(frame_id, now - start, extrapolate(pose, now), timestamp_s=now)
+                self.publish_capture(capture)
+                frame_id += 1
+            self.publish_health(now)
+            next_slot = slot + 1
+            behind = int((clock.now_s() - start) // period) + 1
+            if behind > next_slot:
+                self.counters.late_frames += behind - next_slot
+                next_slot = behind
+            slot = next_slot
+        self.publish_health(clock.now_s(), force=True)
+        return self.counters
+
+    def close(self) -> None:
+        close_quietly(self._observation, self._ground_truth, self._frame, self._health)
+
+
+__all__ = ["Bridge", "BridgeCounters", "extrapolate", "MAX_EXTRAPOLATION_S"]

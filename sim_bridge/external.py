@@ -1,0 +1,156 @@
+"""The pose of an external vehicle (real PX4 SITL or a hardware-in-the-loop autopilot), read over MAVLink.
+
+PX4 SITL sends its ground-station stream to UDP 14550 and its offboard/API stream to the
+offboard port; the bridge listens on the first (``udpin://0.0.0.0:14550`` by default) while the
+daemon flies through the second, so the same daemon is tested against real PX4. The reader is
+passive: it never sends anything (a heartbeat from it would make PX4 count a ground station,
+whose loss could then trigger PX4's data-link failsafe when the bridge stops).
+
+A thread receives LOCAL_POSITION_NED (position and velocity, NED) and ATTITUDE (yaw) from one
+system and keeps the latest :class:`~sim_bridge.world.VehiclePose`, stamped with this machine's
+``time.time()`` when the position arrived. Messages with non-finite values are counted and ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+
+import numpy as np
+
+from sim_bridge.world import VehiclePose
+
+log = logging.getLogger(__name__)
+
+_URL = re.compile(r"^(?P<scheme>udpin|udpout|udp|tcp|tcpin):(?://)?(?P<host>[^:/]+):(?P<port>\d+)$")
+
+
+class ExternalVehicleError(ValueError):
+    """The MAVLink address is malformed or cannot be opened; the message names it."""
+
+
+def pymavlink_address(url: str) -> str:
+    """MAVSDK-style ``udpin://0.0.0.0:14550`` (or pymavlink's ``udpin:0.0.0.0:14550``) as pymavlink's form."""
+    match = _URL.match(url.strip()) if isinstance(url, str) else None
+    if match is None:
+        raise ExternalVehicleError(f"sim.external_mavlink: {url!r} is not like 'udpin://0.0.0.0:14550'")
+    port = int(match["port"])
+    if not 0 < port < 65536:
+        raise ExternalVehicleError(f"sim.external_mavlink: port {port} out of range")
+    scheme = {"udp": "udpin", "tcpin": "tcpin"}.get(match["scheme"], match["scheme"])
+    return f"{scheme}:{match['host']}:{port}"
+
+
+class ExternalVehicle:
+    """Latest pose of MAVLink system ``system_id`` (None = the first system heard) from ``url``.
+
+    Use as a context manager, or call :meth:`start` and :meth:`stop`. :meth:`latest_pose` is
+    thread-safe and returns None until both a position and an attitude have arrived.
+    """
+
+    def __init__(self, url: str = "udpin://0.0.0.0:14550", *, system_id: int | None = None) -> None:
+        self.url = url
+        self.address = pymavlink_address(url)
+        self.system_id = system_id
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._connection = None
+        self._position: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._yaw_rad: float | None = None
+        self.received = {"LOCAL_POSITION_NED": 0, "ATTITUDE": 0}
+        self.rejected = 0
+        self.last_boot_ms: int | None = None
+
+    def start(self) -> "ExternalVehicle":
+        from pymavlink import mavutil
+
+        if self._thread is not None:
+            return self
+        try:
+            # No dialect argument: pymavlink would write it into os.environ; its default ("all") has these messages.
+            self._connection = mavutil.mavlink_connection(self.address, source_system=255, source_component=190)
+        except OSError as exc:
+            raise ExternalVehicleError(f"sim.external_mavlink: cannot open {self.url}: {exc}") from None
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="external-vehicle", daemon=True)
+        self._thread.start()
+        log.info("external vehicle: listening for MAVLink on %s", self.url)
+        return self
+
+    def _run(self) -> None:
+        conn = self._connection
+        while not self._stop.is_set():
+            try:
+                msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=True, timeout=0.1)
+            except Exception:  # noqa: BLE001 - a bad datagram must not end the reader
+                log.debug("external vehicle: receive error", exc_info=True)
+                continue
+            if msg is None:
+                continue
+            self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        sysid = msg.get_srcSystem()
+        if self.system_id is None:
+            self.system_id = sysid
+        if sysid != self.system_id:
+            return
+        kind = msg.get_type()
+        now = time.time()
+        if kind == "LOCAL_POSITION_NED":
+            pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+            vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+                self.rejected += 1
+                return
+            with self._lock:
+                self._position = (pos, vel, now)
+                self.received[kind] += 1
+                self.last_boot_ms = int(msg.time_boot_ms)
+        elif kind == "ATTITUDE":
+            if not math.isfinite(msg.yaw):
+                self.rejected += 1
+                return
+            with self._lock:
+                self._yaw_rad = float(msg.yaw)
+                self.received[kind] += 1
+
+    def latest_pose(self) -> VehiclePose | None:
+        with self._lock:
+            if self._position is None or self._yaw_rad is None:
+                return None
+            pos, vel, stamp = self._position
+            return VehiclePose(stamp, pos, self._yaw_rad, vel)
+
+    def wait_for_pose(self, timeout_s: float) -> VehiclePose | None:
+        """Block until a pose is known (or ``timeout_s`` passes); the pose or None."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            pose = self.latest_pose()
+            if pose is not None:
+                return pose
+            time.sleep(0.02)
+        return self.latest_pose()
+
+    def stop(self) -> None:
+        """Stop the thread and close the socket (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._connection is not None:
+            try:
+                self._connection.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._connection = None
+
+    def __enter__(self) -> "ExternalVehicle":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
