@@ -1,0 +1,193 @@
+"""The sliding-window pose fuser the daemon calls once per observation.
+
+The window holds the last k observed frames (the current one included) and M future frames
+that only smoothness and bone lengths constrain (the paper's forecast). Each update:
+
+1. First frame: back-project the 2D joints to the depth matching an average human; place the
+   scaled lift at that pelvis and slide it (translation only) until it reprojects onto the 2D
+   joints; then refine with the single-frame energy (no smoothness: one frame).
+2. Later frames: warm start from the previous MAP window: drop the oldest frame when the window
+   is full, keep the others, and extrapolate the new current frame and the future frames at the
+   constant velocity of the previous window's last two observed frames.
+3. Levenberg-Marquardt MAP solve (:func:`service.fusion.solver.solve_map`). The MAP poses of
+   the last ``anchor_frames`` frames that left the window stay as fixed anchors of the smoothness
+   term, so each window continues the trajectory estimated so far (a fixed-lag smoother): without
+   them, a depth offset of the whole window is nearly indistinguishable from a sideways velocity
+   under an orbiting camera, and the depth drifts.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.fusion.energy import EnergyWeights
+from service.fusion.initialise import anchored_lift_pose
+from service.fusion.solver import SolveResult, SolverOptions, solve_map
+from service.fusion.window import WindowData, window_from_observations
+from service.observation import InputError, Observation, checked_array
+from service.skeleton import NUM_BONES, PELVIS
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """One fused window.
+
+    * ``poses_m`` (F, 15, 3) NED, oldest first; ``times_s`` (F,).
+    * ``current_index``: index of the latest observed frame; ``middle_index``: (F - 1) // 2,
+      the frame the paper evaluates.
+    * ``converged``, ``reason`` (empty when converged), ``iterations``, ``cost`` (final energy).
+    * ``window``: the :class:`WindowData` that was solved (what the planner builds on).
+    """
+
+    poses_m: np.ndarray
+    times_s: np.ndarray
+    current_index: int
+    middle_index: int
+    converged: bool
+    reason: str
+    iterations: int
+    cost: float
+    window: WindowData
+
+    @property
+    def current_pose_m(self) -> np.ndarray:
+        """(15, 3) pose of the latest observed frame."""
+        return self.poses_m[self.current_index]
+
+    @property
+    def future_poses_m(self) -> np.ndarray:
+        """(M, 15, 3) forecast poses after the current frame."""
+        return self.poses_m[self.current_index + 1 :]
+
+
+@dataclass(frozen=True)
+class FuserSettings:
+    """Window sizes, weights and solver settings of a :class:`PoseFuser` (config ``[fusion]``)."""
+
+    past_frames: int = 6
+    future_frames: int = 3
+    weights: EnergyWeights = EnergyWeights()
+    solver: SolverOptions = SolverOptions()
+    lift_noise_std_m: float = 0.05
+    """Per-coordinate noise std of the lift, metres, for the de-biased lift scale (0 = plain least squares)."""
+    anchor_frames: int = 2
+    """How many MAP poses of frames that left the window stay as fixed smoothness anchors (0 = none)."""
+
+    def __post_init__(self) -> None:
+        if self.past_frames < 1:
+            raise ValueError(f"fuser settings: past_frames must be >= 1, got {self.past_frames}")
+        if self.future_frames < 0:
+            raise ValueError(f"fuser settings: future_frames must be >= 0, got {self.future_frames}")
+        if self.anchor_frames < 0:
+            raise ValueError(f"fuser settings: anchor_frames must be >= 0, got {self.anchor_frames}")
+        if not np.isfinite(self.lift_noise_std_m) or self.lift_noise_std_m < 0:
+            raise ValueError(f"fuser settings: lift_noise_std_m must be >= 0, got {self.lift_noise_std_m}")
+
+    @classmethod
+    def from_config(cls, cfg) -> "FuserSettings":
+        """From a :class:`config.Config` (``fusion`` and ``fusion.reconstruction_weights``)."""
+        fusion = cfg.section("fusion")
+        return cls(
+            past_frames=int(fusion["past_frames"]),
+            future_frames=int(fusion["future_frames"]),
+            weights=EnergyWeights.from_config(fusion["reconstruction_weights"], fusion["normalisation"], fusion["smoothness_order"]),
+            solver=SolverOptions.from_config(fusion),
+            lift_noise_std_m=float(fusion["lift_noise_std_m"]),
+            anchor_frames=int(fusion["anchor_frames"]),
+        )
+
+
+class PoseFuser:
+    """Sliding-window MAP fusion of observations into 3D poses.
+
+    ``bone_lengths_m`` (14,): the subject's calibrated bone lengths. Not thread-safe; one
+    instance per subject.
+    """
+
+    def __init__(self, bone_lengths_m, settings: FuserSettings = FuserSettings()):
+        self.bone_lengths_m = checked_array("bone_lengths_m", bone_lengths_m, (NUM_BONES,))
+        if np.any(self.bone_lengths_m <= 0):
+            raise InputError("bone_lengths_m: must be positive")
+        self.settings = settings
+        self._observations: deque[Observation] = deque(maxlen=settings.past_frames)
+        self._previous: FusionResult | None = None
+        self._anchors: deque[np.ndarray] = deque(maxlen=settings.anchor_frames)
+
+    def reset(self) -> None:
+        """Forget the window (the next observation is a first frame again)."""
+        self._observations.clear()
+        self._anchors.clear()
+        self._previous = None
+
+    @property
+    def last_result(self) -> FusionResult | None:
+        return self._previous
+
+    def update(self, observation: Observation) -> FusionResult:
+        """Add one observation (later than the previous one) and solve the window; InputError on bad input."""
+        if not isinstance(observation, Observation):
+            raise InputError(f"observation: expected an Observation, got {type(observation).__name__}")
+        if self._observations:
+            last = self._observations[-1]
+            if observation.timestamp_s <= last.timestamp_s:
+                raise InputError(
+                    f"timestamp_s: {observation.timestamp_s} is not after the previous frame's {last.timestamp_s}"
+                )
+            if observation.intrinsics != last.intrinsics:
+                raise InputError("intrinsics: differ from the previous frame's (reset the fuser first)")
+        full = len(self._observations) == self._observations.maxlen
+        if full and self._previous is not None and self._anchors.maxlen:
+            self._anchors.append(self._previous.poses_m[0])
+        self._observations.append(observation)
+        window = window_from_observations(
+            list(self._observations), self.bone_lengths_m, num_future=self.settings.future_frames,
+            lift_noise_std_m=self.settings.lift_noise_std_m,
+            anchor_poses_m=np.array(self._anchors) if self._anchors else None,
+        )
+        if self._previous is None:
+            initial = self._first_frame(observation, window)
+        else:
+            initial = self._warm_start(self._previous, window, dropped_oldest=full)
+        solved = solve_map(window, self.settings.weights, initial, self.settings.solver)
+        result = self._result(window, solved)
+        self._previous = result
+        return result
+
+    def _first_frame(self, observation: Observation, window: WindowData) -> np.ndarray:
+        pose = anchored_lift_pose(observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
+        single = window_from_observations([observation], self.bone_lengths_m, lift_noise_std_m=self.settings.lift_noise_std_m)
+        refined = solve_map(single, self.settings.weights, pose[None], self.settings.solver).poses_m[0]
+        return np.broadcast_to(refined, (window.num_frames,) + refined.shape).copy()
+
+    def _warm_start(self, prev: FusionResult, window: WindowData, dropped_oldest: bool) -> np.ndarray:
+        """Previous observed poses (shifted), then the new frames: pelvis at constant velocity, shape from the new lift."""
+        observed = prev.poses_m[: prev.current_index + 1]
+        if dropped_oldest:
+            observed = observed[1:]
+        last = prev.poses_m[prev.current_index]
+        velocity = last - prev.poses_m[prev.current_index - 1] if prev.current_index >= 1 else np.zeros_like(last)
+        steps = np.arange(1, self.settings.future_frames + 2)[:, None, None]
+        extrapolated = last + steps * velocity  # (M + 1, 15, 3)
+        new = observed.shape[0]
+        lift = window.lift_world_m[new]
+        use = window.lift_confidence[new] > 0
+        shaped = extrapolated[:, PELVIS : PELVIS + 1, :] + lift
+        extrapolated = np.where(use[None, :, None], shaped, extrapolated)
+        return np.concatenate([observed, extrapolated])
+
+    def _result(self, window: WindowData, solved: SolveResult) -> FusionResult:
+        n_obs = int(np.sum(window.observed))
+        return FusionResult(
+            poses_m=solved.poses_m,
+            times_s=window.times_s,
+            current_index=n_obs - 1,
+            middle_index=(window.num_frames - 1) // 2,
+            converged=solved.converged,
+            reason=solved.reason,
+            iterations=solved.iterations,
+            cost=solved.cost,
+            window=window,
+        )

@@ -1,0 +1,71 @@
+"""The fusion energy in torch (float64): the obviously-correct reference definition.
+
+Same definition and normalisation as :mod:`service.fusion.energy` (read its docstring); the
+numpy version is tested against this one (value and autograd gradient). Differentiate this
+one for exact Hessians: ``torch.autograd.functional.hessian(lambda x: energy_torch(x, data, w), X)``.
+
+``poses`` may carry leading batch dimensions (..., F, 15, 3); the result then has shape (...).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from service.camera import MIN_DEPTH_M
+from service.fusion.energy import BONE_EPS_M2, EnergyWeights, term_scales
+from service.fusion.window import WindowData
+from service.skeleton import BONES, PELVIS
+
+_B1 = torch.as_tensor(BONES[:, 0])
+_B2 = torch.as_tensor(BONES[:, 1])
+
+
+def window_tensors(data: WindowData, dtype=torch.float64) -> dict[str, torch.Tensor]:
+    """The window's arrays as torch tensors (keypoints, confidences, lift, camera position/rotation, bones)."""
+    t = lambda a: torch.tensor(np.array(a), dtype=dtype)  # noqa: E731
+    return {
+        "keypoints_px": t(data.keypoints_px),
+        "confidence": t(data.confidence),
+        "lift_world_m": t(data.lift_world_m),
+        "lift_confidence": t(data.lift_confidence),
+        "camera_position_m": t(data.camera.position_m),
+        "camera_rotation": t(data.camera.rotation),
+        "bone_lengths_m": t(data.bone_lengths_m),
+        "anchor_poses_m": t(data.anchor_poses_m),
+    }
+
+
+def project_torch(points: torch.Tensor, position: torch.Tensor, rotation: torch.Tensor, intrinsics) -> torch.Tensor:
+    """Pixels (..., J, 2) of NED points (..., J, 3) for cameras position (..., 3), R_world_from_camera (..., 3, 3)."""
+    rel = points - position[..., None, :]
+    pc = torch.einsum("...ji,...kj->...ki", rotation, rel)  # R^T rel
+    depth = torch.clamp(pc[..., 2], min=MIN_DEPTH_M)
+    u = intrinsics.focal_px * pc[..., 0] / depth + intrinsics.cx_px
+    v = intrinsics.focal_px * pc[..., 1] / depth + intrinsics.cy_px
+    return torch.stack([u, v], dim=-1)
+
+
+def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWeights, tensors=None) -> dict[str, torch.Tensor]:
+    """The four weighted terms (each of shape (...)) at poses (..., F, 15, 3)."""
+    d = tensors if tensors is not None else window_tensors(data, poses.dtype)
+    s = term_scales(weights, data.num_frames, data.num_anchor_frames)
+    rp = project_torch(poses, d["camera_position_m"], d["camera_rotation"], data.intrinsics) - d["keypoints_px"]
+    e_p = s.projection * (d["confidence"] * (rp * rp).sum(-1)).sum((-1, -2))
+    rl = (poses - poses[..., PELVIS : PELVIS + 1, :]) - d["lift_world_m"]
+    e_l = s.lift * (d["lift_confidence"] * (rl * rl).sum(-1)).sum((-1, -2))
+    anchors = d["anchor_poses_m"].expand(poses.shape[:-3] + d["anchor_poses_m"].shape)
+    diff = torch.cat([anchors, poses], dim=-3)
+    for _ in range(weights.smoothness_order):
+        diff = diff[..., 1:, :, :] - diff[..., :-1, :, :]
+    e_s = s.smoothness * (diff * diff).sum((-1, -2, -3))
+    bone = poses[..., _B1, :] - poses[..., _B2, :]
+    length = torch.sqrt((bone * bone).sum(-1) + BONE_EPS_M2)
+    e_b = s.bone * ((length - d["bone_lengths_m"]) ** 2).sum((-1, -2))
+    return {"projection": e_p, "lift": e_l, "smoothness": e_s, "bone": e_b}
+
+
+def energy_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWeights, tensors=None) -> torch.Tensor:
+    """E(X) at poses (..., F, 15, 3) float64 -> tensor (...). ``tensors``: a cached :func:`window_tensors`."""
+    terms = energy_terms_torch(poses, data, weights, tensors)
+    return terms["projection"] + terms["lift"] + terms["smoothness"] + terms["bone"]
