@@ -81,6 +81,7 @@ class Bridge:
         render: bool = False,
         jpeg_quality: int = 85,
         health_period_s: float = 1.0,
+        publish_observations: bool = True,
     ) -> None:
         if not 1 <= int(jpeg_quality) <= 100:
             raise WorldError(f"sim.jpeg_quality: must be in [1, 100], got {jpeg_quality}")
@@ -90,7 +91,7 @@ class Bridge:
         self.jpeg_quality = int(jpeg_quality)
         self.health_period_s = float(health_period_s)
         self.counters = BridgeCounters()
-        self._observation = Publisher(session, keys.observation)
+        self._observation = Publisher(session, keys.observation) if publish_observations else None
         self._ground_truth = Publisher(session, keys.ground_truth)
         self._frame = Publisher(session, keys.frame) if self.render else None
         self._health = Publisher(session, keys.health)
@@ -99,12 +100,14 @@ class Bridge:
     def has_subscribers(self) -> bool:
         """Whether someone subscribes to the observation, ground-truth (and, rendering, frame) keys (for tests and start-up)."""
         frames = self._frame is None or self._frame.has_subscribers
-        return self._observation.has_subscribers and self._ground_truth.has_subscribers and frames
+        observations = self._observation is None or self._observation.has_subscribers
+        return observations and self._ground_truth.has_subscribers and frames
 
     def publish_capture(self, capture: Capture) -> None:
-        """Publish one capture's observation, ground truth and (with ``render``) its JPEG."""
-        self._observation.publish(ObservationMsg.from_observation(capture.observation, source=self.world.source))
-        self.counters.observations += 1
+        """Publish one capture's observation (unless a detector node makes them), ground truth and (with ``render``) its JPEG."""
+        if self._observation is not None:
+            self._observation.publish(ObservationMsg.from_observation(capture.observation, source=self.world.source))
+            self.counters.observations += 1
         self._ground_truth.publish(capture.ground_truth)
         self.counters.ground_truths += 1
         if self._frame is not None:

@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
     p.add_argument("--gimbal", choices=("aim", "fixed"), help="aim the camera pitch at the subject or keep it fixed")
     p.add_argument("--render", action="store_true", default=None, help="also publish rendered JPEG frames")
+    p.add_argument("--no-observations", dest="observations", action="store_false", default=None,
+                   help="do not publish the simulated detections (a detector node makes them from the rendered frames)")
     p.add_argument("--frames", type=int, default=0, metavar="N", help="stop after N frames (default 0: until stopped)")
     p.set_defaults(func=run_sim)
 
@@ -60,6 +62,7 @@ def run_sim(args: argparse.Namespace) -> int:
         listen = cfg.resolve("sim.zenoh_listen", args.zenoh)
         prefix = cfg.resolve("zenoh.key_prefix", args.key_prefix)
         render = bool(cfg.resolve("sim.render", args.render))
+        publish_observations = bool(cfg.resolve("sim.observations", args.observations))
         mavlink_url = cfg.resolve("sim.mavlink" if vehicle_kind == "emulator" else "sim.external_mavlink", args.mavlink)
         keys = Keys(prefix)
         world = world_from_config(cfg, motion=args.motion, rate_hz=rate_hz, still_s=args.still_s, seed=args.seed,
@@ -96,10 +99,12 @@ def run_sim(args: argparse.Namespace) -> int:
                 raise CliError(str(exc)) from None
             pose_source = external
             print(f"activemocap sim: reading the external vehicle's pose from {mavlink_url}", flush=True)
-        bridge = Bridge(session, keys, world, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"))
+        bridge = Bridge(session, keys, world, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
+                        publish_observations=publish_observations)
         print(
             f"activemocap sim: Zenoh {cfg.get_key('sim.zenoh_mode')} on {', '.join(listen)}; publishing "
-            f"{keys.observation}, {keys.ground_truth}{', ' + keys.frame if render else ''} and {keys.health} "
+            f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
+            f"{', ' + keys.frame if render else ''} and {keys.health} "
             f"at {rate_hz:g} Hz (motion {world.clip.name!r}, still {world.still_s:g} s)",
             flush=True,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 import socket
 import threading
@@ -9,6 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+# Some libraries edit os.environ on their first import (OpenCV 5 sets LD_LIBRARY_PATH; the MAVLink
+# server sets MAVLINK20 for pymavlink): import them before the global-state guard takes its snapshots.
+for _module in ("cv2", "sim_bridge.emulator.mavlink_server"):
+    try:
+        importlib.import_module(_module)
+    except ImportError:
+        pass
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = (REPO_ROOT / ".." / "shared").resolve()

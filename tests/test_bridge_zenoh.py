@@ -178,3 +178,29 @@ def test_bridge_films_from_the_udp_emulators_moving_vehicle(sessions, udp_port):
         assert np.allclose(truth.camera.position_m, truth.vehicle_position_m)
     altitude = np.array([-t.vehicle_position_m[2] for _, t in got])
     assert altitude[-1] > altitude[0] + 0.1 and np.all(np.diff(altitude) > -0.02)  # climbing
+
+
+def test_bridge_leaves_the_observation_key_to_a_detector_when_asked(sessions):
+    bridge_session, client = sessions
+    keys = Keys("test/nodetections")
+    bridge = Bridge(bridge_session, keys, small_world(still_s=0.0, rate_hz=20.0), render=True, jpeg_quality=60,
+                    publish_observations=False)
+
+    async def main():
+        observations = subscribe_messages(client, keys.observation, ObservationMsg)
+        frames = subscribe_messages(client, keys.frame, FrameMsg)
+        truths = subscribe_messages(client, keys.ground_truth, GroundTruthMsg)
+        await _until_subscribed(bridge)
+        await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=20.0, max_frames=4)
+        frame = await frames.get(timeout_s=5.0)
+        await asyncio.sleep(0.3)
+        got = observations.get_nowait()
+        truth = truths.get_nowait()
+        close_quietly(observations, frames, truths)
+        assert truth is not None
+        return frame, got
+
+    frame, observation = asyncio.run(main())
+    bridge.close()
+    assert frame.image[:3] == b"\xff\xd8\xff"
+    assert observation is None and bridge.counters.observations == 0 and bridge.counters.frames == 4
