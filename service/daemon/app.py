@@ -1,0 +1,900 @@
+"""The daemon: the asyncio wiring of the mission, the setpoint stream, the observation loop and the failsafes.
+
+Tasks (all on one event loop; the numerical work runs in one worker thread so the loop stays
+responsive):
+
+* ``setpoints``: :class:`~service.daemon.setpoints.SetpointStreamer`, 20 Hz velocity + yaw
+  through the safety envelope while the mission is in an offboard state.
+* ``observations``: each observation -> camera pose from the vehicle's telemetry at the frame's
+  timestamp -> "subject seen" -> the newest one to ``planner``.
+* ``planner``: calibration frames, or the capture pipeline
+  (:class:`~service.daemon.capture.CapturePipeline`, run by a :mod:`service.daemon.worker`
+  backend) -> a command for the streamer; publishes the fused pose and the plan.
+* ``supervisor``: 20 Hz; the failsafe verdict (:mod:`service.daemon.failsafe`) -> mission
+  transitions; publishes vehicle / mission / health; writes the flight log.
+* ``sequence``: the mission's normal path (connect ... capture, finish), one awaited step after
+  another; the supervisor cancels it when a failsafe takes over.
+* ``refit``: the online flight-model refit, adopting parameters only when they predict the
+  held-out latest steps better.
+
+Everything that touches time goes through a :class:`~service.daemon.clock.Clock`, the vehicle
+through :class:`~service.daemon.vehicle.VehicleLink` and the numerics through a worker backend,
+so a lockstep clock, an in-process vehicle and an inline planner drive this very code
+(:mod:`service.daemon.lockstep`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.camera import camera_pose_from_drone
+from service.daemon.capture import Decision, Kinematics
+from service.daemon.clock import Clock, sleep
+from service.daemon.envelope import SafetyEnvelope, Setpoint
+from service.daemon.failsafe import FailsafeMonitor, Inputs, Verdict
+from service.daemon.mission import IllegalTransition, Mission, State
+from service.daemon.settings import DaemonSettings
+from service.daemon.setpoints import Command, SetpointStreamer
+from service.daemon.vehicle import VehicleError
+from service.skeleton import AVERAGE_BONE_LENGTHS_M
+
+log = logging.getLogger("activemocap.daemon")
+
+OFFBOARD_PRESTREAM_S = 1.3
+"""Hover setpoints stream this long before asking for OFFBOARD (PX4 wants > 1 s of them), seconds."""
+PELVIS_HEIGHT_M = 0.95
+"""Prior pelvis height above the ground before the subject has been fused, metres."""
+
+
+class StartupError(RuntimeError):
+    """The daemon could not start (vehicle unreachable, not armable, take-off refused); exit non-zero."""
+
+
+@dataclass
+class DaemonResult:
+    """What a run did: the outcome word, the frames captured, the transitions, the counters."""
+
+    outcome: str
+    frames_captured: int
+    transitions: list
+    counters: dict
+    decisions: list = field(default_factory=list, repr=False)
+    error: str = ""
+
+
+class Daemon:
+    """One flight. ``inputs``/``outputs``: :mod:`service.daemon.io` ports; ``planner``: a
+    :mod:`service.daemon.worker` backend (a worker process in real time, inline in lockstep);
+    ``flight_params``: the flight model's parameters (replaced when an online refit is adopted).
+    """
+
+    def __init__(self, settings: DaemonSettings, vehicle, clock: Clock, inputs, outputs, *, planner, flight_params,
+                 flight_log_path: str | Path | None = None, keep_decisions: bool = False):
+        self.s = settings
+        self.vehicle = vehicle
+        self.clock = clock
+        self.inputs = inputs
+        self.outputs = outputs
+        self.planner = planner
+        self.flight_params = flight_params
+        self.flight_log_path = None if flight_log_path is None else Path(flight_log_path)
+        self.keep_decisions = keep_decisions
+
+        self.envelope = SafetyEnvelope(settings.safety)
+        self.monitor = FailsafeMonitor(settings.failsafe)
+        self.mission = Mission(clock.now_s())
+        self.streamer = SetpointStreamer(vehicle, clock, self.envelope, settings.loop.setpoint_rate_hz,
+                                         settings.loop.plan_hover_s, self.subject_estimate)
+        self.counters: Counter[str] = Counter()
+        self._warned: set[str] = set()
+        self._subject_m: np.ndarray | None = None
+        self.last_seen_s: float | None = None
+        self.last_plan_s: float | None = None
+        self.planner_failed = False
+        self.frames_captured = 0
+        self.calibration_observations: list = []
+        self.bone_lengths_m: np.ndarray | None = None
+        self.capture_ready = False
+        self.decisions: list[Decision] = []
+        self.frame_received_s: dict[int, float] = {}
+        self.command_frames: dict[int, int] = {}
+        self._mode_change_requested = False
+        self._offboard_confirmed = False
+        self._took_off = False
+        self._gimbal = False
+        self._gimbal_pitch_rad = settings.gimbal_pitch_rad
+        self._prev_velocity: tuple[float, np.ndarray] | None = None
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+        self._done = asyncio.Event()
+        self._sequence: asyncio.Task | None = None
+        self._action_task: asyncio.Task | None = None
+        self._log_writer = None
+        self._logged_command_id = -1
+        self._logged_command = None
+        self._step_buffer = None
+        self._refits_adopted = 0
+        self.error = ""
+
+    # --- small helpers -------------------------------------------------------------------
+    def subject_estimate(self) -> np.ndarray | None:
+        """The pelvis estimate (3,) NED m: fused when available, else the configured prior."""
+        if self._subject_m is not None:
+            return self._subject_m
+        state = self.vehicle.state()
+        if state is None:
+            return None
+        n, e = self.s.mission.subject_position_m
+        return state.home_m + np.array([n, e, -PELVIS_HEIGHT_M])
+
+    def _warn_once(self, kind: str, message: str, *args) -> None:
+        self.counters[kind] += 1
+        if kind not in self._warned:
+            self._warned.add(kind)
+            log.warning(message + " (further ones counted as %s)", *args, kind)
+
+    def _to(self, target: State, reason: str) -> None:
+        step = self.mission.to(target, reason, self.clock.now_s())
+        self._publish_mission(step.source.value, step.target.value, reason)
+
+    def _publish_mission(self, previous: str, state: str, reason: str) -> None:
+        from service.messages import MissionMsg
+
+        self.outputs.publish("mission", MissionMsg(timestamp_s=self.clock.now_s(), state=state, previous_state=previous,
+                                                   reason=reason[:250]))
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Ask the daemon to stop offboard into Hold (or land) and finish; safe from a signal handler."""
+        if not self._stop.is_set():
+            log.info("stop requested: %s", reason)
+            self._stop_reason = reason
+            self._stop.set()
+
+    # --- run -----------------------------------------------------------------------------
+    async def run(self) -> DaemonResult:
+        """Fly the mission; returns when DONE or ABORTED. StartupError when the vehicle cannot be reached or armed."""
+        tasks: list[asyncio.Task] = []
+        try:
+            await self._connect()
+            tasks = [
+                asyncio.create_task(self.streamer.run(), name="setpoints"),
+                asyncio.create_task(self._observations(), name="observations"),
+                asyncio.create_task(self._supervisor(), name="supervisor"),
+            ]
+            if self.s.loop.online_refit:
+                tasks.append(asyncio.create_task(self._refit(), name="refit"))
+            self._sequence = asyncio.create_task(self._mission_sequence(), name="sequence")
+            stop_wait = asyncio.create_task(self._stop.wait(), name="stop-wait")
+            done_wait = asyncio.create_task(self._done.wait(), name="done-wait")
+            await asyncio.wait({stop_wait, done_wait}, return_when=asyncio.FIRST_COMPLETED)
+            stop_wait.cancel()
+            done_wait.cancel()
+            if self._stop.is_set() and not self.mission.finished:
+                await self._shutdown_flight(self._stop_reason)
+        except StartupError as exc:
+            self.error = str(exc)
+            if not self.mission.finished:
+                self._to(State.ABORTED, str(exc))
+            raise
+        finally:
+            for task in [self._sequence, self._action_task, *tasks]:
+                if task is not None and not task.done():
+                    task.cancel()
+            for task in [self._sequence, self._action_task, *tasks]:
+                if task is not None:
+                    try:
+                        await task
+                    except (asyncio.CancelledError, Exception) as exc:  # noqa: BLE001
+                        if not isinstance(exc, asyncio.CancelledError):
+                            log.error("task %s ended with %s", task.get_name(), exc)
+            if self._log_writer is not None:
+                self._log_writer.close()
+        return DaemonResult(self.mission.outcome, self.frames_captured, list(self.mission.history),
+                            self.health_counters(), self.decisions if self.keep_decisions else [], self.error)
+
+    async def _connect(self) -> None:
+        v = self.s.vehicle
+        try:
+            await self.vehicle.connect(v.connect_timeout_s)
+        except VehicleError as exc:
+            raise StartupError(str(exc)) from None
+        deadline = self.clock.now_s() + v.connect_timeout_s
+        while self.vehicle.state() is None:
+            if self.clock.now_s() > deadline:
+                raise StartupError(f"vehicle: connected, but no position telemetry within {v.connect_timeout_s:.1f} s")
+            await sleep(self.clock, 0.05)
+        loss_s = await self._offboard_loss_timeout()
+        period = 1.0 / self.s.loop.setpoint_rate_hz
+        if period > self.s.loop.offboard_loss_fraction * loss_s:
+            raise StartupError(f"setpoint period {period:.3f} s is not well inside PX4's COM_OF_LOSS_T = {loss_s:.2f} s "
+                               f"(daemon.setpoint_rate_hz, daemon.offboard_loss_fraction)")
+        if self.s.vehicle.gimbal == "auto":
+            try:
+                self._gimbal = await self.vehicle.has_gimbal()
+            except Exception:  # noqa: BLE001
+                self._gimbal = False
+        log.info("camera: %s", "gimbal aimed at the pelvis" if self._gimbal else f"fixed pitch {self.s.gimbal_pitch_rad:.3f} rad")
+        if self.s.loop.detector == "none":
+            log.info("no detector configured: raw frames are recorded and counted, not detected; "
+                     "the daemon flies on observation messages")
+        await self.planner.start()
+        if getattr(self.planner, "warm_up_s", 0.0):
+            log.info("planner worker ready (warmed up in %.1f s)", self.planner.warm_up_s)
+        self._open_flight_log()
+        self._to(State.WAITING_ARMABLE, f"connected to {getattr(self.vehicle, 'url', 'the vehicle')}")
+
+    async def _offboard_loss_timeout(self) -> float:
+        try:
+            loss_s = await self.vehicle.get_param_float("COM_OF_LOSS_T")
+        except Exception as exc:  # noqa: BLE001
+            log.warning("cannot read COM_OF_LOSS_T (%s); assuming PX4's default 1.0 s", exc)
+            return 1.0
+        if not math.isfinite(loss_s) or loss_s <= 0:
+            log.warning("COM_OF_LOSS_T = %r is not usable; assuming 1.0 s", loss_s)
+            return 1.0
+        log.info("PX4 COM_OF_LOSS_T = %.2f s; setpoints every %.3f s", loss_s, 1.0 / self.s.loop.setpoint_rate_hz)
+        return loss_s
+
+    def _open_flight_log(self) -> None:
+        from flightmodel.logs import FlightLogWriter
+        from flightmodel.online import StepBuffer
+
+        self._step_buffer = StepBuffer(capacity=self.s.loop.refit_window_steps + 5, dt_s=1.0 / self.s.loop.frame_rate_hz)
+        path = self.flight_log_path
+        if path is None:
+            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+            path = Path(self.s.loop.flight_log_dir) / f"flight_{stamp}.csv"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._log_writer = FlightLogWriter(path)
+            self.flight_log_path = path
+            log.info("flight log: %s", path)
+        except (OSError, FileExistsError) as exc:
+            log.warning("cannot write the flight log %s: %s", path, exc)
+
+    # --- the mission's normal path -------------------------------------------------------------
+    async def _mission_sequence(self) -> None:
+        m, v = self.s.mission, self.s.vehicle
+        try:
+            await self._wait_for(lambda st: st.armable, v.armable_timeout_s, "the vehicle to report armable")
+            self._to(State.ARMING, "vehicle armable")
+            await self.vehicle.arm()
+            self._to(State.TAKING_OFF, f"armed; taking off to {m.takeoff_altitude_m:.1f} m")
+            self._took_off = True
+            self._mode_change_requested = True
+            await self.vehicle.takeoff(m.takeoff_altitude_m)
+            await self._wait_for(lambda st: st.altitude_m >= 0.9 * m.takeoff_altitude_m, m.takeoff_timeout_s,
+                                 f"the take-off to reach {0.9 * m.takeoff_altitude_m:.1f} m")
+            await self._start_offboard()
+            self._to(State.TO_START, "take-off done; offboard started")
+            await self._fly_to_start()
+            if m.calibration == "orbit":
+                self._to(State.CALIBRATING, f"orbiting {m.calibration_duration_s:.0f} s while the subject stands still")
+                await self._calibrate_orbit()
+            else:
+                self.bone_lengths_m = self._load_or_default_bones()
+            await self._build_pipeline()
+            self._to(State.CAPTURING, "active capture")
+            self.last_plan_s = self.clock.now_s()
+            await self._wait_capture_done()
+            self._to(State.FINISHING, f"captured {self.frames_captured} frames; {m.finish_action}")
+            await self._finish(m.finish_action)
+        except VehicleError as exc:
+            if self.mission.state in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF) and self.mission.can(State.ABORTED):
+                self.error = str(exc)
+                log.error("mission aborted: %s", exc)
+                if self.mission.state is State.TAKING_OFF:
+                    await self._safe_call(self.vehicle.land(), "land after a failed take-off")
+                self._to(State.ABORTED, str(exc))
+                self._done.set()
+            else:
+                log.error("mission step failed: %s; hovering", exc)
+                self.streamer.hover_now()
+        except IllegalTransition as exc:
+            # A failsafe moved the mission on while this step ran; the supervisor owns it now.
+            log.info("mission sequence superseded: %s", exc)
+        except TimeoutError as exc:
+            self.error = str(exc)
+            log.error("mission aborted: %s", exc)
+            if self.mission.state is State.TAKING_OFF:
+                await self._safe_call(self.vehicle.land(), "land after a failed take-off")
+            if self.mission.can(State.ABORTED):
+                self._to(State.ABORTED, str(exc))
+            self._done.set()
+        except Exception:  # noqa: BLE001 - a bug in a step must not leave the drone flying the last command
+            log.exception("mission step failed unexpectedly; hovering (the failsafes stay armed)")
+            self.streamer.hover_now()
+
+    async def _wait_for(self, predicate, timeout_s: float, what: str) -> None:
+        deadline = self.clock.now_s() + timeout_s
+        while True:
+            st = self.vehicle.state()
+            if st is not None and predicate(st):
+                return
+            if self.clock.now_s() > deadline:
+                raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            await sleep(self.clock, 0.05)
+
+    async def _start_offboard(self) -> None:
+        st = self.vehicle.state()
+        yaw = st.yaw_rad if st is not None else 0.0
+        # PX4 accepts OFFBOARD only after setpoints have streamed for a while: stream hover first.
+        self._offboard_confirmed = False
+        self._mode_change_requested = True
+        self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
+        self.streamer.enabled = True
+        t_end = self.clock.now_s() + OFFBOARD_PRESTREAM_S
+        while self.clock.now_s() < t_end:
+            self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
+            await sleep(self.clock, 0.1)
+        await self.vehicle.start_offboard(Setpoint.hover(yaw))
+
+    def _in(self, *states: State) -> bool:
+        return self.mission.state in states
+
+    async def _guide(self, state: State, velocity_fn, done_fn, timeout_s: float, rate_hz: float = 10.0) -> bool:
+        """Command ``velocity_fn(vehicle_state)`` at ``rate_hz`` while in ``state`` (time in HOVER not counted)."""
+        spent, dt = 0.0, 1.0 / rate_hz
+        while spent < timeout_s:
+            if self.mission.state is state:
+                st = self.vehicle.state()
+                if st is not None:
+                    if done_fn(st):
+                        return True
+                    self.streamer.command(Command(velocity_fn(st), None, self.clock.now_s(), state.value))
+                spent += dt
+            await sleep(self.clock, dt)
+        return False
+
+    def _start_point(self) -> np.ndarray:
+        m = self.s.mission
+        subject = self.subject_estimate()
+        home = self.vehicle.state().home_m
+        return np.array([subject[0] + m.start_radius_m * math.cos(m.start_bearing_rad),
+                         subject[1] + m.start_radius_m * math.sin(m.start_bearing_rad), home[2] - m.start_altitude_m])
+
+    async def _fly_to_start(self) -> None:
+        m = self.s.mission
+        target = self._start_point()
+
+        def velocity(st):
+            d = target - st.position_m
+            dist = float(np.linalg.norm(d))
+            return d / max(dist, 1e-9) * min(m.approach_speed_m_s, 0.8 * dist)
+
+        reached = await self._guide(State.TO_START, velocity, lambda st: np.linalg.norm(target - st.position_m) < m.start_tolerance_m,
+                                    m.start_timeout_s)
+        if not reached:
+            log.warning("start viewpoint not reached within %.0f s; going on from here", m.start_timeout_s)
+
+    def _orbit_velocity(self, st) -> np.ndarray:
+        m = self.s.mission
+        subject = self.subject_estimate()
+        rel = st.position_m[:2] - subject[:2]
+        r = float(np.hypot(*rel))
+        radial = rel / max(r, 1e-9)
+        tangent = np.array([-radial[1], radial[0]])
+        horizontal = tangent * m.calibration_speed_m_s + radial * 0.8 * (m.start_radius_m - r)
+        vertical = 0.8 * ((st.home_m[2] - m.start_altitude_m) - st.position_m[2])
+        return np.array([horizontal[0], horizontal[1], vertical])
+
+    async def _calibrate_orbit(self) -> None:
+        m = self.s.mission
+        await self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s)
+        obs = list(self.calibration_observations)
+        if len(obs) < m.calibration_min_frames:
+            log.warning("calibration: %d usable frames (need %d); using the average bone lengths", len(obs),
+                        m.calibration_min_frames)
+            self.bone_lengths_m = AVERAGE_BONE_LENGTHS_M.copy()
+            return
+        try:
+            calibration = await self.planner.calibrate(obs)
+            if not getattr(calibration, "converged", True):
+                log.warning("calibration did not converge (%s); using its estimate anyway", calibration.reason)
+            bones = np.asarray(getattr(calibration, "bone_lengths_m", calibration), dtype=float)
+            if bones.shape != AVERAGE_BONE_LENGTHS_M.shape or not np.all(np.isfinite(bones)) or np.any(bones <= 0):
+                raise ValueError(f"calibration returned unusable bone lengths {bones!r}")
+        except Exception as exc:  # noqa: BLE001 - a failed calibration must not crash the flight
+            log.warning("calibration failed (%s); using the average bone lengths", exc)
+            bones, calibration = AVERAGE_BONE_LENGTHS_M.copy(), None
+        self.bone_lengths_m = bones
+        log.info("calibration: bone lengths from %d frames: %s m", len(obs), np.array2string(bones, precision=3))
+        if m.calibration_file and calibration is not None and hasattr(calibration, "bone_lengths_m"):
+            self._save_calibration(Path(m.calibration_file), calibration)
+
+    def _save_calibration(self, path: Path, calibration) -> None:
+        try:
+            from service.fusion.calibration import save_calibration
+
+            save_calibration(path, calibration)
+            log.info("calibration saved to %s", path)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("cannot save the calibration to %s: %s", path, exc)
+
+    def _load_or_default_bones(self) -> np.ndarray:
+        m = self.s.mission
+        if m.calibration == "load":
+            from service.fusion.calibration import load_calibration
+
+            bones = np.asarray(load_calibration(Path(m.calibration_file)).bone_lengths_m, dtype=float)
+            log.info("calibration loaded from %s", m.calibration_file)
+            return bones
+        log.info("calibration skipped: average bone lengths")
+        return AVERAGE_BONE_LENGTHS_M.copy()
+
+    async def _build_pipeline(self) -> None:
+        await self.planner.start_capture(self.bone_lengths_m)
+        self.capture_ready = True
+
+    async def _wait_capture_done(self) -> None:
+        target = self.s.mission.capture_frames
+        while target == 0 or self.frames_captured < target:
+            await sleep(self.clock, 0.05)
+
+    async def _finish(self, action: str) -> None:
+        self.streamer.enabled = False
+        self._mode_change_requested = True
+        if action == "hold":
+            await self._safe_call(self.vehicle.stop_offboard(), "offboard stop (Hold)")
+        elif action == "land":
+            await self._safe_call(self.vehicle.land(), "land")
+        else:
+            await self._safe_call(self.vehicle.return_to_launch(), "return to launch")
+        if action in ("land", "return"):
+            await self._wait_landed(120.0)
+        if not self.mission.finished:
+            self._to(State.DONE, f"finished: {action}")
+        self._done.set()
+
+    async def _wait_landed(self, timeout_s: float) -> bool:
+        try:
+            await self._wait_for(lambda st: not st.in_air and not st.armed, timeout_s, "touchdown and disarm")
+            return True
+        except TimeoutError as exc:
+            log.warning("%s", exc)
+            return False
+
+    async def _safe_call(self, coro, what: str) -> bool:
+        try:
+            await coro
+            return True
+        except Exception as exc:  # noqa: BLE001
+            log.error("%s failed: %s", what, exc)
+            return False
+
+    async def _shutdown_flight(self, reason: str) -> None:
+        """SIGINT/SIGTERM: stop offboard into Hold (and land if configured), then DONE."""
+        if self._sequence is not None:
+            self._sequence.cancel()
+        if self._action_task is not None:
+            self._action_task.cancel()
+        st = self.vehicle.state()
+        airborne = st is not None and st.in_air
+        commanding = self.streamer.enabled
+        self.streamer.enabled = False
+        self._mode_change_requested = True
+        if self.mission.state is State.PILOT_TAKEOVER:
+            log.info("stopping without commanding: the pilot has control")
+        elif airborne:
+            if commanding:
+                await self._safe_call(self.vehicle.stop_offboard(), "offboard stop (Hold)")
+            if self.s.stop_action == "land":
+                await self._safe_call(self.vehicle.land(), "land")
+                await self._wait_landed(60.0)
+        if not self.mission.finished:
+            self._to(State.DONE, f"{reason}: {'landed' if self.s.stop_action == 'land' and airborne else 'holding'}")
+
+    # --- observations and the capture loop -----------------------------------------------
+    async def _observations(self) -> None:
+        """Receive: pose each frame from telemetry, note that the subject was seen, hand the newest to the planner."""
+        from service.zenoh_io import NewestMailbox
+
+        self._planner_box: NewestMailbox = NewestMailbox()
+        planner = asyncio.create_task(self._planner(), name="planner")
+        try:
+            while True:
+                msg = await self.inputs.next_observation(0.25)
+                if msg is None:
+                    continue
+                try:
+                    obs = self._posed_observation(msg)
+                except Exception as exc:  # noqa: BLE001 - the loop never dies on one frame
+                    self._warn_once("observation.failed", "observation %s failed: %s", getattr(msg, "frame_id", "?"), exc)
+                    continue
+                if obs is not None:
+                    self._planner_box.put(obs)
+        finally:
+            planner.cancel()
+            try:
+                await planner
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                pass
+
+    async def _planner(self) -> None:
+        while True:
+            obs = await self._planner_box.get()
+            try:
+                await self._handle_observation(obs)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - the loop never dies on one frame
+                self._warn_once("observation.failed", "observation %s failed: %s", obs.frame_id, exc)
+
+    def _posed_observation(self, msg):
+        """The observation with the camera pose from telemetry at its timestamp, or None (counted) if unusable."""
+        try:
+            camera = self._camera_for(msg.timestamp_s)
+        except LookupError:
+            camera = None
+        if camera is None:
+            self._warn_once("observation.no_pose", "frame %d at %.3f s has no vehicle pose near it", msg.frame_id, msg.timestamp_s)
+            return None
+        obs = msg.to_observation(camera)
+        if int(np.sum(obs.confidence > 0)) < self.s.mission.min_confident_joints:
+            self.counters["observation.subject_not_seen"] += 1
+            return None
+        self.last_seen_s = self.clock.now_s()
+        self.frame_received_s[obs.frame_id] = self.last_seen_s
+        if len(self.frame_received_s) > 10000:
+            self.frame_received_s.pop(next(iter(self.frame_received_s)))
+        return obs
+
+    def _camera_for(self, timestamp_s: float):
+        position, yaw, gap = self.vehicle.history.at(timestamp_s)
+        if gap > self.s.vehicle.max_pose_gap_s:
+            return None
+        return camera_pose_from_drone(position, yaw, self._gimbal_pitch_rad, self.s.camera_offset_body_m)
+
+    async def _handle_observation(self, obs) -> None:
+        state = self.mission.state
+        resume = self.mission.resume_state
+        if state is State.CALIBRATING or (state is State.HOVER and resume is State.CALIBRATING):
+            self.calibration_observations.append(obs)
+            try:
+                self._subject_m = await self.planner.calibration_fuse(obs)
+            except Exception as exc:  # noqa: BLE001
+                self._warn_once("calibration.fuse_failed", "calibration-phase fusion failed: %s", exc)
+            return
+        if not self.capture_ready or not (state is State.CAPTURING or (state is State.HOVER and resume is State.CAPTURING)):
+            return
+        kin = self._kinematics(obs.timestamp_s)
+        if kin is None:
+            return
+        try:
+            decision = await self.planner.step(obs, kin, self.flight_params)
+        except Exception as exc:  # noqa: BLE001 - planner exception: hover and keep running
+            self.planner_failed = True
+            self._warn_once("planner.failed", "planner failed on frame %d: %s; hovering", obs.frame_id, exc)
+            self.streamer.hover_now()
+            return
+        self.planner_failed = False
+        self.last_plan_s = self.clock.now_s()
+        self.frames_captured += 1
+        self._subject_m = np.array(decision.pelvis_m)
+        if self.keep_decisions:
+            self.decisions.append(decision)
+        if self.mission.state is State.CAPTURING:
+            self.streamer.command(Command(decision.velocity_m_s, None, self.last_plan_s, "planner"))
+            self.command_frames[self.streamer.command_id] = decision.frame_id
+            await self.streamer.tick()  # send the new command now, not at the next 50 ms tick
+            await self._aim_gimbal(decision.gimbal_pitch_rad)
+        self._record_step(decision)
+        self._publish_decision(decision)
+
+    def _kinematics(self, timestamp_s: float) -> Kinematics | None:
+        st = self.vehicle.state()
+        if st is None:
+            return None
+        prev = self._prev_velocity
+        accel = np.zeros(3)
+        if prev is not None and 0.05 < st.time_s - prev[0] < 1.0:
+            accel = (st.velocity_m_s - prev[1]) / (st.time_s - prev[0])
+        self._prev_velocity = (st.time_s, st.velocity_m_s.copy())
+        return Kinematics(st.position_m, st.velocity_m_s, accel, st.yaw_rad, st.home_m)
+
+    async def _aim_gimbal(self, pitch_rad: float) -> None:
+        if not self._gimbal:
+            return
+        try:
+            await self.vehicle.set_gimbal_pitch(pitch_rad)
+            self._gimbal_pitch_rad = pitch_rad
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("gimbal.failed", "gimbal command failed: %s", exc)
+
+    def _record_step(self, decision: Decision) -> None:
+        st = self.vehicle.state()
+        if st is None or self._step_buffer is None:
+            return
+        sp, _ = self.streamer.next_setpoint() or (None, None)
+        if sp is None:
+            return
+        try:
+            self._step_buffer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, sp.velocity_ned_m_s, sp.yaw_rad)
+        except ValueError:
+            pass
+
+    def _publish_decision(self, d: Decision) -> None:
+        from service.messages import FusedPoseMsg, PlanMsg
+
+        try:
+            self.outputs.publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
+            self.outputs.publish("plan", PlanMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, candidate_names=d.candidate_names,
+                                                 positions_m=d.positions_m, uncertainty=np.clip(d.uncertainty, -1e300, 1e300),
+                                                 valid=d.valid, chosen_index=d.chosen_index, policy=d.policy))
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
+
+    # --- supervisor: failsafes, outputs, flight log --------------------------------------
+    async def _supervisor(self) -> None:
+        period = 0.05
+        next_health = 0.0
+        last_log_t = -math.inf
+        while True:
+            now = self.clock.now_s()
+            try:
+                self._assess(now)
+            except Exception as exc:  # noqa: BLE001
+                self._warn_once("supervisor.failed", "failsafe assessment failed: %s", exc)
+            st = self.vehicle.state()
+            if st is not None:
+                if st.flight_mode == "OFFBOARD" and self.streamer.enabled:
+                    self._offboard_confirmed = True
+                    self._mode_change_requested = False
+                if self._log_writer is not None and st.time_s > last_log_t:
+                    self._write_log_row(st)
+                    last_log_t = st.time_s
+                if now >= next_health:
+                    self._publish_vehicle(st)
+            if now >= next_health:
+                self._publish_health(now)
+                next_health = now + self.s.loop.health_interval_s
+            await sleep(self.clock, period)
+
+    def _write_log_row(self, st) -> None:
+        """One telemetry row with the command in force: the first setpoint sent for the newest command, held
+        until the next command, so the log's command changes at the control steps (flightmodel's format)."""
+        sent = self.streamer.sent[-1] if self.streamer.sent and self.streamer.enabled else None
+        if sent is not None and sent.command_id != self._logged_command_id:
+            self._logged_command_id = sent.command_id
+            self._logged_command = (sent.setpoint.velocity_ned_m_s, sent.setpoint.yaw_rad)
+        phase = self.mission.state.value
+        if sent is not None and not self._offboard_confirmed:
+            phase = "offboard_start"
+        try:
+            if sent is None or self._logged_command is None:
+                self._log_writer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, None, None, phase)
+            else:
+                v, yaw = self._logged_command
+                self._log_writer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, v, yaw, phase)
+        except (ValueError, OSError) as exc:
+            self._warn_once("flight_log.failed", "flight log row failed: %s", exc)
+
+    def _assess(self, now: float) -> None:
+        state = self.mission.state
+        if self.mission.finished:
+            return
+        resume = self.mission.resume_state
+        capturing = state is State.CAPTURING or (state is State.HOVER and resume is State.CAPTURING)
+        watching_subject = state in (State.CALIBRATING, State.CAPTURING) or (
+            state is State.HOVER and resume in (State.CALIBRATING, State.CAPTURING))
+        st = self.vehicle.state()
+        x = Inputs(
+            now_s=now, last_telemetry_s=self.vehicle.last_telemetry_s(),
+            flight_mode=st.flight_mode if st is not None else "UNKNOWN",
+            streaming_offboard=self.streamer.enabled and self._offboard_confirmed,
+            mode_change_requested=self._mode_change_requested,
+            last_observation_s=self.last_seen_s if self.last_seen_s is not None else self._phase_start(),
+            last_plan_s=self.last_plan_s, planner_failed=self.planner_failed,
+            watch_observations=watching_subject, watch_planner=capturing,
+        )
+        if state is State.LINK_LOST:
+            self._handle_link_lost(now, x)
+            return
+        if state in (State.CONNECTING, State.FINISHING, State.FAILSAFE_ACTION, State.PILOT_TAKEOVER):
+            if x.last_telemetry_s is None or now - x.last_telemetry_s > self.s.failsafe.link_timeout_s:
+                if self.mission.can(State.LINK_LOST) and state is not State.CONNECTING:
+                    self._enter_link_lost("no vehicle telemetry")
+            elif state in (State.FINISHING, State.FAILSAFE_ACTION) and st is not None and self._offboard_confirmed \
+                    and not self._mode_change_requested and st.flight_mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO"):
+                self._pilot_takeover(f"pilot switched to {st.flight_mode}")
+            return
+        verdict = self.monitor.assess(x)
+        if state in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF):
+            if verdict.verdict is Verdict.LINK_LOST and self.mission.can(State.LINK_LOST):
+                self._enter_link_lost(verdict.reason)
+            return
+        v = verdict.verdict
+        if v is Verdict.LINK_LOST:
+            self._enter_link_lost(verdict.reason)
+        elif v is Verdict.PILOT_TAKEOVER:
+            self._pilot_takeover(verdict.reason)
+        elif v is Verdict.ACTION:
+            self._start_failsafe_action(verdict.reason)
+        elif v is Verdict.HOVER:
+            if state is not State.HOVER:
+                self.streamer.hover_now()
+                self.counters["failsafe.hover"] += 1
+                self._to(State.HOVER, verdict.reason)
+        elif state is State.HOVER:
+            if resume is State.CAPTURING:
+                self.last_plan_s = now
+            self.mission.resume("inputs fresh again", now)
+            self._publish_mission("hover", self.mission.state.value, "inputs fresh again")
+
+    def _phase_start(self) -> float:
+        """When the current watched phase began (the observation age counts from there until the first frame)."""
+        for t in reversed(self.mission.history):
+            if t.target in (State.CALIBRATING, State.CAPTURING):
+                return t.time_s
+        return self.clock.now_s()
+
+    def _enter_link_lost(self, reason: str) -> None:
+        if self._sequence is not None and self.mission.state is not State.HOVER:
+            self._sequence.cancel()
+        self.streamer.enabled = False
+        self.counters["failsafe.link_lost"] += 1
+        self._to(State.LINK_LOST, reason + "; waiting for the vehicle to come back")
+        self._link_lost_since = self.clock.now_s()
+        self._link_log_s = self._link_lost_since
+
+    def _handle_link_lost(self, now: float, x: Inputs) -> None:
+        fresh = x.last_telemetry_s is not None and now - x.last_telemetry_s < 0.5
+        if not fresh:
+            if now - self._link_log_s > max(5.0, self.s.vehicle.reconnect_interval_s):
+                log.warning("vehicle link still lost after %.0f s; still listening on %s", now - self._link_lost_since,
+                            getattr(self.vehicle, "url", "the link"))
+                self._link_log_s = now
+            return
+        st = self.vehicle.state()
+        if st is None:
+            return
+        if not st.in_air and not self._took_off:
+            self._to(State.WAITING_ARMABLE, f"link back; vehicle on the ground ({st.flight_mode}): starting over")
+            self._sequence = asyncio.create_task(self._mission_sequence(), name="sequence")
+        elif not st.in_air:
+            self._to(State.DONE, f"link back; vehicle on the ground ({st.flight_mode}, {'armed' if st.armed else 'disarmed'}): "
+                                 "not resuming the flight")
+            self._done.set()
+        elif st.flight_mode in ("OFFBOARD", "HOLD"):
+            self._to(State.HOVER, f"link back; vehicle in the air in {st.flight_mode}: hovering, then resuming")
+            self._action_task = asyncio.create_task(self._resume_after_link(), name="resume")
+        else:
+            self._to(State.PILOT_TAKEOVER, f"link back; PX4 is in {st.flight_mode}: not interfering")
+
+    async def _resume_after_link(self) -> None:
+        self.last_plan_s = self.last_seen_s = self.clock.now_s()
+        try:
+            await self._start_offboard()
+        except VehicleError as exc:
+            log.error("cannot restart offboard after the link came back: %s", exc)
+            return
+        self.last_plan_s = self.last_seen_s = self.clock.now_s()
+        if self._sequence is None or self._sequence.done():
+            # The sequence was cancelled with the link: carry on from the interrupted phase.
+            self._sequence = asyncio.create_task(self._continue_sequence(), name="sequence")
+
+    async def _continue_sequence(self) -> None:
+        while self.mission.state is State.HOVER:
+            await sleep(self.clock, 0.05)
+        try:
+            if self.mission.state is State.TO_START:
+                await self._fly_to_start()
+                self._to(State.CALIBRATING if self.s.mission.calibration == "orbit" else State.CAPTURING, "start reached")
+            if self.mission.state is State.CALIBRATING:
+                await self._calibrate_orbit()
+                await self._build_pipeline()
+                self._to(State.CAPTURING, "active capture")
+            if self.mission.state is State.CAPTURING:
+                if not self.capture_ready:
+                    self.bone_lengths_m = self.bone_lengths_m if self.bone_lengths_m is not None else AVERAGE_BONE_LENGTHS_M.copy()
+                    await self._build_pipeline()
+                await self._wait_capture_done()
+                self._to(State.FINISHING, f"captured {self.frames_captured} frames; {self.s.mission.finish_action}")
+                await self._finish(self.s.mission.finish_action)
+        except VehicleError as exc:
+            log.error("mission step failed after reconnecting: %s", exc)
+
+    def _pilot_takeover(self, reason: str) -> None:
+        if self._sequence is not None:
+            self._sequence.cancel()
+        if self._action_task is not None:
+            self._action_task.cancel()
+        self.streamer.enabled = False
+        self.counters["failsafe.pilot_takeover"] += 1
+        self._to(State.PILOT_TAKEOVER, reason + "; the daemon stops commanding")
+
+    def _start_failsafe_action(self, reason: str) -> None:
+        if self._sequence is not None:
+            self._sequence.cancel()
+        action = self.s.failsafe.action
+        self.counters["failsafe.action"] += 1
+        self._to(State.FAILSAFE_ACTION, f"{reason}: {action}")
+        self._action_task = asyncio.create_task(self._failsafe_action(action), name="failsafe-action")
+
+    async def _failsafe_action(self, action: str) -> None:
+        self.streamer.enabled = False
+        self._mode_change_requested = True
+        if action == "hold":
+            await self._safe_call(self.vehicle.stop_offboard(), "failsafe hold")
+        elif action == "land":
+            await self._safe_call(self.vehicle.land(), "failsafe land")
+            await self._wait_landed(120.0)
+        else:
+            await self._safe_call(self.vehicle.return_to_launch(), "failsafe return")
+            await self._wait_landed(180.0)
+        if self.mission.state is State.FAILSAFE_ACTION:
+            self._to(State.DONE, f"failsafe {action} complete")
+            self._done.set()
+
+    def _publish_vehicle(self, st) -> None:
+        from service.messages import VehicleMsg
+
+        try:
+            self.outputs.publish("vehicle", VehicleMsg(timestamp_s=st.time_s, position_m=st.position_m, velocity_m_s=st.velocity_m_s,
+                                                       yaw_rad=float(np.arctan2(np.sin(st.yaw_rad), np.cos(st.yaw_rad))),
+                                                       flight_mode=st.flight_mode, armed=st.armed))
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("publish.vehicle_failed", "cannot publish the vehicle state: %s", exc)
+
+    def frame_to_setpoint_latencies_s(self) -> np.ndarray:
+        """Per commanded frame: seconds from the observation's arrival to the first setpoint sent for its command."""
+        first_sent: dict[int, float] = {}
+        for sent in self.streamer.sent:
+            first_sent.setdefault(sent.command_id, sent.time_s)
+        out = [first_sent[cid] - self.frame_received_s[fid] for cid, fid in self.command_frames.items()
+               if cid in first_sent and fid in self.frame_received_s]
+        return np.asarray(out, dtype=float)
+
+    def health_counters(self) -> dict[str, int]:
+        out = dict(self.counters)
+        out.update(self.inputs.counters())
+        out.update(self.outputs.counters())
+        out["frames.captured"] = self.frames_captured
+        box = getattr(self, "_planner_box", None)
+        if box is not None:
+            out["observation.skipped_by_planner"] = box.dropped
+        out["setpoints.sent"] = len(self.streamer.sent)
+        out["setpoints.send_errors"] = self.streamer.send_errors
+        out["setpoints.limited"] = sum(1 for s in self.streamer.sent if s.setpoint.limited_by)
+        out["flightmodel.refits_adopted"] = self._refits_adopted
+        return {k: int(v) for k, v in out.items()}
+
+    def _publish_health(self, now: float) -> None:
+        from service.messages import HealthMsg
+
+        try:
+            self.outputs.publish("health", HealthMsg(timestamp_s=now, source="daemon", counters=self.health_counters()))
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("publish.health_failed", "cannot publish health: %s", exc)
+
+    # --- online flight-model refit ---------------------------------------------------------
+    async def _refit(self) -> None:
+        loop_s = self.s.loop
+        while True:
+            await sleep(self.clock, loop_s.refit_interval_s)
+            if not self.capture_ready or self._step_buffer is None or len(self._step_buffer) < loop_s.refit_window_steps:
+                continue
+            steps = self._step_buffer.steps()
+            current = self.flight_params
+            try:
+                new, stats = await self.planner.refit(current, steps, loop_s.refit_window_steps, loop_s.refit_holdout_steps)
+            except Exception as exc:  # noqa: BLE001
+                self._warn_once("flightmodel.refit_failed", "online refit failed: %s", exc)
+                continue
+            self.counters["flightmodel.refits"] += 1
+            if stats.success and stats.improved:
+                self.flight_params = new
+                self._refits_adopted += 1
+                log.info("flight model refit adopted: held-out RMSE %.3f -> %.3f m (alpha_xy %.3f, alpha_z %.3f, "
+                         "input_xy %.3f, input_z %.3f)", stats.rmse_current_m, stats.rmse_new_m, new.alpha_xy, new.alpha_z,
+                         new.input_xy, new.input_z)
+            else:
+                log.debug("flight model refit not adopted (%s)", stats.reason or "no better on the held-out steps")

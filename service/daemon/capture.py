@@ -1,0 +1,202 @@
+"""The per-frame capture pipeline, pure: fuse -> forecast -> candidates -> score -> choose -> velocity + yaw.
+
+No I/O, no clock, no globals: :meth:`CapturePipeline.step` takes one observation (its camera
+pose already from the vehicle's telemetry) and the vehicle's kinematics at the frame, and
+returns a :class:`Decision`. The real-time daemon runs it in a worker thread; a lockstep
+experiment calls it directly, so both fly the same code.
+
+Stages:
+
+1. :class:`service.fusion.fuser.PoseFuser` (sliding-window MAP with the calibrated bones).
+2. :func:`service.planning.forecast.forecast_poses`: M future poses from the observed MAP poses.
+3. :func:`flightmodel.candidates.flight_candidates`: the 9 directions on the sphere of the
+   target radius around the pelvis, each rolled out N steps with the flight model.
+4. :func:`service.planning.uncertainty.score_candidates`: Hessian-trace uncertainty of the
+   window if the next frames were taken from each candidate's predicted cameras.
+5. The policy picks one valid candidate; its commanded velocity and the yaw towards the
+   predicted pelvis are the decision.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightmodel.candidates import CandidateSettings, flight_candidates
+from flightmodel.params import FlightModelParams
+from service.camera import camera_pose_from_drone
+from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
+from service.fusion.window import WindowData
+from service.observation import Observation
+from service.planning.forecast import ForecastSettings, forecast_poses
+from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
+from service.skeleton import PELVIS
+
+# A standing subject (15, 3) relative to the pelvis, NED, facing north-west-ish: only to exercise the code once.
+_STANDING_M = np.array([
+    [0.0, 0.0, -0.75], [0.0, 0.0, -0.5], [0.0, 0.18, -0.5], [0.02, 0.2, -0.21], [0.04, 0.2, 0.05],
+    [0.0, -0.18, -0.5], [0.02, -0.2, -0.21], [0.04, -0.2, 0.05], [0.0, 0.1, 0.0], [0.02, 0.1, 0.43],
+    [0.0, 0.1, 0.85], [0.0, -0.1, 0.0], [0.02, -0.1, 0.43], [0.0, -0.1, 0.85], [0.0, 0.0, 0.0],
+])
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """The vehicle at the frame: ``position_m``, ``velocity_m_s``, ``prev_accel_m_s2`` (3,) NED; ``yaw_rad``; ``home_m`` (3,)."""
+
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    prev_accel_m_s2: np.ndarray
+    yaw_rad: float
+    home_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One frame's result.
+
+    * ``fused``: the fusion window; ``pose_m`` (15, 3) the current fused pose; ``pelvis_m`` (3,);
+      ``predicted_pelvis_m`` (N, 3) at the next N control steps.
+    * ``candidate_names`` (C,), ``positions_m`` (C, N, 3), ``uncertainty`` (C,), ``valid`` (C,):
+      every candidate; ``chosen_index`` (-1: none valid, hover).
+    * ``velocity_m_s`` (3,) NED and ``yaw_rad``: the command; ``gimbal_pitch_rad``: to aim at the pelvis.
+    * ``timings_ms``: per stage.
+    """
+
+    frame_id: int
+    timestamp_s: float
+    fused: FusionResult = field(repr=False)
+    pose_m: np.ndarray
+    pelvis_m: np.ndarray
+    predicted_pelvis_m: np.ndarray
+    candidate_names: tuple[str, ...]
+    positions_m: np.ndarray
+    uncertainty: np.ndarray
+    valid: np.ndarray
+    chosen_index: int
+    velocity_m_s: np.ndarray
+    yaw_rad: float
+    gimbal_pitch_rad: float
+    policy: str
+    timings_ms: dict
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    fuser: FuserSettings = FuserSettings()
+    forecast: ForecastSettings = ForecastSettings()
+    uncertainty: UncertaintySettings = UncertaintySettings()
+    candidates: CandidateSettings = CandidateSettings()
+    offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fixed_pitch_rad: float | None = -0.1
+    """Camera pitch of the candidate cameras when there is no gimbal; None: each candidate's aimed pitch."""
+
+
+def observed_window(result: FusionResult) -> tuple[WindowData, np.ndarray]:
+    """The observed frames of a fusion window (k frames) and their MAP poses (k, 15, 3)."""
+    w = result.window
+    k = result.current_index + 1
+    sl = slice(0, k)
+    data = WindowData(
+        keypoints_px=w.keypoints_px[sl], confidence=w.confidence[sl], lift_world_m=w.lift_world_m[sl],
+        lift_confidence=w.lift_confidence[sl], camera=w.camera[sl], intrinsics=w.intrinsics,
+        bone_lengths_m=w.bone_lengths_m, observed=w.observed[sl], times_s=w.times_s[sl],
+    )
+    return data, result.poses_m[sl]
+
+
+class CapturePipeline:
+    """Holds the fuser, the flight-model parameters and a :mod:`service.planning.policy` policy."""
+
+    def __init__(self, bone_lengths_m, policy, flight_params: FlightModelParams, settings: PipelineSettings = PipelineSettings()):
+        self.settings = settings
+        self.bone_lengths_m = np.asarray(bone_lengths_m, dtype=float)
+        self.fuser = PoseFuser(self.bone_lengths_m, settings.fuser)
+        self.policy = policy
+        self.flight_params = flight_params
+        self._started = False
+
+    def set_flight_params(self, params: FlightModelParams) -> None:
+        self.flight_params = params
+
+    def _choose(self, cands, cameras, valid, scores, drone_m, pelvis_m) -> int:
+        """The policy's pick (:mod:`service.planning.policy` contract), or -1 when no candidate is valid."""
+        from service.planning.policy import Candidates, DecisionContext, NoValidCandidate, bearing_around
+
+        first = np.asarray(cands.positions_m)[:, 0, :]
+        current = float(bearing_around(pelvis_m, drone_m))
+        if not self._started:
+            self.policy.reset(current)
+            self._started = True
+        context = DecisionContext(Candidates(first, cameras, valid, bearing_around(pelvis_m, first)), current,
+                                  uncertainty=scores)
+        try:
+            return int(self.policy.choose(context))
+        except NoValidCandidate:
+            return -1
+
+    def step(self, observation: Observation, kin: Kinematics) -> Decision:
+        s = self.settings
+        t0 = time.perf_counter()
+        fused = self.fuser.update(observation)
+        t1 = time.perf_counter()
+        past, past_poses = observed_window(fused)
+        steps = s.candidates.steps
+        future = forecast_poses(past_poses, self.bone_lengths_m, steps, s.forecast)
+        pelvis = fused.current_pose_m[PELVIS]
+        predicted_pelvis = future[:, PELVIS]
+        t2 = time.perf_counter()
+        cands = flight_candidates(kin.position_m, kin.velocity_m_s, kin.prev_accel_m_s2, pelvis, self.flight_params,
+                                  s.candidates, predicted_pelvis_m=predicted_pelvis)
+        pitch = cands.pitch_rad if s.fixed_pitch_rad is None else np.full_like(cands.yaw_rad, s.fixed_pitch_rad)
+        cameras = camera_pose_from_drone(cands.positions_m, cands.yaw_rad, pitch, s.offset_body_m)
+        window = planning_window(past, past_poses, future)
+        scored = score_candidates(window, cameras, s.uncertainty)
+        valid = np.asarray(cands.valid, bool) & np.asarray(scored.visible, bool)
+        if not valid.any():
+            valid = np.asarray(cands.valid, bool).copy()
+        t3 = time.perf_counter()
+        chosen = self._choose(cands, cameras, valid, np.asarray(scored.scores, float), kin.position_m, pelvis)
+        if chosen >= 0:
+            velocity = np.array(cands.commanded_velocity_m_s[chosen], dtype=float)
+            yaw = float(cands.yaw_rad[chosen, 0])
+            gimbal = float(cands.pitch_rad[chosen, 0])
+        else:
+            velocity = np.zeros(3)
+            d = pelvis - kin.position_m
+            yaw = float(np.arctan2(d[1], d[0]))
+            gimbal = float(np.arctan2(-d[2], np.hypot(d[0], d[1])))
+        t4 = time.perf_counter()
+        return Decision(
+            frame_id=observation.frame_id, timestamp_s=observation.timestamp_s, fused=fused,
+            pose_m=fused.current_pose_m.copy(), pelvis_m=pelvis.copy(), predicted_pelvis_m=predicted_pelvis.copy(),
+            candidate_names=tuple(cands.names), positions_m=np.array(cands.positions_m), uncertainty=np.asarray(scored.scores, float),
+            valid=valid, chosen_index=chosen, velocity_m_s=velocity, yaw_rad=yaw, gimbal_pitch_rad=gimbal,
+            policy=getattr(self.policy, "name", type(self.policy).__name__),
+            timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2),
+                        "choose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)},
+        )
+
+
+def warm_up(pipeline: "CapturePipeline", frames: int = 4) -> float:
+    """Run ``frames`` synthetic frames through ``pipeline`` (then reset it) so lazy imports and caches
+    are paid before the flight, not while the event loop must stream setpoints. Returns the seconds it took."""
+    from service.camera import Intrinsics, camera_pose_from_drone, project, world_to_camera
+    from service.observation import Observation
+
+    start = time.perf_counter()
+    intrinsics = Intrinsics()
+    pelvis = np.array([7.0, 0.0, -0.95])
+    for k in range(frames):
+        drone = np.array([0.0, 0.3 * k, -2.0])
+        yaw = float(np.arctan2(pelvis[1] - drone[1], pelvis[0] - drone[0]))
+        camera = camera_pose_from_drone(drone, yaw, -0.1)
+        joints = pelvis + _STANDING_M + np.array([0.05 * k, 0.0, 0.0])
+        obs = Observation(timestamp_s=0.2 * k, keypoints_px=project(joints, camera, intrinsics), confidence=np.ones(15),
+                          lift_m=world_to_camera(joints - joints[PELVIS] + camera.position_m, camera), camera=camera,
+                          intrinsics=intrinsics, frame_id=k)
+        pipeline.step(obs, Kinematics(drone, np.zeros(3), np.zeros(3), yaw, np.zeros(3)))
+    pipeline.fuser.reset()
+    return time.perf_counter() - start

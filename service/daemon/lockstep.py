@@ -1,0 +1,149 @@
+"""Run the daemon's own loop in lockstep: simulated time, an in-process vehicle, no sockets.
+
+The daemon has several tasks that each sleep on the clock. ``sim_bridge.lockstep.LockstepClock``
+advances the simulation inside every ``sleep_until``, which suits a single driving loop; with
+several tasks the first sleeper would drag time forward for all. :class:`EventClock` is a
+discrete-event clock over the same :class:`~sim_bridge.lockstep.LockstepSim`: ``sleep_until``
+only registers a wake-up; once every task is waiting (the event loop has nothing ready), the
+driver advances the simulation to the earliest wake-up and releases it. Frames the simulation
+captures on the way go to the daemon's in-memory input (newest only, as over Zenoh).
+
+The daemon code is the real-time daemon's, unchanged: :class:`~service.daemon.app.Daemon` with
+``planner_in_thread=False`` (time must not move while the planner thinks).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+import math
+from dataclasses import dataclass, field
+
+
+class EventClock:
+    """Discrete-event :class:`~service.daemon.clock.Clock` over a ``LockstepSim``; :meth:`drive` runs it."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        self._waiters: list[tuple[float, int, asyncio.Future]] = []
+        self._count = itertools.count()
+
+    def now_s(self) -> float:
+        return self.sim.now_s
+
+    async def sleep_until(self, t_s: float) -> None:
+        if not math.isfinite(t_s):
+            raise ValueError(f"lockstep clock: sleep_until needs a finite time, got {t_s!r}")
+        if t_s <= self.sim.now_s:
+            await asyncio.sleep(0)
+            return
+        fut = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._waiters, (float(t_s), next(self._count), fut))
+        await fut
+
+    async def _settle(self, max_rounds: int = 200) -> None:
+        loop = asyncio.get_running_loop()
+        for _ in range(max_rounds):
+            await asyncio.sleep(0)
+            ready = getattr(loop, "_ready", None)
+            if ready is not None and len(ready) == 0:
+                return
+
+    async def drive(self, until, max_time_s: float) -> None:
+        """Advance time wake-up by wake-up until ``until()`` is true or the simulation reaches ``max_time_s``."""
+        while not until() and self.sim.now_s < max_time_s:
+            await self._settle()
+            while self._waiters and self._waiters[0][2].done():
+                heapq.heappop(self._waiters)
+            if not self._waiters:
+                await asyncio.sleep(0)
+                continue
+            t_s, _, fut = heapq.heappop(self._waiters)
+            self.sim.advance_to(t_s)
+            if not fut.done():
+                fut.set_result(None)
+            while self._waiters and self._waiters[0][0] <= self.sim.now_s:
+                _, _, other = heapq.heappop(self._waiters)
+                if not other.done():
+                    other.set_result(None)
+
+
+@dataclass
+class Episode:
+    """A lockstep episode's handles: the daemon, the simulation, the in-process vehicle link, and the truth
+    ``{frame_id: (timestamp_s, joints (15, 3))}``."""
+
+    daemon: object
+    sim: object
+    link: object
+    clock: EventClock
+    truth: dict = field(default_factory=dict)
+    feed: dict = field(default_factory=lambda: {"on": True})
+    """``feed["on"] = False`` stops the observations reaching the daemon (the camera link drops)."""
+
+
+def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, seed: int = 0, policy=None,
+                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None) -> Episode:
+    """The daemon's loop over a lockstep world: emulator ``Vehicle`` in-process, frames straight into the daemon.
+
+    The world's camera keeps the daemon's fixed pitch (``camera.gimbal_pitch_rad``), as with a
+    vehicle without a gimbal. Drive it with :func:`run_episode`.
+    """
+    from sim_bridge.emulator.vehicle import Vehicle, VehicleConfig
+    from sim_bridge.lockstep import LockstepSim
+    from sim_bridge.observe import ObservationNoise
+    from sim_bridge.world import World, load_clip
+
+    from service.camera import Intrinsics
+    from service.daemon.inprocess import InProcessVehicle
+    from service.daemon.io import MemoryInputs, MemoryOutputs
+    from service.daemon.runner import build_daemon
+    from service.messages import ObservationMsg
+
+    clip = load_clip(motion, rate_hz=settings.loop.frame_rate_hz, still_s=still_s, seed=seed,
+                     subject_position_m=cfg.get_key("sim.subject_position_m"),
+                     subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
+    world = World(clip, still_s=still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
+                  noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
+                  fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m, seed=seed)
+    vehicle = Vehicle(vehicle_config or VehicleConfig())
+    sim = LockstepSim(world, vehicle, rate_hz=settings.loop.frame_rate_hz, dt_s=dt_s)
+    clock = EventClock(sim)
+    inputs, outputs = MemoryInputs(), MemoryOutputs()
+    episode_truth: dict = {}
+
+    def on_capture(capture) -> None:
+        episode_truth[capture.frame_id] = (float(capture.observation.timestamp_s), capture.joints_m)
+        if feed["on"]:
+            inputs.put(ObservationMsg.from_observation(capture.observation, include_camera=False))
+
+    feed = {"on": True}
+    sim.on_capture(on_capture)
+    link = InProcessVehicle(vehicle, clock, settings.vehicle.history_s)
+    daemon = build_daemon(cfg, settings, link, clock, inputs, outputs, lockstep=True, policy=policy,
+                          flight_log_path=flight_log_path, keep_decisions=True)
+    return Episode(daemon, sim, link, clock, episode_truth, feed)
+
+
+async def run_episode(episode: Episode, max_time_s: float = 600.0, during=None):
+    """Run the daemon to DONE (or ``max_time_s`` of simulated time); ``during(episode)`` is awaited alongside."""
+    task = asyncio.create_task(episode.daemon.run(), name="daemon")
+    extra = asyncio.create_task(during(episode)) if during is not None else None
+    try:
+        await episode.clock.drive(task.done, max_time_s)
+        if not task.done():
+            episode.daemon.request_stop("lockstep time limit")
+            await episode.clock.drive(task.done, max_time_s + 120.0)
+        result = await task
+        if extra is not None and extra.done() and not extra.cancelled() and extra.exception() is not None:
+            raise extra.exception()
+        return result
+    finally:
+        if extra is not None:
+            extra.cancel()
+            try:
+                await extra
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                pass
+        episode.daemon.planner.close()

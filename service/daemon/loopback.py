@@ -1,0 +1,268 @@
+"""The SITL loopback on one machine: the vehicle emulator (MAVLink/UDP) and the bridge (Zenoh) in a child process.
+
+The daemon talks to it exactly as to PX4 SITL and a detector: MAVSDK listens on
+``udpin://127.0.0.1:PORT`` for the emulator's ``udpout`` stream, and the daemon's Zenoh peer
+connects to the bridge's router on ``tcp/127.0.0.1:ZPORT``. The child process keeps the
+emulator's physics and the bridge's rendering off the daemon's CPU and GIL.
+
+:class:`SimProcess` is the parent's handle: ``start()``, ``stop()``, and a control pipe for the
+tests' fault injection (``pause_vehicle`` / ``resume_vehicle``: the emulator's link disappears
+and comes back with the vehicle where it was; ``pause_bridge`` / ``resume_bridge``: the
+observation stream stops and resumes; ``set_mode`` HOLD|LAND|RTL: a mode change as a pilot or
+PX4 would make it; ``snapshot``: the emulated vehicle's state; ``ground_truth``: the true
+joints of every frame published, by frame id).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """What the child runs: ports, motion, still phase, seed, camera pitch (fixed, as the daemon assumes)."""
+
+    mavlink_port: int
+    zenoh_port: int
+    motion: str = "walk"
+    still_s: float = 20.0
+    seed: int = 0
+    rate_hz: float = 5.0
+    gimbal_pitch_rad: float = -0.1
+    key_prefix: str = "activemocap/drone1"
+    overrides: dict = field(default_factory=dict)
+
+
+def _child(spec: SimSpec) -> None:
+    import asyncio
+    import logging
+
+    import config
+    from service.camera import Intrinsics
+    from service.messages import Keys
+    from service.zenoh_io import close_quietly, open_session
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.emulator.mavlink_server import MavlinkServer
+    from sim_bridge.emulator.vehicle import HOLD, LAND, POSCTL, RTL, Vehicle
+    from sim_bridge.lockstep import pose_from_snapshot
+    from sim_bridge.observe import ObservationNoise
+    from sim_bridge.world import World, load_clip
+
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s sim-child %(name)s: %(message)s")
+    out = sys.stdout
+
+    def send(obj) -> None:
+        out.write(json.dumps(obj) + "\n")
+        out.flush()
+
+    cfg = config.load(overrides=spec.overrides or None)
+    truth: dict[int, list] = {}
+
+    publishing = {"on": True}
+
+    class RecordingBridge(Bridge):
+        def publish_capture(self, capture):
+            if not publishing["on"]:
+                return
+            truth[int(capture.frame_id)] = (float(capture.observation.timestamp_s), capture.joints_m.tolist())
+            super().publish_capture(capture)
+
+    vehicle = Vehicle()
+    address = f"udpout://127.0.0.1:{spec.mavlink_port}"
+    server = MavlinkServer(vehicle, address).start()
+    holder = {"server": server}
+
+    class Poses:
+        def latest_pose(self):
+            import time
+
+            s = holder["server"]
+            if s is None or not s.running:
+                return None
+            return pose_from_snapshot(s.snapshot(), time_s=time.time())
+
+    session = open_session(listen=[f"tcp/127.0.0.1:{spec.zenoh_port}"], mode="router")
+    clip = load_clip(spec.motion, rate_hz=spec.rate_hz, still_s=spec.still_s, seed=spec.seed,
+                     subject_position_m=cfg.get_key("sim.subject_position_m"),
+                     subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
+    world = World(clip, still_s=spec.still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
+                  noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
+                  fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
+    bridge = RecordingBridge(session, Keys(spec.key_prefix), world)
+    modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        commands: queue.Queue = queue.Queue()
+
+        def reader() -> None:
+            for line in sys.stdin:
+                try:
+                    item = tuple(json.loads(line))
+                except ValueError:
+                    continue
+                commands.put(item)
+                if item and item[0] == "stop":
+                    return
+            commands.put(("stop",))
+
+        threading.Thread(target=reader, daemon=True).start()
+        task = asyncio.create_task(bridge.run(Poses(), rate_hz=spec.rate_hz, stop=stop, max_pose_age_s=0.5))
+        send("ready")
+        while True:
+            try:
+                item = commands.get_nowait()
+            except queue.Empty:
+                await asyncio.sleep(0.02)
+                continue
+            name = item[0]
+            if name == "stop":
+                break
+            try:
+                if name == "pause_vehicle":
+                    holder["server"].stop()
+                    holder["server"] = None
+                    reply = "paused"
+                elif name == "resume_vehicle":
+                    holder["server"] = MavlinkServer(vehicle, address).start()
+                    reply = "resumed"
+                elif name == "pause_bridge":
+                    publishing["on"] = False
+                    reply = "bridge paused"
+                elif name == "resume_bridge":
+                    publishing["on"] = True
+                    reply = "bridge resumed"
+                elif name == "set_mode":
+                    s = holder["server"]
+                    result = s.call(lambda v: v.set_mode(modes[item[1]]))
+                    reply = f"{result.result.name} {result.reason}".strip()
+                elif name == "snapshot":
+                    s = holder["server"]
+                    snap = s.snapshot() if s is not None else vehicle.snapshot()
+                    reply = {"position_ned_m": list(snap.position_ned_m), "mode": snap.mode.name, "armed": bool(snap.armed),
+                             "landed_state": int(snap.landed_state), "time_s": float(snap.time_s)}
+                elif name == "ground_truth":
+                    reply = {str(k): v for k, v in truth.items()}
+                else:
+                    reply = f"unknown command {name!r}"
+            except Exception as exc:  # noqa: BLE001 - report, never die on a control command
+                reply = f"error: {exc}"
+            send(reply)
+        stop.set()
+        try:
+            await asyncio.wait_for(task, 2.0)
+        except (asyncio.TimeoutError, Exception):  # noqa: BLE001
+            task.cancel()
+
+    try:
+        asyncio.run(main())
+    finally:
+        bridge.close()
+        if holder["server"] is not None:
+            holder["server"].stop()
+        close_quietly(session)
+
+
+class SimProcess:
+    """The loopback's child process (``python -m service.daemon.loopback SPEC_JSON``) and its control pipe.
+
+    ``with SimProcess(spec) as sim: ...`` starts it (waiting for "ready") and stops it.
+    """
+
+    def __init__(self, spec: SimSpec, start_timeout_s: float = 60.0):
+        self.spec = spec
+        self.start_timeout_s = start_timeout_s
+        self._proc: subprocess.Popen | None = None
+        self._lock = threading.Lock()
+        self._replies: queue.Queue = queue.Queue()
+
+    @property
+    def mavlink_url(self) -> str:
+        """Where the daemon listens for the emulator (MAVSDK URL)."""
+        return f"udpin://127.0.0.1:{self.spec.mavlink_port}"
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.spec.zenoh_port}"
+
+    def start(self) -> "SimProcess":
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        self._proc = subprocess.Popen([sys.executable, "-m", "service.daemon.loopback", json.dumps(asdict(self.spec))],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        threading.Thread(target=self._read, daemon=True, name="sim-replies").start()
+        try:
+            first = self._replies.get(timeout=self.start_timeout_s)
+        except queue.Empty:
+            first = None
+        if first != "ready":
+            self.stop()
+            raise RuntimeError(f"loopback: the simulation process did not start within {self.start_timeout_s:.0f} s")
+        return self
+
+    def _read(self) -> None:
+        assert self._proc is not None and self._proc.stdout is not None
+        for line in self._proc.stdout:
+            try:
+                self._replies.put(json.loads(line))
+            except ValueError:
+                continue
+        self._replies.put(None)
+
+    def command(self, *item, timeout_s: float = 10.0):
+        """Send a control command and wait for its reply (see the module docstring for the commands)."""
+        with self._lock:
+            if self._proc is None or self._proc.poll() is not None:
+                raise RuntimeError("loopback: the simulation process is not running")
+            self._proc.stdin.write(json.dumps(list(item)) + "\n")
+            self._proc.stdin.flush()
+            try:
+                return self._replies.get(timeout=timeout_s)
+            except queue.Empty:
+                raise TimeoutError(f"loopback: no answer to {item[0]!r} within {timeout_s} s") from None
+
+    def ground_truth(self) -> dict[int, tuple[float, list]]:
+        """{frame_id: (timestamp_s, joints (15, 3) as lists)} of every frame the bridge published."""
+        return {int(k): (float(v[0]), v[1]) for k, v in self.command("ground_truth").items()}
+
+    def stop(self) -> None:
+        if self._proc is None:
+            return
+        if self._proc.poll() is None:
+            try:
+                self._proc.stdin.write(json.dumps(["stop"]) + "\n")
+                self._proc.stdin.flush()
+            except (OSError, ValueError):
+                pass
+            try:
+                self._proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self._proc.terminate()
+                try:
+                    self._proc.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    self._proc.kill()
+                    self._proc.wait()
+        for stream in (self._proc.stdin, self._proc.stdout):
+            try:
+                stream.close()
+            except (OSError, ValueError):
+                pass
+        self._proc = None
+
+    def __enter__(self) -> "SimProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+if __name__ == "__main__":
+    _child(SimSpec(**json.loads(sys.argv[1])))

@@ -1,0 +1,281 @@
+"""Assemble and run the daemon: from a config to a :class:`~service.daemon.app.Daemon` (real time or loopback demo).
+
+* :func:`pipeline_settings` / :func:`make_policy` / :func:`flight_params`: the capture pipeline's
+  pieces from the config (``[fusion]``, ``[planning]``, ``[candidates]``, ``[daemon]``), each
+  section's own defaults where it is absent.
+* :func:`run_daemon`: ``activemocap run``: MAVSDK + Zenoh, SIGINT/SIGTERM -> stop into Hold or land.
+* :func:`run_demo`: ``activemocap demo``: the loopback (:class:`~service.daemon.loopback.SimProcess`)
+  plus the daemon in this process; the error against the bridge's ground truth.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import signal
+import tempfile
+
+import numpy as np
+
+from config import Config, ConfigError
+from service.daemon.app import Daemon, DaemonResult, StartupError
+from service.daemon.capture import PipelineSettings
+from service.daemon.clock import RealClock
+from service.daemon.settings import DaemonSettings
+from service.daemon.worker import InlinePlanner, ProcessPlanner
+
+log = logging.getLogger("activemocap.daemon")
+
+
+def _section(cfg: Config, name: str) -> dict | None:
+    try:
+        return cfg.section(name)
+    except ConfigError:
+        return None
+
+
+def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings:
+    """Fusion, forecast, uncertainty and candidate settings from the config; the candidates kept inside the envelope."""
+    from flightmodel.candidates import CandidateSettings
+    from service.fusion.fuser import FuserSettings
+    from service.planning.forecast import ForecastSettings
+    from service.planning.uncertainty import DECISION_WEIGHTS, UncertaintySettings
+
+    fuser = FuserSettings.from_config(cfg) if _section(cfg, "fusion") else FuserSettings()
+    planning = _section(cfg, "planning")
+    weights = DECISION_WEIGHTS
+    fusion = _section(cfg, "fusion")
+    if fusion and "decision_weights" in fusion:
+        from service.fusion.energy import EnergyWeights
+
+        weights = EnergyWeights.from_config(fusion["decision_weights"], fusion.get("normalisation", "mean"))
+    uncertainty = UncertaintySettings.from_config(planning, weights) if planning else UncertaintySettings(weights=weights)
+    forecast = ForecastSettings.from_config(planning["forecast"]) if planning and "forecast" in planning else ForecastSettings()
+    cand_section = _section(cfg, "candidates")
+    cands = CandidateSettings.from_config(cand_section) if cand_section else CandidateSettings()
+    s = settings.safety
+    cands = dataclasses.replace(
+        cands,
+        radius_m=settings.mission.start_radius_m,
+        min_altitude_m=max(cands.min_altitude_m, s.min_altitude_m),
+        max_altitude_m=min(cands.max_altitude_m, s.ceiling_m),
+        geofence_radius_m=min(cands.geofence_radius_m, s.geofence_radius_m),
+        geofence_max_altitude_m=min(cands.geofence_max_altitude_m, s.geofence_ceiling_m),
+    )
+    return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
+                            offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad)
+
+
+def make_policy(name: str, seed: int = 0, *, top_speed_m_s: float = 4.0, dt_s: float = 0.2, radius_m: float = 7.0):
+    """The flight policy ``name``: active, random, rotation-cw, rotation-ccw or angle (:mod:`service.planning.policy`).
+
+    Constant rotation steps by the bearing the drone covers at top speed in one control step.
+    """
+    from service.planning import policy as policies
+
+    if name in ("rotation-cw", "rotation-ccw"):
+        return policies.ConstantRotationPolicy(name.rpartition("-")[2], step_rad=top_speed_m_s * dt_s / radius_m)
+    return policies.make_policy(name, seed=seed)
+
+
+def flight_params(settings: DaemonSettings):
+    from flightmodel.params import FlightModelParams, load_params
+
+    path = settings.loop.flightmodel_params
+    params = load_params(path) if path else FlightModelParams()
+    if params.top_speed_m_s != settings.mission.top_speed_m_s:
+        params = params.with_values(top_speed_m_s=settings.mission.top_speed_m_s)
+    return params
+
+
+def build_daemon(cfg: Config, settings: DaemonSettings, vehicle, clock, inputs, outputs, *, lockstep: bool = False,
+                 policy=None, **kwargs) -> Daemon:
+    """A daemon for this config over the given vehicle, clock and ports.
+
+    ``lockstep``: the planner runs inline (time moves only in the clock's sleeps); otherwise in a
+    worker process, warmed up first. ``policy``: a policy object instead of ``daemon.policy``.
+    """
+    if policy is None:
+        policy = make_policy(settings.loop.policy, settings.loop.seed, top_speed_m_s=settings.mission.top_speed_m_s,
+                             dt_s=1.0 / settings.loop.frame_rate_hz, radius_m=settings.mission.start_radius_m)
+    params = flight_params(settings)
+    pipe = pipeline_settings(cfg, settings)
+    planner = InlinePlanner(policy, params, pipe) if lockstep else ProcessPlanner(policy, params, pipe, warm_up=True)
+    return Daemon(settings, vehicle, clock, inputs, outputs, planner=planner, flight_params=params, **kwargs)
+
+
+async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=None, keep_decisions: bool = False,
+                    install_signals: bool = True, on_daemon=None, policy=None) -> DaemonResult:
+    """Run one flight in real time over MAVSDK and Zenoh until DONE (or a signal); StartupError on a failed start."""
+    from service.daemon.io import ZenohPorts
+    from service.daemon.vehicle import MavsdkVehicle
+    from service.zenoh_io import ZenohError
+
+    clock = RealClock()
+    v = settings.vehicle
+    vehicle = MavsdkVehicle(v.connection_url, clock.now_s, v.history_s, v.command_timeout_s)
+    try:
+        ports = ZenohPorts.open(settings.zenoh, settings.loop.frames_dir)
+    except ZenohError as exc:
+        raise StartupError(str(exc)) from None
+    try:
+        daemon = build_daemon(cfg, settings, vehicle, clock, ports, ports, flight_log_path=flight_log_path,
+                              keep_decisions=keep_decisions, policy=policy)
+    except BaseException:
+        ports.close()
+        raise
+    if on_daemon is not None:
+        on_daemon(daemon)
+    loop = asyncio.get_running_loop()
+    installed = []
+    if install_signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, daemon.request_stop, f"signal {sig.name}")
+                installed.append(sig)
+            except (NotImplementedError, RuntimeError):
+                pass
+    ports.start()
+    try:
+        return await daemon.run()
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        ports.close()
+        await vehicle.close()
+        daemon.planner.close()
+
+
+def run_daemon(cfg: Config, settings: DaemonSettings, flight_log_path=None) -> DaemonResult:
+    """``activemocap run``: returns the result; logs and returns an 'aborted' result on a failed start."""
+    log.info("activemocap daemon starting (config %s, vehicle %s, zenoh %s)", settings.source,
+             settings.vehicle.connection_url, ", ".join(settings.zenoh.connect) or "-")
+    try:
+        result = asyncio.run(run_async(cfg, settings, flight_log_path=flight_log_path))
+    except StartupError as exc:
+        log.error("cannot start: %s", exc)
+        return DaemonResult("aborted", 0, [], {}, error=str(exc))
+    log.info("daemon stopped: outcome %s, %d frames captured", result.outcome, result.frames_captured)
+    return result
+
+
+def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
+    """How many recorded setpoints break the envelope: speed limits, or leaving it within one horizon from inside."""
+    env, lim = daemon.envelope, daemon.envelope.limits
+    bad = 0
+    for sent in daemon.streamer.sent:
+        v = sent.setpoint.velocity_ned_m_s
+        if np.hypot(v[0], v[1]) > lim.max_horizontal_speed_m_s + tolerance or not (
+                -lim.max_climb_speed_m_s - tolerance <= v[2] <= lim.max_descent_speed_m_s + tolerance):
+            bad += 1
+            continue
+        st_home = daemon.vehicle.state().home_m if daemon.vehicle.state() is not None else None
+        if st_home is None:
+            continue
+        if env.contains(sent.position_m, st_home, sent.subject_m) and not env.contains(
+                sent.position_m + v * lim.horizon_s, st_home, sent.subject_m, tolerance_m=tolerance):
+            bad += 1
+    return bad
+
+
+def mean_joint_error(decisions, truth: dict, frame: str = "middle") -> tuple[float | None, int]:
+    """Mean per-joint position error (m) of the fused poses against the ground truth, and the frames counted.
+
+    ``truth``: {frame_id: (timestamp_s, joints (15, 3))}. ``frame="middle"``: the paper's protocol, the
+    middle frame of each decision's window (when it is an observed frame; else the current one);
+    ``"current"``: the newest fused frame, the estimate the planner flies on.
+    """
+    by_time = {round(float(t), 6): np.asarray(j) for t, j in truth.values()}
+    errors = []
+    for d in decisions:
+        fused = d.fused
+        index = fused.current_index
+        if frame == "middle" and fused.middle_index <= fused.current_index:
+            index = fused.middle_index
+        joints = by_time.get(round(float(fused.times_s[index]), 6))
+        if joints is not None:
+            errors.append(float(np.mean(np.linalg.norm(fused.poses_m[index] - joints, axis=-1))))
+    return (float(np.mean(errors)) if errors else None), len(errors)
+
+
+def _free_port(kind: int) -> int:
+    import socket
+
+    while True:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in (14540, 14550, 7447):
+            return port
+
+
+def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None,
+                mavlink_port: int, zenoh_port: int, flight_log_dir: str) -> tuple[Config, DaemonSettings]:
+    """The demo's config: the user's file (if any) with the loopback's ports and the demo's choices over it."""
+    import config
+
+    overrides = {
+        "vehicle.connection_url": f"udpin://127.0.0.1:{mavlink_port}",
+        "zenoh.connect": [f"tcp/127.0.0.1:{zenoh_port}"],
+        "zenoh.mode": "peer",
+        "daemon.flight_log_dir": flight_log_dir,
+    }
+    if frames is not None:
+        overrides["mission.capture_frames"] = int(frames)
+    if calibration_s is not None:
+        overrides["mission.calibration_duration_s"] = float(calibration_s)
+    if motion is not None:
+        overrides["sim.motion"] = motion
+    if seed is not None:
+        overrides["sim.seed"] = int(seed)
+    cfg = config.load(config_path, overrides=overrides)
+    return cfg, DaemonSettings.from_config(cfg)
+
+
+def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None) -> dict:
+    """The loopback demo; returns the result as a JSON-ready dict."""
+    from service.daemon.loopback import SimProcess, SimSpec
+
+    mav_port, z_port = _free_port(2), _free_port(1)
+    log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
+    still_s = settings.mission.calibration_duration_s + 25.0
+    spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
+                   seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
+                   gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix)
+    holder = {}
+    with SimProcess(spec) as sim:
+        result = asyncio.run(run_async(cfg, settings, keep_decisions=True, on_daemon=lambda d: holder.setdefault("d", d),
+                                       policy=policy))
+        truth = sim.ground_truth()
+    daemon = holder["d"]
+    err, n = mean_joint_error(result.decisions, truth)
+    err_now, _ = mean_joint_error(result.decisions, truth, frame="current")
+    gaps = daemon.streamer.gaps_s()
+    return {
+        "outcome": result.outcome,
+        "frames_captured": result.frames_captured,
+        "frames_evaluated": n,
+        "mean_joint_error_m": err,
+        "mean_joint_error_current_frame_m": err_now,
+        "setpoints_sent": len(daemon.streamer.sent),
+        "max_setpoint_gap_s": float(gaps.max()) if gaps.size else 0.0,
+        "setpoints_outside_envelope": envelope_violations(daemon),
+        "planner_ms_median": _median_ms(result.decisions),
+        "transitions": [{"time_s": t.time_s, "from": t.source.value, "to": t.target.value, "reason": t.reason}
+                        for t in result.transitions],
+        "counters": result.counters,
+        "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
+        "motion": spec.motion,
+        "seed": spec.seed,
+    }
+
+
+def _median_ms(decisions) -> dict[str, float]:
+    """Median milliseconds per pipeline stage over the decisions."""
+    if not decisions:
+        return {}
+    keys = decisions[0].timings_ms.keys()
+    return {k: float(np.median([d.timings_ms[k] for d in decisions])) for k in keys}

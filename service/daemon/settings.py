@@ -1,0 +1,147 @@
+"""The daemon's settings as frozen dataclasses, read once from the ``[daemon]``, ``[vehicle]``, ``[mission]``,
+``[safety]``, ``[failsafe]`` (and ``[camera]``, ``[zenoh]``) config tables. Units are in the names."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from config import Config, ConfigError
+from service.camera import Intrinsics
+from service.daemon.envelope import EnvelopeLimits
+from service.daemon.failsafe import FailsafeLimits
+
+
+@dataclass(frozen=True)
+class VehicleSettings:
+    connection_url: str = "udpin://0.0.0.0:14540"
+    connect_timeout_s: float = 10.0
+    armable_timeout_s: float = 30.0
+    command_timeout_s: float = 10.0
+    reconnect_interval_s: float = 1.0
+    history_s: float = 5.0
+    max_pose_gap_s: float = 0.3
+    gimbal: str = "auto"
+
+
+@dataclass(frozen=True)
+class MissionSettings:
+    takeoff_altitude_m: float = 2.0
+    takeoff_timeout_s: float = 30.0
+    subject_position_m: tuple[float, float] = (7.0, 0.0)
+    start_radius_m: float = 7.0
+    start_bearing_rad: float = 3.14159
+    start_altitude_m: float = 2.0
+    start_tolerance_m: float = 0.7
+    start_timeout_s: float = 30.0
+    approach_speed_m_s: float = 1.5
+    calibration: str = "orbit"
+    calibration_file: str = ""
+    calibration_duration_s: float = 20.0
+    calibration_speed_m_s: float = 1.5
+    calibration_min_frames: int = 8
+    capture_frames: int = 120
+    top_speed_m_s: float = 4.0
+    finish_action: str = "land"
+    min_confident_joints: int = 6
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    frame_rate_hz: float = 5.0
+    setpoint_rate_hz: float = 20.0
+    plan_hover_s: float = 1.0
+    plan_action_s: float = 5.0
+    offboard_loss_fraction: float = 0.25
+    policy: str = "active"
+    detector: str = "none"
+    flight_log_dir: str = "flightlogs"
+    frames_dir: str = ""
+    flightmodel_params: str = ""
+    online_refit: bool = True
+    refit_interval_s: float = 5.0
+    refit_window_steps: int = 100
+    refit_holdout_steps: int = 15
+    health_interval_s: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    key_prefix: str = "activemocap/drone1"
+    mode: str = "peer"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    gossip: bool = True
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """Everything the daemon reads from the config, checked for consistency across sections."""
+
+    loop: LoopSettings = field(default_factory=LoopSettings)
+    vehicle: VehicleSettings = field(default_factory=VehicleSettings)
+    mission: MissionSettings = field(default_factory=MissionSettings)
+    safety: EnvelopeLimits = field(default_factory=EnvelopeLimits)
+    failsafe: FailsafeLimits = field(default_factory=FailsafeLimits)
+    stop_action: str = "land"
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    intrinsics: Intrinsics = field(default_factory=Intrinsics)
+    gimbal_pitch_rad: float = -0.1
+    camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    source: str = "<defaults>"
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "DaemonSettings":
+        """From a loaded :class:`config.Config`; ConfigError naming the keys when sections disagree."""
+        d, v, m, s, f = (cfg.section(name) for name in ("daemon", "vehicle", "mission", "safety", "failsafe"))
+        z = cfg.section("zenoh")
+        cam = cfg.section("camera")
+        stop_action = f.pop("stop_action")
+        try:
+            out = cls(
+                loop=LoopSettings(**d),
+                vehicle=VehicleSettings(**v),
+                mission=MissionSettings(**{**m, "subject_position_m": tuple(m["subject_position_m"])}),
+                safety=EnvelopeLimits(**{k: float(x) for k, x in s.items()}),
+                failsafe=FailsafeLimits(plan_hover_s=d["plan_hover_s"], plan_action_s=d["plan_action_s"], **f),
+                stop_action=stop_action,
+                zenoh=ZenohSettings(key_prefix=z["key_prefix"], mode=z["mode"], connect=tuple(z["connect"]),
+                                    listen=tuple(z["listen"]), gossip=bool(z["gossip"])),
+                intrinsics=Intrinsics.from_config(cam),
+                gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
+                camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
+                source=cfg.source,
+            )
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{cfg.source}: {exc}") from None
+        out._check()
+        return out
+
+    def _check(self) -> None:
+        src, m, s, loop = self.source, self.mission, self.safety, self.loop
+        if len(m.subject_position_m) != 2:
+            raise ConfigError(f"{src}: config key 'mission.subject_position_m' must be [north, east]")
+        if len(self.camera_offset_body_m) != 3:
+            raise ConfigError(f"{src}: config key 'camera.offset_body_m' must have 3 values")
+        for key, alt in (("mission.takeoff_altitude_m", m.takeoff_altitude_m), ("mission.start_altitude_m", m.start_altitude_m)):
+            if not s.min_altitude_m <= alt <= s.ceiling_m:
+                raise ConfigError(f"{src}: config key '{key}' = {alt} lies outside the safety altitude band "
+                                  f"[{s.min_altitude_m}, {s.ceiling_m}] (safety.min_altitude_m / max_altitude_m)")
+        if not s.min_subject_distance_m < m.start_radius_m < s.max_subject_distance_m:
+            raise ConfigError(f"{src}: config key 'mission.start_radius_m' = {m.start_radius_m} must lie between "
+                              "safety.min_subject_distance_m and safety.max_subject_distance_m")
+        if m.top_speed_m_s > s.max_horizontal_speed_m_s + 1e-9:
+            raise ConfigError(f"{src}: config key 'mission.top_speed_m_s' = {m.top_speed_m_s} exceeds "
+                              f"safety.max_horizontal_speed_m_s = {s.max_horizontal_speed_m_s}")
+        if loop.plan_hover_s <= 1.0 / loop.frame_rate_hz:
+            raise ConfigError(f"{src}: config key 'daemon.plan_hover_s' = {loop.plan_hover_s} must exceed one frame "
+                              f"period (1 / daemon.frame_rate_hz = {1.0 / loop.frame_rate_hz:.3f} s)")
+        if loop.refit_holdout_steps >= loop.refit_window_steps:
+            raise ConfigError(f"{src}: config key 'daemon.refit_holdout_steps' must be below daemon.refit_window_steps")
+        if m.calibration == "load" and not m.calibration_file:
+            raise ConfigError(f"{src}: config key 'mission.calibration_file' is required when mission.calibration = 'load'")
+        if m.calibration == "load" and not Path(m.calibration_file).is_file():
+            raise ConfigError(f"{src}: config key 'mission.calibration_file': {m.calibration_file} not found")
+        if loop.flightmodel_params and not Path(loop.flightmodel_params).is_file():
+            raise ConfigError(f"{src}: config key 'daemon.flightmodel_params': {loop.flightmodel_params} not found")

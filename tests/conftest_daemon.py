@@ -1,0 +1,87 @@
+"""Helpers for the daemon's loopback tests: the SITL loopback process and one real-time flight against it."""
+
+from __future__ import annotations
+
+import asyncio
+
+import mavsdk.asyncio  # noqa: F401  (sets LD_LIBRARY_PATH on import: import it before any test runs)
+import pytest
+
+import config
+import sim_bridge.emulator.mavlink_server  # noqa: F401  (sets MAVLINK20 on import)
+from service.daemon.loopback import SimProcess, SimSpec
+from service.daemon.runner import run_async
+from service.daemon.settings import DaemonSettings
+
+
+def free_ports() -> tuple[int, int]:
+    from tests.conftest import free_tcp_port, free_udp_port
+
+    return free_udp_port(), free_tcp_port()
+
+
+@pytest.fixture
+def loopback():
+    """The emulator + bridge child process on free loopback ports (stopped at teardown)."""
+    mav, zen = free_ports()
+    sim = SimProcess(SimSpec(mavlink_port=mav, zenoh_port=zen, still_s=30.0)).start()
+    try:
+        yield sim
+    finally:
+        sim.stop()
+
+
+def loopback_config(sim: SimProcess, tmp_path, **overrides):
+    base = {
+        "vehicle.connection_url": sim.mavlink_url,
+        "vehicle.connect_timeout_s": 20.0,
+        "zenoh.connect": [sim.zenoh_endpoint],
+        "zenoh.mode": "peer",
+        "daemon.flight_log_dir": str(tmp_path),
+        "mission.calibration_duration_s": 5.0,
+        "daemon.online_refit": False,
+    }
+    base.update(overrides)
+    cfg = config.load(overrides=base)
+    return cfg, DaemonSettings.from_config(cfg)
+
+
+def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, **overrides):
+    """One real-time flight (real MAVSDK, real Zenoh); ``during(daemon)`` runs alongside. Returns (result, daemon)."""
+    cfg, settings = loopback_config(sim, tmp_path, **overrides)
+    holder = {}
+
+    async def main():
+        run = asyncio.create_task(run_async(cfg, settings, keep_decisions=True, install_signals=False,
+                                            on_daemon=lambda d: holder.setdefault("d", d)))
+        while "d" not in holder and not run.done():
+            await asyncio.sleep(0.01)
+        extra = asyncio.create_task(during(holder["d"])) if during is not None and "d" in holder else None
+        try:
+            done, _ = await asyncio.wait({run}, timeout=timeout_s)
+            if not done:
+                holder["d"].request_stop("test timeout")
+                await asyncio.wait_for(run, 60.0)
+            result = await run
+            if extra is not None and extra.done() and not extra.cancelled() and extra.exception() is not None:
+                raise extra.exception()
+            return result
+        finally:
+            if extra is not None:
+                extra.cancel()
+                try:
+                    await extra
+                except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                    pass
+
+    result = asyncio.run(main())
+    return result, holder["d"]
+
+
+async def wait_until(predicate, timeout_s: float, what: str, period_s: float = 0.05) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        if loop.time() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(period_s)

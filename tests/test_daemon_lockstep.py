@@ -1,0 +1,168 @@
+"""The daemon's own loop in lockstep (simulated time, in-process emulated PX4, real fusion and planning).
+
+The same :class:`service.daemon.app.Daemon` code as in real time, driven by a discrete-event
+clock, so the failsafe timings can be checked exactly and deterministically.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+import config
+from service.daemon.clock import sleep
+from service.daemon.lockstep import make_episode, run_episode
+from service.daemon.mission import State
+from service.daemon.runner import envelope_violations, mean_joint_error
+from service.daemon.settings import DaemonSettings
+
+pytestmark = pytest.mark.slow
+
+
+def _episode(tmp_path, frames: int, calibration: str = "skip", **overrides):
+    base = {"mission.capture_frames": frames, "mission.calibration": calibration, "mission.calibration_duration_s": 5.0,
+            "daemon.online_refit": False, "daemon.flight_log_dir": str(tmp_path)}
+    base.update(overrides)
+    cfg = config.load(overrides=base)
+    settings = DaemonSettings.from_config(cfg)
+    return make_episode(cfg, settings, still_s=20.0, flight_log_path=tmp_path / "flight.csv"), settings
+
+
+def _when_capturing(frames: int):
+    async def wait(ep):
+        while not (ep.daemon.mission.state is State.CAPTURING and ep.daemon.frames_captured >= frames):
+            await sleep(ep.clock, 0.05)
+    return wait
+
+
+def _times(result, target: State) -> list[float]:
+    return [t.time_s for t in result.transitions if t.target is target]
+
+
+def test_capture_completes_inside_the_envelope_and_logs_the_flight(tmp_path):
+    from flightmodel.logs import read_log
+    from service.messages import FusedPoseMsg, PlanMsg
+
+    ep, settings = _episode(tmp_path, frames=12, calibration="orbit")
+    result = asyncio.run(run_episode(ep, max_time_s=200.0))
+    assert result.outcome == "completed", result.transitions
+    assert result.frames_captured == 12
+    states = [t.target for t in result.transitions]
+    for s in (State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING, State.CAPTURING, State.FINISHING, State.DONE):
+        assert s in states
+    err, n = mean_joint_error(result.decisions, ep.truth)
+    # The same bound as the real-time end-to-end test (see ERROR_BOUND_M there): a working loop, not a
+    # good one; a wrong camera pose or time base gives metres.
+    assert n == 12 and err < 0.6
+    assert envelope_violations(ep.daemon) == 0
+    gaps = ep.daemon.streamer.gaps_s()
+    assert gaps.size > 100 and gaps.max() < 0.05 + 1e-6
+    snap = ep.sim.vehicle.snapshot()
+    assert not snap.armed and int(snap.landed_state) == 1
+    steps = read_log(tmp_path / "flight.csv", min_steps=5)
+    assert len(steps) >= 10
+    fused = [FusedPoseMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["fused_pose"]]
+    plans = [PlanMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["plan"]]
+    assert len(fused) == len(plans) == 12 and all(p.uncertainty.shape == (9,) for p in plans)
+
+
+def test_observation_stream_stops_hover_then_failsafe(tmp_path):
+    ep, settings = _episode(tmp_path, frames=1000, **{"failsafe.observation_hover_s": 0.5, "failsafe.observation_action_s": 2.0})
+    marks = {}
+
+    async def during(ep):
+        await _when_capturing(4)(ep)
+        ep.feed["on"] = False
+        marks["stop"] = ep.clock.now_s()
+
+    result = asyncio.run(run_episode(ep, max_time_s=120.0, during=during))
+    stop = marks["stop"]
+    hover = _times(result, State.HOVER)
+    action = _times(result, State.FAILSAFE_ACTION)
+    assert hover and action and result.outcome == "failsafe"
+    # The last frame seen is at most one frame period (0.2 s) before the stream is cut.
+    assert hover[0] - stop <= 0.5 + 0.05
+    assert 2.0 - 0.2 <= action[0] - stop <= 2.0 + 0.1
+    after = [s for s in ep.daemon.streamer.sent if s.time_s > hover[0]]
+    assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in after)
+    snap = ep.sim.vehicle.snapshot()
+    assert not snap.armed
+
+
+def test_pilot_takeover_stops_commanding(tmp_path):
+    from sim_bridge.emulator.vehicle import HOLD
+
+    ep, settings = _episode(tmp_path, frames=1000)
+    marks = {}
+
+    async def during(ep):
+        await _when_capturing(3)(ep)
+        assert ep.sim.vehicle.set_mode(HOLD).accepted
+        marks["takeover"] = ep.clock.now_s()
+        while ep.daemon.mission.state is not State.PILOT_TAKEOVER:
+            await sleep(ep.clock, 0.05)
+        await sleep(ep.clock, 3.0)
+        ep.daemon.request_stop("test over")
+
+    result = asyncio.run(run_episode(ep, max_time_s=120.0, during=during))
+    takeover = _times(result, State.PILOT_TAKEOVER)
+    assert takeover and result.outcome == "pilot_takeover"
+    assert takeover[0] - marks["takeover"] < 0.2
+    assert not [s for s in ep.daemon.streamer.sent if s.time_s > takeover[0]]
+    assert ep.sim.vehicle.mode.name == "AUTO.LOITER", "the daemon must not change the pilot's mode"
+
+
+def test_planner_exception_hovers_and_keeps_running(tmp_path):
+    from service.planning.policy import ActivePolicy
+
+    class Flaky(ActivePolicy):
+        calls = 0
+
+        def choose(self, context):
+            Flaky.calls += 1
+            if Flaky.calls in (3, 4):
+                raise RuntimeError("injected planner failure")
+            return super().choose(context)
+
+    cfg = config.load(overrides={"mission.capture_frames": 8, "mission.calibration": "skip", "daemon.online_refit": False,
+                                 "daemon.flight_log_dir": str(tmp_path)})
+    settings = DaemonSettings.from_config(cfg)
+    ep = make_episode(cfg, settings, policy=Flaky(), flight_log_path=tmp_path / "f.csv")
+    result = asyncio.run(run_episode(ep, max_time_s=120.0))
+    assert result.outcome == "completed" and result.frames_captured >= 8
+    assert result.counters["planner.failed"] == 2
+    assert State.HOVER in [t.target for t in result.transitions]
+
+
+def test_link_loss_and_return_resumes_from_a_safe_state(tmp_path):
+    ep, settings = _episode(tmp_path, frames=8)
+    marks = {}
+
+    async def during(ep):
+        await _when_capturing(3)(ep)
+        ep.link.link_up = False
+        marks["lost"] = ep.clock.now_s()
+        await sleep(ep.clock, 0.6)  # shorter than PX4's COM_OF_LOSS_T: the vehicle stays in offboard
+        ep.link.link_up = True
+
+    result = asyncio.run(run_episode(ep, max_time_s=150.0, during=during))
+    states = [t.target for t in result.transitions]
+    i = states.index(State.LINK_LOST)
+    assert states[i + 1] is State.HOVER and State.CAPTURING in states[i + 1:]
+    assert result.frames_captured >= 8 and result.outcome == "completed"
+
+
+def test_stop_request_mid_capture_lands_and_finishes(tmp_path):
+    ep, settings = _episode(tmp_path, frames=1000)
+
+    async def during(ep):
+        await _when_capturing(3)(ep)
+        ep.daemon.request_stop("SIGTERM")
+
+    result = asyncio.run(run_episode(ep, max_time_s=120.0, during=during))
+    assert result.transitions[-1].target is State.DONE and "SIGTERM" in result.transitions[-1].reason
+    assert result.outcome == "stopped"
+    snap = ep.sim.vehicle.snapshot()
+    assert not snap.armed and int(snap.landed_state) == 1
