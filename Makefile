@@ -15,7 +15,7 @@ $(BIN)/activemocap: pyproject.toml
 setup: $(BIN)/activemocap
 
 demo: setup
-	$(BIN)/activemocap fuse
+	$(BIN)/activemocap demo
 
 test: setup
 	$(BIN)/python -m pytest -q
