@@ -12,6 +12,7 @@ from service.camera import Intrinsics
 from service.fusion.calibration import (
     CalibrationFileError,
     CalibrationWeights,
+    bone_length_std_m,
     calibrate,
     load_calibration,
     save_calibration,
@@ -22,30 +23,54 @@ from sim_bridge.motion import load_motion
 from sim_bridge.observe import ObservationNoise, ring_cameras, simulate_observations
 
 
-def _calibration_frames(spec: str, seed: int, noise: ObservationNoise = ObservationNoise()):
+def _calibration_frames(spec: str, seed: int, noise: ObservationNoise = ObservationNoise(), radius_m=None, height_m=None):
     cfg = config.load()
     calib = cfg.section("calibration")
     still = load_motion(spec, num_frames=1, seed=seed).joints_m[0]
-    cams = ring_cameras(still[PELVIS], 18, calib["radius_m"], calib["height_m"])
+    radius = calib["radius_m"] if radius_m is None else radius_m
+    height = calib["height_m"] if height_m is None else height_m
+    cams = ring_cameras(still[PELVIS], 18, radius, height)
     obs = simulate_observations(np.broadcast_to(still, (18, 15, 3)), cams, Intrinsics(), noise, np.random.default_rng(seed), np.arange(18) * 0.2)
     return still, obs, CalibrationWeights.from_config(calib)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_eighteen_noisy_views_recover_the_bone_lengths_within_1cm(seed):
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_eighteen_noisy_views_recover_every_bone_within_1cm(seed):
+    """The default geometry (18 views on a 2 m circle, 0.5 m above the pelvis): predicted std <= 0.4 cm per bone."""
     still, obs, weights = _calibration_frames("stand", seed)
     result = calibrate(obs, weights)
     err = np.abs(result.bone_lengths_m - bone_lengths(still))
     assert result.converged, result.reason
-    assert err.mean() < 0.01
-    assert err.max() < 0.025
+    assert err.max() < 0.01, err
+
+
+def test_predicted_bone_length_std_matches_the_errors_and_rules_out_4m():
+    """The Gauss-Newton covariance predicts the spread of the errors over seeds, and says 18 views at 4 m
+    (std up to 0.86 cm) cannot keep all 14 bones within 1 cm, which is why the default circle is 2 m."""
+    z = []
+    for seed in range(6):
+        still, obs, weights = _calibration_frames("stand", seed)
+        result = calibrate(obs, weights)
+        std = bone_length_std_m(obs, result.pose_m, weights, 3.0)
+        assert std.max() < 0.0045
+        z.append((result.bone_lengths_m - bone_lengths(still)) / std)
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.7 < rms < 1.3, rms
+    still, obs, weights = _calibration_frames("stand", 0, radius_m=4.0, height_m=1.5)
+    far = bone_length_std_m(obs, calibrate(obs, weights).pose_m, weights, 3.0)
+    assert far.max() > 0.008
+    assert np.all(far > 1.7 * std)  # std grows with the distance (2 m -> 4 m: about 2x)
 
 
 @pytest.mark.shared_data
 def test_calibration_of_a_cmu_subject(cmu_dir):
+    """CMU subject 07's skeleton is itself asymmetric by up to 1.6 cm (left vs right shin), which the
+    symmetry term partly averages away: a bias of about 0.6 cm on top of the noise."""
     still, obs, weights = _calibration_frames(str(cmu_dir / "07_05.amc"), 0)
     result = calibrate(obs, weights)
-    assert np.abs(result.bone_lengths_m - bone_lengths(still)).mean() < 0.01
+    err = np.abs(result.bone_lengths_m - bone_lengths(still))
+    assert err.mean() < 0.006
+    assert err.max() < 0.015
 
 
 def test_noise_free_views_recover_the_pose_exactly():

@@ -28,6 +28,7 @@ WEIGHT_CASES = [
     EnergyWeights(smoothness_order=1),
     EnergyWeights(projection=1e-3, lift=0.3, smoothness=2.0, bone=0.5, normalisation="sum"),
 ]
+TORCH_CASES = WEIGHT_CASES + [EnergyWeights(normalisation="coordinate")]
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def test_each_term_gradient_matches_finite_differences(scene, term):
     np.testing.assert_allclose(g, g_fd.reshape(g.shape), rtol=1e-5, atol=1e-6 * max(1.0, np.abs(g).max()))
 
 
-@pytest.mark.parametrize("weights", WEIGHT_CASES, ids=["default", "order1", "sum"])
+@pytest.mark.parametrize("weights", TORCH_CASES, ids=["default", "order1", "sum", "coordinate"])
 def test_numpy_energy_and_gradient_equal_torch(scene, weights):
     data, poses = _window(scene, True, np.random.default_rng(3))
     x = torch.tensor(poses, dtype=torch.float64, requires_grad=True)

@@ -8,6 +8,7 @@ from service.fusion.calibration import (
     Calibration,
     CalibrationFileError,
     CalibrationWeights,
+    bone_length_std_m,
     calibrate,
     load_calibration,
     save_calibration,

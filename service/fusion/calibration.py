@@ -5,7 +5,8 @@ One static pose P (15, 3) NED minimises, over all T calibration frames::
     E_calib = a_p * sum_t sum_j c_tj || Pi(P_j; camera_t, K) - u_tj ||^2  +  a_sym * sum_(l,r) (|bone_l| - |bone_r|)^2
 
 with (l, r) the left/right bone pairs of :data:`service.skeleton.SYMMETRIC_BONE_PAIRS`, and
-``a_p = w_p / (T*15)``, ``a_sym = w_sym / 6`` under the "mean" normalisation (w / 1 under "sum").
+``a_p = w_p / (T*15)``, ``a_sym = w_sym / 6`` under the "mean" normalisation
+(``w_p / (T*15*2)`` under "coordinate", w / 1 under "sum").
 The subject's bone lengths are those of P. P is initialised by linear (DLT) triangulation of each
 joint over the frames that see it and refined by Gauss-Newton with a line search.
 
@@ -106,6 +107,8 @@ def _frames(observations: Sequence[Observation]) -> _Frames:
 def _scales(weights: CalibrationWeights, num_frames: int) -> tuple[float, float]:
     if weights.normalisation == "mean":
         return weights.projection / (num_frames * NUM_JOINTS), weights.symmetry / len(SYMMETRIC_BONE_PAIRS)
+    if weights.normalisation == "coordinate":
+        return weights.projection / (num_frames * NUM_JOINTS * 2), weights.symmetry / len(SYMMETRIC_BONE_PAIRS)
     return weights.projection, weights.symmetry
 
 
@@ -195,6 +198,38 @@ def calibrate(
         if decrease <= rel_tolerance * max(cost, 1e-300) or alpha * np.max(np.abs(step)) <= step_tolerance_m:
             return _result(x, frames, cost, iteration, True, "")
     return _result(x, frames, cost, max_iterations, False, f"not converged after {max_iterations} iterations")
+
+
+def bone_length_std_m(
+    observations: Sequence[Observation],
+    pose_m,
+    weights: CalibrationWeights = CalibrationWeights(),
+    noise_std_px: float = 3.0,
+) -> np.ndarray:
+    """Expected std (14,) metres of the calibrated bone lengths under Gaussian 2D noise of ``noise_std_px`` per coordinate.
+
+    The first-order (Gauss-Newton) covariance of the calibration estimate at ``pose_m`` (15, 3):
+    with H = J^T J of E_calib and J_p the projection rows, cov(P) = s^2 H^+ J_p^T J_p H^+ (the
+    sandwich form, since the symmetry term is a prior, not a measurement), mapped to the bone
+    lengths by their Jacobian. Without symmetry this is the Cramer-Rao bound of the views; it
+    tells whether a calibration geometry can reach a required precision at all (docs/fusion.md).
+    Confidences are taken as 0/1 (a joint is seen or not).
+    """
+    frames = _frames(observations)
+    pose = np.asarray(pose_m, dtype=float)
+    _, jac = _residuals_and_jacobian(pose, frames, weights)
+    n_proj = frames.keypoints_px.size
+    jp = jac[:n_proj]  # rows already scaled by sqrt(a_p): the noise on them has variance a_p s^2
+    a_p, _ = _scales(weights, frames.keypoints_px.shape[0])
+    h_inv = np.linalg.pinv(jac.T @ jac)
+    cov = a_p * noise_std_px**2 * h_inv @ (jp.T @ jp) @ h_inv
+    d = pose[BONES[:, 0]] - pose[BONES[:, 1]]
+    unit = d / np.sqrt(np.sum(d * d, axis=-1) + BONE_EPS_M2)[:, None]
+    jb = np.zeros((NUM_BONES, NUM_JOINTS, 3))
+    jb[np.arange(NUM_BONES), BONES[:, 0]] = unit
+    jb[np.arange(NUM_BONES), BONES[:, 1]] = -unit
+    jb = jb.reshape(NUM_BONES, -1)
+    return np.sqrt(np.maximum(np.einsum("bi,ij,bj->b", jb, cov, jb), 0.0))
 
 
 def _result(x, frames: _Frames, cost: float, iterations: int, converged: bool, reason: str) -> Calibration:

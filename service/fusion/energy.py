@@ -22,8 +22,11 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
 * ``|d|_eps = sqrt(d.d + BONE_EPS_M2)`` keeps the bone term differentiable at zero length.
 * Normalisation (``EnergyWeights.normalisation``, config ``fusion.normalisation``):
   ``"mean"`` divides each term by a count that depends only on the window size, never on the
-  confidences: n_p = n_l = F*15 (joint-frames), n_s = max(A + F - order, 1)*15, n_b = F*14; ``"sum"``
-  uses n = 1 (the paper's formulas literally). Either way the total is ``sum_t a_t * S_t``.
+  confidences: n_p = n_l = F*15 (joint-frames), n_s = max(A + F - order, 1)*15, n_b = F*14;
+  ``"coordinate"`` divides by the number of scalar residuals instead: n_p = F*15*2, n_l = F*15*3,
+  n_s = max(A + F - order, 1)*15*3, n_b = F*14 (each weight then multiplies a mean squared
+  residual per coordinate); ``"sum"`` uses n = 1 (the paper's formulas literally). Either way the
+  total is ``sum_t a_t * S_t``.
 
 The energy is a sum of squared residuals, ``E = r.r``. :func:`residuals_and_jacobian` gives r
 and the dense Jacobian dr/dX (R, F*45) (columns in X.reshape(-1) order); the gradient is
@@ -49,7 +52,7 @@ from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
 BONE_EPS_M2 = 1e-12
 """Added under the square root of a bone length so the bone term stays differentiable at zero length (m^2)."""
 
-NORMALISATIONS = ("mean", "sum")
+NORMALISATIONS = ("mean", "coordinate", "sum")
 _INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
@@ -106,10 +109,12 @@ class TermScales:
 
 def term_scales(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> TermScales:
     """The effective weights for a window of ``num_frames`` frames (the one place the normalisation lives)."""
-    if weights.normalisation == "mean":
+    if weights.normalisation in ("mean", "coordinate"):
         n_p = n_l = num_frames * NUM_JOINTS
         n_s = max(num_anchor_frames + num_frames - weights.smoothness_order, 1) * NUM_JOINTS
         n_b = num_frames * NUM_BONES
+        if weights.normalisation == "coordinate":
+            n_p, n_l, n_s = 2 * n_p, 3 * n_l, 3 * n_s
     else:
         n_p = n_l = n_s = n_b = 1
     return TermScales(weights.projection / n_p, weights.lift / n_l, weights.smoothness / n_s, weights.bone / n_b)
@@ -320,21 +325,169 @@ def normal_equations(poses: np.ndarray, data: WindowData, weights: EnergyWeights
     """J^T J (block-banded) and J^T r at poses (F, 15, 3) (assumed checked).
 
     ``bone_curvature`` adds the stretched bones' second-order term (:func:`_stretched_bone_curvature`)
-    to ``jtj_diag``, for the solver; the default is the plain Gauss-Newton product.
+    to ``jtj_diag``, for the solver; the default is the plain Gauss-Newton product. Assembled
+    from the per-joint blocks of :class:`WindowEnergy` (no dense Jacobian).
     """
-    n = poses.shape[0]
-    s = term_scales(weights, n, data.num_anchor_frames)
-    r_f, j_f = frame_residuals_and_jacobians(poses, data, s)
-    jtj = np.swapaxes(j_f, 1, 2) @ j_f
-    if bone_curvature:
-        jtj += _stretched_bone_curvature(poses, data, s)
-    jtr = np.einsum("frv,fr->fv", j_f, r_f)
-    d, const = smoothness_operator(data, weights.smoothness_order)
-    x = poses.reshape(n, FRAME_VARS)
-    dx = d @ x + const
-    coupling = s.smoothness * (d.T @ d)
-    cost = float(np.sum(r_f * r_f) + s.smoothness * np.sum(dx * dx))
-    jtr += s.smoothness * (d.T @ dx)
-    idx = np.arange(FRAME_VARS)
-    jtj[:, idx, idx] += np.diag(coupling)[:, None]
-    return NormalEquations(cost, jtr, jtj, coupling, weights.smoothness_order)
+    model = WindowEnergy(data, weights)
+    return model.linearise(model.evaluate(poses), bone_curvature).block_banded()
+
+# --- Structured assembly for the solver -------------------------------------------------------
+#
+# J^T J is sparse beyond its block band: inside a frame a joint couples only to the joints it
+# shares a bone with and (through the lift) to the pelvis, and across frames only to itself
+# (smoothness, ``frame_coupling * I``). :class:`WindowEnergy` builds that structure directly from
+# per-joint 3x3 blocks (no dense Jacobian), with the window's constants computed once, so the
+# solver can re-evaluate and re-linearise the energy cheaply at every Levenberg-Marquardt step.
+
+_BONE_SIGN = _INCIDENCE.T.copy()  # (15, 14): +1 at a bone's first joint, -1 at its second
+_BONE_BOTH = np.abs(_BONE_SIGN)  # (15, 14)
+
+
+@dataclass(frozen=True)
+class SkeletonNormalEquations:
+    """Gauss-Newton products at one point in the skeleton's sparse block form.
+
+    * ``cost``: E = r.r; ``jtr`` (F, 15, 3): J^T r.
+    * ``joint_blocks`` (F, 15, 3, 3): each joint's own 3x3 block of J^T J in each frame,
+      projection, lift and bone terms (smoothness excluded: it is ``frame_coupling[f, f] I``).
+    * ``bone_blocks`` (F, 14, 3, 3): the block of J^T J between a bone's two joints
+      ``(BONES[b, 0], BONES[b, 1])`` in frame f is ``-bone_blocks[f, b]`` (symmetric).
+    * ``lift_weights`` (F, 15): the block between joint j and the pelvis in frame f is
+      ``-lift_weights[f, j] I_3`` (0 for the pelvis itself), on top of any bone block.
+    * ``frame_coupling`` (F, F), ``bandwidth``: as in :class:`NormalEquations`; the block between
+      frames f != g is ``frame_coupling[f, g] I_45``.
+    """
+
+    cost: float
+    jtr: np.ndarray
+    joint_blocks: np.ndarray
+    bone_blocks: np.ndarray
+    lift_weights: np.ndarray
+    frame_coupling: np.ndarray
+    bandwidth: int
+
+    def block_banded(self) -> NormalEquations:
+        """The same products as :class:`NormalEquations` (dense 45x45 frame blocks)."""
+        n = self.jtr.shape[0]
+        jtj = np.zeros((n, NUM_JOINTS, 3, NUM_JOINTS, 3))
+        joints = np.arange(NUM_JOINTS)
+        jtj[:, joints, :, joints, :] = np.swapaxes(self.joint_blocks, 0, 1)
+        bone = np.swapaxes(self.bone_blocks, 0, 1)
+        jtj[:, BONES[:, 0], :, BONES[:, 1], :] -= bone
+        jtj[:, BONES[:, 1], :, BONES[:, 0], :] -= np.swapaxes(bone, -1, -2)
+        lift = np.swapaxes(self.lift_weights, 0, 1)[..., None, None] * np.eye(3)  # (15, F, 3, 3)
+        jtj[:, joints, :, PELVIS, :] -= lift
+        jtj[:, PELVIS, :, joints, :] -= lift
+        jtj = jtj.reshape(n, FRAME_VARS, FRAME_VARS)
+        idx = np.arange(FRAME_VARS)
+        jtj[:, idx, idx] += np.diag(self.frame_coupling)[:, None]
+        return NormalEquations(self.cost, self.jtr.reshape(n, FRAME_VARS), jtj, self.frame_coupling, self.bandwidth)
+
+
+@dataclass(frozen=True)
+class EnergyPoint:
+    """The energy's residual quantities at one point (F, 15, 3), kept so linearising there repeats no work."""
+
+    poses: np.ndarray
+    cost: float
+    camera_points: np.ndarray  # (F, 15, 3) the joints in the camera frame
+    inv_depth: np.ndarray  # (F, 15) 1 / max(depth, MIN_DEPTH_M)
+    unclamped: np.ndarray  # (F, 15) 1.0 where the depth is above MIN_DEPTH_M, else 0.0
+    projection_residual: np.ndarray  # (F, 15, 2) pixels
+    lift_residual: np.ndarray  # (F, 15, 3) metres
+    smoothness_residual: np.ndarray  # (R, 45) metres
+    bone_vectors: np.ndarray  # (F, 14, 3)
+    bone_length: np.ndarray  # (F, 14) the eps-regularised length
+
+
+class WindowEnergy:
+    """The energy of one window (:func:`energy`) with its constant parts precomputed.
+
+    For repeated evaluation at many points of the same window (the solver): ``evaluate`` gives the
+    cost and residuals, ``linearise`` the Gauss-Newton products there in the skeleton's block
+    form (:class:`SkeletonNormalEquations`). Same definition as :func:`energy_terms` and
+    :func:`normal_equations` (tests hold them equal to rounding).
+    """
+
+    def __init__(self, data: WindowData, weights: EnergyWeights):
+        n = data.num_frames
+        self.num_frames = n
+        self.data = data
+        self.scales = s = term_scales(weights, n, data.num_anchor_frames)
+        self.bandwidth = weights.smoothness_order
+        self._rotation = data.camera.rotation  # (F, 3, 3): p_cam = rel @ R
+        self._position = data.camera.position_m[:, None, :]  # (F, 1, 3)
+        self._focal = float(data.intrinsics.focal_px)
+        self._centre = np.array([data.intrinsics.cx_px, data.intrinsics.cy_px])
+        self._keypoints = data.keypoints_px
+        self._proj_w = s.projection * data.confidence  # (F, 15)
+        self._lift_w = s.lift * data.lift_confidence  # (F, 15)
+        self._lift_w_joint = self._lift_w.copy()
+        self._lift_w_joint[:, PELVIS] = 0.0  # the pelvis's own lift residual does not depend on X
+        self._lift = data.lift_world_m
+        self._bones = data.bone_lengths_m
+        d_x, const = smoothness_operator(data, weights.smoothness_order)
+        self._diff = d_x
+        self._diff_const = const
+        self._diff_t_scaled = s.smoothness * d_x.T
+        self.frame_coupling = s.smoothness * (d_x.T @ d_x)
+
+    def evaluate(self, poses: np.ndarray) -> EnergyPoint:
+        """Cost and residuals at poses (F, 15, 3) (assumed checked: finite, right shape)."""
+        s = self.scales
+        pc = np.matmul(poses - self._position, self._rotation)
+        z = pc[..., 2]
+        unclamped = (z >= MIN_DEPTH_M).astype(float)
+        inv = 1.0 / np.maximum(z, MIN_DEPTH_M)
+        rp = (self._focal * inv)[..., None] * pc[..., :2] + self._centre - self._keypoints
+        rl = (poses - poses[:, PELVIS : PELVIS + 1, :]) - self._lift
+        rs = self._diff @ poses.reshape(self.num_frames, FRAME_VARS) + self._diff_const
+        d = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]
+        length = np.sqrt(np.einsum("fbk,fbk->fb", d, d) + BONE_EPS_M2)
+        cost = (
+            float(np.einsum("fj,fjk,fjk->", self._proj_w, rp, rp))
+            + float(np.einsum("fj,fjk,fjk->", self._lift_w, rl, rl))
+            + s.smoothness * float(np.einsum("rv,rv->", rs, rs))
+            + s.bone * float(np.sum((length - self._bones) ** 2))
+        )
+        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length)
+
+    def cost(self, poses: np.ndarray) -> float:
+        return self.evaluate(poses).cost
+
+    def linearise(self, point: EnergyPoint, bone_curvature: bool = False) -> SkeletonNormalEquations:
+        """Gauss-Newton products at ``point``; ``bone_curvature`` as in :func:`normal_equations`."""
+        s = self.scales
+        n = self.num_frames
+        rot = self._rotation
+        # Projection: dPi/dX rows a_k = f/z (R[:, k] - (p_k / z) R[:, 2]) for k = u, v (zero depth part where clamped).
+        fz = self._focal * point.inv_depth  # (F, 15)
+        ratio = point.camera_points[..., :2] * (point.inv_depth * point.unclamped)[..., None]  # (F, 15, 2)
+        cols = np.swapaxes(rot, -1, -2)  # (F, 3, 3): cols[f, k] = R[f][:, k]
+        a = fz[..., None, None] * (cols[:, None, :2, :] - ratio[..., None] * cols[:, None, 2:3, :])  # (F, 15, 2, 3)
+        wa = self._proj_w[..., None, None] * a
+        blocks = np.matmul(np.swapaxes(wa, -1, -2), a)  # (F, 15, 3, 3)
+        jtr = np.einsum("fjkv,fjk->fjv", wa, point.projection_residual)
+        # Lift: +w I on the joint and the pelvis, -w I between them.
+        wl = self._lift_w_joint
+        lift_g = wl[..., None] * point.lift_residual
+        jtr += lift_g
+        jtr[:, PELVIS] -= np.sum(lift_g, axis=1)
+        diag = blocks.reshape(n, NUM_JOINTS, 9)
+        diag[..., ::4] += wl[..., None]
+        diag[:, PELVIS, ::4] += np.sum(wl, axis=1)[:, None]
+        # Bones: H_b = a_b u u^T (+ the stretched bones' curvature) on both joints, -H_b between them.
+        unit = point.bone_vectors / point.bone_length[..., None]
+        res = point.bone_length - self._bones
+        jtr += np.matmul(_BONE_SIGN, s.bone * res[..., None] * unit)
+        outer = unit[..., :, None] * unit[..., None, :]  # (F, 14, 3, 3)
+        if bone_curvature:
+            c = s.bone * np.maximum(res, 0.0) / point.bone_length
+            bone = (s.bone - c)[..., None, None] * outer
+            bone.reshape(n, NUM_BONES, 9)[..., ::4] += c[..., None]
+        else:
+            bone = s.bone * outer
+        diag += np.matmul(_BONE_BOTH, bone.reshape(n, NUM_BONES, 9))
+        # Smoothness: a_s D^T r on the gradient; its Hessian is frame_coupling (x) I_45.
+        jtr += (self._diff_t_scaled @ point.smoothness_residual).reshape(n, NUM_JOINTS, 3)
+        return SkeletonNormalEquations(point.cost, jtr, blocks, bone, self._lift_w_joint, self.frame_coupling, self.bandwidth)

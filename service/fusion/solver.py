@@ -1,8 +1,15 @@
-"""MAP solve of the fusion energy: Levenberg-Marquardt on the block-banded normal equations.
+"""MAP solve of the fusion energy: Levenberg-Marquardt on the sparse normal equations.
 
-Frames couple only to their neighbours within the smoothness order (1 or 2 frames), so J^T J is
-block-banded with 45x45 blocks and off-diagonal blocks ``c * I``; one damped step costs F small
-45x45 inversions (block LDL^T) instead of one (45F)^3 solve.
+The Gauss-Newton matrix J^T J of a window is sparse in a known way: inside a frame a joint
+couples only to its bone neighbours and (through the lift) to the pelvis; across frames only to
+itself, through the smoothness term (``frame_coupling * I``, within the smoothness order).
+:func:`solve_skeleton_system` factorises it by eliminating the joints leaves first (head, wrists,
+ankles; then elbows, knees; then shoulders, hips; neck and pelvis last), each joint with all its
+frames at once as one 3F x 3F block. Eliminating a joint then couples only its parent and the
+pelvis, which were coupled already, so there is no fill beyond them; the joints of one tree
+level are eliminated together in one batched Cholesky. One damped step costs about a million
+multiply-adds at k=6+3, a fraction of the 45x45 block-banded LDL^T over frames
+(:func:`solve_block_banded`, kept for general block-banded systems).
 
 Convergence is declared when a step lowers the energy by less than ``rel_tolerance`` (relative)
 or moves no joint coordinate by more than ``step_tolerance_m``. The result always says whether it
@@ -12,12 +19,14 @@ converged and why not; it never holds NaN (a step that would produce one is reje
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
 
-from service.fusion.energy import FRAME_VARS, EnergyWeights, NormalEquations, check_poses, energy, normal_equations
+from service.fusion.energy import EnergyWeights, SkeletonNormalEquations, WindowEnergy, check_poses
 from service.fusion.window import WindowData
+from service.skeleton import BONES, NUM_JOINTS, PELVIS
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,181 @@ def solve_block_banded(diag: np.ndarray, coupling: np.ndarray, bandwidth: int, r
     return torch.stack(x).numpy()
 
 
+@dataclass(frozen=True)
+class _SkeletonLayout:
+    """The elimination order and where each entry of :class:`SkeletonNormalEquations` goes, for F frames.
+
+    The working buffer holds, per joint j (and a sink slot NUM_JOINTS), ``M[j]`` (3F, 6F + 1) =
+    [diagonal block | block to the pelvis | right-hand side] (the pelvis keeps its diagonal block
+    in the middle slot), then ``P[j]`` (3F, 3F): the block to j's parent (zero for the pelvis's
+    children, whose bone sits in the pelvis slot). Variables of a joint are ordered (frame, x/y/z).
+    """
+
+    num_frames: int
+    levels: tuple[tuple[np.ndarray, np.ndarray, bool], ...]
+    """Per tree level, leaves first: (joints, parents with the pelvis replaced by the sink, parents distinct)."""
+    root: tuple[int, ...]
+    """The joints factorised last as one dense block: children of the pelvis, then the pelvis."""
+    entry_index: np.ndarray
+    """Flat buffer index of each value in the order of :meth:`_SkeletonFactoriser.solve`'s ``values``."""
+    num_positive: int
+    """How many of those values (the joints' own blocks) enter with their sign; the rest are negated."""
+    kron_index: np.ndarray
+    """(15, 3F, 3F) flat buffer index of every joint's diagonal block (where ``frame_coupling (x) I_3`` goes)."""
+    diagonal_index: np.ndarray
+    """(15 * 3F,) flat buffer index of the diagonal of every joint's diagonal block (where the damping goes)."""
+    size: int
+
+
+@lru_cache(maxsize=32)
+def _skeleton_layout(num_frames: int) -> _SkeletonLayout:
+    parent = np.full(NUM_JOINTS, -1)
+    bone_of = np.full(NUM_JOINTS, -1)
+    frontier = [PELVIS]
+    while frontier:
+        j = frontier.pop()
+        for b, pair in enumerate(BONES):
+            for near, far in ((pair[0], pair[1]), (pair[1], pair[0])):
+                if near == j and far != PELVIS and parent[far] < 0:
+                    parent[far], bone_of[far] = j, b
+                    frontier.append(far)
+    height = np.zeros(NUM_JOINTS, dtype=int)
+    for _ in range(NUM_JOINTS):  # 1 + the tallest child's height; leaves 0
+        for j in np.flatnonzero(parent >= 0):
+            height[parent[j]] = max(height[parent[j]], height[j] + 1)
+    top = height[PELVIS]
+    root = tuple(int(j) for j in np.flatnonzero(height == top - 1)) + (PELVIS,)
+    if any(parent[j] != PELVIS for j in root[:-1]):
+        raise AssertionError("skeleton: the joints factorised with the pelvis must be its children")
+    sink = NUM_JOINTS
+    levels = []
+    for h in range(top - 1):
+        joints = np.flatnonzero(height == h)
+        parents = np.where(parent[joints] == PELVIS, sink, parent[joints])
+        levels.append((joints, parents, len(set(parents.tolist())) == len(parents)))
+
+    n = 3 * num_frames
+    width = 2 * n + 1
+    m_size = (NUM_JOINTS + 1) * n * width
+
+    def m_index(joint, row, col):
+        return (joint * n + row) * width + col
+
+    def p_index(joint, row, col):
+        return m_size + (joint * n + row) * n + col
+
+    joints = np.arange(NUM_JOINTS)
+    diag_offset = np.where(joints == PELVIS, n, 0)  # column of each joint's diagonal block in M
+    f, j, k, l = np.meshgrid(np.arange(num_frames), joints, np.arange(3), np.arange(3), indexing="ij")
+    joint_entries = m_index(j, 3 * f + k, diag_offset[j] + 3 * f + l)
+    f3, j3, k3 = np.meshgrid(np.arange(num_frames), joints, np.arange(3), indexing="ij")
+    lift_joint = np.where(j3 == PELVIS, sink, j3)  # the pelvis's own weight is zero; park it in the sink
+    lift_entries = m_index(lift_joint, 3 * f3 + k3, n + 3 * f3 + k3)
+    rhs_entries = m_index(j3, 3 * f3 + k3, 2 * n)
+    child_of_bone = np.empty(len(BONES), dtype=int)
+    child_of_bone[bone_of[bone_of >= 0]] = np.flatnonzero(bone_of >= 0)
+    fb, b, kb, lb = np.meshgrid(np.arange(num_frames), np.arange(len(BONES)), np.arange(3), np.arange(3), indexing="ij")
+    c = child_of_bone[b]
+    to_pelvis = parent[c] == PELVIS
+    bone_entries = np.where(
+        to_pelvis, m_index(c, 3 * fb + kb, n + 3 * fb + lb), p_index(c, 3 * fb + kb, 3 * fb + lb)
+    )
+    r, s = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    kron_index = m_index(joints[:, None, None], r, diag_offset[:, None, None] + s)
+    diagonal_index = m_index(joints[:, None], np.arange(n), diag_offset[:, None] + np.arange(n)).reshape(-1)
+    entry_index = np.concatenate(
+        [joint_entries.reshape(-1), lift_entries.reshape(-1), bone_entries.reshape(-1), rhs_entries.reshape(-1)]
+    )
+    return _SkeletonLayout(
+        num_frames, tuple(levels), root, entry_index, joint_entries.size, kron_index, diagonal_index, m_size + NUM_JOINTS * n * n
+    )
+
+
+class _SkeletonFactoriser:
+    """Solves damped systems ``(J^T J + lam I) x = -J^T r`` of one window size and frame coupling."""
+
+    def __init__(self, num_frames: int, frame_coupling: np.ndarray):
+        self.layout = layout = _skeleton_layout(num_frames)
+        kron = np.broadcast_to(np.kron(frame_coupling, np.eye(3)), layout.kron_index.shape)
+        nonzero = kron != 0.0
+        self.base_index = np.concatenate((layout.kron_index[nonzero], layout.diagonal_index))
+        self.base_values = kron[nonzero]
+        self.eye = np.eye(3 * num_frames)
+
+    def solve(self, ne: SkeletonNormalEquations, damping: float) -> np.ndarray:
+        layout = self.layout
+        n_frames = layout.num_frames
+        n = 3 * n_frames
+        width = 2 * n + 1
+        values = np.concatenate(
+            (ne.joint_blocks.reshape(-1), np.repeat(ne.lift_weights.reshape(-1), 3), ne.bone_blocks.reshape(-1), ne.jtr.reshape(-1))
+        )
+        values[layout.num_positive :] *= -1.0  # couplings and the right-hand side -J^T r enter negated
+        damp = np.full(layout.diagonal_index.size, damping)
+        buf = np.bincount(
+            np.concatenate((layout.entry_index, self.base_index)),
+            weights=np.concatenate((values, self.base_values, damp)), minlength=layout.size,
+        )
+        m_size = (NUM_JOINTS + 1) * n * width
+        blocks = buf[:m_size].reshape(NUM_JOINTS + 1, n, width)
+        to_parent = buf[m_size:].reshape(NUM_JOINTS, n, n)
+        factors = []
+        for joints, parents, distinct in layout.levels:
+            own = blocks[joints]
+            try:
+                chol = torch.linalg.cholesky(torch.from_numpy(np.ascontiguousarray(own[:, :, :n])))
+            except torch.linalg.LinAlgError as e:
+                raise np.linalg.LinAlgError("a joint block is not positive definite") from e
+            # V = L^-1 [to parent | to pelvis | rhs | I]; V^T V is what eliminating the joint takes off its
+            # neighbours, and the last n columns (L^-1) serve the back-substitution.
+            # (Built transposed: LAPACK wants the right-hand sides column-major.)
+            rhs_t = np.concatenate(
+                (np.swapaxes(to_parent[joints], 1, 2), np.swapaxes(own[:, :, n:], 1, 2), np.broadcast_to(self.eye, (len(joints), n, n))),
+                axis=1,
+            )
+            v = torch.linalg.solve_triangular(chol, torch.from_numpy(rhs_t).mT, upper=False).numpy()
+            g = np.matmul(np.swapaxes(v[:, :, : 2 * n], 1, 2), v[:, :, :width])  # (B, 2n, 2n + 1)
+            if distinct:
+                blocks[parents] -= g[:, :n]
+            else:
+                np.subtract.at(blocks, parents, g[:, :n])
+            blocks[PELVIS, :, n:] -= g[:, n:, n:].sum(axis=0)
+            factors.append(v)
+        root = list(layout.root)
+        m = len(root)
+        dense = np.zeros((m * n, m * n))
+        last = slice((m - 1) * n, m * n)
+        for i, joint in enumerate(root[:-1]):
+            own = slice(i * n, (i + 1) * n)
+            dense[own, own] = blocks[joint, :, :n]
+            dense[own, last] = blocks[joint, :, n : 2 * n]
+            dense[last, own] = blocks[joint, :, n : 2 * n].T
+        dense[last, last] = blocks[PELVIS, :, n : 2 * n]
+        try:
+            chol = torch.linalg.cholesky(torch.from_numpy(dense))
+        except torch.linalg.LinAlgError as e:
+            raise np.linalg.LinAlgError("the pelvis block is not positive definite") from e
+        x = np.zeros((NUM_JOINTS + 1, n))
+        x[root] = torch.cholesky_solve(torch.from_numpy(blocks[root, :, 2 * n].reshape(-1, 1)), chol).numpy().reshape(m, n)
+        for (joints, parents, _), v in zip(reversed(layout.levels), reversed(factors)):
+            neighbours = np.concatenate((x[parents], np.broadcast_to(x[PELVIS], (len(joints), n)), np.full((len(joints), 1), -1.0)), axis=1)
+            t = np.matmul(v[:, :, :width], neighbours[:, :, None])  # -(z - V_p x_p - V_q x_q)
+            x[joints] = -np.matmul(np.swapaxes(v[:, :, width:], 1, 2), t)[:, :, 0]
+        return x[:NUM_JOINTS].reshape(NUM_JOINTS, n_frames, 3).transpose(1, 0, 2)
+
+
+def solve_skeleton_system(ne: SkeletonNormalEquations, damping: float = 0.0) -> np.ndarray:
+    """Solve ``(J^T J + damping I) x = -J^T r`` for the step x (F, 15, 3) by joint elimination.
+
+    ``ne`` holds J^T J in the skeleton's block form (:class:`SkeletonNormalEquations`). The
+    system is split into one 3F x 3F block per joint (all frames of that joint); a joint couples
+    to its parent and to the pelvis only. Joints are eliminated leaves first, one tree level per
+    batched Cholesky, then the pelvis and its remaining children as one dense block.
+    Raises ``numpy.linalg.LinAlgError`` when the damped matrix is not positive definite.
+    """
+    return _SkeletonFactoriser(ne.jtr.shape[0], ne.frame_coupling).solve(ne, damping)
+
+
 def solve_map(
     data: WindowData, weights: EnergyWeights, initial_poses_m, options: SolverOptions = SolverOptions()
 ) -> SolveResult:
@@ -119,52 +303,56 @@ def solve_map(
     through the sphere of its length, which cuts the iterations by about three), damping that starts at
     ``initial_damping`` times the largest diagonal entry of J^T J, so the first steps stay
     short along the energy's flat directions (depth), and relaxes as the quadratic model
-    proves accurate (gain ratio of actual to predicted decrease).
+    proves accurate (gain ratio of actual to predicted decrease). Each step is solved by
+    :func:`solve_skeleton_system`; the energy and its linearisation come from one
+    :class:`~service.fusion.energy.WindowEnergy` built for the window.
     """
     x = check_poses(initial_poses_m, data.num_frames, "initial_poses_m").copy()
-    ne = normal_equations(x, data, weights, bone_curvature=True)
-    initial_cost = ne.cost
+    model = WindowEnergy(data, weights)
+    point = model.evaluate(x)
+    initial_cost = point.cost
     if not np.isfinite(initial_cost):
         return SolveResult(_frozen(x), initial_cost, initial_cost, 0, False, "energy is not finite at the initial poses")
-    idx = np.arange(FRAME_VARS)
-    scale = max(float(np.max(ne.jtj_diag[:, idx, idx])), 1e-300)
+    ne = model.linearise(point, bone_curvature=True)
+    factoriser = _SkeletonFactoriser(data.num_frames, ne.frame_coupling)
+    cost_now = initial_cost
+    diagonal = np.diagonal(ne.joint_blocks, axis1=-2, axis2=-1) + np.diag(ne.frame_coupling)[:, None, None]
+    scale = max(float(np.max(diagonal)), 1e-300)
     lam = options.initial_damping * scale
     nu = 2.0
     iterations = 0
     while iterations < options.max_iterations:
         iterations += 1
-        step = _damped_step(ne, lam)
+        step = _damped_step(factoriser, ne, lam)
         if step is None:
             lam, nu = lam * nu, nu * 2.0
             continue
         moved = float(np.max(np.abs(step)))
         predicted = -float(np.sum(ne.jtr * step)) + lam * float(np.sum(step * step))
-        x_new = x + step.reshape(x.shape)
-        cost = energy(x_new, data, weights)
-        actual = ne.cost - cost
+        x_new = x + step
+        trial = model.evaluate(x_new)
+        cost = trial.cost
+        actual = cost_now - cost
         if np.isfinite(cost) and actual > 0.0 and predicted > 0.0:
             rho = actual / predicted
-            x = x_new
-            ne = normal_equations(x, data, weights, bone_curvature=True)
+            x, cost_now = x_new, cost
+            if actual <= options.rel_tolerance * max(cost, 1e-300) or moved <= options.step_tolerance_m:
+                return SolveResult(_frozen(x), cost, initial_cost, iterations, True, "")
+            ne = model.linearise(trial, bone_curvature=True)
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
-            if actual <= options.rel_tolerance * max(ne.cost, 1e-300) or moved <= options.step_tolerance_m:
-                return SolveResult(_frozen(x), ne.cost, initial_cost, iterations, True, "")
         else:
             if moved <= options.step_tolerance_m:
-                return SolveResult(_frozen(x), ne.cost, initial_cost, iterations, True, "")
+                return SolveResult(_frozen(x), cost_now, initial_cost, iterations, True, "")
             lam, nu = lam * nu, nu * 2.0
             if lam > 1e8 * scale:
-                return SolveResult(_frozen(x), ne.cost, initial_cost, iterations, False, "no descent step found (damping exceeded 1e8)")
-    return SolveResult(_frozen(x), ne.cost, initial_cost, iterations, False, f"not converged after {options.max_iterations} iterations")
+                return SolveResult(_frozen(x), cost_now, initial_cost, iterations, False, "no descent step found (damping exceeded 1e8)")
+    return SolveResult(_frozen(x), cost_now, initial_cost, iterations, False, f"not converged after {options.max_iterations} iterations")
 
 
-def _damped_step(ne: NormalEquations, lam: float) -> np.ndarray | None:
-    idx = np.arange(FRAME_VARS)
-    diag = ne.jtj_diag.copy()
-    diag[:, idx, idx] += lam
+def _damped_step(factoriser: _SkeletonFactoriser, ne: SkeletonNormalEquations, lam: float) -> np.ndarray | None:
     try:
-        step = solve_block_banded(diag, ne.frame_coupling, ne.bandwidth, -ne.jtr)
+        step = factoriser.solve(ne, lam)
     except np.linalg.LinAlgError:
         return None
     return step if np.all(np.isfinite(step)) else None
