@@ -92,7 +92,8 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
     rng = np.random.default_rng(seed)
 
     try:
-        clip = load_motion(motion, rate_hz=MOTION_RATE_HZ, num_frames=frames or DEFAULT_FRAMES, seed=seed)
+        clip = load_motion(motion, rate_hz=MOTION_RATE_HZ, num_frames=frames or DEFAULT_FRAMES, seed=seed,
+                           extend="mirror" if frames is not None else "error")
     except MotionError:
         if frames is not None:
             raise
