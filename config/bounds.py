@@ -149,6 +149,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "teleport.future_frames": (1, 20),
     "teleport.seeds": (1, 1000),
     "teleport.snapshot_decision": (0, 100000),
+    "teleport.anchor_frames": (0, 100),
 }
 
 CHOICES: dict[str, tuple[object, ...]] = {

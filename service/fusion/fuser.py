@@ -9,11 +9,11 @@ that only smoothness and bone lengths constrain (the paper's forecast). Each upd
 2. Later frames: warm start from the previous MAP window: drop the oldest frame when the window
    is full, keep the others, and extrapolate the new current frame and the future frames at the
    constant velocity of the previous window's last two observed frames.
-3. Levenberg-Marquardt MAP solve (:func:`service.fusion.solver.solve_map`). The MAP poses of
-   the last ``anchor_frames`` frames that left the window stay as fixed anchors of the smoothness
-   term, so each window continues the trajectory estimated so far (a fixed-lag smoother): without
-   them, a depth offset of the whole window is nearly indistinguishable from a sideways velocity
-   under an orbiting camera, and the depth drifts.
+3. Levenberg-Marquardt MAP solve (:func:`service.fusion.solver.solve_map`). Optionally
+   (``anchor_frames`` > 0) the MAP poses of the last frames that left the window stay as fixed
+   anchors of the smoothness term, a fixed-lag smoother. Off by default: an anchor carries the
+   previous window's depth error into the next one as a constant, and over long episodes (an
+   abrupt reversal of the motion, or views 20 degrees apart) that feedback runs away to metres.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ class FuserSettings:
     solver: SolverOptions = SolverOptions()
     lift_noise_std_m: float = 0.05
     """Per-coordinate noise std of the lift, metres, for the de-biased lift scale (0 = plain least squares)."""
-    anchor_frames: int = 2
+    anchor_frames: int = 0
     """How many MAP poses of frames that left the window stay as fixed smoothness anchors (0 = none)."""
 
     def __post_init__(self) -> None:

@@ -1,0 +1,183 @@
+"""Exact analytic Hessian of the fusion energy (:mod:`service.fusion.energy`), block by block.
+
+The energy couples frames only through the smoothness term ``a_s |D [anchors; X]|^2`` (D the
+difference operator of order 1 or 2 over the fixed anchor frames and the window,
+:func:`service.fusion.energy.smoothness_operator`), so its Hessian over a
+window of F frames is block banded: a (45, 45) block per frame, and ``K[f, g] I_45`` between
+frames f != g with the frame coupling ``K = 2 a_s D_x^T D_x`` (F, F), D_x the window columns of D (``a_t`` are the effective
+weights of :func:`service.fusion.energy.term_scales`). Each frame block is the sum of
+
+* projection, per joint (3x3), with ``r = Pi(X) - u`` (pixels) and ``A = dPi/dX`` (2x3)::
+
+      2 a_p c (A^T A + sum_k r_k d2Pi_k/dX2),   d2Pi_k/dX2 = R (d2Pi_k/dp2) R^T
+
+  where p = R^T (X - C) is the point in the camera frame (second derivatives of
+  u = f x / z + cx: d2u/dxdz = -f/z^2, d2u/dz2 = 2 f x / z^3; zero where the depth is clamped);
+* lift, per non-pelvis joint j: ``2 a_l l_j [[I, -I], [-I, I]]`` on (j, pelvis) (the lift is
+  constant in X, so this is exact);
+* smoothness on the diagonal: ``K[f, f] I``;
+* bone, per bone with v = X_b1 - X_b2, d = sqrt(v.v + eps)::
+
+      H_v = 2 a_b (v v^T / d^2 + (d - L) (I / d - v v^T / d^3)),   [[H_v, -H_v], [-H_v, H_v]]
+
+All of it is vectorised over frames (and over candidates for the projection Gauss-Newton part
+that the planner varies). Variable order is ``X.reshape(-1)``: frame, joint, x/y/z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, world_to_camera
+from service.fusion.energy import (
+    BONE_EPS_M2,
+    FRAME_VARS,
+    EnergyWeights,
+    TermScales,
+    difference_matrix,
+    projection_jacobian,
+    term_scales,
+)
+from service.fusion.window import WindowData
+from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+
+__all__ = [
+    "projection_gauss_newton_blocks",
+    "projection_hessian_blocks",
+    "lift_hessian_blocks",
+    "bone_hessian_blocks",
+    "frame_hessian_blocks",
+    "smoothness_coupling",
+    "assemble_dense",
+    "energy_hessian",
+]
+
+
+_INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
+_INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
+_INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
+_INCIDENCE_OUTER = _INCIDENCE[:, :, None] * _INCIDENCE[:, None, :]  # (14, 15, 15): e_b e_b^T
+
+
+def projection_gauss_newton_blocks(points_m, camera: CameraPose, intrinsics: Intrinsics, confidence, scale: float) -> np.ndarray:
+    """``2 a_p c A^T A`` (..., J, 3, 3) at points (..., J, 3): the projection Hessian where the residual is zero.
+
+    ``camera`` broadcasts against the points' leading dimensions, ``confidence`` is (..., J)
+    and ``scale`` the effective projection weight a_p.
+    """
+    a = projection_jacobian(points_m, camera, intrinsics)  # (..., J, 2, 3)
+    c = 2.0 * scale * np.asarray(confidence, dtype=float)
+    return c[..., None, None] * np.einsum("...ki,...kj->...ij", a, a)
+
+
+def projection_hessian_blocks(points_m, camera: CameraPose, intrinsics: Intrinsics, keypoints_px, confidence, scale: float) -> np.ndarray:
+    """Exact projection-term Hessian per joint (..., J, 3, 3), residual curvature included."""
+    points = np.asarray(points_m, dtype=float)
+    gn = projection_gauss_newton_blocks(points, camera, intrinsics, confidence, scale)
+    pc = world_to_camera(points, camera)
+    x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
+    clamped = z < MIN_DEPTH_M
+    zc = np.maximum(z, MIN_DEPTH_M)
+    f = intrinsics.focal_px
+    residual = np.stack([f * x / zc + intrinsics.cx_px, f * y / zc + intrinsics.cy_px], -1) - np.asarray(keypoints_px, dtype=float)
+    # sum_k r_k d2Pi_k/dp2 in the camera frame: symmetric with entries at (x,z), (y,z), (z,z).
+    ru, rv = residual[..., 0], residual[..., 1]
+    hxz = np.where(clamped, 0.0, -f * ru / zc**2)
+    hyz = np.where(clamped, 0.0, -f * rv / zc**2)
+    hzz = np.where(clamped, 0.0, 2.0 * f * (ru * x + rv * y) / zc**3)
+    hc = np.zeros(points.shape[:-1] + (3, 3))
+    hc[..., 0, 2] = hc[..., 2, 0] = hxz
+    hc[..., 1, 2] = hc[..., 2, 1] = hyz
+    hc[..., 2, 2] = hzz
+    rot = camera.rotation[..., None, :, :]
+    curvature = rot @ hc @ np.swapaxes(rot, -1, -2)
+    c = 2.0 * scale * np.asarray(confidence, dtype=float)
+    return gn + c[..., None, None] * curvature
+
+
+def lift_hessian_blocks(lift_confidence, scale: float) -> np.ndarray:
+    """Lift-term Hessian (F, 45, 45) per frame from the lift confidences (F, 15) and a_l."""
+    lc = 2.0 * scale * np.asarray(lift_confidence, dtype=float)
+    lc = np.where(np.arange(NUM_JOINTS) == PELVIS, 0.0, lc)  # the pelvis residual is constant
+    n = lc.shape[0]
+    h = np.zeros((n, NUM_JOINTS, 3, NUM_JOINTS, 3))
+    eye = np.eye(3)
+    joints = np.arange(NUM_JOINTS)
+    h[:, joints, :, joints, :] += np.swapaxes(lc[..., None, None] * eye, 0, 1)
+    h[:, :, :, PELVIS, :] -= lc[..., None, None] * eye
+    h[:, PELVIS, :, :, :] -= np.swapaxes(lc[..., None, None] * eye, 1, 2)
+    h[:, PELVIS, :, PELVIS, :] += np.sum(lc, axis=-1)[:, None, None] * eye
+    return h.reshape(n, FRAME_VARS, FRAME_VARS)
+
+
+def bone_hessian_blocks(poses_m, bone_lengths_m, scale: float) -> np.ndarray:
+    """Bone-term Hessian (F, 45, 45) per frame at poses (F, 15, 3) for calibrated lengths (14,) and a_b."""
+    poses = np.asarray(poses_m, dtype=float)
+    v = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]  # (F, 14, 3)
+    d = np.sqrt(np.sum(v * v, axis=-1) + BONE_EPS_M2)
+    vv = v[..., :, None] * v[..., None, :]
+    dev = d - np.asarray(bone_lengths_m, dtype=float)
+    hv = 2.0 * scale * (vv / d[..., None, None] ** 2 + dev[..., None, None] * (np.eye(3) / d[..., None, None] - vv / d[..., None, None] ** 3))
+    n = poses.shape[0]
+    # sum_b (e_b e_b^T) kron H_v,b with e_b = unit(b1) - unit(b2): one contraction over the bones.
+    h = np.tensordot(hv, _INCIDENCE_OUTER, axes=([1], [0])).transpose(0, 3, 1, 4, 2)  # (F, 15, 3, 15, 3)
+    return h.reshape(n, FRAME_VARS, FRAME_VARS)
+
+
+def _scatter_joint_blocks(blocks: np.ndarray) -> np.ndarray:
+    """(..., 15, 3, 3) per-joint blocks -> (..., 45, 45) block-diagonal matrices."""
+    lead = blocks.shape[:-3]
+    out = np.zeros(lead + (NUM_JOINTS, 3, NUM_JOINTS, 3))
+    joints = np.arange(NUM_JOINTS)
+    out[..., joints, :, joints, :] = np.moveaxis(blocks, -3, 0)
+    return out.reshape(lead + (FRAME_VARS, FRAME_VARS))
+
+
+def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, projection_frames=None) -> np.ndarray:
+    """Diagonal blocks (F, 45, 45) of the exact Hessian at poses (F, 15, 3).
+
+    ``projection_frames`` (F,) bool selects the frames whose projection term is included
+    (default all); the planner leaves the future frames out and adds them per candidate.
+    """
+    poses = np.asarray(poses_m, dtype=float)
+    n = data.num_frames
+    s: TermScales = term_scales(weights, n, data.num_anchor_frames)
+    conf = np.array(data.confidence)
+    if projection_frames is not None:
+        conf = np.where(np.asarray(projection_frames, dtype=bool)[:, None], conf, 0.0)
+    proj = projection_hessian_blocks(poses, data.camera, data.intrinsics, data.keypoints_px, conf, s.projection)
+    blocks = _scatter_joint_blocks(proj)
+    blocks += lift_hessian_blocks(data.lift_confidence, s.lift)
+    blocks += bone_hessian_blocks(poses, data.bone_lengths_m, s.bone)
+    coupling = smoothness_coupling(weights, n, data.num_anchor_frames)
+    idx = np.arange(FRAME_VARS)
+    blocks[:, idx, idx] += np.diag(coupling)[:, None]
+    return blocks
+
+
+def smoothness_coupling(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> np.ndarray:
+    """The frame coupling K = 2 a_s D_x^T D_x (F, F): the smoothness Hessian is ``K kron I_45``.
+
+    D runs over the A fixed anchor frames followed by the F window frames; D_x is its window part.
+    """
+    d = difference_matrix(num_anchor_frames + num_frames, weights.smoothness_order)[:, num_anchor_frames:]
+    return 2.0 * term_scales(weights, num_frames, num_anchor_frames).smoothness * (d.T @ d)
+
+
+def assemble_dense(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
+    """Dense (F*45, F*45) matrix from diagonal blocks (F, 45, 45) and the frame coupling (F, F) off the diagonal.
+
+    The blocks must already contain the diagonal coupling (as :func:`frame_hessian_blocks` does)."""
+    n = blocks.shape[0]
+    h = np.zeros((n, FRAME_VARS, n, FRAME_VARS))
+    idx = np.arange(FRAME_VARS)
+    h[:, idx, :, idx] = np.asarray(coupling, dtype=float)  # coupling[f, g] * I_45 for every frame pair
+    frames = np.arange(n)
+    h[frames, :, frames, :] = blocks  # the diagonal blocks already hold coupling[f, f] * I
+    return h.reshape(n * FRAME_VARS, n * FRAME_VARS)
+
+
+def energy_hessian(poses_m, data: WindowData, weights: EnergyWeights) -> np.ndarray:
+    """The exact Hessian d2E/dX2 (F*45, F*45) of :func:`service.fusion.energy.energy` at poses (F, 15, 3)."""
+    coupling = smoothness_coupling(weights, data.num_frames, data.num_anchor_frames)
+    return assemble_dense(frame_hessian_blocks(poses_m, data, weights), coupling)

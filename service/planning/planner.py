@@ -1,0 +1,94 @@
+"""One planning decision: forecast the future poses, then score every candidate camera.
+
+This is what the teleport experiment and the flight loop call between a fusion update and a
+policy's choice. A decision takes the fuser's window (its last k observed frames are used),
+forecasts M poses (:mod:`service.planning.forecast`) and scores the candidates' cameras with
+the fast scorer (or the reference one, for tests and benchmarks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.camera import CameraPose
+from service.fusion.energy import EnergyWeights
+from service.fusion.window import WindowData
+from service.observation import InputError
+from service.planning.forecast import ForecastSettings, forecast_poses
+from service.planning.uncertainty import (
+    CandidateScores,
+    PlanningWindow,
+    UncertaintySettings,
+    planning_window,
+    score_candidates,
+    score_candidates_reference,
+)
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Window sizes (k observed frames used, M forecast frames), forecast and uncertainty settings."""
+
+    past_frames: int = 2
+    future_frames: int = 1
+    forecast: ForecastSettings = ForecastSettings()
+    uncertainty: UncertaintySettings = field(default_factory=UncertaintySettings)
+
+    def __post_init__(self) -> None:
+        if self.past_frames < 1:
+            raise ValueError(f"planner: past_frames must be >= 1, got {self.past_frames}")
+        if self.future_frames < 1:
+            raise ValueError(f"planner: future_frames must be >= 1, got {self.future_frames}")
+
+    @classmethod
+    def from_config(cls, cfg, past_frames: int, future_frames: int) -> "PlannerSettings":
+        """From a :class:`config.Config`: ``[planning]``, ``[planning.forecast]``, ``fusion.decision_weights`` and
+        ``fusion.normalisation``; the smoothness order of the decision energy is ``planning.decision_smoothness_order``."""
+        fusion = cfg.section("fusion")
+        planning = cfg.section("planning")
+        weights = EnergyWeights.from_config(
+            fusion["decision_weights"], fusion["normalisation"], int(planning["decision_smoothness_order"])
+        )
+        return cls(
+            past_frames=past_frames,
+            future_frames=future_frames,
+            forecast=ForecastSettings.from_config(planning["forecast"]),
+            uncertainty=UncertaintySettings.from_config(planning, weights),
+        )
+
+
+def last_frames(data: WindowData, poses_m, count: int) -> tuple[WindowData, np.ndarray]:
+    """The last ``count`` observed frames of a window (data, poses (count, 15, 3)); future frames are dropped."""
+    observed = np.flatnonzero(data.observed)
+    if observed.size == 0:
+        raise InputError("window: has no observed frame")
+    last = int(observed[-1]) + 1
+    first = max(0, last - count)
+    sl = slice(first, last)
+    sub = WindowData(
+        keypoints_px=data.keypoints_px[sl],
+        confidence=data.confidence[sl],
+        lift_world_m=data.lift_world_m[sl],
+        lift_confidence=data.lift_confidence[sl],
+        camera=data.camera[sl],
+        intrinsics=data.intrinsics,
+        bone_lengths_m=data.bone_lengths_m,
+        observed=data.observed[sl],
+        times_s=data.times_s[sl],
+    )
+    return sub, np.asarray(poses_m, dtype=float)[sl]
+
+
+def forecast_window(data: WindowData, poses_m, settings: PlannerSettings) -> PlanningWindow:
+    """The planning window: the last k observed frames of a fused window (data, MAP poses (F, 15, 3)) + the forecast."""
+    past, past_poses = last_frames(data, poses_m, settings.past_frames)
+    future = forecast_poses(past_poses, past.bone_lengths_m, settings.future_frames, settings.forecast)
+    return planning_window(past, past_poses, future)
+
+
+def score_decision(window: PlanningWindow, cameras: CameraPose, settings: PlannerSettings, reference: bool = False) -> CandidateScores:
+    """Scores of the candidate cameras (C, M) (or (C,) when M = 1) for a planning window."""
+    scorer = score_candidates_reference if reference else score_candidates
+    return scorer(window, cameras, settings.uncertainty)

@@ -1,0 +1,416 @@
+"""Uncertainty of the pose estimate if the next image(s) were taken from a candidate camera (paper section 3.2).
+
+For a candidate, the future frames of the window get virtual measurements: the 2D joints are
+the forecast pose projected into the candidate camera (confidence 1 where in front and in the
+image, 0 elsewhere) and the lift is the forecast pose itself, so their residuals are zero. The
+pose covariance is approximated by the inverse of the exact Hessian H_c of the whole energy
+(decision weights, :mod:`service.fusion.energy`) at the estimate over all k + M frames (MAP
+poses for the observed frames, the forecast for the future ones). The score is a scalar of a
+block of Sigma_c = H_c^-1:
+
+* block ``"window"`` (all frames), ``"first_future"`` (frame k) or ``"middle"`` (frame (F - 1) // 2,
+  see :func:`middle_frame_index`, the frame the evaluation measures);
+* score ``"trace"`` (sum of eigenvalues, the paper's choice, m^2), ``"max_eigenvalue"`` (m^2) or
+  ``"logdet"`` (log of the block's determinant, dimensionless up to units).
+
+Regularisation (never NaN, never a crash): the Hessian used is ``H_c + eps I`` with
+``eps = UncertaintySettings.tikhonov_eps`` (energy units per m^2, default 1e-9: about 1e-7 of
+the weakest curvature of a normal window, so it changes scores by ~1e-7 relative). If that
+matrix is still not positive definite (a bone shorter than its calibrated length bends the
+bone term's curvature negative across the bone, -2 a_b (L - d) / d, and a large projection
+residual can do the same) its eigenvalues are replaced by their absolute values, floored at
+eps (the "saddle-free" convention: a negative curvature constrains as much as a positive one
+of the same size) and the candidate is flagged ``regularised``. ``condition_estimate`` is the ratio of the largest to the
+smallest squared pivot of the Cholesky factor (a cheap lower bound on the condition number).
+A (near-)singular Hessian thus gives finite scores of order 1/eps with a huge condition
+estimate; such scores say "unconstrained" and, being dominated by eps, are only reproducible
+to a few digits between the two implementations.
+
+Two implementations with identical results (tests: 1e-6 relative):
+
+* :func:`score_candidates_reference`: exact second derivatives by torch autograd of
+  :func:`service.fusion.torch_energy.energy_torch`, one candidate at a time, dense inverse.
+* :func:`score_candidates`: only the future projection terms depend on the candidate and their
+  residuals are zero, so the candidate adds exactly ``U_c = 2 a_p c A^T A`` (3x3 per joint per
+  future frame) to a shared Hessian ``[[A, B], [B^T, D]]`` (past block A, future block D). With
+  ``G = B^T A^-1`` and the Schur complement ``S_c = D + U_c - B^T A^-1 B`` (45 M square)::
+
+      tr(H_c^-1)      = tr(A^-1) + tr(S_c^-1 (I + G G^T))
+      Sigma_c[b, b]   = A^-1[b, b] + G_b^T S_c^-1 G_b      (b a past frame)
+      Sigma_c[f, f]   = S_c^-1[f, f]                       (f a future frame)
+      logdet(H_c)     = logdet(A) + logdet(S_c)
+
+  A is factorised once per decision; S_c is factorised for all candidates at once (batched).
+  The whole-window largest eigenvalue needs ``eigvalsh`` of every full H_c (slower; batched too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.camera import CameraPose, in_front, in_image, project
+from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
+from service.fusion.window import WindowData, with_virtual_observations
+from service.observation import InputError, checked_array
+from service.planning import hessian as hz
+from service.skeleton import NUM_JOINTS
+
+BLOCKS = ("window", "first_future", "middle")
+SCORES = ("trace", "max_eigenvalue", "logdet")
+
+DECISION_WEIGHTS = EnergyWeights(projection=1e-3, lift=0.1, smoothness=1.0, bone=1.0, smoothness_order=1)
+"""The paper's weights for decision making, with its first-difference smoothness (config
+``fusion.decision_weights`` and ``planning.decision_smoothness_order`` override them; docs/planning.md
+explains why first differences predict the teleport errors better)."""
+
+
+def middle_frame_index(num_frames: int) -> int:
+    """The frame the evaluation measures: ``(num_frames - 1) // 2`` (frame t of a window t-1, t, t+1), as the fuser's."""
+    return (num_frames - 1) // 2
+
+
+@dataclass(frozen=True)
+class UncertaintySettings:
+    """What the planner minimises: the energy weights, the covariance block, the scalar score, the regulariser."""
+
+    weights: EnergyWeights = DECISION_WEIGHTS
+    block: str = "window"
+    score: str = "trace"
+    tikhonov_eps: float = 1e-9
+    visibility_margin_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.block not in BLOCKS:
+            raise ValueError(f"uncertainty: block must be one of {BLOCKS}, got {self.block!r}")
+        if self.score not in SCORES:
+            raise ValueError(f"uncertainty: score must be one of {SCORES}, got {self.score!r}")
+        if not np.isfinite(self.tikhonov_eps) or self.tikhonov_eps <= 0:
+            raise ValueError(f"uncertainty: tikhonov_eps must be finite and > 0, got {self.tikhonov_eps!r}")
+        if not np.isfinite(self.visibility_margin_px) or self.visibility_margin_px < 0:
+            raise ValueError(f"uncertainty: visibility_margin_px must be >= 0, got {self.visibility_margin_px!r}")
+
+    @classmethod
+    def from_config(cls, planning: dict, weights: EnergyWeights = DECISION_WEIGHTS) -> "UncertaintySettings":
+        """From the ``[planning]`` table and the decision weights."""
+        return cls(
+            weights=weights,
+            block=str(planning["block"]),
+            score=str(planning["score"]),
+            tikhonov_eps=float(planning["tikhonov_eps"]),
+            visibility_margin_px=float(planning["visibility_margin_px"]),
+        )
+
+
+@dataclass(frozen=True)
+class PlanningWindow:
+    """The point where the Hessian is taken.
+
+    * ``data``: F = k + M frames; the k observed ones carry their real measurements, the M
+      future ones none yet (their cameras are placeholders).
+    * ``poses_m`` (F, 15, 3): the MAP poses of the observed frames, then the forecast.
+    * ``num_future``: M >= 1.
+    """
+
+    data: WindowData = field(repr=False)
+    poses_m: np.ndarray
+    num_future: int
+
+    def __post_init__(self) -> None:
+        n = self.data.num_frames
+        poses = checked_array("poses_m", self.poses_m, (n, NUM_JOINTS, 3))
+        if not 1 <= self.num_future < n:
+            raise InputError(f"num_future: must be in [1, {n - 1}] for a window of {n} frames, got {self.num_future}")
+        poses.setflags(write=False)
+        object.__setattr__(self, "poses_m", poses)
+
+    @property
+    def num_frames(self) -> int:
+        return self.data.num_frames
+
+    @property
+    def num_past(self) -> int:
+        return self.data.num_frames - self.num_future
+
+    @property
+    def future_frames(self) -> np.ndarray:
+        return np.arange(self.num_past, self.num_frames)
+
+
+def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times_s=None) -> PlanningWindow:
+    """The window of k observed frames ``past`` (with MAP poses (k, 15, 3)) extended by the forecast (M, 15, 3)."""
+    past_poses = checked_array("past_poses_m", past_poses_m, (past.num_frames, NUM_JOINTS, 3))
+    future = checked_array("future_poses_m", future_poses_m, (None, NUM_JOINTS, 3))
+    m = future.shape[0]
+    if future_times_s is None:
+        t = past.times_s
+        dt = float(t[-1] - t[-2]) if t.size > 1 and t[-1] > t[-2] else 0.2
+        future_times_s = t[-1] + dt * np.arange(1, m + 1)
+    cams = CameraPose(
+        np.concatenate([past.camera.position_m, np.broadcast_to(past.camera.position_m[-1], (m, 3))]),
+        np.concatenate([past.camera.rotation, np.broadcast_to(past.camera.rotation[-1], (m, 3, 3))]),
+    )
+    data = WindowData(
+        keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
+        confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
+        lift_world_m=np.concatenate([past.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
+        lift_confidence=np.concatenate([past.lift_confidence, np.zeros((m, NUM_JOINTS))]),
+        camera=cams,
+        intrinsics=past.intrinsics,
+        bone_lengths_m=past.bone_lengths_m,
+        observed=np.concatenate([past.observed, np.zeros(m, dtype=bool)]),
+        times_s=np.concatenate([past.times_s, checked_array("future_times_s", future_times_s, (m,))]),
+    )
+    return PlanningWindow(data, np.concatenate([past_poses, future]), m)
+
+
+@dataclass(frozen=True)
+class CandidateScores:
+    """Scores of C candidates (lower = more certain).
+
+    * ``scores`` (C,): the chosen scalar of the chosen covariance block (finite).
+    * ``visible`` (C,) bool: every forecast joint of every future frame is in front of the
+      candidate camera and inside its image.
+    * ``regularised`` (C,) bool: the eigenvalue clamp was needed (H_c + eps I not positive definite).
+    * ``condition_estimate`` (C,): max/min squared Cholesky pivot of the regularised Hessian.
+    """
+
+    scores: np.ndarray
+    visible: np.ndarray
+    regularised: np.ndarray
+    condition_estimate: np.ndarray
+
+
+def _check_cameras(window: PlanningWindow, cameras: CameraPose) -> CameraPose:
+    m = window.num_future
+    if m == 1 and len(cameras.batch_shape) == 1:
+        cameras = CameraPose(cameras.position_m[:, None], cameras.rotation[:, None])
+    if len(cameras.batch_shape) != 2 or cameras.batch_shape[1] != m or cameras.batch_shape[0] < 1:
+        raise InputError(f"cameras: expected batch shape (C, {m}) (or (C,) when M = 1), got {cameras.batch_shape}")
+    return cameras
+
+
+def _visibility(window: PlanningWindow, cameras: CameraPose, margin_px: float) -> np.ndarray:
+    """Per-joint visibility (C, M, 15) of the forecast poses in the candidate cameras, as in with_virtual_observations."""
+    future = window.poses_m[window.future_frames]
+    pts = np.broadcast_to(future, cameras.batch_shape + future.shape[-2:])
+    px = project(pts, cameras, window.data.intrinsics)
+    return in_front(pts, cameras) & in_image(px, window.data.intrinsics, margin_px)
+
+
+def visible_candidates(window: PlanningWindow, cameras: CameraPose, margin_px: float = 0.0) -> np.ndarray:
+    """(C,) bool: every forecast joint of every future frame is in front of the candidate's cameras (C, M) and in its image."""
+    return np.all(_visibility(window, _check_cameras(window, cameras), margin_px), axis=(1, 2))
+
+
+def _block_slice(window: PlanningWindow, block: str) -> slice:
+    if block == "window":
+        return slice(0, window.num_frames * FRAME_VARS)
+    frame = window.num_past if block == "first_future" else middle_frame_index(window.num_frames)
+    return slice(frame * FRAME_VARS, (frame + 1) * FRAME_VARS)
+
+
+def _scalar(sigma_block: np.ndarray, score: str) -> np.ndarray:
+    """Score (...,) of covariance blocks (..., b, b)."""
+    if score == "trace":
+        return np.trace(sigma_block, axis1=-2, axis2=-1)
+    if score == "max_eigenvalue":
+        return np.linalg.eigvalsh(sigma_block)[..., -1]
+    return np.linalg.slogdet(sigma_block)[1]
+
+
+def dense_score(hessian: np.ndarray, window: PlanningWindow, settings: UncertaintySettings) -> tuple[float, bool, float]:
+    """Score, regularised flag and condition estimate of one dense Hessian (n, n) (the reference path)."""
+    eps = settings.tikhonov_eps
+    h = 0.5 * (hessian + hessian.T) + eps * np.eye(hessian.shape[0])
+    try:
+        chol = np.linalg.cholesky(h)
+        pivots = np.diag(chol) ** 2
+        sigma = np.linalg.inv(h)
+        logdet_h = float(np.sum(np.log(pivots)))
+        regularised = False
+    except np.linalg.LinAlgError:
+        w, v = np.linalg.eigh(h)
+        w = np.maximum(np.abs(w), eps)  # saddle-free: negative curvature counts by its magnitude
+        pivots = w
+        sigma = (v / w) @ v.T
+        logdet_h = float(np.sum(np.log(w)))
+        regularised = True
+    sigma = 0.5 * (sigma + sigma.T)
+    cond = float(np.max(pivots) / np.min(pivots))
+    sl = _block_slice(window, settings.block)
+    if settings.block == "window" and settings.score == "logdet":
+        value = -logdet_h
+    else:
+        value = float(_scalar(sigma[sl, sl], settings.score))
+    return value, regularised, cond
+
+
+def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> np.ndarray:
+    """Exact Hessians (C, n, n) by torch autograd of the energy with each candidate's virtual observations, one at a time."""
+    import torch
+
+    from service.fusion.torch_energy import energy_torch, window_tensors
+
+    cameras = _check_cameras(window, cameras)
+    n_var = window.num_frames * FRAME_VARS
+    x0 = torch.tensor(np.array(window.poses_m), dtype=torch.float64)
+    out = np.zeros((cameras.batch_shape[0], n_var, n_var))
+    for c in range(cameras.batch_shape[0]):
+        data_c = with_virtual_observations(
+            window.data, window.poses_m, window.future_frames, cameras[c], settings.visibility_margin_px
+        )
+        tensors = window_tensors(data_c)
+        h = torch.autograd.functional.hessian(lambda x: energy_torch(x, data_c, settings.weights, tensors), x0, vectorize=True)
+        out[c] = h.reshape(n_var, n_var).numpy()
+    return out
+
+
+def scores_from_hessians(hessians: np.ndarray, window: PlanningWindow, visible: np.ndarray, settings: UncertaintySettings) -> CandidateScores:
+    """Candidate scores from dense Hessians (C, n, n), one :func:`dense_score` each (the reference path)."""
+    out = np.array([dense_score(h, window, settings) for h in hessians], dtype=float).reshape(-1, 3)
+    return CandidateScores(out[:, 0], np.asarray(visible, dtype=bool), out[:, 1].astype(bool), out[:, 2])
+
+
+def score_candidates_reference(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> CandidateScores:
+    """Reference scores: torch autograd Hessian of the energy with each candidate's virtual observations, one at a time.
+
+    ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate.
+    """
+    cameras = _check_cameras(window, cameras)
+    hessians = reference_hessians(window, cameras, settings)
+    return scores_from_hessians(hessians, window, visible_candidates(window, cameras, settings.visibility_margin_px), settings)
+
+
+def shared_window(window: PlanningWindow, margin_px: float = 0.0) -> WindowData:
+    """The window with the candidate-independent virtual measurements: future lift set, future projection off."""
+    data = with_virtual_observations(window.data, window.poses_m, window.future_frames, None, margin_px)
+    conf = np.array(data.confidence)
+    conf[window.future_frames] = 0.0
+    return data.replace(confidence=conf)
+
+
+def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
+    """U_c per joint (C, M, 15, 3, 3) and per-joint visibility (C, M, 15) of each candidate's future projections."""
+    visible = _visibility(window, cameras, settings.visibility_margin_px)
+    future = window.poses_m[window.future_frames]
+    a_p = term_scales(settings.weights, window.num_frames, window.data.num_anchor_frames).projection
+    u = hz.projection_gauss_newton_blocks(
+        np.broadcast_to(future, cameras.batch_shape + future.shape[-2:]), cameras, window.data.intrinsics, visible.astype(float), a_p
+    )
+    return u, visible
+
+
+@dataclass(frozen=True)
+class SharedFactorisation:
+    """What every candidate of one decision shares (see the module docstring).
+
+    ``shared_dense`` (n, n) is the regularised candidate-independent Hessian; ``a_inv`` (n_p, n_p)
+    the inverse of its past block (empty when that block is not positive definite); ``g`` the
+    rows ``coupled`` (indices into the future variables) of G = B^T A^-1 (the others are zero);
+    ``schur0`` (n_f, n_f) = D - B^T A^-1 B.
+    """
+
+    shared_dense: np.ndarray
+    a_inv: np.ndarray
+    a_logdet: float
+    a_pivots: np.ndarray
+    coupled: np.ndarray
+    g: np.ndarray
+    schur0: np.ndarray
+
+
+def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> SharedFactorisation:
+    """Factorise the candidate-independent Hessian once per decision."""
+    import torch
+
+    data = shared_window(window, settings.visibility_margin_px)
+    blocks = hz.frame_hessian_blocks(window.poses_m, data, settings.weights)
+    h = hz.assemble_dense(blocks, hz.smoothness_coupling(settings.weights, window.num_frames, window.data.num_anchor_frames))
+    h[np.diag_indices_from(h)] += settings.tikhonov_eps
+    n_p = window.num_past * FRAME_VARS
+    a, b, d = h[:n_p, :n_p], h[:n_p, n_p:], h[n_p:, n_p:]
+    chol, info = torch.linalg.cholesky_ex(torch.from_numpy(a))
+    if int(info) != 0:
+        empty = np.empty((0, 0))
+        return SharedFactorisation(h, empty, 0.0, np.empty(0), np.empty(0, dtype=np.intp), empty, empty)
+    a_inv = torch.cholesky_inverse(chol).numpy()
+    rows = np.flatnonzero(np.any(b != 0.0, axis=1))  # past variables coupled to the future (last frames)
+    cols = np.flatnonzero(np.any(b != 0.0, axis=0))  # future variables coupled to the past (first frames)
+    b_rc = b[np.ix_(rows, cols)]
+    g = b_rc.T @ a_inv[rows, :]  # (len(cols), n_p): the nonzero rows of G
+    schur0 = np.array(d)
+    schur0[np.ix_(cols, cols)] -= g[:, rows] @ b_rc
+    pivots = np.diagonal(chol.numpy()) ** 2
+    return SharedFactorisation(h, a_inv, float(np.sum(np.log(pivots))), pivots, cols, g, 0.5 * (schur0 + schur0.T))
+
+
+def _scatter_future(u: np.ndarray) -> np.ndarray:
+    """(C, M, 15, 3, 3) per-joint blocks -> (C, 45 M, 45 M) block-diagonal matrices."""
+    c, m = u.shape[:2]
+    out = np.zeros((c, m * NUM_JOINTS, 3, m * NUM_JOINTS, 3))
+    idx = np.arange(m * NUM_JOINTS)
+    out[:, idx, :, idx, :] = np.moveaxis(u.reshape(c, m * NUM_JOINTS, 3, 3), 1, 0)
+    return out.reshape(c, m * FRAME_VARS, m * FRAME_VARS)
+
+
+def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> CandidateScores:
+    """Fast scores, equal to :func:`score_candidates_reference`: shared factorisation + batched Schur complements.
+
+    ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate.
+    The batched Cholesky factorisations and inverses use torch's LAPACK bindings (numpy has no
+    batched triangular inverse); everything else is numpy.
+    """
+    import torch
+
+    cameras = _check_cameras(window, cameras)
+    n_c = cameras.batch_shape[0]
+    u, visible = candidate_projection_blocks(window, cameras, settings)
+    u_dense = _scatter_future(u)
+    shared = factorise_shared(window, settings)
+    n_p = window.num_past * FRAME_VARS
+    scores = np.zeros(n_c)
+    regularised = np.zeros(n_c, dtype=bool)
+    cond = np.zeros(n_c)
+    ok = np.zeros(n_c, dtype=bool)
+    if shared.a_inv.size:
+        schur = shared.schur0 + u_dense
+        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(schur))
+        ok = info.numpy() == 0
+        if np.any(ok):
+            chol_ok = chol[torch.from_numpy(ok)]
+            s_inv = torch.cholesky_inverse(chol_ok).numpy()
+            s_piv = np.diagonal(chol_ok.numpy(), axis1=-2, axis2=-1) ** 2
+            cond[ok] = np.maximum(s_piv.max(-1), shared.a_pivots.max()) / np.minimum(s_piv.min(-1), shared.a_pivots.min())
+            scores[ok] = _fast_scores(window, settings, shared, s_inv, s_piv, u_dense[ok])
+    for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
+        h = shared.shared_dense.copy()
+        h[n_p:, n_p:] += u_dense[c]
+        h[np.diag_indices_from(h)] -= settings.tikhonov_eps  # dense_score adds it back
+        scores[c], regularised[c], cond[c] = dense_score(h, window, settings)
+    return CandidateScores(scores, np.all(visible, axis=(1, 2)), regularised, cond)
+
+
+def _fast_scores(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, s_inv, s_piv, u_ok) -> np.ndarray:
+    """Scores (C_ok,) from the inverse Schur complements s_inv (C_ok, n_f, n_f) and their Cholesky pivots."""
+    block, score = settings.block, settings.score
+    n_p = window.num_past * FRAME_VARS
+    cols = shared.coupled
+    if block == "window":
+        if score == "trace":
+            # tr(S^-1 (I + G G^T)); G is zero outside the rows `cols`.
+            ggt = shared.g @ shared.g.T
+            return np.trace(shared.a_inv) + np.trace(s_inv, axis1=-2, axis2=-1) + np.einsum("cij,ij->c", s_inv[:, cols[:, None], cols], ggt)
+        if score == "logdet":
+            return -(shared.a_logdet + np.sum(np.log(s_piv), axis=-1))
+        h = np.broadcast_to(shared.shared_dense, u_ok.shape[:1] + shared.shared_dense.shape).copy()
+        h[:, n_p:, n_p:] += u_ok
+        return 1.0 / np.linalg.eigvalsh(h)[:, 0]
+    sl = _block_slice(window, block)
+    if sl.start >= n_p:
+        fs = slice(sl.start - n_p, sl.stop - n_p)
+        return _scalar(s_inv[:, fs, fs], score)
+    g_b = shared.g[:, sl]  # (len(cols), 45)
+    sigma = shared.a_inv[sl, sl] + np.einsum("ia,cij,jb->cab", g_b, s_inv[:, cols[:, None], cols], g_b)
+    return _scalar(sigma, score)

@@ -1,0 +1,1 @@
+"""Experiments that replay the paper's evaluation in simulation (teleportation; flight elsewhere)."""

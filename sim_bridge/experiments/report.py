@@ -1,0 +1,184 @@
+"""Outputs of the teleport experiment: results.json, the Table-1 markdown, trajectory and uncertainty plots.
+
+Every file is written atomically (a temporary file in the same folder, then a rename), so an
+interrupted run never leaves a half-written result.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from sim_bridge.experiments.teleport import ExperimentResult
+
+POLICY_LABELS = {
+    "oracle": "Oracle",
+    "active": "Ours (Active)",
+    "random": "Random",
+    "rotation": "Constant Rotation",
+    "angle": "Constant Angle",
+}
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def results_document(result: ExperimentResult, settings: dict) -> dict:
+    """The results.json content: settings, every episode, the summary and the rank correlations."""
+    episodes = [
+        {
+            "clip": e.clip,
+            "policy": e.policy,
+            "seed": e.seed,
+            "mean_error_m": e.mean_error_m,
+            "frame_errors_m": e.frame_errors_m.tolist(),
+            "evaluated_frames": e.evaluated_frames.tolist(),
+            "chosen": e.chosen.tolist(),
+            "rank_correlation_mean": float(e.rank_correlations.mean()) if e.rank_correlations.size else None,
+        }
+        for e in result.episodes
+    ]
+    return _json_safe({
+        "settings": settings,
+        "episodes": episodes,
+        "summary": result.summary(),
+        "rank_correlation": result.rank_correlation(),
+    })
+
+
+def markdown_table(result: ExperimentResult) -> str:
+    """Mean +/- std (metres, over seeds) per policy (rows) and clip (columns), like the paper's Table 1."""
+    summary = result.summary()
+    corr = result.rank_correlation()
+    clips = list(result.clips)
+    header = "| policy | " + " | ".join(Path(c).name for c in clips) + " |"
+    lines = [header, "|---|" + "---|" * len(clips)]
+    order = [p for p in ("oracle", "active", "random", "rotation", "angle") if p in result.policies]
+    order += [p for p in result.policies if p not in order]
+    for policy in order:
+        cells = []
+        for clip in clips:
+            s = summary.get(clip, {}).get(policy)
+            cells.append(f"{s['mean_m']:.3f} ± {s['std_m']:.3f}" if s else "n/a")
+        lines.append(f"| {POLICY_LABELS.get(policy, policy)} | " + " | ".join(cells) + " |")
+    if corr:
+        cells = [f"{corr[c]['mean']:+.2f}" if c in corr else "n/a" for c in clips]
+        lines.append("| Spearman(uncertainty, error) | " + " | ".join(cells) + " |")
+    seeds = len(result.seeds)
+    lines.append("")
+    lines.append(f"Mean per-joint position error (m) at the middle frame of the window, mean ± std over {seeds} seed(s).")
+    return "\n".join(lines) + "\n"
+
+
+def _save_figure(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_trajectories(result: ExperimentResult, clip: str, path: Path, seed: int | None = None) -> None:
+    """Top-down (east right, north up) subject and camera trajectories, one panel per policy, for one seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seed = result.seeds[0] if seed is None else seed
+    episodes = [e for e in result.episodes if e.clip == clip and e.seed == seed]
+    if not episodes:
+        return
+    fig, axes = plt.subplots(1, len(episodes), figsize=(3.6 * len(episodes), 3.8), squeeze=False)
+    for ax, e in zip(axes[0], episodes):
+        ax.plot(e.pelvis_m[:, 1], e.pelvis_m[:, 0], "k-", lw=1.5, label="subject")
+        ax.plot(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], "-", color="tab:blue", lw=0.6, alpha=0.6)
+        ax.scatter(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], c=np.arange(len(e.camera_positions_m)), cmap="viridis", s=8, label="camera")
+        ax.set_title(f"{POLICY_LABELS.get(e.policy, e.policy)}\n{e.mean_error_m:.3f} m")
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+    fig.suptitle(f"{Path(clip).name}, seed {seed}: top-down trajectories (colour = time)")
+    fig.tight_layout()
+    _save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_uncertainty_vs_error(snapshot: dict, clip: str, path: Path) -> None:
+    """For one decision: predicted uncertainty (left) and actual error (right) of every candidate, top-down."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pos = np.asarray(snapshot["candidate_positions_m"])
+    subject = np.asarray(snapshot["subject_m"])
+    unc = np.asarray(snapshot["uncertainty"], dtype=float)
+    err = np.asarray([np.nan if v is None else v for v in snapshot["actual_error_m"]], dtype=float)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
+    for ax, values, title in ((axes[0], unc, "predicted uncertainty"), (axes[1], err, "actual error (m)")):
+        ok = np.isfinite(values)
+        sc = ax.scatter(pos[ok, 1], pos[ok, 0], c=values[ok], cmap="coolwarm", s=90)
+        ax.scatter(pos[~ok, 1], pos[~ok, 0], marker="x", color="grey", s=40)
+        best = int(np.nanargmin(values))
+        ax.scatter(pos[best, 1], pos[best, 0], s=300, facecolors="none", edgecolors="k", lw=2)
+        ax.plot(subject[1], subject[0], "k*", ms=14)
+        fig.colorbar(sc, ax=ax, shrink=0.8)
+        ax.set_title(title)
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+    rho = snapshot.get("spearman")
+    fig.suptitle(f"{Path(clip).name}, frame {snapshot['frame']}: Spearman {rho:+.2f}" if rho is not None else f"{Path(clip).name}, frame {snapshot['frame']}")
+    fig.tight_layout()
+    _save_figure(fig, path)
+    plt.close(fig)
+
+
+def write_outputs(result: ExperimentResult, out_dir: Path, settings: dict) -> list[Path]:
+    """results.json, table.md, trajectories_<clip>.png, uncertainty_<clip>.png in ``out_dir``; returns the paths."""
+    out_dir = Path(out_dir)
+    written = []
+    doc = results_document(result, settings)
+    atomic_write_bytes(out_dir / "results.json", (json.dumps(doc, indent=1) + "\n").encode())
+    written.append(out_dir / "results.json")
+    atomic_write_bytes(out_dir / "table.md", markdown_table(result).encode())
+    written.append(out_dir / "table.md")
+    for i, clip in enumerate(result.clips):
+        stem = f"{i:02d}_{Path(clip).stem}"
+        p = out_dir / f"trajectories_{stem}.png"
+        plot_trajectories(result, clip, p)
+        written.append(p)
+        snaps = [e.snapshot for e in result.episodes if e.clip == clip and e.snapshot is not None]
+        if snaps:
+            p = out_dir / f"uncertainty_{stem}.png"
+            plot_uncertainty_vs_error(snaps[0], clip, p)
+            written.append(p)
+    return written

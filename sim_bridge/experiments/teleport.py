@@ -1,0 +1,298 @@
+"""The teleportation experiment of the paper (section 4, Table 1): pure core, no I/O.
+
+Protocol (docs/planning.md):
+
+* The subject follows a motion clip (5 Hz). At every frame the camera may teleport to one of C
+  (18) candidates on a horizontal ring of radius 7 m around the subject's pelvis, at pelvis
+  height, 20 degrees apart, looking at the pelvis. ``ring_centre = "subject"`` (default, the
+  paper's setting: the rig is placed around the subject, like a multi-camera studio whose
+  camera poses the planner knows) centres it on the true pelvis of the next frame;
+  ``"forecast"`` on the planner's forecast pelvis (then an estimate that drifts drags the ring
+  with it, and a policy that lets depth drift can lose the subject for good). A candidate is
+  valid when the planner predicts every forecast joint in front of its camera and inside its
+  image (the paper's rule for fixed cameras).
+* Observations are the paper's noisy ground truth (:mod:`sim_bridge.observe`); the noise of
+  frame t comes from ``default_rng([seed, 0, t])``, so every policy and every oracle trial sees
+  the same noise draw for the same frame.
+* Reconstruction: :class:`service.fusion.fuser.PoseFuser` over the last k + M observed frames
+  (reconstruction weights), without the fuser's fixed anchor frames by default
+  (``anchor_frames = 0``: the paper's window; with anchors, nearly parallel consecutive views, as
+  constant rotation gives, let a depth error feed back through the anchors and grow without bound); the error of a decision is the mean per-joint position error (m)
+  of the middle frame of that window after the chosen frame was observed (frame t for the
+  window t-1, t, t+1), averaged over the decisions of the episode.
+* Decision at frame t: the last k = 2 fused frames, forecast M = 1 frame, score the candidates
+  (decision weights), let the policy choose. The oracle tries every valid candidate with the
+  real next observation (a copy of the fuser) and keeps the lowest error; in its episodes the
+  rank correlation (Spearman) between the predicted uncertainty and the actual error across
+  the valid candidates is recorded per decision.
+* Seeds vary the noise and the starting viewpoint (``default_rng([seed, 1])``); the motion
+  itself does not depend on the seed.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.camera import CameraPose, Intrinsics, camera_looking_at
+from service.fusion.energy import EnergyWeights
+from service.fusion.fuser import FuserSettings, PoseFuser
+from service.fusion.solver import SolverOptions
+from service.planning.planner import PlannerSettings, forecast_window, score_decision
+from service.planning.policy import Candidates, DecisionContext, NoValidCandidate, make_policy
+from service.planning.uncertainty import visible_candidates
+from service.skeleton import PELVIS, bone_lengths
+from sim_bridge.motion import MotionClip
+from sim_bridge.observe import ObservationNoise, simulate_observation
+
+
+RING_CENTRES = ("subject", "forecast")
+
+
+@dataclass(frozen=True)
+class TeleportSettings:
+    """Everything an episode depends on (config ``[teleport]``, ``[fusion]``, ``[planning]``, ``[observation]``)."""
+
+    radius_m: float = 7.0
+    num_candidates: int = 18
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    reconstruction_weights: EnergyWeights = EnergyWeights()
+    solver: SolverOptions = SolverOptions()
+    lift_noise_std_m: float = 0.05
+    noise: ObservationNoise = field(default_factory=ObservationNoise)
+    intrinsics: Intrinsics = field(default_factory=Intrinsics)
+    rotation_direction: str = "cw"
+    ring_centre: str = "subject"
+    anchor_frames: int = 0
+
+    def __post_init__(self) -> None:
+        if self.ring_centre not in RING_CENTRES:
+            raise ValueError(f"teleport: ring_centre must be one of {RING_CENTRES}, got {self.ring_centre!r}")
+        if self.anchor_frames < 0:
+            raise ValueError(f"teleport: anchor_frames must be >= 0, got {self.anchor_frames}")
+        if not np.isfinite(self.radius_m) or self.radius_m <= 0:
+            raise ValueError(f"teleport: radius_m must be positive, got {self.radius_m!r}")
+        if self.num_candidates < 2:
+            raise ValueError(f"teleport: num_candidates must be >= 2, got {self.num_candidates}")
+
+    @property
+    def window_frames(self) -> int:
+        """Frames of the reconstruction window (k + M)."""
+        return self.planner.past_frames + self.planner.future_frames
+
+
+def ring_bearings(num_candidates: int) -> np.ndarray:
+    """(C,) bearings 0, 2 pi / C, ... radians (clockwise from north seen from above)."""
+    return 2.0 * np.pi * np.arange(num_candidates) / num_candidates
+
+
+def ring_candidates(center_m, radius_m: float, num_candidates: int) -> Candidates:
+    """C candidates on a horizontal ring around ``center_m`` (3,) at its height, cameras looking at it (valid = all)."""
+    center = np.asarray(center_m, dtype=float)
+    bearing = ring_bearings(num_candidates)
+    positions = center + radius_m * np.stack([np.cos(bearing), np.sin(bearing), np.zeros_like(bearing)], -1)
+    cams = camera_looking_at(positions, np.broadcast_to(center, positions.shape))
+    cams = CameraPose(cams.position_m[:, None], cams.rotation[:, None])
+    return Candidates(positions, cams, np.ones(num_candidates, dtype=bool), bearing)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One (clip, policy, seed) episode.
+
+    * ``frame_errors_m`` (D,): error of each decision's middle frame; ``mean_error_m`` their mean.
+    * ``evaluated_frames`` (D,): clip frame index of each error.
+    * ``chosen`` (D,): candidate index per decision; ``camera_positions_m`` (T, 3) per frame;
+      ``pelvis_m`` (T, 3) the true pelvis per frame.
+    * ``rank_correlations`` (D',): Spearman correlations per decision (oracle episodes only).
+    * ``candidate_scores`` / ``candidate_errors_m`` (D, C): predicted uncertainty and actual error of
+      every candidate per decision (oracle episodes only, else (0, C); NaN for invalid candidates).
+    * ``snapshot``: for one decision, candidate positions, predicted scores and actual errors (or None).
+    """
+
+    clip: str
+    policy: str
+    seed: int
+    frame_errors_m: np.ndarray
+    evaluated_frames: np.ndarray
+    chosen: np.ndarray
+    camera_positions_m: np.ndarray
+    pelvis_m: np.ndarray
+    rank_correlations: np.ndarray
+    snapshot: dict | None
+    candidate_scores: np.ndarray
+    candidate_errors_m: np.ndarray
+
+    @property
+    def mean_error_m(self) -> float:
+        return float(np.mean(self.frame_errors_m))
+
+
+def spearman(a, b) -> float | None:
+    """Spearman rank correlation of two (n,) arrays (average ranks for ties); None when either is constant or n < 3."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+
+    def ranks(x):
+        order = np.argsort(x, kind="stable")
+        r = np.empty(x.size)
+        r[order] = np.arange(x.size, dtype=float)
+        for v in np.unique(x):  # average ranks of ties
+            tie = x == v
+            if np.count_nonzero(tie) > 1:
+                r[tie] = r[tie].mean()
+        return r
+
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float(np.sum(ra * rb) / np.sqrt(np.sum(ra * ra) * np.sum(rb * rb)))
+
+
+def _middle_error(result, truth: np.ndarray, frame: int) -> float:
+    """Mean per-joint error (m) of the fused window's middle frame; ``frame`` is the window's last frame."""
+    n = result.poses_m.shape[0]
+    clip_frame = frame - (n - 1) + result.middle_index
+    return float(np.mean(np.linalg.norm(result.poses_m[result.middle_index] - truth[clip_frame], axis=-1)))
+
+
+def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: TeleportSettings = TeleportSettings(), snapshot_decision: int | None = None) -> EpisodeResult:
+    """Run one episode of ``policy_name`` on ``clip`` (at its own rate; T >= k + 2 frames)."""
+    truth = clip.joints_m
+    n_frames = truth.shape[0]
+    k, m = settings.planner.past_frames, settings.planner.future_frames
+    if n_frames < k + 2:
+        raise ValueError(f"teleport: clip {clip.name!r} has {n_frames} frames, need at least {k + 2}")
+    lengths = bone_lengths(truth[0])
+    fuser = PoseFuser(
+        lengths,
+        FuserSettings(past_frames=k + m, future_frames=0, weights=settings.reconstruction_weights,
+                      solver=settings.solver, lift_noise_std_m=settings.lift_noise_std_m, anchor_frames=settings.anchor_frames),
+    )
+    policy = make_policy(policy_name, seed=seed, rotation_direction=settings.rotation_direction)
+    start = int(np.random.default_rng([seed, 1]).integers(settings.num_candidates))
+    bearings = ring_bearings(settings.num_candidates)
+    policy.reset(float(bearings[start]))
+    needs_scores = policy.needs_uncertainty or policy.needs_oracle
+
+    def observe(frame: int, camera: CameraPose):
+        rng = np.random.default_rng([seed, 0, frame])
+        return simulate_observation(truth[frame], camera, settings.intrinsics, settings.noise, rng, float(clip.times_s[frame]), frame)
+
+    camera_positions = np.zeros((n_frames, 3))
+    for frame in range(k):
+        ring = ring_candidates(truth[frame, PELVIS], settings.radius_m, settings.num_candidates)
+        camera_positions[frame] = ring.positions_m[start]
+        fuser.update(observe(frame, ring.cameras[start, 0]))
+    current_bearing = float(bearings[start])
+    errors, frames, chosen, correlations, all_scores, all_errors = [], [], [], [], [], []
+    snapshot = None
+    for decision, frame in enumerate(range(k - 1, n_frames - 1)):
+        result = fuser.last_result
+        window = forecast_window(result.window, result.poses_m, settings.planner)
+        centre = truth[frame + 1, PELVIS] if settings.ring_centre == "subject" else window.poses_m[window.num_past, PELVIS]
+        ring = ring_candidates(centre, settings.radius_m, settings.num_candidates)
+        cams = ring.cameras
+        if needs_scores:
+            scores = score_decision(window, cams, settings.planner)
+            visible, uncertainty = scores.visible, scores.scores
+        else:
+            visible, uncertainty = visible_candidates(window, cams, settings.planner.uncertainty.visibility_margin_px), None
+        candidates = ring.with_valid(visible)
+
+        def evaluate(index: int, _cams=cams, _frame=frame + 1) -> float:
+            trial = copy.deepcopy(fuser)
+            return _middle_error(trial.update(observe(_frame, _cams[index, 0])), truth, _frame)
+
+        context = DecisionContext(candidates, current_bearing, uncertainty, evaluate if policy.needs_oracle else None)
+        try:
+            index = policy.choose(context)
+        except NoValidCandidate:
+            index = int(np.argmin(np.abs(np.angle(np.exp(1j * (bearings - current_bearing))))))
+        if policy.needs_oracle:
+            actual = policy.last_errors_m
+            valid = np.isfinite(actual)
+            rho = spearman(uncertainty[valid], actual[valid])
+            all_scores.append(np.where(valid, uncertainty, np.nan))
+            all_errors.append(np.where(valid, actual, np.nan))
+            if rho is not None:
+                correlations.append(rho)
+            if snapshot_decision is not None and decision == snapshot_decision:
+                snapshot = {
+                    "frame": frame + 1,
+                    "candidate_positions_m": ring.positions_m.tolist(),
+                    "subject_m": window.poses_m[window.num_past, PELVIS].tolist(),
+                    "uncertainty": uncertainty.tolist(),
+                    "actual_error_m": np.where(valid, actual, np.nan).tolist(),
+                    "valid": valid.tolist(),
+                    "previous_bearing_rad": current_bearing,
+                    "spearman": rho,
+                }
+        result = fuser.update(observe(frame + 1, cams[index, 0]))
+        camera_positions[frame + 1] = ring.positions_m[index]
+        current_bearing = float(ring.bearing_rad[index])
+        errors.append(_middle_error(result, truth, frame + 1))
+        frames.append(frame + 1 - (result.poses_m.shape[0] - 1) + result.middle_index)
+        chosen.append(index)
+    return EpisodeResult(
+        clip=clip.name, policy=policy_name, seed=seed,
+        frame_errors_m=np.asarray(errors), evaluated_frames=np.asarray(frames, dtype=int), chosen=np.asarray(chosen, dtype=int),
+        camera_positions_m=camera_positions, pelvis_m=np.array(truth[:, PELVIS]),
+        rank_correlations=np.asarray(correlations), snapshot=snapshot,
+        candidate_scores=np.asarray(all_scores).reshape(-1, settings.num_candidates),
+        candidate_errors_m=np.asarray(all_errors).reshape(-1, settings.num_candidates),
+    )
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    """All episodes of an experiment, with the per-(clip, policy) summary."""
+
+    episodes: tuple[EpisodeResult, ...]
+    clips: tuple[str, ...]
+    policies: tuple[str, ...]
+    seeds: tuple[int, ...]
+
+    def summary(self) -> dict[str, dict[str, dict[str, float]]]:
+        """{clip: {policy: {"mean_m", "std_m", "seeds"}}}: mean and std over seeds of the episode means."""
+        out: dict[str, dict[str, dict[str, float]]] = {}
+        for clip in self.clips:
+            out[clip] = {}
+            for policy in self.policies:
+                values = [e.mean_error_m for e in self.episodes if e.clip == clip and e.policy == policy]
+                if values:
+                    out[clip][policy] = {"mean_m": float(np.mean(values)), "std_m": float(np.std(values)), "seeds": len(values)}
+        return out
+
+    def rank_correlation(self) -> dict[str, dict[str, float]]:
+        """{clip: {"mean", "std", "decisions"}}: Spearman correlation of predicted uncertainty and actual error."""
+        out = {}
+        for clip in self.clips:
+            values = np.concatenate([e.rank_correlations for e in self.episodes if e.clip == clip] or [np.empty(0)])
+            if values.size:
+                out[clip] = {"mean": float(values.mean()), "std": float(values.std()), "decisions": int(values.size)}
+        return out
+
+
+def run_experiment(
+    clips: Sequence[MotionClip],
+    policies: Sequence[str],
+    seeds: Sequence[int],
+    settings: TeleportSettings = TeleportSettings(),
+    progress: Callable[[EpisodeResult], None] | None = None,
+    snapshot_decision: int | None = None,
+) -> ExperimentResult:
+    """Every (clip, policy, seed) episode, in that order; ``progress`` is called after each."""
+    episodes = []
+    for clip in clips:
+        for policy in policies:
+            for seed in seeds:
+                snap = snapshot_decision if (seed == seeds[0] and policy == "oracle") else None
+                episode = run_episode(clip, policy, int(seed), settings, snap)
+                episodes.append(episode)
+                if progress is not None:
+                    progress(episode)
+    return ExperimentResult(tuple(episodes), tuple(c.name for c in clips), tuple(policies), tuple(int(s) for s in seeds))

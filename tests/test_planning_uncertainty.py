@@ -1,0 +1,121 @@
+"""Fast candidate scores equal the torch-autograd reference (1e-6 relative), for every block and score."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.camera import CameraPose
+from service.fusion.energy import EnergyWeights
+from service.planning.uncertainty import (
+    BLOCKS,
+    SCORES,
+    UncertaintySettings,
+    reference_hessians,
+    score_candidates,
+    score_candidates_reference,
+    scores_from_hessians,
+    visible_candidates,
+)
+from tests.conftest_planning import random_state
+
+
+def _rel(a, b) -> float:
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fast_equals_reference_all_blocks_and_scores(seed):
+    window, cams = random_state(seed, k=2, m=1, num_candidates=3)
+    base = UncertaintySettings()
+    hessians = reference_hessians(window, cams, base)  # once per seed; every setting below scores them
+    visible = visible_candidates(window, cams)
+    for block in BLOCKS:
+        for score in SCORES:
+            settings = UncertaintySettings(block=block, score=score)
+            ref = scores_from_hessians(hessians, window, visible, settings)
+            fast = score_candidates(window, cams, settings)
+            assert np.all(np.isfinite(fast.scores))
+            assert _rel(fast.scores, ref.scores) <= 1e-6, (block, score)
+            assert int(np.argmin(fast.scores)) == int(np.argmin(ref.scores)), (block, score)
+            assert np.array_equal(fast.visible, ref.visible)
+            assert not fast.regularised.any()
+
+
+def test_reference_function_matches_fast_with_m2_and_order2():
+    window, cams = random_state(7, k=2, m=2, num_candidates=3)
+    settings = UncertaintySettings(weights=EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=2), block="middle")
+    ref = score_candidates_reference(window, cams, settings)
+    fast = score_candidates(window, cams, settings)
+    assert _rel(fast.scores, ref.scores) <= 1e-6
+    assert np.allclose(fast.condition_estimate, ref.condition_estimate, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_fast_equals_reference_flight_size():
+    window, cams = random_state(3, k=6, m=3, num_candidates=3)
+    for block in BLOCKS:
+        settings = UncertaintySettings(block=block)
+        ref = score_candidates_reference(window, cams, settings)
+        assert _rel(score_candidates(window, cams, settings).scores, ref.scores) <= 1e-6
+
+
+def test_opposite_view_is_more_informative_than_same_view():
+    """A view orthogonal to the past ones constrains depth: lower trace than repeating the last view."""
+    window, _ = random_state(4, k=2, m=1, num_candidates=4)
+    last = window.data.camera[window.num_past - 1]
+    pelvis = window.poses_m[window.num_past, 14]
+    d = last.position_m - pelvis
+    orth = pelvis + np.array([-d[1], d[0], d[2]])
+    from service.camera import camera_looking_at
+
+    cams = camera_looking_at(np.stack([pelvis + d, orth]), np.stack([pelvis, pelvis]))
+    scores = score_candidates(window, CameraPose(cams.position_m, cams.rotation)).scores
+    assert scores[1] < scores[0]
+
+
+def test_singular_hessian_gives_finite_flagged_result():
+    """No measurement, no lift, no bones: only smoothness -> singular; the result stays finite."""
+    window, cams = random_state(5, k=2, m=1, num_candidates=3)
+    data = window.data.replace(confidence=np.zeros_like(window.data.confidence), lift_confidence=np.zeros_like(window.data.lift_confidence))
+    from service.planning.uncertainty import PlanningWindow
+
+    bare = PlanningWindow(data, window.poses_m, 1)
+    settings = UncertaintySettings(weights=EnergyWeights(0.0, 0.0, 1.0, 0.0))
+    for score in SCORES:
+        s = UncertaintySettings(weights=settings.weights, score=score)
+        fast = score_candidates(bare, cams, s)
+        ref = score_candidates_reference(bare, cams, s)
+        assert np.all(np.isfinite(fast.scores)) and np.all(np.isfinite(ref.scores))
+        assert np.all(fast.condition_estimate > 1e6) and np.all(ref.condition_estimate > 1e6)
+        normal = score_candidates(window, cams, UncertaintySettings(score=score)).scores
+        assert np.all(fast.scores > normal.max() + (10.0 if score == "logdet" else 1e3 * abs(normal.max())))
+
+
+def test_indefinite_hessian_is_clamped_and_flagged_identically():
+    """Bones squeezed far below their length make the bone Hessian indefinite: the eigenvalue clamp kicks in."""
+    window, cams = random_state(6, k=2, m=1, num_candidates=3)
+    data = window.data.replace(bone_lengths_m=window.data.bone_lengths_m * 30.0)
+    from service.planning.uncertainty import PlanningWindow
+
+    squeezed = PlanningWindow(data, window.poses_m, 1)
+    fast = score_candidates(squeezed, cams)
+    ref = score_candidates_reference(squeezed, cams)
+    assert fast.regularised.all() and ref.regularised.all()
+    assert np.all(np.isfinite(fast.scores))
+    assert _rel(fast.scores, ref.scores) <= 1e-6
+
+
+def test_bad_camera_batch_is_rejected():
+    window, cams = random_state(8, k=2, m=2, num_candidates=3)
+    with pytest.raises(ValueError, match="cameras"):
+        score_candidates(window, cams[:, 0])
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="block"):
+        UncertaintySettings(block="nope")
+    with pytest.raises(ValueError, match="score"):
+        UncertaintySettings(score="nope")
+    with pytest.raises(ValueError, match="tikhonov_eps"):
+        UncertaintySettings(tikhonov_eps=0.0)
