@@ -90,7 +90,7 @@ def main() -> None:
         finally:
             sampler.cancel()
 
-    with SimProcess(SimSpec(mavlink_port=mav, zenoh_port=zen, still_s=30.0)) as _sim:
+    with SimProcess(SimSpec(mavlink_port=mav, zenoh_port=zen, still_s=30.0)):
         result = asyncio.run(flight())
     daemon = holder["d"]
     lat = daemon.frame_to_setpoint_latencies_s() * 1e3

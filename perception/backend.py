@@ -105,3 +105,28 @@ def check_image(image_bgr: np.ndarray) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 1:
         raise BackendError(f"image: expected (H, W, 3) uint8, got {image.shape} {image.dtype}")
     return np.ascontiguousarray(image)
+
+
+def open_onnx_session(model_path, threads: int, what: str):
+    """An onnxruntime CPU session for ``model_path`` on ``threads`` intra-op threads.
+
+    ``what`` names the option in errors ("model_path", "lift model_path"): a missing onnxruntime,
+    a missing file or an unreadable model is a :class:`BackendError`, never onnxruntime's own types.
+    """
+    from pathlib import Path
+
+    try:
+        import onnxruntime as ort
+    except ImportError as exc:
+        raise BackendError(f"{what}: the ONNX backends need onnxruntime: pip install 'activemocap[onnx]'") from exc
+    path = Path(model_path)
+    if not path.is_file():
+        raise BackendError(f"{what}: no ONNX model file at {path}")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = int(threads)
+    options.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for unreadable models
+        raise BackendError(f"{what}: cannot load {path}: {exc}") from exc
+

@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from perception.backend import BackendError, PoseEstimate
+from perception.backend import BackendError, PoseEstimate, open_onnx_session
 from perception.joint_maps import BLAZEPOSE_33
 from service.camera import Intrinsics
 from service.skeleton import NUM_JOINTS, PELVIS, relative_to_pelvis
@@ -93,22 +93,9 @@ class OnnxLifter:
     name = "onnx-lifter"
 
     def __init__(self, model_path: str | Path, *, normalisation: str = "rays", threads: int = 1) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise BackendError("lift onnx needs onnxruntime: pip install 'activemocap[onnx]'") from exc
-        path = Path(model_path)
-        if not path.is_file():
-            raise BackendError(f"lift model_path: no ONNX model file at {path}")
         if normalisation not in NORMALISATIONS:
             raise BackendError(f"normalisation: expected one of {NORMALISATIONS}, got '{normalisation}'")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(threads)
-        options.inter_op_num_threads = 1
-        try:
-            self._session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for unreadable models
-            raise BackendError(f"lift model_path: cannot load {path}: {exc}") from exc
+        self._session = open_onnx_session(model_path, threads, "lift model_path")
         self._input = self._session.get_inputs()[0].name
         self.normalisation = normalisation
 

@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from perception.backend import BackendError, PoseEstimate, check_image
+from perception.backend import BackendError, PoseEstimate, check_image, open_onnx_session
 from perception.crop import box_from_keypoints, crop_matrix, crop_to_image, fit_aspect, full_frame_box
 from perception.decoding import DecodingError, decode_heatmaps, decode_simcc
 from perception.joint_maps import JOINT_MAPS
@@ -55,13 +55,6 @@ class OnnxPoseBackend:
         box_min_confidence: float = 0.3,
         threads: int = 1,
     ) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise BackendError("backend onnx needs onnxruntime: pip install 'activemocap[onnx]'") from exc
-        path = Path(model_path)
-        if not path.is_file():
-            raise BackendError(f"model_path: no ONNX model file at {path}")
         if output not in OUTPUT_KINDS:
             raise BackendError(f"output: expected one of {OUTPUT_KINDS}, got '{output}'")
         if layout not in JOINT_MAPS:
@@ -77,13 +70,7 @@ class OnnxPoseBackend:
             raise BackendError("mean/std: expected three values each, std positive")
         if not box_padding >= 1.0:
             raise BackendError(f"box_padding: expected >= 1, got {box_padding}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(threads)
-        options.inter_op_num_threads = 1
-        try:
-            self._session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for unreadable models
-            raise BackendError(f"model_path: cannot load {path}: {exc}") from exc
+        self._session = open_onnx_session(model_path, threads, "model_path")
         model_input = self._session.get_inputs()[0]
         self._input_name = model_input.name
         shape = list(model_input.shape)
@@ -94,7 +81,7 @@ class OnnxPoseBackend:
         self._output_names = [o.name for o in self._session.get_outputs()]
         expected_outputs = 2 if output == "simcc" else 1
         if len(self._output_names) < expected_outputs:
-            raise BackendError(f"output: {output} needs {expected_outputs} model outputs, {path} has {len(self._output_names)}")
+            raise BackendError(f"output: {output} needs {expected_outputs} model outputs, {model_path} has {len(self._output_names)}")
         self.input_size_wh = size
         self._mean = mean_arr
         self._inv_std = (1.0 / std_arr).astype(np.float32)

@@ -100,7 +100,6 @@ def _child(spec: SimSpec) -> None:
 
     async def main() -> None:
         stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
         commands: queue.Queue = queue.Queue()
 
         def reader() -> None:
