@@ -18,6 +18,7 @@ from activemocap import __version__
 COMMAND_MODULES = (
     "service.fuse_cli",
     "service.eval_cli",
+    "service.eval_flight_cli",
     "flightmodel.cli",
     "sim_bridge.cli",
     "service.daemon.cli",

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 # Some libraries edit os.environ on their first import (OpenCV 5 sets LD_LIBRARY_PATH; the MAVLink
-# server sets MAVLINK20 for pymavlink): import them before the global-state guard takes its snapshots.
-for _module in ("cv2", "sim_bridge.emulator.mavlink_server"):
+# server sets MAVLINK20 for pymavlink; threadpoolctl sets KMP_DUPLICATE_LIB_OK): import them before the global-state guard takes its snapshots.
+for _module in ("cv2", "sim_bridge.emulator.mavlink_server", "threadpoolctl"):
     try:
         importlib.import_module(_module)
     except ImportError:

@@ -1,0 +1,104 @@
+"""``activemocap eval flight``: the paper's flight experiment (Table 2) through the daemon's loop in lockstep.
+
+Registers ``flight`` under the ``eval`` command: it joins an ``eval`` parser another module
+registered (its sub-commands) or creates one. Heavy imports happen in the handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_POLICIES = "active,rotation-cw,rotation-ccw,random,angle"
+
+
+def _eval_subparsers(subparsers):
+    """The sub-command group of the ``eval`` parser (created when no module registered ``eval`` yet)."""
+    existing = subparsers.choices.get("eval")
+    if existing is None:
+        existing = subparsers.add_parser("eval", help="evaluation experiments (see `activemocap eval -h`)")
+    for action in existing._actions:  # argparse keeps sub-command groups only here
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    return existing.add_subparsers(dest="eval_command", metavar="EXPERIMENT")
+
+
+def register(subparsers) -> None:
+    group = _eval_subparsers(subparsers)
+    p = group.add_parser(
+        "flight", help="the flight experiment (paper Table 2): policies flown through the daemon in lockstep",
+        description="For each motion, policy and seed, fly a full episode through the daemon's own loop in lockstep "
+                    "(in-process PX4 emulator, noisy ground-truth observations) and report the middle-frame MPJPE.")
+    p.add_argument("--motion", action="append", required=True, metavar="NAME|PATH",
+                   help="procedural motion (walk, run_circle, dance, stand) or a .amc/.bvh file; repeat or comma-separate")
+    p.add_argument("--policies", default=DEFAULT_POLICIES,
+                   help=f"comma-separated: active, rotation-cw, rotation-ccw, random, angle, active-uniform (default {DEFAULT_POLICIES})")
+    p.add_argument("--seeds", type=int, default=1, metavar="N", help="N seeds per motion and policy (default 1)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="the seeds are S..S+N-1 (default 0)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder: results.json, tables.md, trajectories_*.png")
+    p.add_argument("--config", default=None, metavar="FILE", help="config TOML over the built-in defaults")
+    p.add_argument("--frames", type=int, default=None, help="captured frames per episode (config flight_experiment.frames, 120)")
+    p.add_argument("--radius-m", type=float, default=None, help="target distance to the subject, m (flight_experiment.radius_m, 7)")
+    p.add_argument("--top-speed-m-s", type=float, default=None, help="candidates' speed, m/s (flight_experiment.top_speed_m_s, 4)")
+    p.add_argument("--past-frames", type=int, default=None, help="window k (flight_experiment.past_frames, 6)")
+    p.add_argument("--future-frames", type=int, default=None, help="window M (flight_experiment.future_frames, 3)")
+    p.add_argument("--calibration", choices=("true", "orbit"), default=None,
+                   help="true: the daemon loads the subject's true bone lengths (the paper's pre-calibrated subject); "
+                        "orbit: the daemon's calibration orbit (flight_experiment.calibration, true)")
+    p.add_argument("--jobs", type=int, default=1, help="episodes run at once, one worker process each (default 1)")
+    p.add_argument("--no-plots", action="store_true", help="skip the trajectory PNGs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=handler)
+
+
+def handler(args) -> int:
+    import logging
+
+    import config
+    from activemocap.cli import CliError
+    from sim_bridge.experiments import flight
+
+    motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    unknown = [p for p in policies if p not in flight.POLICIES]
+    if unknown:
+        raise CliError(f"--policies: unknown {', '.join(unknown)}; choose from {', '.join(flight.POLICIES)}")
+    if not motions or not policies:
+        raise CliError("--motion and --policies must name at least one motion and one policy")
+    if args.jobs < 1:
+        raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.seeds < 1:
+        raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
+    try:
+        cfg = config.load(args.config)
+        exp = flight.FlightExperimentSettings.from_config(
+            cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
+            past_frames=args.past_frames, future_frames=args.future_frames,
+            calibration=args.calibration)
+    except (config.ConfigError, flight.FlightExperimentError) as exc:
+        raise CliError(str(exc)) from None
+    for m in motions:  # fail before the first episode on a motion that cannot load
+        try:
+            flight.load_episode_clip(m, num_frames=2, rate_hz=exp.rate_hz, subject_position_m=(7.0, 0.0), heading_rad=0.0)
+        except flight.FlightExperimentError as exc:
+            raise CliError(str(exc)) from None
+    if args.first_seed < 0:
+        raise CliError(f"--first-seed: must be >= 0, got {args.first_seed}")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    record = flight.settings_record(exp, motions, policies, seeds, cfg.source)
+    for name in ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel"):
+        logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
+    done: list = []
+
+    def keep(result) -> None:  # results.json and the tables after every episode: an interrupted run keeps what it has
+        done.append(result)
+        flight.write_outputs(args.out, done, record, plots=False)
+
+    try:
+        results = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
+                                        on_episode=keep, jobs=args.jobs)
+    except flight.FlightExperimentError as exc:
+        raise CliError(str(exc)) from None
+    paths = flight.write_outputs(args.out, results, record, plots=not args.no_plots)
+    print(flight.tables_markdown(results, record))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0

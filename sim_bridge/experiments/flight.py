@@ -1,0 +1,598 @@
+"""The flight experiment (paper section 4, "Simulating Drone Flight", Table 2 and its supplementary tables).
+
+Each episode flies the daemon's own loop in lockstep: :func:`service.daemon.runner.build_daemon`
+with ``lockstep=True`` (the real :class:`~service.daemon.app.Daemon`, its inline planner and its
+own policy from ``daemon.policy``) on the discrete-event clock :class:`service.daemon.lockstep.EventClock`
+over :class:`sim_bridge.lockstep.LockstepSim`, commanding the in-process PX4 emulator through
+:class:`service.daemon.inprocess.InProcessVehicle`. The mission is the real one: arm, take off,
+fly to the start viewpoint, calibrate (or load the calibration), capture
+``frames`` frames with the policy under test, hold. Nothing of the daemon is re-implemented here;
+this module only builds the world, feeds its frames to the daemon's in-memory input, watches the
+mission messages the daemon publishes and scores the fused windows against the world's truth.
+
+Timeline of the subject: it stands in the clip's first pose until the daemon enters ``capturing``
+(seen on the daemon's own mission output), then the motion plays from its first frame. So every
+policy sees the same motion over its capture frames, however long take-off and calibration took.
+
+Calibration (``calibration``): "true" (the default, the paper's protocol of a subject calibrated
+once beforehand): the daemon loads a saved calibration holding the subject's true bone lengths
+(``mission.calibration = "load"``); "orbit": the daemon's own calibration orbit of ``calibration_s``
+while the subject stands still, bones from :func:`service.fusion.calibration.calibrate`.
+
+Metric (the paper's): for every captured frame whose fusion window is full (k past frames
+observed), the mean per-joint position error (MPJPE, metres) of the window's middle frame
+(``FusionResult.middle_index``) against the world's ground truth at that frame's time; an
+episode's error is the mean over those frames.
+
+Seeds vary the observation noise, the random policy and the emulator's wind; the motion and the
+start viewpoint stay the same (as in the paper's Table 2, where only the runs differ).
+
+Pure numerics live elsewhere; this module is the experiment's wiring plus its result records.
+Heavy imports (torch via fusion) happen inside the functions that need them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.skeleton import PELVIS
+
+log = logging.getLogger("activemocap.eval.flight")
+
+POLICIES = ("active", "rotation-cw", "rotation-ccw", "random", "angle", "active-uniform")
+"""Policy names of the experiment; ``active-uniform`` is ``active`` with the uniform candidates (the ablation)."""
+
+PROCEDURAL_MOTIONS = ("walk", "run_circle", "dance", "stand")
+CALIBRATIONS = ("orbit", "true")
+
+
+class FlightExperimentError(ValueError):
+    """A setting of the experiment is wrong, or an episode could not run; the message names it."""
+
+
+@dataclass(frozen=True)
+class FlightExperimentSettings:
+    """The experiment's fixed settings (config ``[flight_experiment]``); SI units in the names.
+
+    ``frames``: captured frames per episode; ``rate_hz``: camera rate; ``radius_m``: target
+    distance to the subject (candidates' sphere and start viewpoint); ``top_speed_m_s``: the
+    candidates' commanded speed; ``past_frames`` / ``future_frames``: the window (k, M);
+    ``calibration``: "orbit" (the daemon's calibration orbit of ``calibration_s`` while the subject
+    stands still) or "true" (the daemon loads a saved calibration holding the subject's true bone
+    lengths); ``online_refit``: the daemon's flight-model refit;
+    ``max_episode_s``: simulated time after which an episode is stopped (a stuck mission).
+    """
+
+    frames: int = 120
+    rate_hz: float = 5.0
+    radius_m: float = 7.0
+    top_speed_m_s: float = 4.0
+    past_frames: int = 6
+    future_frames: int = 3
+    calibration: str = "true"
+    calibration_s: float = 4.0
+    online_refit: bool = False
+    max_episode_s: float = 300.0
+
+    def __post_init__(self) -> None:
+        if int(self.frames) < 1:
+            raise FlightExperimentError(f"flight_experiment.frames: must be >= 1, got {self.frames}")
+        if int(self.past_frames) < 1 or int(self.future_frames) < 1:
+            raise FlightExperimentError("flight_experiment.past_frames and future_frames: must be >= 1")
+        for name in ("rate_hz", "radius_m", "top_speed_m_s", "max_episode_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise FlightExperimentError(f"flight_experiment.{name}: must be finite and > 0, got {value!r}")
+        if self.calibration not in CALIBRATIONS:
+            raise FlightExperimentError(f"flight_experiment.calibration: {self.calibration!r} is not one of {', '.join(CALIBRATIONS)}")
+        if not (math.isfinite(self.calibration_s) and self.calibration_s >= 0):
+            raise FlightExperimentError(f"flight_experiment.calibration_s: must be >= 0, got {self.calibration_s!r}")
+
+    @classmethod
+    def from_config(cls, cfg, **arguments) -> "FlightExperimentSettings":
+        """From ``[flight_experiment]`` with ``arguments`` (None = not given) over it, via ``Config.resolve``."""
+        unknown = sorted(set(arguments) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise FlightExperimentError(f"flight experiment: unknown setting(s) {unknown}")
+        if "flight_experiment" not in cfg:  # a config built without the table: arguments over the built-in defaults
+            return cls(**{k: v for k, v in arguments.items() if v is not None})
+        return cls(**{name: cfg.resolve(f"flight_experiment.{name}", arguments.get(name)) for name in cls.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode. Arrays: ``errors_m`` (F,) middle-frame MPJPE per evaluated frame, metres;
+    ``drone_m`` (T, 3) and ``pelvis_m`` (T, 3) NED at each capture-phase frame (truth);
+    ``chosen`` (T_d,) the chosen candidate's name per decision ("" = none valid, hover); ``scores`` (T_d, C)
+    every candidate's uncertainty per decision (inf where invalid), ``candidate_names`` (C,);
+    ``camera_errors`` (T_d, 2): per decision, the daemon's camera pose for the frame (from its
+    telemetry) against the world's: position error (m) and optical-axis angle (rad)."""
+
+    motion: str
+    policy: str
+    seed: int
+    mean_error_m: float
+    errors_m: np.ndarray = field(repr=False)
+    frames_captured: int
+    frames_evaluated: int
+    outcome: str
+    drone_m: np.ndarray = field(repr=False)
+    pelvis_m: np.ndarray = field(repr=False)
+    chosen: tuple[str, ...] = field(repr=False)
+    sim_time_s: float
+    wall_time_s: float
+    counters: dict = field(repr=False, default_factory=dict)
+    scores: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
+    candidate_names: tuple[str, ...] = ()
+    camera_errors: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+
+    def score_spread(self) -> float:
+        """Median over decisions of (max - min) / min of the valid candidates' uncertainty: how much the choice matters."""
+        spreads = []
+        for row in self.scores:
+            ok = row[np.isfinite(row)]
+            if ok.size >= 2 and ok.min() > 0:
+                spreads.append((ok.max() - ok.min()) / ok.min())
+        return float(np.median(spreads)) if spreads else 0.0
+
+    def as_json(self) -> dict:
+        names, counts = np.unique(np.array(self.chosen, dtype=str), return_counts=True) if self.chosen else ([], [])
+        return {
+            "motion": self.motion, "policy": self.policy, "seed": self.seed,
+            "mean_error_m": self.mean_error_m, "errors_m": [float(x) for x in self.errors_m],
+            "frames_captured": self.frames_captured, "frames_evaluated": self.frames_evaluated,
+            "outcome": self.outcome, "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s,
+            "chosen_counts": {str(n): int(c) for n, c in zip(names, counts)},
+            "mean_angular_speed_rad_s": float(angular_speed_rad_s(self.drone_m, self.pelvis_m, 1.0).mean())
+            if len(self.drone_m) > 1 else 0.0,
+            "trajectory": {"drone_m": self.drone_m.round(4).tolist(), "pelvis_m": self.pelvis_m.round(4).tolist()},
+            "score_spread_median": self.score_spread(),
+            "camera_position_error_m": float(self.camera_errors[:, 0].mean()) if len(self.camera_errors) else 0.0,
+            "camera_axis_error_rad": float(self.camera_errors[:, 1].mean()) if len(self.camera_errors) else 0.0,
+            "counters": {k: int(v) for k, v in sorted(self.counters.items())},
+        }
+
+
+def angular_speed_rad_s(drone_m: np.ndarray, pelvis_m: np.ndarray, rate_hz: float) -> np.ndarray:
+    """(T-1,) absolute bearing change of the drone around the pelvis per second (drone, pelvis: (T, 3) NED)."""
+    rel = np.asarray(drone_m)[:, :2] - np.asarray(pelvis_m)[:, :2]
+    bearing = np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))
+    return np.abs(np.diff(bearing)) * rate_hz
+
+
+def motion_label(spec: str) -> str:
+    """A short label for a motion spec: the file stem of a path, else the spec itself."""
+    s = str(spec)
+    if s.split(":")[0] in PROCEDURAL_MOTIONS:
+        return s
+    return Path(s.split(":")[0]).stem
+
+
+class _DeferredClip:
+    """A clip that holds its first pose until :meth:`start` sets when the motion begins (episode time, s).
+
+    Gives :class:`sim_bridge.world.World` the duck-typed clip it reads (``pose_at``,
+    ``start_time_s``, ``end_time_s``)."""
+
+    def __init__(self, clip) -> None:
+        self.clip = clip
+        self.started_at_s: float | None = None
+
+    def start(self, t_s: float) -> None:
+        if self.started_at_s is None:
+            self.started_at_s = float(t_s)
+
+    @property
+    def start_time_s(self) -> float:
+        return 0.0
+
+    @property
+    def end_time_s(self) -> float:
+        return 1e9
+
+    def motion_time_s(self, t_s: float) -> float:
+        if self.started_at_s is None:
+            return self.clip.start_time_s
+        return self.clip.start_time_s + max(0.0, float(t_s) - self.started_at_s)
+
+    def pose_at(self, t_s: float) -> np.ndarray:
+        t = min(self.motion_time_s(t_s), self.clip.end_time_s)
+        return np.asarray(self.clip.pose_at(t))
+
+
+class _MissionWatch:
+    """The daemon's output port (in memory) that also starts the subject's motion when capture begins."""
+
+    def __init__(self, clip: _DeferredClip, clock) -> None:
+        from service.daemon.io import MemoryOutputs
+
+        self._out = MemoryOutputs(keep=10)
+        self._clip = clip
+        self._clock = clock
+        self.capturing = False
+
+    def publish(self, kind: str, msg) -> None:
+        if kind == "mission" and getattr(msg, "state", "") == "capturing":
+            self.capturing = True
+            self._clip.start(self._clock.now_s())
+        self._out.publish(kind, msg)
+
+    def counters(self) -> dict[str, int]:
+        return self._out.counters()
+
+    def close(self) -> None:
+        self._out.close()
+
+
+def load_episode_clip(motion: str, *, num_frames: int, rate_hz: float, subject_position_m, heading_rad: float, seed: int = 0):
+    """The motion placed at ``subject_position_m`` (north, east), ``num_frames`` long (files mirrored when short)."""
+    from sim_bridge.motion import load_motion
+
+    try:
+        return load_motion(motion, rate_hz=rate_hz, position_m=tuple(float(x) for x in subject_position_m),
+                           heading_rad=float(heading_rad), num_frames=int(num_frames), seed=int(seed), extend="mirror")
+    except (OSError, ValueError) as exc:
+        raise FlightExperimentError(f"--motion {motion}: {exc}") from None
+
+
+def episode_config(cfg, exp: FlightExperimentSettings, policy_name: str, seed: int, flight_log_dir: str,
+                   calibration_file: str = ""):
+    """The config one episode's daemon reads: the user's, with the experiment's settings over it
+    (``calibration_file``: a saved calibration the daemon loads instead of orbiting)."""
+    overrides = {
+        "fusion.past_frames": int(exp.past_frames), "fusion.future_frames": int(exp.future_frames),
+        "candidates.steps": int(exp.future_frames), "candidates.radius_m": float(exp.radius_m),
+        "flightmodel.top_speed_m_s": float(exp.top_speed_m_s), "mission.top_speed_m_s": float(exp.top_speed_m_s),
+        "mission.start_radius_m": float(exp.radius_m), "mission.calibration": "load" if calibration_file else "orbit",
+        "mission.calibration_file": str(calibration_file),
+        "mission.calibration_duration_s": float(exp.calibration_s), "mission.capture_frames": int(exp.frames),
+        "mission.finish_action": "hold", "daemon.frame_rate_hz": float(exp.rate_hz),
+        "daemon.online_refit": bool(exp.online_refit), "daemon.seed": int(seed),
+        "daemon.policy": "active" if policy_name == "active-uniform" else policy_name,
+        "daemon.flight_log_dir": str(flight_log_dir), "sim.rate_hz": float(exp.rate_hz),
+    }
+    if policy_name == "active-uniform":
+        overrides["candidates.mode"] = "uniform"
+    try:
+        return cfg.with_overrides(overrides, source="flight experiment")
+    except ValueError as exc:
+        raise FlightExperimentError(f"flight experiment settings: {exc}") from None
+
+
+def run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, cfg=None) -> EpisodeResult:
+    """One episode of ``motion`` with ``policy_name`` and ``seed`` through the daemon's loop in lockstep."""
+    import config as config_mod
+
+    cfg = cfg if cfg is not None else config_mod.load()
+    return asyncio.run(_run_episode(motion, policy_name, int(seed), exp, cfg))
+
+
+async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, user_cfg) -> EpisodeResult:
+    from service.camera import Intrinsics
+    from service.daemon.inprocess import InProcessVehicle
+    from service.daemon.io import MemoryInputs
+    from service.daemon.lockstep import EventClock
+    from service.daemon.runner import build_daemon
+    from service.daemon.settings import DaemonSettings
+    from service.messages import ObservationMsg
+    from sim_bridge.lockstep import LockstepSim, lockstep_vehicle
+    from sim_bridge.observe import ObservationNoise
+    from sim_bridge.world import World
+
+    wall0 = time.perf_counter()
+    if policy_name not in POLICIES:
+        raise FlightExperimentError(f"--policies: unknown policy {policy_name!r}; choose from {', '.join(POLICIES)}")
+    with tempfile.TemporaryDirectory(prefix="activemocap-flight-") as tmp:
+        subject_ne = tuple(float(x) for x in user_cfg.get_key("mission.subject_position_m"))
+        # The motion must cover the capture plus the window's lag; a margin costs nothing.
+        clip = load_episode_clip(motion, num_frames=int(exp.frames) + 2 * (exp.past_frames + exp.future_frames) + 10,
+                                 rate_hz=exp.rate_hz, subject_position_m=subject_ne,
+                                 heading_rad=float(user_cfg.get_key("sim.subject_heading_rad")))
+        calibration_file = ""
+        if exp.calibration == "true":
+            from service.fusion.calibration import Calibration, save_calibration
+
+            calibration_file = str(Path(tmp) / "true_calibration.json")
+            save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
+                                                           cost=0.0, num_frames=0, converged=True, iterations=0))
+        cfg = episode_config(user_cfg, exp, policy_name, seed, tmp, calibration_file)
+        settings = DaemonSettings.from_config(cfg)
+        deferred = _DeferredClip(clip)
+        # No gimbal in-process: the daemon models the fixed camera pitch, so the world films with it.
+        world = World(deferred, still_s=0.0, intrinsics=Intrinsics.from_config(cfg.section("camera")),
+                      noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
+                      fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m,
+                      seed=seed, source="flight_experiment")
+        physics_dt_s = float(cfg.get_key("sim.lockstep_physics_dt_s"))
+        vehicle = lockstep_vehicle(physics_dt_s, start_position_ned_m=(0.0, 0.0, 0.0), seed=seed)
+        sim = LockstepSim(world, vehicle, rate_hz=exp.rate_hz, dt_s=physics_dt_s)
+        clock = EventClock(sim)
+        link = InProcessVehicle(vehicle, clock, history_s=settings.vehicle.history_s)
+        inputs = MemoryInputs()
+        outputs = _MissionWatch(deferred, clock)
+
+        truth: dict[int, np.ndarray] = {}
+        true_cameras: dict = {}
+        drone_track: list[np.ndarray] = []
+        pelvis_track: list[np.ndarray] = []
+
+        def on_capture(capture) -> None:
+            truth[capture.frame_id] = np.asarray(capture.joints_m)
+            true_cameras[capture.frame_id] = capture.camera
+            if outputs.capturing:
+                drone_track.append(np.asarray(capture.vehicle.position_m, dtype=float))
+                pelvis_track.append(np.asarray(capture.joints_m[PELVIS], dtype=float))
+            inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
+
+        sim.on_capture(on_capture)
+        # The daemon's own policy from daemon.policy and daemon.seed (runner.make_policy), as in a real flight.
+        daemon = build_daemon(cfg, settings, link, clock, inputs, outputs, lockstep=True,
+                              flight_log_path=Path(tmp) / "flight.csv", keep_decisions=True)
+        try:
+            task = asyncio.create_task(daemon.run(), name="daemon")
+            await clock.drive(task.done, exp.max_episode_s)
+            if not task.done():
+                daemon.request_stop(f"flight experiment: {exp.max_episode_s:.0f} s of simulated time")
+                await clock.drive(task.done, exp.max_episode_s + 60.0)
+            if not task.done():
+                task.cancel()
+            try:
+                result = await task
+            except asyncio.CancelledError:
+                raise FlightExperimentError(f"episode {motion}/{policy_name}/seed {seed}: the daemon did not stop") from None
+            except Exception as exc:  # noqa: BLE001 - StartupError and friends: name the episode
+                raise FlightExperimentError(f"episode {motion}/{policy_name}/seed {seed}: {exc}") from exc
+        finally:
+            inputs.close()
+            daemon.planner.close()
+
+    errors = middle_frame_errors(daemon.decisions, truth, exp.rate_hz, exp.past_frames)
+    if errors.size == 0:
+        raise FlightExperimentError(
+            f"episode {motion_label(motion)}/{policy_name}/seed {seed}: no frame with a full window was captured "
+            f"(outcome {result.outcome}, {result.frames_captured} frames; {result.error or 'no error reported'})")
+    camera_errors = camera_pose_errors(daemon.decisions, true_cameras)
+    chosen = tuple(d.candidate_names[d.chosen_index] if d.chosen_index >= 0 else "" for d in daemon.decisions)
+    scores = np.array([np.where(d.valid, d.uncertainty, np.inf) for d in daemon.decisions], dtype=float)
+    names = tuple(daemon.decisions[0].candidate_names) if daemon.decisions else ()
+    return EpisodeResult(
+        motion=motion_label(motion), policy=policy_name, seed=seed, mean_error_m=float(errors.mean()), errors_m=errors,
+        frames_captured=int(result.frames_captured), frames_evaluated=int(errors.size), outcome=str(result.outcome),
+        drone_m=np.array(drone_track).reshape(-1, 3), pelvis_m=np.array(pelvis_track).reshape(-1, 3), chosen=chosen,
+        sim_time_s=float(sim.now_s), wall_time_s=time.perf_counter() - wall0, counters=dict(result.counters),
+        scores=scores, candidate_names=names, camera_errors=camera_errors,
+    )
+
+
+def middle_frame_errors(decisions, truth: dict[int, np.ndarray], rate_hz: float, past_frames: int) -> np.ndarray:
+    """(F,) MPJPE (m) of each full window's middle frame against ``truth`` (frame id -> (15, 3) joints)."""
+    out = []
+    for d in decisions:
+        fused = d.fused
+        if fused.current_index + 1 < past_frames:
+            continue
+        m = fused.middle_index
+        if m > fused.current_index:
+            continue
+        frame_id = int(round(float(fused.times_s[m]) * rate_hz))
+        joints = truth.get(frame_id)
+        if joints is None:
+            continue
+        err = float(np.mean(np.linalg.norm(fused.poses_m[m] - joints, axis=-1)))
+        if not math.isfinite(err):
+            raise FlightExperimentError(f"frame {frame_id}: the fused middle-frame pose is not finite")
+        out.append(err)
+    return np.asarray(out, dtype=float)
+
+
+def camera_pose_errors(decisions, true_cameras: dict) -> np.ndarray:
+    """(T_d, 2): for each decision's current frame, |daemon camera - world camera| (m) and the angle between their optical axes (rad)."""
+    out = []
+    for d in decisions:
+        cam = true_cameras.get(d.frame_id)
+        if cam is None:
+            continue
+        w = d.fused.window.camera[d.fused.current_index]
+        axis = np.clip(np.dot(w.rotation[:, 2], cam.rotation[:, 2]), -1.0, 1.0)
+        out.append((float(np.linalg.norm(w.position_m - cam.position_m)), float(np.arccos(axis))))
+    return np.array(out, dtype=float).reshape(-1, 2)
+
+
+def code_version(root: Path | None = None) -> str:
+    """``git describe --always --dirty`` plus a hash of the packages' sources (the tree may be uncommitted)."""
+    import hashlib
+    import subprocess
+
+    root = root or Path(__file__).resolve().parents[2]
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True, text=True, timeout=10)
+        described = out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        described = "unknown"
+    digest = hashlib.sha256()
+    for package in ("service", "sim_bridge", "flightmodel", "config"):
+        for path in sorted((root / package).rglob("*")):
+            if path.suffix in (".py", ".toml") and path.is_file():
+                digest.update(str(path.relative_to(root)).encode())
+                digest.update(path.read_bytes())
+    return f"{described}+src.{digest.hexdigest()[:12]}"
+
+
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Set to 1 in the episode workers unless the user set them: the window's small dense solves run
+several times faster single-threaded, above all on a shared machine."""
+
+
+def _episode_job(job):
+    motion, policy, seed, exp, cfg = job
+    return run_episode(motion, policy, seed, exp, cfg)
+
+
+def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=None, progress: bool = True,
+                   on_episode=None, jobs: int = 1) -> list[EpisodeResult]:
+    """Every (motion, policy, seed) episode, seed by seed, in ``jobs`` worker processes; ``on_episode(result)``
+    after each (in completion order). Workers are fresh interpreters (spawn) with single-threaded BLAS."""
+    import concurrent.futures
+    import multiprocessing
+    import os
+
+    import config as config_mod
+    from tqdm import tqdm
+
+    cfg = cfg if cfg is not None else config_mod.load()
+    for p in policies:
+        if p not in POLICIES:
+            raise FlightExperimentError(f"--policies: unknown policy {p!r}; choose from {', '.join(POLICIES)}")
+    if int(jobs) < 1:
+        raise FlightExperimentError(f"--jobs: must be >= 1, got {jobs}")
+    order = [(m, p, int(s)) for s in seeds for m in motions for p in policies]  # seed by seed: a cut run has whole tables
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    for k in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(k, "1")
+    results: dict[int, EpisodeResult] = {}
+    try:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool, \
+                tqdm(total=len(order), desc="flight episodes", unit="ep", disable=not progress) as bar:
+            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg)): i for i, (m, p, s) in enumerate(order)}
+            for fut in concurrent.futures.as_completed(futures):
+                i = futures[fut]
+                try:
+                    r = fut.result()
+                except BaseException:
+                    for other in futures:
+                        other.cancel()
+                    raise
+                results[i] = r
+                bar.set_postfix_str(f"{r.motion}/{r.policy}/{r.seed}: {r.mean_error_m:.3f} m")
+                bar.update(1)
+                if on_episode is not None:
+                    on_episode(r)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return [results[i] for i in range(len(order))]
+
+
+# --- tables --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Cell:
+    """mean +/- std (population, over seeds) of the episode errors, metres; n episodes."""
+
+    mean_m: float
+    std_m: float
+    n: int
+
+    def text(self) -> str:
+        return f"{self.mean_m:.3f} ± {self.std_m:.3f}" if self.n else "–"
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, dict[str, Cell]]:
+    """{policy: {motion: Cell}} plus a ``rotation`` row pooling rotation-cw and rotation-ccw (the paper's Table 2)."""
+    table: dict[str, dict[str, list[float]]] = {}
+    for r in results:
+        table.setdefault(r.policy, {}).setdefault(r.motion, []).append(r.mean_error_m)
+        if r.policy in ("rotation-cw", "rotation-ccw"):
+            table.setdefault("rotation", {}).setdefault(r.motion, []).append(r.mean_error_m)
+    return {p: {m: Cell(float(np.mean(v)), float(np.std(v)), len(v)) for m, v in row.items()} for p, row in table.items()}
+
+
+ROW_NAMES = {"active": "Ours (Active)", "rotation": "Constant rotation (CW + CCW)", "rotation-cw": "Constant rotation (CW)",
+             "rotation-ccw": "Constant rotation (CCW)", "random": "Random", "angle": "Constant angle",
+             "active-uniform": "Active w/o flight model (uniform)"}
+
+
+def markdown_table(summary: dict[str, dict[str, Cell]], motions: list[str], rows: list[str], title: str) -> str:
+    """A markdown table: one row per policy in ``rows`` (those present), one column per motion, and Total
+    (mean +/- population std over the motions' means, as the paper's)."""
+    present = [r for r in rows if r in summary]
+    lines = [f"### {title}", "", "| Policy | " + " | ".join(motions) + " | Total |",
+             "|---|" + "---|" * (len(motions) + 1)]
+    for r in present:
+        cells = [summary[r].get(m, Cell(float("nan"), 0.0, 0)) for m in motions]
+        means = [c.mean_m for c in cells if c.n]
+        total = Cell(float(np.mean(means)), float(np.std(means)), len(means)) if means else Cell(float("nan"), 0.0, 0)
+        lines.append(f"| {ROW_NAMES.get(r, r)} | " + " | ".join(c.text() for c in cells) + f" | {total.text()} |")
+    return "\n".join(lines) + "\n"
+
+
+def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
+    """The markdown report: Table 2, the CW/CCW table and the flight-model ablation (those with data)."""
+    summary = summarise(results)
+    motions = list(dict.fromkeys(r.motion for r in results))
+    seeds = sorted({r.seed for r in results})
+    parts = [
+        "# Flight experiment (paper Table 2 and supplementary tables)", "",
+        f"Middle-frame MPJPE, metres, mean ± std over {len(seeds)} seed(s) ({', '.join(map(str, seeds))}). "
+        f"{settings.get('frames')} frames at {settings.get('rate_hz')} Hz, radius {settings.get('radius_m')} m, "
+        f"top speed {settings.get('top_speed_m_s')} m/s, window k={settings.get('past_frames')} + M={settings.get('future_frames')}; "
+        f"code {settings.get('code_version', 'unknown')}.", "",
+        markdown_table(summary, motions, ["active", "rotation", "random", "angle"], "Table 2: policies"),
+        markdown_table(summary, motions, ["active", "rotation-cw", "rotation-ccw"], "Constant rotation by direction"),
+        markdown_table(summary, motions, ["active", "active-uniform"], "Ablation: active with and without the flight model"),
+        "Paper (AirSim, noisy ground truth), walk/dance/run: active 0.26/0.22/0.44, constant rotation 0.28/0.21/0.41, "
+        "random 0.60/0.44/0.81, constant angle 0.41/0.63/1.26 m; ablation total 0.18 (with) vs 0.45 (without).", "",
+    ]
+    return "\n".join(parts)
+
+
+# --- outputs -------------------------------------------------------------------------------------
+
+def settings_record(exp: FlightExperimentSettings, motions, policies, seeds, cfg_source: str) -> dict:
+    """What results.json records about the run: the settings, the config file and the code version."""
+    from dataclasses import asdict
+
+    return {**asdict(exp), "motions": [str(m) for m in motions], "policies": list(policies), "seeds": [int(s) for s in seeds],
+            "config": cfg_source, "code_version": code_version(),
+            "metric": "middle-frame MPJPE (m) of each full fusion window, averaged over the episode's frames"}
+
+
+def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: dict, plots: bool = True) -> dict[str, Path]:
+    """results.json, tables.md and (``plots``) the trajectory PNGs under ``out_dir``, each written atomically."""
+    import json
+
+    from flightmodel.params import atomic_write_text
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarise(results)
+    doc = {
+        "settings": settings,
+        "episodes": [r.as_json() for r in results],
+        "summary": {p: {m: {"mean_m": c.mean_m, "std_m": c.std_m, "n": c.n} for m, c in row.items()} for p, row in summary.items()},
+    }
+    paths = {"results": out / "results.json", "tables": out / "tables.md"}
+    atomic_write_text(paths["results"], json.dumps(doc, indent=1) + "\n")
+    atomic_write_text(paths["tables"], tables_markdown(results, settings))
+    if plots and results:
+        from sim_bridge.experiments.flight_plots import plot_trajectories
+
+        for i, p in enumerate(plot_trajectories(results, out)):
+            paths[f"plot{i}"] = p
+    return paths
+
+
+def results_from_json(doc: dict) -> list[EpisodeResult]:
+    """The episodes of a results.json document (``json.load``-ed) as records, to re-tabulate or merge runs."""
+    out = []
+    for e in doc.get("episodes", []):
+        chosen = tuple(name for name, count in e.get("chosen_counts", {}).items() for _ in range(int(count)))
+        out.append(EpisodeResult(
+            motion=e["motion"], policy=e["policy"], seed=int(e["seed"]), mean_error_m=float(e["mean_error_m"]),
+            errors_m=np.asarray(e["errors_m"], dtype=float), frames_captured=int(e["frames_captured"]),
+            frames_evaluated=int(e["frames_evaluated"]), outcome=e["outcome"],
+            drone_m=np.asarray(e["trajectory"]["drone_m"], dtype=float).reshape(-1, 3),
+            pelvis_m=np.asarray(e["trajectory"]["pelvis_m"], dtype=float).reshape(-1, 3), chosen=chosen,
+            sim_time_s=float(e["sim_time_s"]), wall_time_s=float(e["wall_time_s"]), counters=dict(e.get("counters", {}))))
+    return out
