@@ -111,8 +111,11 @@ def test_pose_history_interpolates_position_and_yaw_the_short_way():
     p, yaw, gap = h.at(0.25)
     np.testing.assert_allclose(p, [0.5, 1.0, -2.0])
     assert gap == 0.0 and abs(abs(yaw) - (math.pi - 0.05)) < 1e-9 and yaw > 0
-    p, yaw, gap = h.at(1.5)
-    np.testing.assert_allclose(p, [2.0, 4.0, -2.0])
+    p, yaw, gap = h.at(1.05)  # a frame stamped just after the newest sample: extrapolated
+    np.testing.assert_allclose(p, [2.1, 4.2, -2.0])
+    assert gap == pytest.approx(0.05) and yaw == pytest.approx(-math.pi + 0.11)  # +0.2 rad/s, the short way
+    p, yaw, gap = h.at(1.5)  # extrapolation stops after MAX_EXTRAPOLATION_S, then the pose is held
+    np.testing.assert_allclose(p, [2.0, 4.0, -2.0] + PoseHistory.MAX_EXTRAPOLATION_S * np.array([2.0, 4.0, 0.0]))
     assert gap == pytest.approx(0.5)
     h.add(0.5, [9.0, 9.0, 9.0], 0.0)  # out of order: ignored
     h.add(2.0, [np.nan, 0.0, 0.0], 0.0)  # non-finite: ignored

@@ -45,10 +45,14 @@ class PoseSample:
 class PoseHistory:
     """The last ``span_s`` seconds of (time, NED position, yaw), interpolated linearly at any time.
 
-    Yaw is interpolated along the short way round. Times before the oldest sample or after the
-    newest are clamped to that sample, and the returned ``gap_s`` says how far the request lay
-    outside, so the caller can reject a frame whose pose is unknown.
+    Yaw is interpolated along the short way round. A time just after the newest sample (a frame
+    stamped before the next telemetry sample arrived) is extrapolated at the last sample-to-sample
+    velocity and yaw rate, for at most ``MAX_EXTRAPOLATION_S``; beyond that, and before the oldest
+    sample, the pose is held. The returned ``gap_s`` says how far the request lay outside the
+    history, so the caller can reject a frame whose pose is unknown.
     """
+
+    MAX_EXTRAPOLATION_S = 0.1
 
     def __init__(self, span_s: float = 5.0, max_samples: int = 2000):
         self.span_s = float(span_s)
@@ -84,7 +88,14 @@ class PoseHistory:
         if time_s <= t[0]:
             return self._p[0].copy(), self._yaw[0], float(t[0] - time_s)
         if time_s >= t[-1]:
-            return self._p[-1].copy(), self._yaw[-1], float(time_s - t[-1])
+            gap = float(time_s - t[-1])
+            if len(t) < 2:
+                return self._p[-1].copy(), self._yaw[-1], gap
+            ahead = min(gap, self.MAX_EXTRAPOLATION_S) / (t[-1] - t[-2])
+            p = self._p[-1] + ahead * (self._p[-1] - self._p[-2])
+            dy = (self._yaw[-1] - self._yaw[-2] + np.pi) % (2 * np.pi) - np.pi
+            yaw = (self._yaw[-1] + ahead * dy + np.pi) % (2 * np.pi) - np.pi
+            return p, float(yaw), gap
         i = int(np.searchsorted(t, time_s, side="right"))
         t0, t1 = t[i - 1], t[i]
         w = (time_s - t0) / (t1 - t0)
