@@ -108,6 +108,7 @@ class Daemon:
         self.command_frames: dict[int, int] = {}
         self._mode_change_requested = False
         self._offboard_confirmed = False
+        self._mode_at_offboard_ack: str | None = None
         self._took_off = False
         self._gimbal = False
         self._gimbal_pitch_rad = settings.gimbal_pitch_rad
@@ -329,6 +330,7 @@ class Daemon:
         # PX4 accepts OFFBOARD only after setpoints have streamed for a while: stream hover first.
         self._offboard_confirmed = False
         self._mode_change_requested = True
+        self._mode_at_offboard_ack = None
         self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
         self.streamer.enabled = True
         t_end = self.clock.now_s() + OFFBOARD_PRESTREAM_S
@@ -336,6 +338,11 @@ class Daemon:
             self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
             await sleep(self.clock, 0.1)
         await self.vehicle.start_offboard(Setpoint.hover(yaw))
+        # PX4 acknowledged OFFBOARD; the telemetry's flight mode follows with the next heartbeat (1 Hz).
+        # Remember the mode it still shows, so that a change to anything but OFFBOARD counts as PX4
+        # leaving offboard even when it happens before the telemetry ever showed OFFBOARD.
+        st = self.vehicle.state()
+        self._mode_at_offboard_ack = st.flight_mode if st is not None else None
 
     def _in(self, *states: State) -> bool:
         return self.mission.state in states
@@ -645,9 +652,13 @@ class Daemon:
                 self._warn_once("supervisor.failed", "failsafe assessment failed: %s", exc)
             st = self.vehicle.state()
             if st is not None:
-                if st.flight_mode == "OFFBOARD" and self.streamer.enabled:
+                if self.streamer.enabled and (
+                    st.flight_mode == "OFFBOARD"
+                    or (self._mode_at_offboard_ack is not None and st.flight_mode != self._mode_at_offboard_ack)
+                ):
                     self._offboard_confirmed = True
                     self._mode_change_requested = False
+                    self._mode_at_offboard_ack = None
                 if self._log_writer is not None and st.time_s > last_log_t:
                     self._write_log_row(st)
                     last_log_t = st.time_s
