@@ -10,7 +10,7 @@ Reported per case: wall-clock median / p90 / mean ms, the median CPU time of thi
 update (less inflated than wall time when others share the core), iterations per update, and the
 load average before and after (the machine may be shared). Threads: the numeric libraries are
 pinned to one thread before numpy is imported, and ``torch.set_num_threads(1)``.
-Usage: ``python benchmarks/fusion.py [--updates 60] [--seed 0]``.
+Usage: ``python benchmarks/fusion.py [--updates 60] [--seed 0] [--config FILE]``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 CASES = ((6, 3), (2, 1))
 
 
-def run_case(past: int, future: int, updates: int, seed: int) -> dict:
+def run_case(past: int, future: int, updates: int, seed: int, config_path: str | None = None) -> dict:
     import dataclasses
 
     import config
@@ -43,7 +43,7 @@ def run_case(past: int, future: int, updates: int, seed: int) -> dict:
     clip = load_motion("walk", rate_hz=5.0, num_frames=warmup + updates, seed=seed)
     cams = orbit_cameras(clip.joints_m[:, PELVIS], clip.times_s, 7.0, 1.5, 0.7)
     obs = simulate_observations(clip.joints_m, cams, Intrinsics(), ObservationNoise(), np.random.default_rng(seed), clip.times_s)
-    settings = dataclasses.replace(FuserSettings.from_config(config.load()), past_frames=past, future_frames=future)
+    settings = dataclasses.replace(FuserSettings.from_config(config.load(config_path)), past_frames=past, future_frames=future)
     fuser = PoseFuser(bone_lengths(clip.joints_m[0]), settings)
     for o in obs[:warmup]:
         fuser.update(o)
@@ -73,12 +73,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=60, help="timed updates per case (default 60)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--config", default=None, help="config file over the built-in defaults (to time other solver settings)")
     args = parser.parse_args()
     import torch
 
     torch.set_num_threads(1)
     load_before = os.getloadavg()
-    cases = [run_case(k, m, args.updates, args.seed) for k, m in CASES]
+    cases = [run_case(k, m, args.updates, args.seed, args.config) for k, m in CASES]
     print(json.dumps({
         "benchmark": "fusion_window_update",
         "target_ms": 5.0,

@@ -65,6 +65,7 @@ def main() -> None:
     from service.daemon.runner import run_async
     from service.daemon.settings import DaemonSettings
 
+    load_at_start = os.getloadavg()[0]
     mav, zen = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     logs = tempfile.mkdtemp(prefix="activemocap-bench-")
     cfg = config.load(overrides={
@@ -96,12 +97,15 @@ def main() -> None:
     lat = daemon.frame_to_setpoint_latencies_s() * 1e3
     gaps = daemon.streamer.gaps_s() * 1e3
     pipeline = np.array([d.timings_ms["total"] for d in result.decisions])
+    breakdown = {name: {"p50": float(np.percentile(v * 1e3, 50)), "p99": float(np.percentile(v * 1e3, 99)),
+                        "max": float(v.max() * 1e3)} for name, v in daemon.latency_breakdown_s().items() if v.size}
     print(json.dumps({
         "frames_captured": result.frames_captured,
         "outcome": result.outcome,
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                        "p99": float(np.percentile(lat, 99)) if lat.size else None,
                        "max": float(lat.max()) if lat.size else None, "samples": int(lat.size)},
+        "latency_breakdown_ms": breakdown,
         "pipeline_ms_in_worker": {"p50": float(np.percentile(pipeline, 50)) if pipeline.size else None,
                                   "p99": float(np.percentile(pipeline, 99)) if pipeline.size else None},
         "setpoint_gap_ms": {"p50": float(np.percentile(gaps, 50)) if gaps.size else None,
@@ -110,6 +114,7 @@ def main() -> None:
         "observations_skipped_by_planner": result.counters.get("observation.skipped_by_planner", 0),
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
+        "load_average_at_start_1min": load_at_start,
         "targets": {"latency_p99_ms": 50.0, "memory_mb": 600.0},
     }, indent=2))
 

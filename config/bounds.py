@@ -50,6 +50,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "detector.health_period_s": (0.05, 3600.0),
     "detector.mediapipe.min_detection_confidence": (0.0, 1.0),
     "detector.mediapipe.min_tracking_confidence": (0.0, 1.0),
+    "detector.mediapipe.threads": (1, 256),
     "detector.onnx.input_size_wh": (8, 4096),
     "detector.onnx.std": (1e-6, 1e6),
     "detector.onnx.simcc_split_ratio": (0.01, 100.0),

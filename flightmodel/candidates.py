@@ -1,15 +1,30 @@
 """The 9 flight candidates of ActiveMoCap and where the drone would be along each.
 
-Construction (the px4_sih README's ``random_segments`` one): with D = drone - pelvis,
+Construction: steps on the sphere of the target radius R around the pelvis, in the drone's
+spherical coordinates about the pelvis (azimuth psi, elevation theta above the pelvis):
 
-* side = (0, 0, -1) x D, normalised: the drone's right as it faces the subject;
-* down = (D_e, -D_n, 0)/|D| x D, normalised: along the meridian, pointing down;
-* for weights (w_side, w_down) of centre, left, right, up, down and the four diagonals,
-  g = plane_step_m * (w_down * down + w_side * side) + D, and the target is
-  pelvis + radius_m * g/|g|: a point on the sphere of the target radius around the pelvis
-  (the offset lies in the plane perpendicular to D, then is pushed back onto the sphere);
-* the command is top_speed along the unit vector from the drone to the target
-  (centre: ``center_speed_m_s``, near hover, along the radial correction).
+* theta is the elevation on the target sphere at the drone's height above the pelvis (a drone
+  off the sphere is corrected horizontally, at its height);
+* a sideways step of ``plane_step_m`` moves along the circle of constant elevation
+  (dpsi = -w_side * plane_step_m / (R cos theta), clamped to 0.5 rad; positive w_side is the
+  drone's right as it faces the subject); a vertical step moves along the meridian
+  (dtheta = -w_down * plane_step_m / R); the diagonals do both with weights 1/sqrt(2);
+* the target is pelvis + R * (cos theta' cos psi', cos theta' sin psi', -sin theta') (NED):
+  on the sphere, at the candidate's elevation, so the distance error is corrected too;
+* the centre candidate aims at the point of the sphere on the ray pelvis -> drone;
+* the sphere is centred on the pelvis predicted one control step ahead (``predicted_pelvis_m[0]``);
+* the command has ground speed top_speed and moves the drone along the unit vector from the drone
+  to the target *relative to the subject* (the subject's forecast velocity added); the centre's
+  is the velocity that reaches its target in one control step (capped at ``center_speed_m_s``):
+  it keeps the viewpoint relative to a moving subject and corrects the distance.
+
+All candidates thus stay at the target radius: a walking subject does not bring a hovering
+drone closer (a closer camera is more accurate, which would bias the policy comparison).
+
+Constant-elevation sideways steps matter: a step in the tangent plane pushed back onto the
+sphere (a great circle) loses height above the pelvis at every step, so an orbit of "left"
+choices sank towards pelvis height; on the constant-elevation circle it keeps its height,
+like the paper's constant-rotation circles.
 
 ``mode="flight_model"`` predicts the next N positions of each command with the flight model;
 ``mode="uniform"`` is the paper's ablation: drone + direction * uniform_step_m * (1..N), the
@@ -43,7 +58,7 @@ class CandidateSettings:
 
     radius_m: float = 7.0
     plane_step_m: float = 2.0
-    center_speed_m_s: float = 0.1
+    center_speed_m_s: float = 4.0
     steps: int = 3
     uniform_step_m: float = 0.8
     min_altitude_m: float = 0.25
@@ -107,6 +122,10 @@ class CandidateSet:
             object.__setattr__(self, name, arr)
 
 
+_MAX_AZIMUTH_STEP_RAD = 0.5
+_MAX_ELEVATION_RAD = 1.4
+
+
 def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings) -> tuple[np.ndarray, np.ndarray]:
     """Target points (C, 3) on the sphere and unit directions (C, 3) from the drone to them (zero where they coincide)."""
     drone = np.asarray(drone_position_m, dtype=float)
@@ -115,17 +134,18 @@ def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings) -
     dist = float(np.linalg.norm(d))
     if not np.isfinite(dist) or dist < 1e-6:
         raise ValueError("candidates: the drone must not be at the pelvis (direction to the subject undefined)")
-    side = np.cross([0.0, 0.0, -1.0], d)
-    if np.linalg.norm(side) < 1e-6 * dist:  # straight above or below the subject: any horizontal side will do
-        side = np.array([0.0, 1.0, 0.0])
-    side /= np.linalg.norm(side)
-    down = np.cross(np.array([d[1], -d[0], 0.0]) / dist, d)
-    if np.linalg.norm(down) < 1e-9:
-        down = np.cross(side, d)
-    down /= np.linalg.norm(down)
-    offsets = settings.plane_step_m * (CANDIDATE_WEIGHTS[:, 1:2] * down + CANDIDATE_WEIGHTS[:, 0:1] * side)
-    g = offsets + d
-    targets = pelvis + settings.radius_m * g / np.linalg.norm(g, axis=1, keepdims=True)
+    radius = settings.radius_m
+    azimuth = float(np.arctan2(d[1], d[0]))
+    # The elevation on the target sphere at the drone's height: a drone off the sphere is corrected horizontally.
+    elevation = float(np.clip(np.arcsin(np.clip(-d[2] / radius, -1.0, 1.0)), -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD))
+    w_side, w_down = CANDIDATE_WEIGHTS[:, 0], CANDIDATE_WEIGHTS[:, 1]
+    d_azimuth = np.clip(-w_side * settings.plane_step_m / (radius * np.cos(elevation)),
+                        -_MAX_AZIMUTH_STEP_RAD, _MAX_AZIMUTH_STEP_RAD)
+    new_elevation = np.clip(elevation - w_down * settings.plane_step_m / radius, -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD)
+    new_azimuth = azimuth + d_azimuth
+    unit = np.stack([np.cos(new_elevation) * np.cos(new_azimuth), np.cos(new_elevation) * np.sin(new_azimuth),
+                     -np.sin(new_elevation)], axis=1)
+    targets = pelvis + radius * unit
     delta = targets - drone
     norm = np.linalg.norm(delta, axis=1, keepdims=True)
     directions = np.where(norm > 1e-9, delta / np.maximum(norm, 1e-12), 0.0)
@@ -152,15 +172,22 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
     pelvis_future = np.broadcast_to(np.asarray(pelvis_m, float), (n, 3)) if predicted_pelvis_m is None else np.asarray(predicted_pelvis_m, float)
     if pelvis_future.shape != (n, 3) or not np.all(np.isfinite(pelvis_future)):
         raise ValueError(f"candidates: predicted_pelvis_m must be a finite ({n}, 3) array, got shape {pelvis_future.shape}")
-    targets, directions = candidate_targets(drone, pelvis_m, settings)
-    speeds = np.full(len(CANDIDATE_NAMES), params.top_speed_m_s)
-    speeds[0] = settings.center_speed_m_s
-    commands = directions * speeds[:, None]
+    # The sphere is centred on the pelvis one control step ahead: where the subject will be when the command has acted.
+    targets, _ = candidate_targets(drone, pelvis_future[0], settings)
+    subject_velocity = (pelvis_future[0] - np.asarray(pelvis_m, float)) / params.dt_s
+    # Steer from where the drone coasts to (relative to the subject) in one control step: its
+    # velocity cannot turn at once, so aiming from the current point lags and an orbit drifts outwards.
+    coast = drone + (np.asarray(drone_velocity_m_s, float) - subject_velocity) * params.dt_s
+    delta = targets - coast
+    norm = np.linalg.norm(delta, axis=1, keepdims=True)
+    directions = np.where(norm > 1e-9, delta / np.maximum(norm, 1e-12), 0.0)
+    commands = _with_subject_velocity(directions, subject_velocity, params.top_speed_m_s)
+    commands[0] = _clip_norm((targets[0] - drone) / params.dt_s, min(settings.center_speed_m_s, params.top_speed_m_s))
     if mode == "flight_model":
         positions = predict(params, drone, drone_velocity_m_s, prev_accel_m_s2, commands, steps=n).positions_m
     else:
         positions = drone + directions[:, None, :] * settings.uniform_step_m * np.arange(1, n + 1)[None, :, None]
-        positions[0] = drone  # the centre candidate: hover where the drone is
+        positions[0] = drone + commands[0] * params.dt_s * np.arange(1, n + 1)[:, None]  # the centre: keep the viewpoint
     yaw, pitch = look_at(positions, pelvis_future[None, :, :])
     violation = _violation(positions, settings)
     valid = violation <= 0.0
@@ -169,6 +196,27 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
         valid = np.zeros_like(valid)
         valid[int(np.argmin(violation))] = True
     return CandidateSet(CANDIDATE_NAMES, commands, targets, positions, yaw, pitch, valid, violation, flagged, mode)
+
+
+def _with_subject_velocity(directions: np.ndarray, subject_velocity_m_s: np.ndarray, speed_m_s: float) -> np.ndarray:
+    """Commands (C, 3) of ground speed ``speed_m_s`` whose motion relative to the subject is along each unit direction.
+
+    v = v_subject + s u with |v| = speed: the drone moves along u *relative to the subject*, so a
+    walking subject neither closes in on nor runs away from the candidates. Where the subject is
+    faster than ``speed`` (no such s >= 0), the command is u at ``speed``.
+    """
+    u = np.asarray(directions, float)
+    vs = np.asarray(subject_velocity_m_s, float)
+    along = u @ vs
+    disc = along ** 2 - float(vs @ vs) + speed_m_s ** 2
+    scale = -along + np.sqrt(np.maximum(disc, 0.0))
+    ok = (disc >= 0.0) & (scale >= 0.0) & np.any(u != 0.0, axis=1)
+    return np.where(ok[:, None], vs + scale[:, None] * u, u * speed_m_s)
+
+
+def _clip_norm(vector: np.ndarray, limit: float) -> np.ndarray:
+    norm = float(np.linalg.norm(vector))
+    return vector if norm <= limit else vector * (limit / norm)
 
 
 def _violation(positions_m: np.ndarray, settings: CandidateSettings) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""MediaPipe BlazePose through its legacy ``solutions.pose`` API, fully offline.
+"""MediaPipe BlazePose through its legacy ``solutions.pose`` graph, fully offline, on a set number of threads.
 
 The mediapipe 0.10.21 wheel carries pose_detection.tflite and pose_landmark_full.tflite, which is
 model_complexity=1; complexities 0 (lite) and 2 (heavy) make mediapipe download their models at
@@ -7,11 +7,21 @@ the image size; the confidence is each landmark's visibility, set to 0 for landm
 outside the image (BlazePose extrapolates off-frame joints). The 3D lift comes from the world
 landmarks (metres, hip-centred): see :func:`perception.lift.lift_from_mediapipe_world`.
 
+The graph is the wheel's own (``pose_landmark_cpu.binarypb``, what ``solutions.pose.Pose`` runs),
+built here rather than through ``Pose`` so that the thread count is ours: MediaPipe's default
+executor starts one thread per core and hands each frame between them, and its XNNPACK delegate
+picks its own count; :func:`pose_graph_config` sets both to ``threads`` (1 = one core). The
+segmentation mask is neither requested nor smoothed. Where the time goes (benchmarks/detect.py):
+almost all of it is the landmark network's inference, then MediaPipe's crop of the person into the
+network's 256x256 input; the person detector runs only when tracking is lost (video mode).
+
 mediapipe pins numpy<2 and protobuf<5, so it lives in the detector's own environment
 (scripts/setup-detect-env.sh), never in the daemon's.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,14 +31,141 @@ from perception.joint_maps import BLAZEPOSE_33
 from perception.lift import lift_from_mediapipe_world
 
 OFFLINE_MODEL_COMPLEXITY = 1
+POSE_GRAPH = "mediapipe/modules/pose_landmark/pose_landmark_cpu.binarypb"
+"""The pose graph inside the mediapipe wheel, relative to its site-packages folder."""
+LANDMARK_INFERENCE_NODE = "poselandmarkbyroicpu__inferencecalculator__poselandmarkbyroicpu__InferenceCalculator"
+"""The node of the expanded graph that runs pose_landmark_full.tflite (named in profiles)."""
+
+
+def _require_mediapipe():
+    try:
+        import mediapipe
+        from mediapipe.python import solution_base  # noqa: F401 - checks the legacy API is there
+    except ImportError as exc:
+        raise BackendError(
+            "backend mediapipe needs mediapipe==0.10.21, which lives in the detector's own environment: "
+            "run scripts/setup-detect-env.sh and use venv-detect/bin/python -m perception detect"
+        ) from exc
+    return mediapipe
+
+
+def pose_graph_config(threads: int = 1, profile_dir: str | Path | None = None):
+    """The wheel's pose graph (a CalculatorGraphConfig, subgraphs expanded) on ``threads`` threads.
+
+    ``threads`` sizes MediaPipe's default executor and every XNNPACK delegate (the person detector's
+    and the landmark network's). ``profile_dir``: also switch on MediaPipe's graph profiler, which
+    writes per-calculator run times there when the graph closes (see :func:`read_profile`).
+    """
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise BackendError(f"threads: expected a whole number >= 1, got {threads!r}")
+    mediapipe = _require_mediapipe()
+    from mediapipe.calculators.tensor import inference_calculator_pb2
+    from mediapipe.framework import calculator_pb2
+    # The graph's expansion turns num_threads into a default-executor entry whose thread count is a
+    # ThreadPoolExecutorOptions extension: unless that type is loaded, protobuf drops the count when
+    # SolutionBase parses the config, and MediaPipe starts one thread per core instead.
+    from mediapipe.framework import thread_pool_executor_pb2  # noqa: F401
+    from mediapipe.python._framework_bindings import validated_graph_config
+
+    path = Path(mediapipe.__file__).resolve().parents[1] / POSE_GRAPH
+    raw = calculator_pb2.CalculatorGraphConfig()
+    raw.ParseFromString(path.read_bytes())
+    raw.num_threads = threads
+    if profile_dir is not None:
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        raw.profiler_config.enable_profiler = True
+        raw.profiler_config.trace_enabled = True
+        raw.profiler_config.trace_log_path = str(profile_dir).rstrip("/") + "/"
+        raw.profiler_config.trace_log_count = 1
+    validated = validated_graph_config.ValidatedGraphConfig()
+    validated.initialize(graph_config=raw)  # expands the subgraphs, so the inference nodes can be reached
+    graph = calculator_pb2.CalculatorGraphConfig()
+    graph.ParseFromString(validated.binary_config)
+    options_type = inference_calculator_pb2.InferenceCalculatorOptions
+    found = 0
+    for node in graph.node:
+        if not node.calculator.startswith("InferenceCalculator"):
+            continue
+        for packed in node.node_options:
+            options = options_type()
+            if packed.Unpack(options):
+                options.delegate.xnnpack.num_threads = threads
+                packed.Pack(options)
+                found += 1
+        if node.options.HasExtension(options_type.ext):
+            node.options.Extensions[options_type.ext].delegate.xnnpack.num_threads = threads
+            found += 1
+    if found != 2:
+        raise BackendError(f"mediapipe pose graph: expected 2 inference nodes in {path}, found {found} (not mediapipe 0.10.21?)")
+    return graph
+
+
+def read_profile(profile_dir: str | Path) -> dict[str, tuple[int, float]]:
+    """Node name -> (calls, mean wall time per call in ms) from the profile a closed graph wrote to ``profile_dir``."""
+    from collections import defaultdict
+
+    from mediapipe.framework import calculator_profile_pb2
+
+    files = sorted(Path(profile_dir).glob("*.binarypb"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        raise FileNotFoundError(f"no MediaPipe profile (*.binarypb) in {profile_dir}")
+    profile = calculator_profile_pb2.GraphProfile()
+    profile.ParseFromString(files[-1].read_bytes())
+    total_us: dict[str, int] = defaultdict(int)
+    calls: dict[str, int] = defaultdict(int)
+    for calculator in profile.calculator_profiles:  # one entry per calculator per logging interval
+        total_us[calculator.name] += calculator.process_runtime.total
+        calls[calculator.name] += sum(calculator.process_runtime.count)
+    return {name: (calls[name], total_us[name] / calls[name] / 1e3) for name in total_us if calls[name]}
+
+
+def pose_solution(
+    *,
+    threads: int = 1,
+    static_image_mode: bool = False,
+    smooth_landmarks: bool = True,
+    min_detection_confidence: float = 0.5,
+    min_tracking_confidence: float = 0.5,
+    profile_dir: str | Path | None = None,
+):
+    """MediaPipe's pose graph as a ``SolutionBase``: ``process({"image": rgb})`` -> pose_landmarks, pose_world_landmarks.
+
+    The side inputs and thresholds are those ``solutions.pose.Pose`` sets, with model_complexity 1
+    and no segmentation.
+    """
+    for name, value in (("min_detection_confidence", min_detection_confidence), ("min_tracking_confidence", min_tracking_confidence)):
+        if not 0.0 <= value <= 1.0:
+            raise BackendError(f"{name}: expected a value in [0, 1], got {value}")
+    graph = pose_graph_config(threads, profile_dir)
+    from mediapipe.python.solution_base import SolutionBase
+
+    return SolutionBase(
+        graph_config=graph,
+        side_inputs={
+            "model_complexity": OFFLINE_MODEL_COMPLEXITY,
+            "smooth_landmarks": bool(smooth_landmarks) and not static_image_mode,
+            "enable_segmentation": False,
+            "smooth_segmentation": False,
+            "use_prev_landmarks": not static_image_mode,
+        },
+        calculator_params={
+            "posedetectioncpu__TensorsToDetectionsCalculator.min_score_thresh": float(min_detection_confidence),
+            "poselandmarkbyroicpu__tensorstoposelandmarksandsegmentation__ThresholdingCalculator.threshold":
+                float(min_tracking_confidence),
+        },
+        outputs=["pose_landmarks", "pose_world_landmarks"],
+    )
 
 
 class MediaPipeBackend:
     """BlazePose full (33 landmarks) mapped to the 15 joints, with the world landmarks as the lift.
 
-    * ``static_image_mode``: detect the person in every frame (True) or track from the last one (False).
+    * ``static_image_mode``: detect the person in every frame (True) or track from the last one
+      (False, the default: the person detector runs only when tracking is lost).
     * ``smooth_landmarks``: MediaPipe's own temporal filter (video mode only).
     * ``min_detection_confidence`` / ``min_tracking_confidence``: MediaPipe's thresholds in [0, 1].
+    * ``threads``: MediaPipe's executor threads and XNNPACK threads (1 = one core).
+    * ``profile_dir``: write MediaPipe's per-calculator profile there on close (:func:`read_profile`).
     """
 
     name = "mediapipe"
@@ -41,35 +178,34 @@ class MediaPipeBackend:
         smooth_landmarks: bool = True,
         min_detection_confidence: float = 0.5,
         min_tracking_confidence: float = 0.5,
+        threads: int = 1,
+        profile_dir: str | None = None,
     ) -> None:
         if model_complexity != OFFLINE_MODEL_COMPLEXITY:
             raise BackendError(
                 f"model_complexity: only {OFFLINE_MODEL_COMPLEXITY} runs offline (the wheel ships pose_landmark_full only; "
                 f"{model_complexity} would make mediapipe download its model at start)"
             )
-        for name, value in (("min_detection_confidence", min_detection_confidence), ("min_tracking_confidence", min_tracking_confidence)):
-            if not 0.0 <= value <= 1.0:
-                raise BackendError(f"{name}: expected a value in [0, 1], got {value}")
-        try:
-            from mediapipe.python.solutions import pose as mp_pose
-        except ImportError as exc:
-            raise BackendError(
-                "backend mediapipe needs mediapipe==0.10.21, which lives in the detector's own environment: "
-                "run scripts/setup-detect-env.sh and use venv-detect/bin/python -m perception detect"
-            ) from exc
-        self._pose = mp_pose.Pose(
+        self._pose = pose_solution(
+            threads=threads,
             static_image_mode=bool(static_image_mode),
-            model_complexity=OFFLINE_MODEL_COMPLEXITY,
-            smooth_landmarks=bool(smooth_landmarks),
-            enable_segmentation=False,
+            smooth_landmarks=smooth_landmarks,
             min_detection_confidence=float(min_detection_confidence),
             min_tracking_confidence=float(min_tracking_confidence),
+            profile_dir=profile_dir or None,
         )
 
     def estimate(self, image_bgr: np.ndarray) -> PoseEstimate:
         image = check_image(image_bgr)
+        return self.estimate_rgb(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+
+    def estimate_rgb(self, image_rgb: np.ndarray) -> PoseEstimate:
+        """:meth:`estimate` for an image already in RGB order (MediaPipe's), without the colour conversion."""
+        image = check_image(image_rgb)
+        if self._pose is None:
+            raise BackendError("backend mediapipe: already closed")
         height, width = image.shape[:2]
-        result = self._pose.process(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+        result = self._pose.process({"image": image})
         if result.pose_landmarks is None:
             return PoseEstimate.nothing(width, height)
         image_lm = np.array([(p.x, p.y, p.visibility) for p in result.pose_landmarks.landmark], dtype=float)

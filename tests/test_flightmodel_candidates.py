@@ -31,9 +31,31 @@ def test_targets_on_sphere_and_directions_as_named(bearing):
     # right = the drone's right as it faces the subject: (facing) x (right) points down in NED
     facing = -radial
     assert np.cross(facing, name["right"])[2] > 0.5
-    # left and right mirror each other about the radial line
+    # left and right mirror each other about the meridian plane (radial + vertical)
     np.testing.assert_allclose(name["left"] @ radial, name["right"] @ radial, atol=1e-9)
-    np.testing.assert_allclose(np.cross(name["left"] + name["right"], radial), 0.0, atol=1e-9)
+    meridian_normal = np.cross(radial, [0.0, 0.0, 1.0])
+    np.testing.assert_allclose((name["left"] + name["right"]) @ meridian_normal, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("altitude", [0.5, 2.0, 3.4])
+def test_sideways_targets_keep_the_height_and_vertical_ones_the_bearing(altitude):
+    drone = _drone_on_sphere(0.7, altitude)
+    targets, _ = candidate_targets(drone, PELVIS, CandidateSettings())
+    name = dict(zip(CANDIDATE_NAMES, targets))
+    for side in ("left", "right"):  # constant elevation: an orbit of sideways steps does not sink
+        np.testing.assert_allclose(name[side][2], drone[2], atol=1e-9)
+        assert np.linalg.norm(name[side] - drone) > 1.5
+    for vertical in ("up", "down"):  # along the meridian: the bearing around the subject is kept
+        rel, cur = name[vertical] - PELVIS, drone - PELVIS
+        np.testing.assert_allclose(np.arctan2(rel[1], rel[0]), np.arctan2(cur[1], cur[0]), atol=1e-9)
+    assert name["up"][2] < drone[2] < name["down"][2]
+
+
+def test_targets_correct_the_distance_to_the_sphere():
+    drone = PELVIS + np.array([-7.8, 0.0, -1.0])  # drifted outside the 7 m sphere
+    targets, directions = candidate_targets(drone, PELVIS, CandidateSettings())
+    np.testing.assert_allclose(np.linalg.norm(targets - PELVIS, axis=1), 7.0, atol=1e-9)
+    assert directions[0] @ (PELVIS - drone) > 0  # the centre candidate heads back in
 
 
 @pytest.mark.parametrize("mode", ["flight_model", "uniform"])

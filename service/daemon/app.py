@@ -106,6 +106,8 @@ class Daemon:
         self.decisions: list[Decision] = []
         self.frame_received_s: dict[int, float] = {}
         self.command_frames: dict[int, int] = {}
+        self.frame_planner_s: dict[int, tuple[float, float, float]] = {}
+        """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
         self._mode_change_requested = False
         self._offboard_confirmed = False
         self._mode_at_offboard_ack: str | None = None
@@ -575,6 +577,7 @@ class Daemon:
         kin = self._kinematics(obs.timestamp_s)
         if kin is None:
             return
+        handed_s = self.clock.now_s()
         try:
             decision = await self.planner.step(obs, kin, self.flight_params)
         except Exception as exc:  # noqa: BLE001 - planner exception: hover and keep running
@@ -584,6 +587,9 @@ class Daemon:
             return
         self.planner_failed = False
         self.last_plan_s = self.clock.now_s()
+        self.frame_planner_s[obs.frame_id] = (handed_s, self.last_plan_s, float(decision.timings_ms.get("total", 0.0)) / 1e3)
+        if len(self.frame_planner_s) > 10000:
+            self.frame_planner_s.pop(next(iter(self.frame_planner_s)))
         self.frames_captured += 1
         self._subject_m = np.array(decision.pelvis_m)
         if self.keep_decisions:
@@ -863,6 +869,22 @@ class Daemon:
         out = [first_sent[cid] - self.frame_received_s[fid] for cid, fid in self.command_frames.items()
                if cid in first_sent and fid in self.frame_received_s]
         return np.asarray(out, dtype=float)
+
+    def latency_breakdown_s(self) -> dict[str, np.ndarray]:
+        """Per commanded frame, seconds: ``wait`` (arrival -> handed to the planner: the newest-frame
+        mailbox, a busy worker), ``handover`` (the worker round trip minus its compute: pickling, IPC,
+        scheduling), ``compute`` (the pipeline in the worker), ``send`` (decision back -> first setpoint
+        sent) and ``total`` (= :meth:`frame_to_setpoint_latencies_s`)."""
+        first_sent: dict[int, float] = {}
+        for sent in self.streamer.sent:
+            first_sent.setdefault(sent.command_id, sent.time_s)
+        rows = []
+        for cid, fid in self.command_frames.items():
+            if cid in first_sent and fid in self.frame_received_s and fid in self.frame_planner_s:
+                received, handed, back, compute = self.frame_received_s[fid], *self.frame_planner_s[fid]
+                rows.append((handed - received, back - handed - compute, compute, first_sent[cid] - back, first_sent[cid] - received))
+        arr = np.asarray(rows, dtype=float).reshape(-1, 5)
+        return dict(zip(("wait", "handover", "compute", "send", "total"), arr.T))
 
     def health_counters(self) -> dict[str, int]:
         out = dict(self.counters)

@@ -49,7 +49,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
     if fusion and "decision_weights" in fusion:
         from service.fusion.energy import EnergyWeights
 
-        weights = EnergyWeights.from_config(fusion["decision_weights"], fusion.get("normalisation", "mean"))
+        order = int(planning.get("decision_smoothness_order", DECISION_WEIGHTS.smoothness_order)) if planning else DECISION_WEIGHTS.smoothness_order
+        weights = EnergyWeights.from_config(fusion["decision_weights"], fusion.get("normalisation", "mean"), order)
     uncertainty = UncertaintySettings.from_config(planning, weights) if planning else UncertaintySettings(weights=weights)
     forecast = ForecastSettings.from_config(planning["forecast"]) if planning and "forecast" in planning else ForecastSettings()
     cand_section = _section(cfg, "candidates")

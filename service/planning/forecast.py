@@ -10,9 +10,10 @@ first) make the minimiser a constant-velocity continuation; the bone term keeps 
 their calibrated lengths. With one observed frame there is no velocity, and the forecast is
 the last pose (bones corrected).
 
-Solved by damped Newton (Levenberg-Marquardt with the exact bone curvature) from the
-constant-velocity extrapolation; the problem is small (45*M variables) and converges in a few
-iterations (Gauss-Newton alone converges only linearly here: the residuals stay nonzero).
+Solved by damped Newton (Levenberg-Marquardt with the exact bone curvature, Cholesky solves)
+from the constant-velocity extrapolation with its bones rescaled to length; the problem is small
+(45*M variables) and converges in a few iterations (typically 3 for M = 1 and 5 for M = 3 at
+5 Hz walking; Gauss-Newton alone converges only linearly here: the residuals stay nonzero).
 """
 
 from __future__ import annotations
@@ -23,8 +24,13 @@ import numpy as np
 
 from service.fusion.energy import BONE_EPS_M2, FRAME_VARS
 from service.observation import InputError, checked_array
-from service.planning.hessian import bone_hessian_blocks
-from service.skeleton import BONES, NUM_BONES, NUM_JOINTS
+from service.planning.hessian import INCIDENCE, bone_hessian_blocks_from_vectors
+from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+
+_INCIDENCE_T = INCIDENCE.T  # (15, 14): joint j's share of bone b's gradient
+_NON_PELVIS = np.flatnonzero(np.arange(NUM_JOINTS) != PELVIS)
+_PATH = np.zeros((NUM_JOINTS, NUM_BONES))  # X_j - X_pelvis = _PATH[j] @ v (bone vectors v (14, 3)): the tree path
+_PATH[_NON_PELVIS] = np.linalg.inv(INCIDENCE[:, _NON_PELVIS])
 
 
 @dataclass(frozen=True)
@@ -76,52 +82,96 @@ def forecast_poses(past_poses_m, bone_lengths_m, num_future: int, settings: Fore
     past = past[-2:]
     k, m = past.shape[0], num_future
     velocity = past[-1] - past[-2] if k == 2 else np.zeros_like(past[-1])
-    y = past[-1] + velocity * np.arange(1, m + 1)[:, None, None]
-
-    d_past, d_future = _second_difference(k, m)
-    wa, wb = settings.acceleration_weight, settings.bone_weight
-    # Acceleration residuals are linear: r = d_future @ Y + d_past @ P (per coordinate).
-    acc_const = np.einsum("rp,pv->rv", d_past, past.reshape(k, FRAME_VARS))
-    h_acc = wa * np.kron(d_future.T @ d_future, np.eye(FRAME_VARS))
-
-    def cost_and_normal(y_flat: np.ndarray):
-        yy = y_flat.reshape(m, NUM_JOINTS, 3)
-        r_acc = d_future @ y_flat.reshape(m, FRAME_VARS) + acc_const  # (rows, 45)
-        v = yy[:, BONES[:, 0], :] - yy[:, BONES[:, 1], :]
-        length = np.sqrt(np.sum(v * v, axis=-1) + BONE_EPS_M2)
-        r_b = length - bones  # (M, 14)
-        cost = wa * float(np.sum(r_acc**2)) + wb * float(np.sum(r_b**2))
-        unit = v / length[..., None]
-        jb = np.zeros((m, NUM_BONES, m, NUM_JOINTS, 3))
-        frames, idx = np.arange(m), np.arange(NUM_BONES)
-        jb[frames[:, None], idx[None, :], frames[:, None], BONES[None, :, 0], :] = unit
-        jb[frames[:, None], idx[None, :], frames[:, None], BONES[None, :, 1], :] = -unit
-        jb = jb.reshape(m * NUM_BONES, m * FRAME_VARS)
-        grad = wa * (d_future.T @ r_acc).reshape(-1) + wb * jb.T @ r_b.reshape(-1)
-        # Newton: the exact bone curvature (half of it, like grad), so the solve converges quadratically.
-        hb = bone_hessian_blocks(yy, bones, 0.5 * wb)
-        hess = h_acc.copy()
-        for f in range(m):
-            hess[f * FRAME_VARS : (f + 1) * FRAME_VARS, f * FRAME_VARS : (f + 1) * FRAME_VARS] += hb[f]
-        return cost, grad, hess
-
-    x = y.reshape(-1)
-    cost, grad, hess = cost_and_normal(x)
-    damping = 1e-2  # relative to the Hessian's diagonal; rejected steps raise it tenfold
-    eye = np.eye(x.size)
-    for _ in range(settings.max_iterations):
-        step = np.linalg.solve(hess + damping * (np.diag(np.diag(hess)) + eye), -grad)
-        if np.max(np.abs(step)) < settings.tolerance_m:
-            break
-        new_cost, new_grad, new_hess = cost_and_normal(x + step)
-        if new_cost <= cost:
-            x, cost, grad, hess = x + step, new_cost, new_grad, new_hess
-            damping = max(damping * 0.1, 1e-12)
-        else:
-            damping *= 10.0
-            if damping > 1e8:
-                break
-    out = x.reshape(m, NUM_JOINTS, 3)
+    y0 = _with_bone_lengths(past[-1] + velocity * np.arange(1, m + 1)[:, None, None], bones)
+    out = _solve(y0, past, bones, settings)
     if not np.all(np.isfinite(out)):
         raise FloatingPointError("forecast_poses: the solver produced non-finite poses")
     return out
+
+
+class _ForecastProblem:
+    """Half the cost, its gradient and its exact Hessian (all scaled by 1/2 alike), vectorised over frames."""
+
+    def __init__(self, past: np.ndarray, bones: np.ndarray, num_future: int, settings: ForecastSettings) -> None:
+        k, m = past.shape[0], num_future
+        d_past, d_future = _second_difference(k, m)
+        self.m, self.bones = m, bones
+        self.wa, self.wb = settings.acceleration_weight, settings.bone_weight
+        self.d_future = d_future
+        self.acc_const = d_past @ past.reshape(k, FRAME_VARS)  # (rows, 45): r_acc = d_future @ Y + acc_const
+        self.h_acc = self.wa * np.kron(d_future.T @ d_future, np.eye(FRAME_VARS))
+        self.frames = np.arange(m)
+
+    def cost(self, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """Cost at y (M, 15, 3), with the bone vectors (M, 14, 3), lengths and residuals (M, 14) for the derivatives."""
+        r_acc = self.d_future @ y.reshape(self.m, FRAME_VARS) + self.acc_const
+        v = y[:, BONES[:, 0], :] - y[:, BONES[:, 1], :]
+        length = np.sqrt(np.einsum("mbi,mbi->mb", v, v) + BONE_EPS_M2)
+        r_b = length - self.bones
+        return self.wa * float(np.vdot(r_acc, r_acc)) + self.wb * float(np.vdot(r_b, r_b)), r_acc, v, length
+
+    def derivatives(self, r_acc: np.ndarray, v: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient (45 M,) and Hessian (45 M, 45 M) at the point whose cost() gave these terms."""
+        g_bone = _INCIDENCE_T @ ((self.wb * (length - self.bones) / length)[..., None] * v)  # (M, 15, 3)
+        grad = self.wa * (self.d_future.T @ r_acc).reshape(-1) + g_bone.reshape(-1)
+        hess = self.h_acc.copy()
+        # The exact bone curvature (half of it, like grad), so the solve converges quadratically.
+        hess.reshape(self.m, FRAME_VARS, self.m, FRAME_VARS)[self.frames, :, self.frames, :] += bone_hessian_blocks_from_vectors(
+            v, length, self.bones, 0.5 * self.wb
+        )
+        return grad, hess
+
+
+def _with_bone_lengths(poses_m: np.ndarray, bones: np.ndarray) -> np.ndarray:
+    """Poses (M, 15, 3) with every bone rescaled to its calibrated length along the tree from the (fixed) pelvis.
+
+    The solver's start: the constant-velocity extrapolation stretches swinging limbs, and
+    starting with the bones at length saves Newton iterations in the worst cases. A bone of
+    (near) zero length keeps its vector.
+    """
+    v = poses_m[:, BONES[:, 0], :] - poses_m[:, BONES[:, 1], :]
+    norm = np.sqrt(np.einsum("mbi,mbi->mb", v, v))
+    scale = np.where(norm > 1e-9, bones / np.maximum(norm, 1e-300), 1.0)
+    return poses_m[:, PELVIS : PELVIS + 1, :] + _PATH @ (scale[..., None] * v)
+
+
+def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:
+    """Damped Newton (Levenberg-Marquardt) from y0 (M, 15, 3); stops when a step moves no coordinate more than the tolerance.
+
+    Newton steps are tried undamped first (the problem is nearly quadratic near the start); a
+    Hessian that is not positive definite, or a step that raises the cost, is retried with
+    damping (tenfold each time, from 1e-6 of the diagonal), and an accepted step lowers it
+    a hundredfold (back to none below 1e-4). The linear solves are Cholesky (torch's LAPACK).
+    """
+    import torch
+
+    problem = _ForecastProblem(past, bones, y0.shape[0], settings)
+    y = y0
+    cost, r_acc, v, length = problem.cost(y)
+    grad, hess = problem.derivatives(r_acc, v, length)
+    damping = 0.0
+    diag = np.arange(y.size)
+    for _ in range(settings.max_iterations):
+        lhs = hess.copy() if damping > 0.0 else hess
+        if damping > 0.0:
+            lhs[diag, diag] += damping * (np.abs(hess[diag, diag]) + 1.0)
+        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(lhs))
+        if int(info) != 0:  # not positive definite (a compressed bone curves negatively; one past frame is singular)
+            damping = max(10.0 * damping, 1e-6)
+            if damping > 1e8:
+                break
+            continue
+        step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0]
+        if np.max(np.abs(step)) < settings.tolerance_m:
+            break
+        trial = y + step.reshape(y.shape)
+        new = problem.cost(trial)
+        if new[0] <= cost:
+            y, (cost, r_acc, v, length) = trial, new
+            grad, hess = problem.derivatives(r_acc, v, length)
+            damping = 0.0 if damping < 1e-4 else 0.01 * damping
+        else:
+            damping = max(10.0 * damping, 1e-6)
+            if damping > 1e8:
+                break
+    return y

@@ -46,7 +46,9 @@ __all__ = [
     "projection_hessian_blocks",
     "lift_hessian_blocks",
     "bone_hessian_blocks",
+    "bone_hessian_blocks_from_vectors",
     "frame_hessian_blocks",
+    "frame_blocks_from_parts",
     "smoothness_coupling",
     "assemble_dense",
     "energy_hessian",
@@ -57,6 +59,17 @@ _INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
 _INCIDENCE_OUTER = _INCIDENCE[:, :, None] * _INCIDENCE[:, None, :]  # (14, 15, 15): e_b e_b^T
+_INCIDENCE_OUTER_FLAT = np.ascontiguousarray(_INCIDENCE_OUTER.reshape(NUM_BONES, NUM_JOINTS * NUM_JOINTS).T)  # (225, 14)
+INCIDENCE = _INCIDENCE
+_LIFT_PATTERN = np.zeros((NUM_JOINTS, NUM_JOINTS, NUM_JOINTS))  # per joint j: (e_j - e_pelvis)(e_j - e_pelvis)^T
+for _j in range(NUM_JOINTS):
+    if _j != PELVIS:
+        _e = np.zeros(NUM_JOINTS)
+        _e[_j], _e[PELVIS] = 1.0, -1.0
+        _LIFT_PATTERN[_j] = np.outer(_e, _e)
+_LIFT_PATTERN = _LIFT_PATTERN.reshape(NUM_JOINTS, NUM_JOINTS * NUM_JOINTS)
+_JOINT_DIAGONAL = np.arange(NUM_JOINTS) * (NUM_JOINTS + 1)  # flat indices of (j, j) in a 15 x 15 matrix
+"""Bone-joint incidence (14, 15): +1 at a bone's first joint, -1 at its second (``v_b = INCIDENCE[b] @ X``)."""
 
 
 def projection_gauss_newton_blocks(points_m, camera: CameraPose, intrinsics: Intrinsics, confidence, scale: float) -> np.ndarray:
@@ -114,14 +127,22 @@ def bone_hessian_blocks(poses_m, bone_lengths_m, scale: float) -> np.ndarray:
     """Bone-term Hessian (F, 45, 45) per frame at poses (F, 15, 3) for calibrated lengths (14,) and a_b."""
     poses = np.asarray(poses_m, dtype=float)
     v = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]  # (F, 14, 3)
-    d = np.sqrt(np.sum(v * v, axis=-1) + BONE_EPS_M2)
+    return bone_hessian_blocks_from_vectors(v, np.sqrt(np.sum(v * v, axis=-1) + BONE_EPS_M2), bone_lengths_m, scale)
+
+
+def bone_hessian_blocks_from_vectors(bone_vectors_m, lengths_m, bone_lengths_m, scale: float) -> np.ndarray:
+    """:func:`bone_hessian_blocks` (F, 45, 45) from the bone vectors (F, 14, 3) and their eps-lengths (F, 14)."""
+    return _bone_joint_blocks(bone_vectors_m, lengths_m, bone_lengths_m, scale).transpose(0, 1, 3, 2, 4).reshape(-1, FRAME_VARS, FRAME_VARS)
+
+
+def _bone_joint_blocks(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> np.ndarray:
+    """Bone-term Hessian as joint blocks (F, 15, 15, 3, 3): ``sum_b (e_b e_b^T) kron H_v,b``, one contraction over the bones."""
     vv = v[..., :, None] * v[..., None, :]
-    dev = d - np.asarray(bone_lengths_m, dtype=float)
-    hv = 2.0 * scale * (vv / d[..., None, None] ** 2 + dev[..., None, None] * (np.eye(3) / d[..., None, None] - vv / d[..., None, None] ** 3))
-    n = poses.shape[0]
-    # sum_b (e_b e_b^T) kron H_v,b with e_b = unit(b1) - unit(b2): one contraction over the bones.
-    h = np.tensordot(hv, _INCIDENCE_OUTER, axes=([1], [0])).transpose(0, 3, 1, 4, 2)  # (F, 15, 3, 15, 3)
-    return h.reshape(n, FRAME_VARS, FRAME_VARS)
+    inv_d = 1.0 / d[..., None, None]
+    dev = d[..., None, None] - np.asarray(bone_lengths_m, dtype=float)[:, None, None]
+    hv = 2.0 * scale * (vv * inv_d**2 + dev * (np.eye(3) * inv_d - vv * inv_d**3))  # (F, 14, 3, 3)
+    n = v.shape[0]
+    return (_INCIDENCE_OUTER_FLAT @ hv.reshape(n, NUM_BONES, 9)).reshape(n, NUM_JOINTS, NUM_JOINTS, 3, 3)
 
 
 def _scatter_joint_blocks(blocks: np.ndarray) -> np.ndarray:
@@ -142,17 +163,34 @@ def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, proj
     poses = np.asarray(poses_m, dtype=float)
     n = data.num_frames
     s: TermScales = term_scales(weights, n, data.num_anchor_frames)
-    conf = np.array(data.confidence)
-    if projection_frames is not None:
-        conf = np.where(np.asarray(projection_frames, dtype=bool)[:, None], conf, 0.0)
-    proj = projection_hessian_blocks(poses, data.camera, data.intrinsics, data.keypoints_px, conf, s.projection)
-    blocks = _scatter_joint_blocks(proj)
-    blocks += lift_hessian_blocks(data.lift_confidence, s.lift)
-    blocks += bone_hessian_blocks(poses, data.bone_lengths_m, s.bone)
+    frames = np.arange(n) if projection_frames is None else np.flatnonzero(np.asarray(projection_frames, dtype=bool))
+    proj = projection_hessian_blocks(
+        poses[frames], data.camera[frames], data.intrinsics, data.keypoints_px[frames], data.confidence[frames], s.projection
+    )
     coupling = smoothness_coupling(weights, n, data.num_anchor_frames)
-    idx = np.arange(FRAME_VARS)
-    blocks[:, idx, idx] += np.diag(coupling)[:, None]
-    return blocks
+    return frame_blocks_from_parts(poses, data.bone_lengths_m, data.lift_confidence, np.diag(coupling), s, proj, frames)
+
+
+def frame_blocks_from_parts(
+    poses_m, bone_lengths_m, lift_confidence, coupling_diagonal, scales: TermScales, projection_blocks=None, projection_frames=None
+) -> np.ndarray:
+    """Diagonal blocks (F, 45, 45) from their parts: bone (poses (F, 15, 3), lengths (14,)), lift (confidences (F, 15)),
+    smoothness (``K[f, f]`` (F,)) and the projection blocks (P, 15, 3, 3) of the frames ``projection_frames`` (P,).
+
+    Assembled as joint blocks (F, 15, 15, 3, 3): the lift and smoothness parts are scalar per joint
+    pair (times I_3), so they are one small matrix product, and one transpose makes the result.
+    """
+    poses = np.asarray(poses_m, dtype=float)
+    n = poses.shape[0]
+    v = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]
+    h = _bone_joint_blocks(v, np.sqrt(np.einsum("fbi,fbi->fb", v, v) + BONE_EPS_M2), bone_lengths_m, scales.bone)
+    scalar = (2.0 * scales.lift * np.asarray(lift_confidence, dtype=float)) @ _LIFT_PATTERN  # (F, 225)
+    scalar[:, _JOINT_DIAGONAL] += np.asarray(coupling_diagonal, dtype=float)[:, None]
+    h += scalar.reshape(n, NUM_JOINTS, NUM_JOINTS)[..., None, None] * np.eye(3)
+    if projection_blocks is not None:
+        joints = np.arange(NUM_JOINTS)
+        h[np.asarray(projection_frames)[:, None], joints, joints] += projection_blocks
+    return h.transpose(0, 1, 3, 2, 4).reshape(n, FRAME_VARS, FRAME_VARS)
 
 
 def smoothness_coupling(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> np.ndarray:

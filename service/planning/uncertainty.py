@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.camera import CameraPose, in_front, in_image, project
+from service.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
 from service.fusion.window import WindowData, with_virtual_observations
 from service.observation import InputError, checked_array
@@ -292,58 +292,125 @@ def shared_window(window: PlanningWindow, margin_px: float = 0.0) -> WindowData:
 
 
 def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
-    """U_c per joint (C, M, 15, 3, 3) and per-joint visibility (C, M, 15) of each candidate's future projections."""
-    visible = _visibility(window, cameras, settings.visibility_margin_px)
-    future = window.poses_m[window.future_frames]
-    a_p = term_scales(settings.weights, window.num_frames, window.data.num_anchor_frames).projection
-    u = hz.projection_gauss_newton_blocks(
-        np.broadcast_to(future, cameras.batch_shape + future.shape[-2:]), cameras, window.data.intrinsics, visible.astype(float), a_p
+    """U_c per joint (C, M, 15, 3, 3) and per-joint visibility (C, M, 15) of each candidate's future projections.
+
+    One camera-frame transform serves both, as in :func:`with_virtual_observations` (visible =
+    at least 0.1 m in front and inside the image) and
+    :func:`service.planning.hessian.projection_gauss_newton_blocks` (``2 a_p c A^T A``; a visible
+    joint is never depth-clamped, and an invisible one has c = 0).
+    """
+    intr = window.data.intrinsics
+    future = window.poses_m[window.num_past :]
+    rot = cameras.rotation  # (C, M, 3, 3), R_world_from_camera: its columns are the camera axes
+    pc = np.einsum("cmji,cmnj->cmni", rot, future[None] - cameras.position_m[:, :, None, :])  # (C, M, 15, 3)
+    z = pc[..., 2]
+    zc = np.maximum(z, MIN_DEPTH_M)
+    f = intr.focal_px
+    xy_z = pc[..., :2] / zc[..., None]  # (C, M, 15, 2)
+    u_px, v_px = f * xy_z[..., 0] + intr.cx_px, f * xy_z[..., 1] + intr.cy_px
+    margin = settings.visibility_margin_px
+    visible = (
+        (z >= _IN_FRONT_M)
+        & (u_px >= margin) & (u_px <= intr.width_px - margin)
+        & (v_px >= margin) & (v_px <= intr.height_px - margin)
     )
-    return u, visible
+    axes = np.swapaxes(rot, -1, -2)[:, :, None]  # (C, M, 1, 3, 3): rows = camera x, y, z axes in NED
+    # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (C, M, 15, 2, 3)
+    jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
+    a_p = term_scales(settings.weights, window.num_frames, window.data.num_anchor_frames).projection
+    weight = np.where(visible, 2.0 * a_p, 0.0)
+    return weight[..., None, None] * np.einsum("...ki,...kj->...ij", jac, jac), visible
 
 
 @dataclass(frozen=True)
 class SharedFactorisation:
     """What every candidate of one decision shares (see the module docstring).
 
-    ``shared_dense`` (n, n) is the regularised candidate-independent Hessian; ``a_inv`` (n_p, n_p)
-    the inverse of its past block (empty when that block is not positive definite); ``g`` the
-    rows ``coupled`` (indices into the future variables) of G = B^T A^-1 (the others are zero);
-    ``schur0`` (n_f, n_f) = D - B^T A^-1 B.
+    ``frame_blocks`` (F, 45, 45) and ``coupling`` (F, F) define the candidate-independent
+    Hessian (:func:`service.planning.hessian.assemble_dense`; ``shared_dense`` assembles it, eps
+    included); ``a_inv`` (n_p, n_p) is the inverse of its regularised past block (empty when that
+    block is not positive definite), ``a_trace`` its trace; ``coupled`` the slice of future
+    variables that the smoothness couples to the past (the first frames), ``g`` (len, n_p)
+    their rows of G = B^T A^-1 (the others are zero), ``ggt`` = g g^T; ``schur0`` (n_f, n_f)
+    = D - B^T A^-1 B + eps I.
     """
 
-    shared_dense: np.ndarray
+    frame_blocks: np.ndarray
+    coupling: np.ndarray
+    tikhonov_eps: float
     a_inv: np.ndarray
+    a_trace: float
     a_logdet: float
     a_pivots: np.ndarray
-    coupled: np.ndarray
+    coupled: slice
     g: np.ndarray
+    ggt: np.ndarray
     schur0: np.ndarray
+
+    @property
+    def shared_dense(self) -> np.ndarray:
+        """The regularised candidate-independent Hessian (n, n), dense (the slow paths only)."""
+        h = hz.assemble_dense(self.frame_blocks, self.coupling)
+        h[np.diag_indices_from(h)] += self.tikhonov_eps
+        return h
+
+
+def _banded(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
+    """Dense (F*45, F*45) from diagonal blocks (F, 45, 45) and the coupling (F, F) off the diagonal (x I_45)."""
+    n = blocks.shape[0]
+    h = np.multiply.outer(coupling, _EYE_FRAME).transpose(0, 2, 1, 3)  # (F, 45, F, 45)
+    frames = np.arange(n)
+    h[frames, :, frames, :] = blocks
+    return h.reshape(n * FRAME_VARS, n * FRAME_VARS)
 
 
 def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> SharedFactorisation:
-    """Factorise the candidate-independent Hessian once per decision."""
+    """Factorise the candidate-independent Hessian once per decision.
+
+    Built from arrays (no intermediate window): past frames with their projection, lift, bone
+    and smoothness terms; future frames with the virtual lift (confidence 1, as
+    :func:`with_virtual_observations` sets it), bone and smoothness terms. The past block A is
+    factorised densely (LAPACK Cholesky + inverse); the smoothness couples it to the future
+    only through ``K[p, f] I_45`` between the last past and first future frames, so the Schur
+    correction and G are small products with those rows of A^-1.
+    """
     import torch
 
-    data = shared_window(window, settings.visibility_margin_px)
-    blocks = hz.frame_hessian_blocks(window.poses_m, data, settings.weights)
-    h = hz.assemble_dense(blocks, hz.smoothness_coupling(settings.weights, window.num_frames, window.data.num_anchor_frames))
-    h[np.diag_indices_from(h)] += settings.tikhonov_eps
-    n_p = window.num_past * FRAME_VARS
-    a, b, d = h[:n_p, :n_p], h[:n_p, n_p:], h[n_p:, n_p:]
+    data, k, n = window.data, window.num_past, window.num_frames
+    eps = settings.tikhonov_eps
+    scales = term_scales(settings.weights, n, data.num_anchor_frames)
+    coupling = hz.smoothness_coupling(settings.weights, n, data.num_anchor_frames)
+    past = np.arange(k)
+    proj = hz.projection_hessian_blocks(
+        window.poses_m[:k], data.camera[past], data.intrinsics, data.keypoints_px[:k], data.confidence[:k], scales.projection
+    )
+    lift_conf = np.concatenate([data.lift_confidence[:k], np.ones((n - k, NUM_JOINTS))])
+    blocks = hz.frame_blocks_from_parts(window.poses_m, data.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, past)
+    a = _banded(blocks[:k], coupling[:k, :k])
+    a[_diag(a.shape[0])] += eps
+    d = _banded(blocks[k:], coupling[k:, k:])
+    d[_diag(d.shape[0])] += eps
     chol, info = torch.linalg.cholesky_ex(torch.from_numpy(a))
     if int(info) != 0:
         empty = np.empty((0, 0))
-        return SharedFactorisation(h, empty, 0.0, np.empty(0), np.empty(0, dtype=np.intp), empty, empty)
+        return SharedFactorisation(blocks, coupling, eps, empty, 0.0, 0.0, np.empty(0), slice(0, 0), empty, empty, empty)
     a_inv = torch.cholesky_inverse(chol).numpy()
-    rows = np.flatnonzero(np.any(b != 0.0, axis=1))  # past variables coupled to the future (last frames)
-    cols = np.flatnonzero(np.any(b != 0.0, axis=0))  # future variables coupled to the past (first frames)
-    b_rc = b[np.ix_(rows, cols)]
-    g = b_rc.T @ a_inv[rows, :]  # (len(cols), n_p): the nonzero rows of G
-    schur0 = np.array(d)
-    schur0[np.ix_(cols, cols)] -= g[:, rows] @ b_rc
     pivots = np.diagonal(chol.numpy()) ** 2
-    return SharedFactorisation(h, a_inv, float(np.sum(np.log(pivots))), pivots, cols, g, 0.5 * (schur0 + schur0.T))
+    k_pf = coupling[:k, k:]
+    past_rows = np.flatnonzero(np.any(k_pf != 0.0, axis=1))  # past frames coupled to the future (the last ones)
+    future_cols = np.flatnonzero(np.any(k_pf != 0.0, axis=0))  # future frames coupled to the past (the first ones)
+    nc = int(future_cols.max()) + 1 if future_cols.size else 0  # a prefix of the future frames
+    kb = k_pf[past_rows, :nc]  # (P, nc): B = kb kron I_45 on (past_rows, first nc future frames)
+    a4 = a_inv.reshape(k, FRAME_VARS, k * FRAME_VARS)
+    g = np.tensordot(kb, a4[past_rows], axes=([0], [0])).reshape(nc * FRAME_VARS, k * FRAME_VARS)  # B^T A^-1
+    rows = (past_rows[:, None] * FRAME_VARS + np.arange(FRAME_VARS)).reshape(-1)
+    b_dense = np.kron(kb, _EYE_FRAME)  # (P * 45, nc * 45)
+    d[: nc * FRAME_VARS, : nc * FRAME_VARS] -= g[:, rows] @ b_dense
+    schur0 = 0.5 * (d + d.T)
+    return SharedFactorisation(
+        blocks, coupling, eps, a_inv, float(np.trace(a_inv)), float(np.sum(np.log(pivots))), pivots,
+        slice(0, nc * FRAME_VARS), g, g @ g.T, schur0,
+    )
 
 
 def _scatter_future(u: np.ndarray) -> np.ndarray:
@@ -367,7 +434,6 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     cameras = _check_cameras(window, cameras)
     n_c = cameras.batch_shape[0]
     u, visible = candidate_projection_blocks(window, cameras, settings)
-    u_dense = _scatter_future(u)
     shared = factorise_shared(window, settings)
     n_p = window.num_past * FRAME_VARS
     scores = np.zeros(n_c)
@@ -375,42 +441,58 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     cond = np.zeros(n_c)
     ok = np.zeros(n_c, dtype=bool)
     if shared.a_inv.size:
-        schur = shared.schur0 + u_dense
+        mj = window.num_future * NUM_JOINTS
+        schur = np.empty((n_c,) + shared.schur0.shape)
+        schur[:] = shared.schur0
+        joints = np.arange(mj)
+        schur.reshape(n_c, mj, 3, mj, 3)[:, joints, :, joints, :] += np.moveaxis(u.reshape(n_c, mj, 3, 3), 1, 0)
         chol, info = torch.linalg.cholesky_ex(torch.from_numpy(schur))
         ok = info.numpy() == 0
-        if np.any(ok):
+        if ok.all():
+            chol_ok = chol
+        elif ok.any():
             chol_ok = chol[torch.from_numpy(ok)]
-            s_inv = torch.cholesky_inverse(chol_ok).numpy()
+        if ok.any():
             s_piv = np.diagonal(chol_ok.numpy(), axis1=-2, axis2=-1) ** 2
             cond[ok] = np.maximum(s_piv.max(-1), shared.a_pivots.max()) / np.minimum(s_piv.min(-1), shared.a_pivots.min())
-            scores[ok] = _fast_scores(window, settings, shared, s_inv, s_piv, u_dense[ok])
+            scores[ok] = _fast_scores(window, settings, shared, chol_ok, s_piv, u[ok])
     for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
-        h = shared.shared_dense.copy()
-        h[n_p:, n_p:] += u_dense[c]
+        h = shared.shared_dense
+        h[n_p:, n_p:] += _scatter_future(u[c : c + 1])[0]
         h[np.diag_indices_from(h)] -= settings.tikhonov_eps  # dense_score adds it back
         scores[c], regularised[c], cond[c] = dense_score(h, window, settings)
     return CandidateScores(scores, np.all(visible, axis=(1, 2)), regularised, cond)
 
 
-def _fast_scores(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, s_inv, s_piv, u_ok) -> np.ndarray:
-    """Scores (C_ok,) from the inverse Schur complements s_inv (C_ok, n_f, n_f) and their Cholesky pivots."""
+def _fast_scores(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, chol, s_piv, u_ok) -> np.ndarray:
+    """Scores (C_ok,) from the Cholesky factors ``chol`` (torch, (C_ok, n_f, n_f)) of the Schur complements and their pivots."""
+    import torch
+
     block, score = settings.block, settings.score
     n_p = window.num_past * FRAME_VARS
-    cols = shared.coupled
-    if block == "window":
-        if score == "trace":
-            # tr(S^-1 (I + G G^T)); G is zero outside the rows `cols`.
-            ggt = shared.g @ shared.g.T
-            return np.trace(shared.a_inv) + np.trace(s_inv, axis1=-2, axis2=-1) + np.einsum("cij,ij->c", s_inv[:, cols[:, None], cols], ggt)
-        if score == "logdet":
-            return -(shared.a_logdet + np.sum(np.log(s_piv), axis=-1))
-        h = np.broadcast_to(shared.shared_dense, u_ok.shape[:1] + shared.shared_dense.shape).copy()
-        h[:, n_p:, n_p:] += u_ok
+    if block == "window" and score == "logdet":
+        return -(shared.a_logdet + np.sum(np.log(s_piv), axis=-1))
+    if block == "window" and score == "max_eigenvalue":
+        h = np.broadcast_to(shared.shared_dense, u_ok.shape[:1] + (shared.frame_blocks.shape[0] * FRAME_VARS,) * 2).copy()
+        h[:, n_p:, n_p:] += _scatter_future(u_ok)
         return 1.0 / np.linalg.eigvalsh(h)[:, 0]
+    s_inv = torch.cholesky_inverse(chol).numpy()
+    cs = shared.coupled
+    if block == "window":  # trace: tr(A^-1) + tr(S^-1 (I + G G^T)); G is zero outside the rows `coupled`
+        return shared.a_trace + np.trace(s_inv, axis1=-2, axis2=-1) + np.einsum("cij,ij->c", s_inv[:, cs, cs], shared.ggt)
     sl = _block_slice(window, block)
     if sl.start >= n_p:
         fs = slice(sl.start - n_p, sl.stop - n_p)
         return _scalar(s_inv[:, fs, fs], score)
-    g_b = shared.g[:, sl]  # (len(cols), 45)
-    sigma = shared.a_inv[sl, sl] + np.einsum("ia,cij,jb->cab", g_b, s_inv[:, cols[:, None], cols], g_b)
+    g_b = shared.g[:, sl]  # (len(coupled), 45)
+    sigma = shared.a_inv[sl, sl] + np.einsum("ia,cij,jb->cab", g_b, s_inv[:, cs, cs], g_b)
     return _scalar(sigma, score)
+
+
+def _diag(n: int) -> tuple[np.ndarray, np.ndarray]:
+    i = np.arange(n)
+    return i, i
+
+
+_EYE_FRAME = np.eye(FRAME_VARS)
+_IN_FRONT_M = 0.1  # service.camera.in_front's default: what with_virtual_observations counts as in front
