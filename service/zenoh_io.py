@@ -118,7 +118,20 @@ class MailboxClosed(Exception):
     """The mailbox was closed while (or before) waiting on it."""
 
 
-class NewestMailbox(Generic[T]):
+class _IterateUntilClosed(Generic[T]):
+    """``async for`` over ``self.get()`` until the source raises :class:`MailboxClosed`."""
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self) -> T:
+        try:
+            return await self.get()  # type: ignore[attr-defined]
+        except MailboxClosed:
+            raise StopAsyncIteration from None
+
+
+class NewestMailbox(_IterateUntilClosed[T]):
     """A one-slot mailbox on an event loop: a new item replaces an unread one, which is counted as dropped.
 
     ``put`` must run on the loop's thread (use ``loop.call_soon_threadsafe(box.put, item)`` from
@@ -170,15 +183,6 @@ class NewestMailbox(Generic[T]):
     @property
     def closed(self) -> bool:
         return self._closed
-
-    def __aiter__(self):
-        return self
-
-    async def __anext__(self) -> T:
-        try:
-            return await self.get()
-        except MailboxClosed:
-            raise StopAsyncIteration from None
 
 
 class Subscription:
@@ -238,7 +242,7 @@ class Subscription:
         self.close()
 
 
-class MessageSubscription(Generic[T]):
+class MessageSubscription(_IterateUntilClosed[T]):
     """A :class:`Subscription` that decodes into ``message_type``, counting (not raising on) malformed samples.
 
     ``get()`` returns the next well-formed message; ``malformed`` counts the rejected samples,
@@ -292,15 +296,6 @@ class MessageSubscription(Generic[T]):
     def counters(self, kind: str) -> dict[str, int]:
         """Health counters ``{kind}.received``, ``{kind}.dropped``, ``{kind}.malformed``."""
         return {f"{kind}.received": self.received, f"{kind}.dropped": self.dropped, f"{kind}.malformed": self.malformed}
-
-    def __aiter__(self):
-        return self
-
-    async def __anext__(self) -> T:
-        try:
-            return await self.get()
-        except MailboxClosed:
-            raise StopAsyncIteration from None
 
     def close(self) -> None:
         self.raw.close()
