@@ -35,7 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--rate-hz", type=float, metavar="HZ", help="camera frame rate (default sim.rate_hz)")
     p.add_argument("--still-s", type=float, metavar="S", help="still phase before the motion starts (default sim.still_s)")
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
-    p.add_argument("--gimbal", choices=("aim", "fixed"), help="aim the camera pitch at the subject or keep it fixed")
+    p.add_argument("--gimbal", choices=("aim", "fixed", "vehicle"),
+                   help="aim the camera pitch at the subject, keep it fixed, or give the emulator a gimbal the daemon aims")
     p.add_argument("--render", action="store_true", default=None, help="also publish rendered JPEG frames")
     p.add_argument("--no-observations", dest="observations", action="store_false", default=None,
                    help="do not publish the simulated detections (a detector node makes them from the rendered frames)")
@@ -83,8 +84,11 @@ def run_sim(args: argparse.Namespace) -> int:
             from sim_bridge.emulator.mavlink_server import MavlinkServer
             from sim_bridge.emulator.vehicle import Vehicle
 
+            from sim_bridge.emulator.gimbal import GimbalModel
+
+            gimbal = GimbalModel(pitch_rad=world.fixed_pitch_rad) if world.gimbal == "vehicle" else None
             try:
-                server = MavlinkServer(Vehicle(), mavlink_url).start()
+                server = MavlinkServer(Vehicle(), mavlink_url, gimbal=gimbal).start()
             except (ValueError, OSError) as exc:
                 raise CliError(f"--mavlink {mavlink_url}: {exc}") from None
             pose_source = EmulatorPoses(server)
@@ -164,4 +168,4 @@ class EmulatorPoses:
 
         if not self.server.running:
             return None
-        return pose_from_snapshot(self.server.snapshot(), time_s=time.time())
+        return pose_from_snapshot(self.server.snapshot(), time_s=time.time(), gimbal_pitch_rad=self.server.gimbal_pitch_rad())

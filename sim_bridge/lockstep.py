@@ -70,13 +70,15 @@ class SteppableVehicle(Protocol):
         """Its state: ``position_ned_m`` (3,), ``velocity_ned_m_s`` (3,), ``yaw_rad``, ``time_s``."""
 
 
-def pose_from_snapshot(snapshot, time_s: float | None = None) -> VehiclePose:
-    """A :class:`VehiclePose` from a vehicle snapshot (``position_ned_m``, ``velocity_ned_m_s``, ``yaw_rad``)."""
+def pose_from_snapshot(snapshot, time_s: float | None = None, gimbal_pitch_rad: float | None = None) -> VehiclePose:
+    """A :class:`VehiclePose` from a vehicle snapshot (``position_ned_m``, ``velocity_ned_m_s``, ``yaw_rad``)
+    and, where the vehicle has a gimbal, its pitch."""
     return VehiclePose(
         time_s=float(snapshot.time_s if time_s is None else time_s),
         position_m=np.asarray(snapshot.position_ned_m, dtype=float),
         yaw_rad=float(snapshot.yaw_rad),
         velocity_m_s=np.asarray(snapshot.velocity_ned_m_s, dtype=float),
+        gimbal_pitch_rad=gimbal_pitch_rad,
     )
 
 

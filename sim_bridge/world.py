@@ -24,7 +24,7 @@ from service.observation import Observation
 from service.skeleton import PELVIS
 from sim_bridge.observe import ObservationNoise, simulate_observation
 
-GIMBAL_MODES = ("aim", "fixed")
+GIMBAL_MODES = ("aim", "fixed", "vehicle")
 GIMBAL_PITCH_LIMITS_RAD = (-math.pi / 2, 0.5236)
 """Range of the simulated gimbal's pitch, radians (straight down to 30 degrees up)."""
 
@@ -36,12 +36,14 @@ class WorldError(ValueError):
 @dataclass(frozen=True)
 class VehiclePose:
     """The vehicle's pose at ``time_s``: ``position_m`` (3,) NED metres, ``yaw_rad`` (0 = north, clockwise),
-    ``velocity_m_s`` (3,) NED m/s. ``time_s`` is on the clock of whoever measured it."""
+    ``velocity_m_s`` (3,) NED m/s, and ``gimbal_pitch_rad`` (positive up) when the vehicle carries a
+    gimbal that reports its pitch (None otherwise). ``time_s`` is on the clock of whoever measured it."""
 
     time_s: float
     position_m: np.ndarray
     yaw_rad: float
     velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gimbal_pitch_rad: float | None = None
 
     def __post_init__(self) -> None:
         pos = np.array(self.position_m, dtype=float)
@@ -50,6 +52,10 @@ class VehiclePose:
             raise WorldError(f"vehicle pose: position_m and velocity_m_s must have shape (3,), got {pos.shape}, {vel.shape}")
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and math.isfinite(self.yaw_rad) and math.isfinite(self.time_s)):
             raise WorldError("vehicle pose: time_s, position_m, yaw_rad and velocity_m_s must be finite")
+        if self.gimbal_pitch_rad is not None:
+            if not math.isfinite(self.gimbal_pitch_rad):
+                raise WorldError("vehicle pose: gimbal_pitch_rad must be finite")
+            object.__setattr__(self, "gimbal_pitch_rad", float(self.gimbal_pitch_rad))
         pos.setflags(write=False)
         vel.setflags(write=False)
         object.__setattr__(self, "position_m", pos)
@@ -88,8 +94,10 @@ class World:
 
     ``clip`` times are episode times (start at 0; build it with :func:`world_from_config` or
     ``clip.with_still_prefix``). ``gimbal``: "aim" points the camera's pitch at the subject's
-    pelvis (clamped to :data:`GIMBAL_PITCH_LIMITS_RAD`), "fixed" keeps ``fixed_pitch_rad``; the
-    camera's yaw is always the vehicle's. Observation noise draws from a Generator seeded with
+    pelvis (clamped to :data:`GIMBAL_PITCH_LIMITS_RAD`), "fixed" keeps ``fixed_pitch_rad``,
+    "vehicle" takes the pitch the vehicle's gimbal reports (``VehiclePose.gimbal_pitch_rad``:
+    whoever flies the vehicle aims it; ``fixed_pitch_rad`` while it reports none); the camera's
+    yaw is always the vehicle's. Observation noise draws from a Generator seeded with
     ``seed``, so an episode with the same vehicle poses is reproduced exactly.
     """
 
@@ -145,6 +153,8 @@ class World:
             forward = d[0] * math.cos(vehicle.yaw_rad) + d[1] * math.sin(vehicle.yaw_rad)
             reach = forward if forward > 1e-3 else math.hypot(d[0], d[1])
             pitch = float(np.clip(math.atan2(-d[2], reach), *GIMBAL_PITCH_LIMITS_RAD))
+        elif self.gimbal == "vehicle" and vehicle.gimbal_pitch_rad is not None:
+            pitch = vehicle.gimbal_pitch_rad
         else:
             pitch = self.fixed_pitch_rad
         return camera_pose_from_drone(vehicle.position_m, vehicle.yaw_rad, pitch, self.camera_offset_body_m), pitch

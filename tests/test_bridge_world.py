@@ -44,6 +44,18 @@ def test_aimed_gimbal_points_at_the_pelvis_and_yaw_is_the_vehicles():
     assert above.gimbal_pitch_rad == pytest.approx(-math.pi / 2)
 
 
+def test_vehicle_gimbal_mode_takes_the_pitch_the_vehicle_reports():
+    world = small_world(still_s=1.0, gimbal="vehicle")
+    aimed = world.capture(0, 0.5, VehiclePose(0.0, [0.0, 0.0, -4.0], 0.0, gimbal_pitch_rad=-0.35))
+    assert aimed.gimbal_pitch_rad == -0.35 and aimed.ground_truth.gimbal_pitch_rad == -0.35
+    axis = aimed.camera.optical_axis
+    assert math.atan2(axis[2], math.hypot(axis[0], axis[1])) == pytest.approx(0.35)  # NED down is positive: looking down
+    silent = world.capture(1, 0.5, VehiclePose(0.0, [0.0, 0.0, -4.0], 0.0))
+    assert silent.gimbal_pitch_rad == world.fixed_pitch_rad
+    with pytest.raises(WorldError, match="gimbal_pitch_rad"):
+        VehiclePose(0.0, [0.0, 0.0, 0.0], 0.0, gimbal_pitch_rad=math.inf)
+
+
 def test_observation_is_noisy_truth_and_masks_what_is_not_seen():
     world = small_world(still_s=1.0)
     facing = world.capture(0, 0.0, VehiclePose(0.0, [0.0, 0.0, -2.0], 0.0))

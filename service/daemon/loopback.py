@@ -26,7 +26,9 @@ from dataclasses import asdict, dataclass, field
 
 @dataclass(frozen=True)
 class SimSpec:
-    """What the child runs: ports, motion, still phase, seed, camera pitch (fixed, as the daemon assumes)."""
+    """What the child runs: ports, motion, still phase, seed, camera pitch (fixed, as the daemon assumes),
+    and whether the emulator carries a pitch gimbal (``gimbal``: the camera then takes its pitch,
+    which the daemon aims through MAVSDK, starting from ``gimbal_pitch_rad``)."""
 
     mavlink_port: int
     zenoh_port: int
@@ -35,6 +37,7 @@ class SimSpec:
     seed: int = 0
     rate_hz: float = 5.0
     gimbal_pitch_rad: float = -0.1
+    gimbal: bool = False
     key_prefix: str = "activemocap/drone1"
     overrides: dict = field(default_factory=dict)
 
@@ -48,6 +51,7 @@ def _child(spec: SimSpec) -> None:
     from service.messages import Keys
     from service.zenoh_io import close_quietly, open_session
     from sim_bridge.bridge import Bridge
+    from sim_bridge.emulator.gimbal import GimbalModel
     from sim_bridge.emulator.mavlink_server import MavlinkServer
     from sim_bridge.emulator.vehicle import HOLD, LAND, POSCTL, RTL, Vehicle
     from sim_bridge.lockstep import pose_from_snapshot
@@ -75,8 +79,9 @@ def _child(spec: SimSpec) -> None:
             super().publish_capture(capture)
 
     vehicle = Vehicle()
+    gimbal = GimbalModel(pitch_rad=spec.gimbal_pitch_rad) if spec.gimbal else None
     address = f"udpout://127.0.0.1:{spec.mavlink_port}"
-    server = MavlinkServer(vehicle, address).start()
+    server = MavlinkServer(vehicle, address, gimbal=gimbal).start()
     holder = {"server": server}
 
     class Poses:
@@ -86,15 +91,15 @@ def _child(spec: SimSpec) -> None:
             s = holder["server"]
             if s is None or not s.running:
                 return None
-            return pose_from_snapshot(s.snapshot(), time_s=time.time())
+            return pose_from_snapshot(s.snapshot(), time_s=time.time(), gimbal_pitch_rad=s.gimbal_pitch_rad())
 
     session = open_session(listen=[f"tcp/127.0.0.1:{spec.zenoh_port}"], mode="router")
     clip = load_clip(spec.motion, rate_hz=spec.rate_hz, still_s=spec.still_s, seed=spec.seed,
                      subject_position_m=cfg.get_key("sim.subject_position_m"),
                      subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
     world = World(clip, still_s=spec.still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
-                  noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
-                  fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
+                  noise=ObservationNoise.from_config(cfg.section("observation")),
+                  gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
     bridge = RecordingBridge(session, Keys(spec.key_prefix), world)
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
 
@@ -131,7 +136,7 @@ def _child(spec: SimSpec) -> None:
                     holder["server"] = None
                     reply = "paused"
                 elif name == "resume_vehicle":
-                    holder["server"] = MavlinkServer(vehicle, address).start()
+                    holder["server"] = MavlinkServer(vehicle, address, gimbal=gimbal).start()
                     reply = "resumed"
                 elif name == "pause_bridge":
                     publishing["on"] = False
@@ -147,7 +152,9 @@ def _child(spec: SimSpec) -> None:
                     s = holder["server"]
                     snap = s.snapshot() if s is not None else vehicle.snapshot()
                     reply = {"position_ned_m": list(snap.position_ned_m), "mode": snap.mode.name, "armed": bool(snap.armed),
-                             "landed_state": int(snap.landed_state), "time_s": float(snap.time_s)}
+                             "landed_state": int(snap.landed_state), "time_s": float(snap.time_s),
+                             "gimbal_pitch_rad": None if gimbal is None else float(gimbal.pitch_rad),
+                             "gimbal_commands": None if gimbal is None else int(gimbal.commands)}
                 elif name == "ground_truth":
                     reply = {str(k): v for k, v in truth.items()}
                 else:

@@ -4,7 +4,8 @@ Speaks as system 1, component 1 (the autopilot), what MAVSDK's action, offboard,
 param plugins use against PX4: HEARTBEAT (MAV_AUTOPILOT_PX4, MAV_TYPE_QUADROTOR, PX4
 custom_mode, SAFETY_ARMED), COMMAND_LONG / COMMAND_INT with a COMMAND_ACK for every command,
 REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, SET_POSITION_TARGET_LOCAL_NED, the PARAM protocol with
-PX4's byte-wise encoding, TIMESYNC, and the telemetry streams.
+PX4's byte-wise encoding, TIMESYNC, and the telemetry streams; optionally a pitch gimbal that it
+manages (gimbal protocol v2, :mod:`sim_bridge.emulator.gimbal`).
 
 Like PX4 SITL it sends to ``udpout://HOST:PORT`` (a client listens there with ``udpin://``) and
 replies to wherever the client's packets come from; ``udpin://HOST:PORT`` binds instead and
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from sim_bridge.emulator.gimbal import GIMBAL_COMPONENT_ID, GimbalEndpoint, GimbalModel  # noqa: E402
 from sim_bridge.emulator.params import PX4_PARAMETERS  # noqa: E402
 from sim_bridge.emulator.vehicle import (  # noqa: E402
     HOLD,
@@ -137,10 +139,12 @@ class MavlinkServer:
     ``with MavlinkServer(Vehicle(), "udpout://127.0.0.1:PORT") as server: ...`` starts it and
     stops it (joining the thread and closing the socket). ``time_scale`` > 1 runs the vehicle
     faster than the wall clock (MAVSDK's timeouts stay on the wall clock). Access the vehicle
-    from other threads only through :meth:`snapshot` or :meth:`call`.
+    from other threads only through :meth:`snapshot` or :meth:`call`. With a ``gimbal``
+    (:class:`~sim_bridge.emulator.gimbal.GimbalModel`) it is also that gimbal's manager, as PX4 is
+    of a gimbal attached to it; :meth:`gimbal_pitch_rad` reads its pitch.
     """
 
-    def __init__(self, vehicle: Vehicle, address: str, time_scale: float = 1.0, tick_hz: float = 250.0):
+    def __init__(self, vehicle: Vehicle, address: str, time_scale: float = 1.0, tick_hz: float = 250.0, gimbal: GimbalModel | None = None):
         if not (math.isfinite(time_scale) and 0.0 < time_scale <= 20.0):
             raise ValueError(f"time_scale must be in (0, 20], got {time_scale!r}")
         self.vehicle = vehicle
@@ -155,6 +159,11 @@ class MavlinkServer:
         self._peer: tuple[str, int] | None = None
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
         self._mav.robust_parsing = True
+        self.gimbal = gimbal
+        self._gimbal: GimbalEndpoint | None = None
+        if gimbal is not None:
+            device = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=GIMBAL_COMPONENT_ID)
+            self._gimbal = GimbalEndpoint(gimbal, mavlink, self._mav, self._send, device, self._send_packed(device))
         self._rates_hz = dict(DEFAULT_RATES_HZ)
         self._next_send_s: dict[int, float] = {}
         self._sent_home: tuple | None = None
@@ -210,6 +219,13 @@ class MavlinkServer:
         with self._lock:
             return self.vehicle.snapshot()
 
+    def gimbal_pitch_rad(self) -> float | None:
+        """The gimbal's current pitch (radians, positive up), or None without a gimbal."""
+        if self.gimbal is None:
+            return None
+        with self._lock:
+            return self.gimbal.pitch_rad
+
     def call(self, fn, *args, **kwargs):
         """Run ``fn(vehicle, *args, **kwargs)`` under the server's lock (e.g. to set a parameter)."""
         with self._lock:
@@ -226,6 +242,8 @@ class MavlinkServer:
                 wall_prev = wall
                 with self._lock:
                     self.vehicle.step(dt)
+                    if self.gimbal is not None:
+                        self.gimbal.step(dt)
                     self._send_due()
                 remaining = self.tick_s - (time.monotonic() - wall)
                 if remaining > 0:
@@ -266,14 +284,18 @@ class MavlinkServer:
                         self.counters["handler_errors"] += 1
                         log.warning("dropped %s: %s", msg.get_type(), exc)
 
-    def _send(self, msg) -> None:
+    def _send(self, msg, encoder=None) -> None:
         if self._peer is None or self._sock is None:
             return
         try:
-            self._sock.sendto(msg.pack(self._mav), self._peer)
+            self._sock.sendto(msg.pack(encoder or self._mav), self._peer)
         except OSError as exc:
             self.counters["send_errors"] += 1
             log.debug("sendto failed: %s", exc)
+
+    def _send_packed(self, encoder):
+        """A send function that packs with ``encoder`` (another component's sequence and ids)."""
+        return lambda msg: self._send(msg, encoder)
 
     # ------------------------------------------------------------ incoming
     def _for_us(self, msg) -> bool:
@@ -299,6 +321,7 @@ class MavlinkServer:
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "GIMBAL_MANAGER_SET_ATTITUDE": self._on_gimbal_attitude,
         }.get(kind)
         if handler is None:
             self.counters[f"ignored_{kind}"] += 1
@@ -353,6 +376,9 @@ class MavlinkServer:
             return None
         if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(p[0], p[1])
+        if c == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW and self._gimbal is not None:
+            params = p + [msg.param5, msg.param6, msg.param7] if msg.get_type() == "COMMAND_LONG" else p + [msg.x, msg.y, msg.z]
+            return self._gimbal.pitch_yaw_command(params, (msg.get_srcSystem(), msg.get_srcComponent()))
         if c == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             if not (math.isfinite(p[1]) and 0 < p[1] <= 20):
                 return CommandResult(Result.DENIED, "speed out of range")
@@ -361,6 +387,10 @@ class MavlinkServer:
         return CommandResult(Result.UNSUPPORTED, f"command {c} not emulated")
 
     def _request_message(self, msg_id: int) -> CommandResult:
+        if self._gimbal is not None:
+            answered = self._gimbal.request_message(msg_id, self.vehicle.time_s)
+            if answered is not None:
+                return answered
         senders = {
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._send_home,
@@ -413,6 +443,12 @@ class MavlinkServer:
             return
         self.counters["setpoints"] += 1
         self.vehicle.set_offboard_setpoint(setpoint)
+
+    def _on_gimbal_attitude(self, msg) -> None:
+        if self._gimbal is None or not self._gimbal.set_attitude(msg):
+            self.counters["rejected_gimbal_setpoints"] += 1
+            return
+        self.counters["gimbal_setpoints"] += 1
 
     def _param_value(self, name: str) -> None:
         spec = PX4_PARAMETERS[name]
@@ -491,6 +527,8 @@ class MavlinkServer:
             self._statustext(text.severity, text.text)
         if snap.home_ned_m is not None and snap.home_ned_m != self._sent_home:
             self._send_home()
+        if self._gimbal is not None:
+            self._gimbal.send_due(now)
         for msg_id, rate in self._rates_hz.items():
             if rate <= 0.0:
                 continue
