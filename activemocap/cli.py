@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    from service.threads import limit_numeric_threads
+
+    limit_numeric_threads(1)  # small-matrix numerics only lose from threads (service/threads.py)
     try:
         return int(args.func(args) or 0)
     except CliError as exc:

@@ -19,6 +19,10 @@ for _module in ("cv2", "sim_bridge.emulator.mavlink_server", "threadpoolctl"):
     except ImportError:
         pass
 
+from service.threads import limit_numeric_threads  # noqa: E402
+
+limit_numeric_threads(1)  # as every entry point does (service/threads.py); also before the snapshots
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = (REPO_ROOT / ".." / "shared").resolve()
 SHARED_DATA = SHARED_DIR / "data"
