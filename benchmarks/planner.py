@@ -2,8 +2,12 @@
 
 Wall-clock (``decision_ms_*``) and process CPU time (``cpu_ms_*``, less sensitive to other load on
 a shared machine) are both reported. A decision = forecast of the M future poses + scoring every candidate camera (the exact
-Hessian's trace over the whole window, the default). ``decision_ms`` excludes the MAP solve;
-``decision_with_map_ms`` adds the fuser's window update (the MAP solve) that precedes it.
+Hessian's trace over the whole window, the default), timed the same way for the fast and the
+reference scorer; building the candidate cameras (the flight model's job, shared by both) is
+timed apart (``candidate_cameras_ms_median``), and the fast path's split into forecast and
+scoring is given. One warm-up decision (first calls into torch/LAPACK) is not counted.
+``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
+MAP solve) that precedes it.
 
 Settings: flight (k=6 observed frames, M=3 forecast, 9 candidates, each a camera per future
 frame along a straight 3-step path) and teleport (k=2, M=1, 18 candidates on the 7 m ring).
@@ -72,22 +76,31 @@ def states(k: int, m: int, decisions: int, seed: int = 0):
 def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, reference_decisions: int) -> dict:
     settings = PlannerSettings(past_frames=k, future_frames=m)
     fast_ms, ref_ms, map_ms_all, agree, fast_cpu_ms, ref_cpu_ms = [], [], [], [], [], []
+    forecast_ms, score_ms, cameras_ms = [], [], []
     max_rel = 0.0
-    for i, (result, map_ms, drone) in enumerate(states(k, m, decisions)):
-        if i >= decisions:
+    for i, (result, map_ms, drone) in enumerate(states(k, m, decisions + 1)):
+        if i > decisions:
             break
         t0, c0 = time.perf_counter(), time.process_time()
         window = forecast_window(result.window, result.poses_m, settings)
+        t1, c1 = time.perf_counter(), time.process_time()
         subject = window.poses_m[window.num_past, PELVIS]
         if name == "teleport":
             cams = ring_candidates(subject, 7.0, n_candidates).cameras
         else:
             cams = flight_cameras(drone, subject, m)
+        t2, c2 = time.perf_counter(), time.process_time()
         fast = score_decision(window, cams, settings)
-        fast_ms.append((time.perf_counter() - t0) * 1e3)
-        fast_cpu_ms.append((time.process_time() - c0) * 1e3)
+        t3, c3 = time.perf_counter(), time.process_time()
+        if i == 0:
+            continue  # warm-up (first calls into torch/LAPACK), not counted
+        fast_ms.append(((t1 - t0) + (t3 - t2)) * 1e3)
+        fast_cpu_ms.append(((c1 - c0) + (c3 - c2)) * 1e3)
+        forecast_ms.append((t1 - t0) * 1e3)
+        score_ms.append((t3 - t2) * 1e3)
+        cameras_ms.append((t2 - t1) * 1e3)
         map_ms_all.append(map_ms)
-        if i < reference_decisions:
+        if len(ref_ms) < reference_decisions:
             t0, c0 = time.perf_counter(), time.process_time()
             window_r = forecast_window(result.window, result.poses_m, settings)
             ref = score_decision(window_r, cams, settings, reference=True)
@@ -101,7 +114,10 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
     return {
         "past_frames": k, "future_frames": m, "candidates": n_candidates,
         "fast": {"decision_ms_median": float(np.median(fast_a)), "decision_ms_p99": float(np.percentile(fast_a, 99)),
-                 "cpu_ms_median": float(np.median(fast_c)), "cpu_ms_p99": float(np.percentile(fast_c, 99)), "samples": int(fast_a.size)},
+                 "cpu_ms_median": float(np.median(fast_c)), "cpu_ms_p99": float(np.percentile(fast_c, 99)),
+                 "forecast_ms_median": float(np.median(forecast_ms)), "score_ms_median": float(np.median(score_ms)),
+                 "samples": int(fast_a.size)},
+        "candidate_cameras_ms_median": float(np.median(cameras_ms)),
         "fast_with_map": {"decision_ms_median": float(np.median(with_map)), "decision_ms_p99": float(np.percentile(with_map, 99)),
                           "map_solve_ms_median": float(np.median(map_a))},
         "reference": {"decision_ms_median": float(np.median(ref_a)), "decision_ms_p99": float(np.percentile(ref_a, 99)),

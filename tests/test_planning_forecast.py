@@ -46,3 +46,31 @@ def test_bad_inputs_name_the_field():
         forecast_poses(np.full((2, 15, 3), np.nan), bone_lengths(_T_POSE), 1)
     with pytest.raises(InputError, match="num_future"):
         forecast_poses(_T_POSE[None], bone_lengths(_T_POSE), 0)
+
+
+def _forecast_energy(future_flat, past, lengths, m, wa=1.0, wb=1.0):
+    z = np.concatenate([past[-2:], future_flat.reshape(m, 15, 3)])
+    acc = z[2:] - 2.0 * z[1:-1] + z[:-2]
+    from service.skeleton import BONES
+
+    v = z[2:, BONES[:, 0]] - z[2:, BONES[:, 1]]
+    d = np.sqrt(np.sum(v * v, axis=-1) + 1e-12)
+    return wa * np.sum(acc**2) + wb * np.sum((d - lengths) ** 2)
+
+
+@pytest.mark.parametrize(("m", "tolerance_m"), [(1, 1e-5), (3, 1e-5), (3, 1e-9)])
+def test_converges_to_a_minimum_of_the_forecast_energy(m, tolerance_m):
+    """A walking-like state with swinging limbs: the result is stationary to the tolerance (central differences), below the start."""
+    from service.planning.forecast import ForecastSettings
+
+    rng = np.random.default_rng(m)
+    lengths = bone_lengths(_T_POSE)
+    step = np.array([0.25, 0.05, 0.0]) + rng.normal(scale=0.08, size=(15, 3))  # per-joint velocity, limbs out of step
+    past = np.stack([_T_POSE, _T_POSE + step])
+    future = forecast_poses(past, lengths, m, ForecastSettings(tolerance_m=tolerance_m))
+    x = future.reshape(-1)
+    h = 1e-6
+    grad = np.array([(_forecast_energy(x + h * e, past, lengths, m) - _forecast_energy(x - h * e, past, lengths, m)) / (2 * h) for e in np.eye(x.size)])
+    start = (past[-1] + step * np.arange(1, m + 1)[:, None, None]).reshape(-1)
+    assert np.max(np.abs(grad)) < max(10.0 * tolerance_m, 1e-8)  # |grad| ~ |H step| with the last step below the tolerance
+    assert _forecast_energy(x, past, lengths, m) < _forecast_energy(start, past, lengths, m)

@@ -51,6 +51,42 @@ def test_reference_function_matches_fast_with_m2_and_order2():
     assert np.allclose(fast.condition_estimate, ref.condition_estimate, rtol=1e-6)
 
 
+@pytest.mark.parametrize(("k", "m", "order"), [(2, 3, 1), (3, 2, 1), (2, 2, 2)])
+def test_fast_equals_reference_several_future_frames(k, m, order):
+    """Frame-by-frame path (order 1: M > 1, middle frame past or future) and dense Schur path (order 2), every block x score."""
+    window, cams = random_state(10 + k + m + order, k=k, m=m, num_candidates=3)
+    weights = EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=order)
+    hessians = reference_hessians(window, cams, UncertaintySettings(weights=weights))
+    visible = visible_candidates(window, cams)
+    for block in BLOCKS:
+        for score in SCORES:
+            settings = UncertaintySettings(weights=weights, block=block, score=score)
+            ref = scores_from_hessians(hessians, window, visible, settings)
+            fast = score_candidates(window, cams, settings)
+            assert _rel(fast.scores, ref.scores) <= 1e-6, (block, score)
+            assert int(np.argmin(fast.scores)) == int(np.argmin(ref.scores)), (block, score)
+            assert np.allclose(fast.condition_estimate, ref.condition_estimate, rtol=1e-6), (block, score)
+            assert not fast.regularised.any()
+
+
+def test_candidate_blocks_equal_the_hessian_modules():
+    """The fused per-candidate projection blocks equal projection_gauss_newton_blocks with the virtual visibility."""
+    from service.camera import in_front, in_image, project
+    from service.fusion.energy import term_scales
+    from service.planning.hessian import projection_gauss_newton_blocks
+    from service.planning.uncertainty import candidate_projection_blocks
+
+    window, cams = random_state(11, k=2, m=2, num_candidates=5)
+    settings = UncertaintySettings(visibility_margin_px=40.0)
+    u, visible = candidate_projection_blocks(window, cams, settings)
+    future = np.broadcast_to(window.poses_m[window.future_frames], (5, 2, 15, 3))
+    expected_visible = in_front(future, cams) & in_image(project(future, cams, window.data.intrinsics), window.data.intrinsics, 40.0)
+    a_p = term_scales(settings.weights, window.num_frames).projection
+    expected = projection_gauss_newton_blocks(future, cams, window.data.intrinsics, expected_visible.astype(float), a_p)
+    assert np.array_equal(visible, expected_visible)
+    assert np.allclose(u, expected, rtol=1e-12, atol=1e-15 * np.abs(expected).max())
+
+
 @pytest.mark.slow
 def test_fast_equals_reference_flight_size():
     window, cams = random_state(3, k=6, m=3, num_candidates=3)

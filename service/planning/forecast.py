@@ -10,14 +10,16 @@ first) make the minimiser a constant-velocity continuation; the bone term keeps 
 their calibrated lengths. With one observed frame there is no velocity, and the forecast is
 the last pose (bones corrected).
 
-Solved by damped Newton (Levenberg-Marquardt with the exact bone curvature, Cholesky solves)
-from the constant-velocity extrapolation with its bones rescaled to length; the problem is small
-(45*M variables) and converges in a few iterations (typically 3 for M = 1 and 5 for M = 3 at
-5 Hz walking; Gauss-Newton alone converges only linearly here: the residuals stay nonzero).
+Start: the constant-velocity extrapolation with its bones rescaled to length, then a few cheap
+local-global sweeps (:func:`_local_global`). Solved by damped Newton (Levenberg-Marquardt with
+the exact bone curvature, Cholesky solves); the problem is small (45*M variables) and converges
+in a few iterations (typically 2 for M = 1 and 4 to 5 for M = 3 at 5 Hz walking; Gauss-Newton
+alone converges only linearly here: the residuals stay nonzero).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +73,16 @@ def _second_difference(num_past: int, num_future: int) -> tuple[np.ndarray, np.n
     return d[:, :num_past], d[:, num_past:]
 
 
+@functools.lru_cache(maxsize=16)
+def _operators(num_past: int, num_future: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The second-difference operator's past and future parts and ``kron(D_f^T D_f, I_45)`` (read-only, cached)."""
+    d_past, d_future = _second_difference(num_past, num_future)
+    h = np.kron(d_future.T @ d_future, np.eye(FRAME_VARS))
+    for a in (d_past, d_future, h):
+        a.setflags(write=False)
+    return d_past, d_future, h
+
+
 def forecast_poses(past_poses_m, bone_lengths_m, num_future: int, settings: ForecastSettings = ForecastSettings()) -> np.ndarray:
     """Future poses (M, 15, 3) NED metres continuing past poses (k, 15, 3) (oldest first) with bones (14,)."""
     past = checked_array("past_poses_m", past_poses_m, (None, NUM_JOINTS, 3))
@@ -82,7 +94,7 @@ def forecast_poses(past_poses_m, bone_lengths_m, num_future: int, settings: Fore
     past = past[-2:]
     k, m = past.shape[0], num_future
     velocity = past[-1] - past[-2] if k == 2 else np.zeros_like(past[-1])
-    y0 = _with_bone_lengths(past[-1] + velocity * np.arange(1, m + 1)[:, None, None], bones)
+    y0 = _local_global(past[-1] + velocity * np.arange(1, m + 1)[:, None, None], past, bones, settings, _LOCAL_GLOBAL_ITERATIONS)
     out = _solve(y0, past, bones, settings)
     if not np.all(np.isfinite(out)):
         raise FloatingPointError("forecast_poses: the solver produced non-finite poses")
@@ -94,18 +106,18 @@ class _ForecastProblem:
 
     def __init__(self, past: np.ndarray, bones: np.ndarray, num_future: int, settings: ForecastSettings) -> None:
         k, m = past.shape[0], num_future
-        d_past, d_future = _second_difference(k, m)
+        d_past, d_future, h_acc_unit = _operators(k, m)
         self.m, self.bones = m, bones
         self.wa, self.wb = settings.acceleration_weight, settings.bone_weight
         self.d_future = d_future
         self.acc_const = d_past @ past.reshape(k, FRAME_VARS)  # (rows, 45): r_acc = d_future @ Y + acc_const
-        self.h_acc = self.wa * np.kron(d_future.T @ d_future, np.eye(FRAME_VARS))
+        self.h_acc = self.wa * h_acc_unit
         self.frames = np.arange(m)
 
     def cost(self, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """Cost at y (M, 15, 3), with the bone vectors (M, 14, 3), lengths and residuals (M, 14) for the derivatives."""
         r_acc = self.d_future @ y.reshape(self.m, FRAME_VARS) + self.acc_const
-        v = y[:, BONES[:, 0], :] - y[:, BONES[:, 1], :]
+        v = INCIDENCE @ y  # (M, 14, 3) bone vectors
         length = np.sqrt(np.einsum("mbi,mbi->mb", v, v) + BONE_EPS_M2)
         r_b = length - self.bones
         return self.wa * float(np.vdot(r_acc, r_acc)) + self.wb * float(np.vdot(r_b, r_b)), r_acc, v, length
@@ -114,11 +126,12 @@ class _ForecastProblem:
         """Gradient (45 M,) and Hessian (45 M, 45 M) at the point whose cost() gave these terms."""
         g_bone = _INCIDENCE_T @ ((self.wb * (length - self.bones) / length)[..., None] * v)  # (M, 15, 3)
         grad = self.wa * (self.d_future.T @ r_acc).reshape(-1) + g_bone.reshape(-1)
-        hess = self.h_acc.copy()
         # The exact bone curvature (half of it, like grad), so the solve converges quadratically.
-        hess.reshape(self.m, FRAME_VARS, self.m, FRAME_VARS)[self.frames, :, self.frames, :] += bone_hessian_blocks_from_vectors(
-            v, length, self.bones, 0.5 * self.wb
-        )
+        hb = bone_hessian_blocks_from_vectors(v, length, self.bones, 0.5 * self.wb)
+        if self.m == 1:
+            return grad, self.h_acc + hb[0]
+        hess = self.h_acc.copy()
+        hess.reshape(self.m, FRAME_VARS, self.m, FRAME_VARS)[self.frames, :, self.frames, :] += hb
         return grad, hess
 
 
@@ -133,6 +146,49 @@ def _with_bone_lengths(poses_m: np.ndarray, bones: np.ndarray) -> np.ndarray:
     norm = np.sqrt(np.einsum("mbi,mbi->mb", v, v))
     scale = np.where(norm > 1e-9, bones / np.maximum(norm, 1e-300), 1.0)
     return poses_m[:, PELVIS : PELVIS + 1, :] + _PATH @ (scale[..., None] * v)
+
+
+_LOCAL_GLOBAL_ITERATIONS = 8
+"""Local-global sweeps before Newton: they halve the Newton iterations for M = 1 (4 -> 2) at a tenth of their cost."""
+
+
+@functools.lru_cache(maxsize=16)
+def _local_global_matrix(num_past: int, num_future: int, wa: float, wb: float) -> np.ndarray | None:
+    """Inverse (15 M, 15 M) of ``wa kron(D_f^T D_f, I_15) + wb kron(I_M, E^T E)``, or None where it is singular."""
+    _, d_future, _ = _operators(num_past, num_future)
+    a = wa * np.kron(d_future.T @ d_future, np.eye(NUM_JOINTS)) + wb * np.kron(np.eye(num_future), INCIDENCE.T @ INCIDENCE)
+    if np.linalg.matrix_rank(a) < a.shape[0]:
+        return None  # one past frame (no acceleration on the first future frame) or no acceleration weight
+    inv = np.linalg.inv(a)
+    inv.setflags(write=False)
+    return inv
+
+
+def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings, iterations: int) -> np.ndarray:
+    """A few local-global (ARAP-style) sweeps from y (M, 15, 3): a cheap way closer to the minimum before Newton.
+
+    Where the sweeps do not apply (see :func:`_local_global_matrix`) the start is y with its bones
+    rescaled to length (the sweeps only use y's bone directions, which that rescaling keeps).
+
+    With unit bone directions u as extra variables, ``|v_b| - L_b`` becomes ``|v_b - L_b u_b|`` at the
+    best u (u = v / |v|): fixing u the energy is quadratic in Y with a constant matrix (prefactored,
+    the same for x, y, z), fixing Y the best u is the normalised bone. Each sweep lowers the
+    energy but converges only linearly, so Newton finishes (and decides convergence).
+    """
+    m, k = y.shape[0], past.shape[0]
+    wa, wb = settings.acceleration_weight, settings.bone_weight
+    inv = _local_global_matrix(k, m, wa, wb) if iterations > 0 else None
+    if inv is None:
+        return _with_bone_lengths(y, bones)
+    d_past, d_future, _ = _operators(k, m)
+    acc_rhs = -wa * np.tensordot(d_future.T @ d_past, past, axes=([1], [0]))  # (M, 15, 3): -wa D_f^T (D_p P)
+    wl = wb * bones[:, None]
+    for _ in range(iterations):
+        v = INCIDENCE @ y
+        norm = np.sqrt(np.einsum("mbi,mbi->mb", v, v))
+        u = v / np.maximum(norm, 1e-12)[..., None]
+        y = (inv @ (acc_rhs + _INCIDENCE_T @ (wl * u)).reshape(m * NUM_JOINTS, 3)).reshape(m, NUM_JOINTS, 3)
+    return y
 
 
 def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:

@@ -58,9 +58,8 @@ __all__ = [
 _INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
-_INCIDENCE_OUTER = _INCIDENCE[:, :, None] * _INCIDENCE[:, None, :]  # (14, 15, 15): e_b e_b^T
-_INCIDENCE_OUTER_FLAT = np.ascontiguousarray(_INCIDENCE_OUTER.reshape(NUM_BONES, NUM_JOINTS * NUM_JOINTS).T)  # (225, 14)
 INCIDENCE = _INCIDENCE
+"""Bone-joint incidence (14, 15): +1 at a bone's first joint, -1 at its second (``v_b = INCIDENCE[b] @ X``)."""
 _LIFT_PATTERN = np.zeros((NUM_JOINTS, NUM_JOINTS, NUM_JOINTS))  # per joint j: (e_j - e_pelvis)(e_j - e_pelvis)^T
 for _j in range(NUM_JOINTS):
     if _j != PELVIS:
@@ -69,7 +68,11 @@ for _j in range(NUM_JOINTS):
         _LIFT_PATTERN[_j] = np.outer(_e, _e)
 _LIFT_PATTERN = _LIFT_PATTERN.reshape(NUM_JOINTS, NUM_JOINTS * NUM_JOINTS)
 _JOINT_DIAGONAL = np.arange(NUM_JOINTS) * (NUM_JOINTS + 1)  # flat indices of (j, j) in a 15 x 15 matrix
-"""Bone-joint incidence (14, 15): +1 at a bone's first joint, -1 at its second (``v_b = INCIDENCE[b] @ X``)."""
+_EYE3_SPLIT = np.eye(3)[:, None, :]  # broadcasts (F, 15, 1, 15, 1) to (F, 15, 3, 15, 3)
+JOINT_BLOCK_INDEX = (
+    (np.arange(NUM_JOINTS)[:, None, None] * 3 + np.arange(3)[:, None]) * FRAME_VARS + np.arange(NUM_JOINTS)[:, None, None] * 3 + np.arange(3)
+).reshape(-1)
+"""Flat indices (135,) into a (45, 45) frame block of each joint's (3, 3) diagonal block, in (joint, row, col) order."""
 
 
 def projection_gauss_newton_blocks(points_m, camera: CameraPose, intrinsics: Intrinsics, confidence, scale: float) -> np.ndarray:
@@ -84,28 +87,35 @@ def projection_gauss_newton_blocks(points_m, camera: CameraPose, intrinsics: Int
 
 
 def projection_hessian_blocks(points_m, camera: CameraPose, intrinsics: Intrinsics, keypoints_px, confidence, scale: float) -> np.ndarray:
-    """Exact projection-term Hessian per joint (..., J, 3, 3), residual curvature included."""
+    """Exact projection-term Hessian per joint (..., J, 3, 3), residual curvature included.
+
+    Both parts are formed in the camera frame, ``M = a^T a + sum_k r_k d2Pi_k/dp2`` with
+    ``a = dPi/dp`` (2x3), and rotated once: ``2 a_p c R M R^T``.
+    """
     points = np.asarray(points_m, dtype=float)
-    gn = projection_gauss_newton_blocks(points, camera, intrinsics, confidence, scale)
     pc = world_to_camera(points, camera)
     x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
     clamped = z < MIN_DEPTH_M
     zc = np.maximum(z, MIN_DEPTH_M)
     f = intrinsics.focal_px
-    residual = np.stack([f * x / zc + intrinsics.cx_px, f * y / zc + intrinsics.cy_px], -1) - np.asarray(keypoints_px, dtype=float)
-    # sum_k r_k d2Pi_k/dp2 in the camera frame: symmetric with entries at (x,z), (y,z), (z,z).
-    ru, rv = residual[..., 0], residual[..., 1]
+    kp = np.asarray(keypoints_px, dtype=float)
+    g = f / zc
+    ru = g * x + intrinsics.cx_px - kp[..., 0]
+    rv = g * y + intrinsics.cy_px - kp[..., 1]
+    # dPi/dp = [[g, 0, a02], [0, g, a12]]; sum_k r_k d2Pi_k/dp2 has entries at (x,z), (y,z), (z,z). Zero where clamped.
+    a02 = np.where(clamped, 0.0, -g * x / zc)
+    a12 = np.where(clamped, 0.0, -g * y / zc)
     hxz = np.where(clamped, 0.0, -f * ru / zc**2)
     hyz = np.where(clamped, 0.0, -f * rv / zc**2)
     hzz = np.where(clamped, 0.0, 2.0 * f * (ru * x + rv * y) / zc**3)
-    hc = np.zeros(points.shape[:-1] + (3, 3))
-    hc[..., 0, 2] = hc[..., 2, 0] = hxz
-    hc[..., 1, 2] = hc[..., 2, 1] = hyz
-    hc[..., 2, 2] = hzz
+    m = np.zeros(points.shape[:-1] + (3, 3))
+    m[..., 0, 0] = m[..., 1, 1] = g * g
+    m[..., 0, 2] = m[..., 2, 0] = g * a02 + hxz
+    m[..., 1, 2] = m[..., 2, 1] = g * a12 + hyz
+    m[..., 2, 2] = a02 * a02 + a12 * a12 + hzz
     rot = camera.rotation[..., None, :, :]
-    curvature = rot @ hc @ np.swapaxes(rot, -1, -2)
     c = 2.0 * scale * np.asarray(confidence, dtype=float)
-    return gn + c[..., None, None] * curvature
+    return c[..., None, None] * (rot @ m @ np.swapaxes(rot, -1, -2))
 
 
 def lift_hessian_blocks(lift_confidence, scale: float) -> np.ndarray:
@@ -131,27 +141,30 @@ def bone_hessian_blocks(poses_m, bone_lengths_m, scale: float) -> np.ndarray:
 
 
 def bone_hessian_blocks_from_vectors(bone_vectors_m, lengths_m, bone_lengths_m, scale: float) -> np.ndarray:
-    """:func:`bone_hessian_blocks` (F, 45, 45) from the bone vectors (F, 14, 3) and their eps-lengths (F, 14)."""
-    return _bone_joint_blocks(bone_vectors_m, lengths_m, bone_lengths_m, scale).transpose(0, 1, 3, 2, 4).reshape(-1, FRAME_VARS, FRAME_VARS)
+    """:func:`bone_hessian_blocks` (F, 45, 45) from the bone vectors (F, 14, 3) and their eps-lengths (F, 14).
+
+    ``H_v = 2 a_b (L / d^3 v v^T + (1 - L / d) I)`` per bone, so the frame block is
+    ``W^T diag(2 a_b L / d^3) W + (E^T diag(2 a_b (1 - L / d)) E) kron I_3`` with E the incidence
+    (14, 15) and W (14, 45) its rows times the bone vectors: two small matrix products.
+    """
+    outer, scalar = _bone_parts(np.asarray(bone_vectors_m, dtype=float), np.asarray(lengths_m, dtype=float), bone_lengths_m, scale)
+    return outer + _kron_eye3(scalar)
 
 
-def _bone_joint_blocks(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> np.ndarray:
-    """Bone-term Hessian as joint blocks (F, 15, 15, 3, 3): ``sum_b (e_b e_b^T) kron H_v,b``, one contraction over the bones."""
-    vv = v[..., :, None] * v[..., None, :]
-    inv_d = 1.0 / d[..., None, None]
-    dev = d[..., None, None] - np.asarray(bone_lengths_m, dtype=float)[:, None, None]
-    hv = 2.0 * scale * (vv * inv_d**2 + dev * (np.eye(3) * inv_d - vv * inv_d**3))  # (F, 14, 3, 3)
+def _bone_parts(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bone Hessian's v v^T part (F, 45, 45) and its scalar-per-joint-pair part (F, 15, 15) (see above)."""
+    ratio = np.asarray(bone_lengths_m, dtype=float) / d  # L / d, (F, 14)
     n = v.shape[0]
-    return (_INCIDENCE_OUTER_FLAT @ hv.reshape(n, NUM_BONES, 9)).reshape(n, NUM_JOINTS, NUM_JOINTS, 3, 3)
+    w = (_INCIDENCE[None, :, :, None] * v[:, :, None, :]).reshape(n, NUM_BONES, FRAME_VARS)
+    outer = np.swapaxes(w * (2.0 * scale * ratio / (d * d))[..., None], -1, -2) @ w
+    scalar = (_INCIDENCE.T * (2.0 * scale * (1.0 - ratio))[:, None, :]) @ _INCIDENCE
+    return outer, scalar
 
 
-def _scatter_joint_blocks(blocks: np.ndarray) -> np.ndarray:
-    """(..., 15, 3, 3) per-joint blocks -> (..., 45, 45) block-diagonal matrices."""
-    lead = blocks.shape[:-3]
-    out = np.zeros(lead + (NUM_JOINTS, 3, NUM_JOINTS, 3))
-    joints = np.arange(NUM_JOINTS)
-    out[..., joints, :, joints, :] = np.moveaxis(blocks, -3, 0)
-    return out.reshape(lead + (FRAME_VARS, FRAME_VARS))
+def _kron_eye3(scalar: np.ndarray) -> np.ndarray:
+    """(F, 15, 15) -> (F, 45, 45): each entry times I_3."""
+    n = scalar.shape[0]
+    return (scalar[:, :, None, :, None] * _EYE3_SPLIT).reshape(n, FRAME_VARS, FRAME_VARS)
 
 
 def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, projection_frames=None) -> np.ndarray:
@@ -177,20 +190,20 @@ def frame_blocks_from_parts(
     """Diagonal blocks (F, 45, 45) from their parts: bone (poses (F, 15, 3), lengths (14,)), lift (confidences (F, 15)),
     smoothness (``K[f, f]`` (F,)) and the projection blocks (P, 15, 3, 3) of the frames ``projection_frames`` (P,).
 
-    Assembled as joint blocks (F, 15, 15, 3, 3): the lift and smoothness parts are scalar per joint
-    pair (times I_3), so they are one small matrix product, and one transpose makes the result.
+    The lift, smoothness and part of the bone terms are scalar per joint pair (times I_3) and are
+    summed as (F, 15, 15) matrices before one Kronecker expansion.
     """
     poses = np.asarray(poses_m, dtype=float)
     n = poses.shape[0]
-    v = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]
-    h = _bone_joint_blocks(v, np.sqrt(np.einsum("fbi,fbi->fb", v, v) + BONE_EPS_M2), bone_lengths_m, scales.bone)
-    scalar = (2.0 * scales.lift * np.asarray(lift_confidence, dtype=float)) @ _LIFT_PATTERN  # (F, 225)
-    scalar[:, _JOINT_DIAGONAL] += np.asarray(coupling_diagonal, dtype=float)[:, None]
-    h += scalar.reshape(n, NUM_JOINTS, NUM_JOINTS)[..., None, None] * np.eye(3)
+    v = _INCIDENCE @ poses  # (F, 14, 3) bone vectors
+    h, scalar = _bone_parts(v, np.sqrt(np.einsum("fbi,fbi->fb", v, v) + BONE_EPS_M2), bone_lengths_m, scales.bone)
+    scalar += ((2.0 * scales.lift * np.asarray(lift_confidence, dtype=float)) @ _LIFT_PATTERN).reshape(n, NUM_JOINTS, NUM_JOINTS)
+    scalar.reshape(n, -1)[:, _JOINT_DIAGONAL] += np.asarray(coupling_diagonal, dtype=float)[:, None]
+    h += _kron_eye3(scalar)
     if projection_blocks is not None:
-        joints = np.arange(NUM_JOINTS)
-        h[np.asarray(projection_frames)[:, None], joints, joints] += projection_blocks
-    return h.transpose(0, 1, 3, 2, 4).reshape(n, FRAME_VARS, FRAME_VARS)
+        frames = np.asarray(projection_frames)
+        h.reshape(n, -1)[frames[:, None], JOINT_BLOCK_INDEX] += np.asarray(projection_blocks).reshape(frames.size, -1)
+    return h
 
 
 def smoothness_coupling(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> np.ndarray:

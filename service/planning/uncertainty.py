@@ -41,6 +41,10 @@ Two implementations with identical results (tests: 1e-6 relative):
       logdet(H_c)     = logdet(A) + logdet(S_c)
 
   A is factorised once per decision; S_c is factorised for all candidates at once (batched).
+  With first-difference smoothness (the decision default) H_c is block tridiagonal over frames
+  with ``K[i, i+1] I_45`` couplings, and A and S_c are factorised and inverted frame by frame
+  (:mod:`service.planning.blocktri`: the same pivots as the dense Cholesky, diagonal blocks of
+  the inverse by Takahashi's recursion); other orders use dense A and S_c.
   The whole-window largest eigenvalue needs ``eigvalsh`` of every full H_c (slower; batched too).
 """
 
@@ -54,6 +58,7 @@ from service.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
 from service.fusion.window import WindowData, with_virtual_observations
 from service.observation import InputError, checked_array
+from service.planning import blocktri
 from service.planning import hessian as hz
 from service.skeleton import NUM_JOINTS
 
@@ -302,7 +307,7 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     intr = window.data.intrinsics
     future = window.poses_m[window.num_past :]
     rot = cameras.rotation  # (C, M, 3, 3), R_world_from_camera: its columns are the camera axes
-    pc = np.einsum("cmji,cmnj->cmni", rot, future[None] - cameras.position_m[:, :, None, :])  # (C, M, 15, 3)
+    pc = (future[None] - cameras.position_m[:, :, None, :]) @ rot  # (C, M, 15, 3): R^T (X - C) per joint
     z = pc[..., 2]
     zc = np.maximum(z, MIN_DEPTH_M)
     f = intr.focal_px
@@ -350,9 +355,7 @@ class SharedFactorisation:
     @property
     def shared_dense(self) -> np.ndarray:
         """The regularised candidate-independent Hessian (n, n), dense (the slow paths only)."""
-        h = hz.assemble_dense(self.frame_blocks, self.coupling)
-        h[np.diag_indices_from(h)] += self.tikhonov_eps
-        return h
+        return _shared_dense(self.frame_blocks, self.coupling, self.tikhonov_eps)
 
 
 def _banded(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
@@ -364,20 +367,14 @@ def _banded(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
     return h.reshape(n * FRAME_VARS, n * FRAME_VARS)
 
 
-def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> SharedFactorisation:
-    """Factorise the candidate-independent Hessian once per decision.
+def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal blocks (F, 45, 45) and frame coupling K (F, F) of the candidate-independent Hessian (no eps).
 
     Built from arrays (no intermediate window): past frames with their projection, lift, bone
     and smoothness terms; future frames with the virtual lift (confidence 1, as
-    :func:`with_virtual_observations` sets it), bone and smoothness terms. The past block A is
-    factorised densely (LAPACK Cholesky + inverse); the smoothness couples it to the future
-    only through ``K[p, f] I_45`` between the last past and first future frames, so the Schur
-    correction and G are small products with those rows of A^-1.
+    :func:`with_virtual_observations` sets it), bone and smoothness terms.
     """
-    import torch
-
     data, k, n = window.data, window.num_past, window.num_frames
-    eps = settings.tikhonov_eps
     scales = term_scales(settings.weights, n, data.num_anchor_frames)
     coupling = hz.smoothness_coupling(settings.weights, n, data.num_anchor_frames)
     past = np.arange(k)
@@ -386,6 +383,24 @@ def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> S
     )
     lift_conf = np.concatenate([data.lift_confidence[:k], np.ones((n - k, NUM_JOINTS))])
     blocks = hz.frame_blocks_from_parts(window.poses_m, data.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, past)
+    return blocks, coupling
+
+
+def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> SharedFactorisation:
+    """Factorise the candidate-independent Hessian once per decision, densely (any smoothness order).
+
+    The past block A is factorised densely (LAPACK Cholesky + inverse); the smoothness couples it to the future
+    only through ``K[p, f] I_45`` between the last past and first future frames, so the Schur
+    correction and G are small products with those rows of A^-1.
+    """
+    return _factorise_dense(window, settings, *shared_frame_blocks(window, settings))
+
+
+def _factorise_dense(window: PlanningWindow, settings: UncertaintySettings, blocks: np.ndarray, coupling: np.ndarray) -> SharedFactorisation:
+    import torch
+
+    k = window.num_past
+    eps = settings.tikhonov_eps
     a = _banded(blocks[:k], coupling[:k, :k])
     a[_diag(a.shape[0])] += eps
     d = _banded(blocks[k:], coupling[k:, k:])
@@ -426,16 +441,35 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     """Fast scores, equal to :func:`score_candidates_reference`: shared factorisation + batched Schur complements.
 
     ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate.
-    The batched Cholesky factorisations and inverses use torch's LAPACK bindings (numpy has no
-    batched triangular inverse); everything else is numpy.
+    With first-difference smoothness (the decision default) the window Hessian is block
+    tridiagonal over frames with ``K[i, i+1] I_45`` couplings, and both the past block and the
+    candidates' Schur complements are factorised and inverted frame by frame
+    (:mod:`service.planning.blocktri`); otherwise the past block and the Schur complements are
+    dense. The Cholesky factorisations and inverses use torch's LAPACK bindings (batched over
+    candidates); everything else is numpy.
     """
+    cameras = _check_cameras(window, cameras)
+    u, visible = candidate_projection_blocks(window, cameras, settings)
+    blocks, coupling = shared_frame_blocks(window, settings)
+    if np.all(np.triu(coupling, 2) == 0.0):
+        scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
+    else:
+        scores, regularised, cond = _scores_dense(window, settings, _factorise_dense(window, settings, blocks, coupling), u)
+    return CandidateScores(scores, np.all(visible, axis=(1, 2)), regularised, cond)
+
+
+def _dense_candidate(window: PlanningWindow, settings: UncertaintySettings, shared_dense: np.ndarray, u_c: np.ndarray) -> tuple[float, bool, float]:
+    """One candidate through :func:`dense_score` (its Hessian is not positive definite: the eigenvalue clamp)."""
+    h = _with_candidate(shared_dense, window, u_c)
+    h[np.diag_indices_from(h)] -= settings.tikhonov_eps  # dense_score adds it back
+    return dense_score(h, window, settings)
+
+
+def _scores_dense(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, u: np.ndarray):
+    """Scores, regularised flags and condition estimates (C,) through dense Schur complements (any smoothness order)."""
     import torch
 
-    cameras = _check_cameras(window, cameras)
-    n_c = cameras.batch_shape[0]
-    u, visible = candidate_projection_blocks(window, cameras, settings)
-    shared = factorise_shared(window, settings)
-    n_p = window.num_past * FRAME_VARS
+    n_c = u.shape[0]
     scores = np.zeros(n_c)
     regularised = np.zeros(n_c, dtype=bool)
     cond = np.zeros(n_c)
@@ -448,20 +482,94 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
         schur.reshape(n_c, mj, 3, mj, 3)[:, joints, :, joints, :] += np.moveaxis(u.reshape(n_c, mj, 3, 3), 1, 0)
         chol, info = torch.linalg.cholesky_ex(torch.from_numpy(schur))
         ok = info.numpy() == 0
-        if ok.all():
-            chol_ok = chol
-        elif ok.any():
-            chol_ok = chol[torch.from_numpy(ok)]
         if ok.any():
+            chol_ok = chol if ok.all() else chol[torch.from_numpy(ok)]
             s_piv = np.diagonal(chol_ok.numpy(), axis1=-2, axis2=-1) ** 2
             cond[ok] = np.maximum(s_piv.max(-1), shared.a_pivots.max()) / np.minimum(s_piv.min(-1), shared.a_pivots.min())
             scores[ok] = _fast_scores(window, settings, shared, chol_ok, s_piv, u[ok])
-    for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
-        h = shared.shared_dense
-        h[n_p:, n_p:] += _scatter_future(u[c : c + 1])[0]
-        h[np.diag_indices_from(h)] -= settings.tikhonov_eps  # dense_score adds it back
-        scores[c], regularised[c], cond[c] = dense_score(h, window, settings)
-    return CandidateScores(scores, np.all(visible, axis=(1, 2)), regularised, cond)
+    if not ok.all():
+        dense = shared.shared_dense
+        for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
+            scores[c], regularised[c], cond[c] = _dense_candidate(window, settings, dense, u[c])
+    return scores, regularised, cond
+
+
+def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, blocks: np.ndarray, coupling: np.ndarray, u: np.ndarray):
+    """Scores, regularised flags and condition estimates (C,) when K is tridiagonal (first differences), frame by frame.
+
+    Past block A (frames 0..k-1): factorised once, with the diagonal blocks of A^-1 and its last
+    block column C_m = A^-1[m, k-1]. The only coupling to the future is beta I between frames
+    k-1 and k (beta = K[k-1, k]), so the candidates' Schur complements are block tridiagonal
+    with first block T_k + U_c,k - beta^2 A^-1[k-1, k-1], and with G_m = beta C_m^T::
+
+        tr(H_c^-1)  = tr(A^-1) + sum_f tr(S^-1[f, f]) + beta^2 <S^-1[0, 0], sum_m C_m^T C_m>
+        Sigma_c[m, m] = A^-1[m, m] + beta^2 C_m S^-1[0, 0] C_m^T   (m a past frame)
+    """
+    n_c, m_f = u.shape[:2]
+    k = window.num_past
+    eps = settings.tikhonov_eps
+    eye = eps * _EYE_FRAME
+    scores = np.zeros(n_c)
+    regularised = np.zeros(n_c, dtype=bool)
+    cond = np.zeros(n_c)
+    past = blocktri.factorise(blocks[:k] + eye, np.diagonal(coupling[:k, :k], 1))
+    ok = np.zeros(n_c, dtype=bool)
+    if past.ok:
+        a_sigma, a_column = blocktri.selected_inverse(past, last_column=True)
+        beta = coupling[k - 1, k]
+        first = blocks[k:] + eye
+        first[0] -= beta**2 * a_sigma[k - 1]
+        t = np.empty((n_c, m_f, FRAME_VARS * FRAME_VARS))
+        t[:] = first.reshape(m_f, -1)
+        t[:, :, hz.JOINT_BLOCK_INDEX] += u.reshape(n_c, m_f, -1)  # U_c: a 3x3 block per joint on the diagonal
+        t = t.reshape(n_c, m_f, FRAME_VARS, FRAME_VARS)
+        future = blocktri.factorise(t, np.diagonal(coupling[k:, k:], 1))
+        ok = future.ok
+        cond = np.maximum(future.pivots.max(-1), past.pivots.max()) / np.minimum(future.pivots.min(-1), past.pivots.min())
+        block, score = settings.block, settings.score
+        if block == "window" and score == "logdet":
+            scores = -(past.logdet + future.logdet)
+        elif block == "window" and score == "max_eigenvalue":
+            dense = _shared_dense(blocks, coupling, eps)
+            for c in np.flatnonzero(ok):
+                scores[c] = 1.0 / np.linalg.eigvalsh(_with_candidate(dense, window, u[c]))[0]
+        else:
+            s_sigma, _ = blocktri.selected_inverse(future)
+            if block == "window":
+                flat_column = a_column.reshape(k * FRAME_VARS, FRAME_VARS)
+                ctc = flat_column.T @ flat_column  # sum_m C_m^T C_m
+                scores = (
+                    np.trace(a_sigma, axis1=-2, axis2=-1).sum()
+                    + np.trace(s_sigma, axis1=-2, axis2=-1).sum(-1)
+                    + beta**2 * (s_sigma[:, 0].reshape(n_c, -1) @ ctc.reshape(-1))
+                )
+            else:
+                frame = k if block == "first_future" else middle_frame_index(window.num_frames)
+                if frame >= k:
+                    scores = _scalar(s_sigma[:, frame - k], score)
+                else:
+                    c_m = a_column[frame]
+                    scores = _scalar(a_sigma[frame] + beta**2 * (c_m @ s_sigma[:, 0] @ c_m.T), score)
+        scores = np.where(ok, scores, 0.0)
+        cond = np.where(ok, cond, 0.0)
+    if not ok.all():
+        dense = _shared_dense(blocks, coupling, eps)
+        for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
+            scores[c], regularised[c], cond[c] = _dense_candidate(window, settings, dense, u[c])
+    return scores, regularised, cond
+
+
+def _shared_dense(blocks: np.ndarray, coupling: np.ndarray, eps: float) -> np.ndarray:
+    h = hz.assemble_dense(blocks, coupling)
+    h[np.diag_indices_from(h)] += eps
+    return h
+
+
+def _with_candidate(shared_dense: np.ndarray, window: PlanningWindow, u_c: np.ndarray) -> np.ndarray:
+    h = shared_dense.copy()
+    n_p = window.num_past * FRAME_VARS
+    h[n_p:, n_p:] += _scatter_future(u_c[None])[0]
+    return h
 
 
 def _fast_scores(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, chol, s_piv, u_ok) -> np.ndarray:

@@ -1,0 +1,117 @@
+"""Cholesky and selected inversion of block-tridiagonal SPD matrices whose off-diagonal blocks are scalar x I.
+
+The decision Hessian with first-difference smoothness has this shape over frames: a dense
+(45, 45) block per frame and ``K[i, i+1] I_45`` between neighbouring frames. Eliminating frame
+by frame (the block Cholesky in frame order),
+
+    P_0 = T_0,    P_i = T_i - beta_{i-1}^2 P_{i-1}^-1,    L_ii = chol(P_i),
+
+gives exactly the pivots of the dense Cholesky (the diagonal of L_ii) and
+``logdet = sum_i logdet P_i``. The diagonal blocks of the inverse follow backwards
+(Takahashi's recursion, specialised to scalar couplings)::
+
+    Sigma_{n-1,n-1} = P_{n-1}^-1,
+    Sigma_ii        = P_i^-1 + beta_i^2 P_i^-1 Sigma_{i+1,i+1} P_i^-1,
+    Sigma_{i,n-1}   = -beta_i P_i^-1 Sigma_{i+1,n-1}            (the last block column).
+
+A few (b, b) products per frame replace a dense (n b)^3 factorisation and inverse, and every
+step is batched over leading dimensions (the candidates). Pure numerics; the LAPACK calls go
+through torch (batched Cholesky and triangular solves).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["BlockTridiagonalFactor", "factorise", "selected_inverse"]
+
+
+@dataclass(frozen=True)
+class BlockTridiagonalFactor:
+    """The frame-by-frame factorisation of a batch (...,) of block-tridiagonal matrices (n blocks of size b).
+
+    * ``ok`` (...,) bool: positive definite (every P_i had a Cholesky factor). Where False the
+      other fields of that batch entry are meaningless (finite placeholders).
+    * ``pivots`` (..., n b): squared diagonal of the Cholesky factor, in frame order.
+    * ``logdet`` (...,): log-determinant.
+    * ``p_inv`` (..., n, b, b): P_i^-1; ``couplings`` (n - 1,): the beta_i.
+    """
+
+    ok: np.ndarray
+    pivots: np.ndarray
+    logdet: np.ndarray
+    p_inv: np.ndarray
+    couplings: np.ndarray
+
+
+def factorise(diagonal_blocks: np.ndarray, couplings: np.ndarray) -> BlockTridiagonalFactor:
+    """Factorise matrices with diagonal blocks (..., n, b, b) and off-diagonal blocks ``couplings[i] I`` on (i, i+1), (i+1, i)."""
+    import torch
+
+    t = np.asarray(diagonal_blocks, dtype=float)
+    beta = np.asarray(couplings, dtype=float).reshape(-1)
+    n, b = t.shape[-3], t.shape[-1]
+    if beta.shape != (n - 1,):
+        raise ValueError(f"blocktri: expected {n - 1} couplings for {n} blocks, got {beta.shape}")
+    lead = t.shape[:-3]
+    ok = np.ones(lead, dtype=bool)
+    pivots = np.empty(lead + (n, b))
+    p_inv = np.empty_like(t)
+    eye = _eye(b)
+    p = np.ascontiguousarray(t[..., 0, :, :])
+    for i in range(n):
+        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
+        if bool(info.any()):
+            good = np.asarray(info.numpy() == 0)
+            ok &= good
+            # Failed entries continue on the identity so that nothing non-finite appears; they are flagged.
+            chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)
+        pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
+        inv = _inverse_from_cholesky(chol, eye).numpy()
+        p_inv[..., i, :, :] = inv
+        if i + 1 < n:
+            p = t[..., i + 1, :, :] - beta[i] ** 2 * inv
+    pivots *= pivots
+    pivots = pivots.reshape(lead + (n * b,))
+    return BlockTridiagonalFactor(ok, pivots, np.sum(np.log(pivots), axis=-1), p_inv, beta)
+
+
+@functools.lru_cache(maxsize=4)
+def _eye(size: int):
+    import torch
+
+    return torch.eye(size, dtype=torch.float64)
+
+
+def _inverse_from_cholesky(chol, eye):
+    """P^-1 = L^-T L^-1 from the factor L (torch, (..., b, b)): one triangular solve and one product.
+
+    At these sizes this is ~3x faster than LAPACK's potri (torch.cholesky_inverse).
+    """
+    import torch
+
+    x = torch.linalg.solve_triangular(chol, eye.expand(chol.shape), upper=False)
+    return x.mT @ x
+
+
+def selected_inverse(factor: BlockTridiagonalFactor, last_column: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Diagonal blocks (..., n, b, b) of the inverse and, if asked, its last block column Sigma_{i, n-1} (..., n, b, b)."""
+    p_inv, beta = factor.p_inv, factor.couplings
+    n = p_inv.shape[-3]
+    sigma = np.empty_like(p_inv)
+    sigma[..., n - 1, :, :] = p_inv[..., n - 1, :, :]
+    column = None
+    if last_column:
+        column = np.empty_like(p_inv)
+        column[..., n - 1, :, :] = p_inv[..., n - 1, :, :]
+    for i in range(n - 2, -1, -1):
+        pi = p_inv[..., i, :, :]
+        x = pi @ sigma[..., i + 1, :, :]
+        s = pi + beta[i] ** 2 * (x @ pi)
+        sigma[..., i, :, :] = 0.5 * (s + np.swapaxes(s, -1, -2))
+        if last_column:
+            column[..., i, :, :] = -beta[i] * (pi @ column[..., i + 1, :, :])
+    return sigma, column
