@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import os
 import socket
 import tempfile
+import time
 from pathlib import Path
 
 
@@ -75,6 +77,15 @@ def main() -> None:
     })
     settings = DaemonSettings.from_config(cfg)
     holder, peak = {}, {"rss": 0}
+    gc_pauses_ms, gc_start = [], [0.0]
+
+    def on_gc(phase, info):  # garbage-collector pauses of the daemon's process (the event loop's thread)
+        if phase == "start":
+            gc_start[0] = time.perf_counter()
+        else:
+            gc_pauses_ms.append((info["generation"], 1e3 * (time.perf_counter() - gc_start[0]), time.time()))
+
+    gc.callbacks.append(on_gc)
 
     async def flight():
         async def sample_memory():
@@ -97,6 +108,10 @@ def main() -> None:
     lat = daemon.frame_to_setpoint_latencies_s() * 1e3
     gaps = daemon.streamer.gaps_s() * 1e3
     pipeline = np.array([d.timings_ms["total"] for d in result.decisions])
+    stages = {stage: np.array([d.timings_ms[stage] for d in result.decisions])
+              for stage in ("fuse", "forecast", "score", "choose")} if result.decisions else {}
+    received = list(daemon.frame_received_s.values())
+    capture_gc = [(g, ms) for g, ms, at in gc_pauses_ms if received and received[0] <= at <= received[-1] + 1.0]
     breakdown = {name: {"p50": float(np.percentile(v * 1e3, 50)), "p99": float(np.percentile(v * 1e3, 99)),
                         "max": float(v.max() * 1e3)} for name, v in daemon.latency_breakdown_s().items() if v.size}
     print(json.dumps({
@@ -107,9 +122,13 @@ def main() -> None:
                        "max": float(lat.max()) if lat.size else None, "samples": int(lat.size)},
         "latency_breakdown_ms": breakdown,
         "pipeline_ms_in_worker": {"p50": float(np.percentile(pipeline, 50)) if pipeline.size else None,
-                                  "p99": float(np.percentile(pipeline, 99)) if pipeline.size else None},
+                                  "p99": float(np.percentile(pipeline, 99)) if pipeline.size else None,
+                                  "stages_p50_p99": {stage: [float(np.percentile(v, 50)), float(np.percentile(v, 99))]
+                                                     for stage, v in stages.items()}},
         "setpoint_gap_ms": {"p50": float(np.percentile(gaps, 50)) if gaps.size else None,
                             "max": float(gaps.max()) if gaps.size else None},
+        "daemon_gc_pauses_during_capture": {"count_by_generation": [sum(1 for g, _ in capture_gc if g == k) for k in range(3)],
+                                            "max_ms": max((ms for _, ms in capture_gc), default=0.0)},
         "resident_memory_mb": {"daemon_plus_worker_peak": peak["rss"] / 2**20},
         "observations_skipped_by_planner": result.counters.get("observation.skipped_by_planner", 0),
         "cpu_count": os.cpu_count(),

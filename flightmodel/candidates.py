@@ -12,11 +12,15 @@ spherical coordinates about the pelvis (azimuth psi, elevation theta above the p
 * the target is pelvis + R * (cos theta' cos psi', cos theta' sin psi', -sin theta') (NED):
   on the sphere, at the candidate's elevation, so the distance error is corrected too;
 * the centre candidate aims at the point of the sphere on the ray pelvis -> drone;
-* the sphere is centred on the pelvis predicted one control step ahead (``predicted_pelvis_m[0]``);
-* the command has ground speed top_speed and moves the drone along the unit vector from the drone
-  to the target *relative to the subject* (the subject's forecast velocity added); the centre's
-  is the velocity that reaches its target in one control step (capped at ``center_speed_m_s``):
-  it keeps the viewpoint relative to a moving subject and corrects the distance.
+* the sphere's centre moves with the pelvis' forecast *horizontal* displacement over one control
+  step (``predicted_pelvis_m[0]``), the angles stay those about the current pelvis: the steps are
+  relative to the subject; its vertical bob is not followed (it integrated into the altitude);
+* the command has ground speed top_speed and moves the drone *relative to the subject* (the
+  subject's forecast horizontal velocity added) straight at the target from where the drone coasts to in
+  one control step (its velocity cannot turn at once: steering from the current point lagged,
+  and an orbit drifted ~0.6 m outwards); the centre's command is the velocity that reaches its
+  target in one control step (capped at ``center_speed_m_s``): it keeps the viewpoint relative
+  to a moving subject and corrects the distance.
 
 All candidates thus stay at the target radius: a walking subject does not bring a hovering
 drone closer (a closer camera is more accurate, which would bias the policy comparison).
@@ -126,10 +130,16 @@ _MAX_AZIMUTH_STEP_RAD = 0.5
 _MAX_ELEVATION_RAD = 1.4
 
 
-def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Target points (C, 3) on the sphere and unit directions (C, 3) from the drone to them (zero where they coincide)."""
+def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, centre_m=None) -> tuple[np.ndarray, np.ndarray]:
+    """Target points (C, 3) on the sphere and unit directions (C, 3) from the drone to them (zero where they coincide).
+
+    The steps are taken in the drone's spherical coordinates about ``pelvis_m`` (3,); the sphere
+    is centred on ``centre_m`` (3,) (default: the pelvis), e.g. where the pelvis will be one step on,
+    so the centre candidate keeps the drone's bearing and elevation relative to a moving subject.
+    """
     drone = np.asarray(drone_position_m, dtype=float)
     pelvis = np.asarray(pelvis_m, dtype=float)
+    centre = pelvis if centre_m is None else np.asarray(centre_m, dtype=float)
     d = drone - pelvis
     dist = float(np.linalg.norm(d))
     if not np.isfinite(dist) or dist < 1e-6:
@@ -145,7 +155,7 @@ def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings) -
     new_azimuth = azimuth + d_azimuth
     unit = np.stack([np.cos(new_elevation) * np.cos(new_azimuth), np.cos(new_elevation) * np.sin(new_azimuth),
                      -np.sin(new_elevation)], axis=1)
-    targets = pelvis + radius * unit
+    targets = centre + radius * unit
     delta = targets - drone
     norm = np.linalg.norm(delta, axis=1, keepdims=True)
     directions = np.where(norm > 1e-9, delta / np.maximum(norm, 1e-12), 0.0)
@@ -172,11 +182,12 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
     pelvis_future = np.broadcast_to(np.asarray(pelvis_m, float), (n, 3)) if predicted_pelvis_m is None else np.asarray(predicted_pelvis_m, float)
     if pelvis_future.shape != (n, 3) or not np.all(np.isfinite(pelvis_future)):
         raise ValueError(f"candidates: predicted_pelvis_m must be a finite ({n}, 3) array, got shape {pelvis_future.shape}")
-    # The sphere is centred on the pelvis one control step ahead: where the subject will be when the command has acted.
-    targets, _ = candidate_targets(drone, pelvis_future[0], settings)
-    subject_velocity = (pelvis_future[0] - np.asarray(pelvis_m, float)) / params.dt_s
-    # Steer from where the drone coasts to (relative to the subject) in one control step: its
-    # velocity cannot turn at once, so aiming from the current point lags and an orbit drifts outwards.
+    # The sphere moves to where the subject will be when the command has acted, horizontally only:
+    # following the pelvis' vertical bob (or the forecast's noise in it) would integrate into the altitude.
+    shift = (pelvis_future[0] - np.asarray(pelvis_m, float)) * np.array([1.0, 1.0, 0.0])
+    targets, _ = candidate_targets(drone, pelvis_m, settings, centre_m=np.asarray(pelvis_m, float) + shift)
+    subject_velocity = shift / params.dt_s
+    # Steer from where the drone coasts to (relative to the subject) in one control step.
     coast = drone + (np.asarray(drone_velocity_m_s, float) - subject_velocity) * params.dt_s
     delta = targets - coast
     norm = np.linalg.norm(delta, axis=1, keepdims=True)

@@ -21,6 +21,7 @@ mediapipe pins numpy<2 and protobuf<5, so it lives in the detector's own environ
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -35,6 +36,9 @@ POSE_GRAPH = "mediapipe/modules/pose_landmark/pose_landmark_cpu.binarypb"
 """The pose graph inside the mediapipe wheel, relative to its site-packages folder."""
 LANDMARK_INFERENCE_NODE = "poselandmarkbyroicpu__inferencecalculator__poselandmarkbyroicpu__InferenceCalculator"
 """The node of the expanded graph that runs pose_landmark_full.tflite (named in profiles)."""
+PROFILE_BIN_US = 250
+PROFILE_BINS = 800
+"""The profiler's run-time histogram: 0.25 ms bins up to 200 ms (longer calls fall in the last bin)."""
 
 
 def _require_mediapipe():
@@ -54,7 +58,9 @@ def pose_graph_config(threads: int = 1, profile_dir: str | Path | None = None):
 
     ``threads`` sizes MediaPipe's default executor and every XNNPACK delegate (the person detector's
     and the landmark network's). ``profile_dir``: also switch on MediaPipe's graph profiler, which
-    writes per-calculator run times there when the graph closes (see :func:`read_profile`).
+    writes per-calculator run times there when the graph closes (see :func:`read_profile`); the
+    profiler deadlocks a one-thread executor (mediapipe 0.10.21), so a profiled graph's executor
+    gets at least 2 threads (XNNPACK keeps ``threads``).
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise BackendError(f"threads: expected a whole number >= 1, got {threads!r}")
@@ -73,10 +79,15 @@ def pose_graph_config(threads: int = 1, profile_dir: str | Path | None = None):
     raw.num_threads = threads
     if profile_dir is not None:
         Path(profile_dir).mkdir(parents=True, exist_ok=True)
-        raw.profiler_config.enable_profiler = True
-        raw.profiler_config.trace_enabled = True
-        raw.profiler_config.trace_log_path = str(profile_dir).rstrip("/") + "/"
-        raw.profiler_config.trace_log_count = 1
+        raw.num_threads = max(threads, 2)
+        profiler = raw.profiler_config
+        profiler.enable_profiler = True
+        profiler.trace_enabled = True
+        profiler.trace_log_path = str(profile_dir).rstrip("/") + "/"
+        profiler.trace_log_count = 1
+        profiler.trace_log_interval_count = 1_000_000
+        profiler.histogram_interval_size_usec = PROFILE_BIN_US
+        profiler.num_histogram_intervals = PROFILE_BINS
     validated = validated_graph_config.ValidatedGraphConfig()
     validated.initialize(graph_config=raw)  # expands the subgraphs, so the inference nodes can be reached
     graph = calculator_pb2.CalculatorGraphConfig()
@@ -100,10 +111,21 @@ def pose_graph_config(threads: int = 1, profile_dir: str | Path | None = None):
     return graph
 
 
-def read_profile(profile_dir: str | Path) -> dict[str, tuple[int, float]]:
-    """Node name -> (calls, mean wall time per call in ms) from the profile a closed graph wrote to ``profile_dir``."""
-    from collections import defaultdict
+@dataclass(frozen=True)
+class CalculatorTime:
+    """One calculator's run times in a MediaPipe profile: calls, mean and median wall time per call, ms.
 
+    The median comes from the profiler's histogram (0.25 ms bins), so the first call, which also
+    loads the model, does not move it as it moves the mean.
+    """
+
+    calls: int
+    mean_ms: float
+    median_ms: float
+
+
+def read_profile(profile_dir: str | Path) -> dict[str, CalculatorTime]:
+    """Node name -> :class:`CalculatorTime`, from the profile a closed graph wrote to ``profile_dir``."""
     from mediapipe.framework import calculator_profile_pb2
 
     files = sorted(Path(profile_dir).glob("*.binarypb"), key=lambda p: p.stat().st_mtime)
@@ -111,12 +133,20 @@ def read_profile(profile_dir: str | Path) -> dict[str, tuple[int, float]]:
         raise FileNotFoundError(f"no MediaPipe profile (*.binarypb) in {profile_dir}")
     profile = calculator_profile_pb2.GraphProfile()
     profile.ParseFromString(files[-1].read_bytes())
-    total_us: dict[str, int] = defaultdict(int)
-    calls: dict[str, int] = defaultdict(int)
+    total_us: dict[str, int] = {}
+    histogram: dict[str, np.ndarray] = {}
     for calculator in profile.calculator_profiles:  # one entry per calculator per logging interval
-        total_us[calculator.name] += calculator.process_runtime.total
-        calls[calculator.name] += sum(calculator.process_runtime.count)
-    return {name: (calls[name], total_us[name] / calls[name] / 1e3) for name in total_us if calls[name]}
+        counts = np.zeros(PROFILE_BINS, dtype=np.int64)
+        counts[: len(calculator.process_runtime.count)] = calculator.process_runtime.count
+        total_us[calculator.name] = total_us.get(calculator.name, 0) + calculator.process_runtime.total
+        histogram[calculator.name] = histogram.get(calculator.name, 0) + counts
+    out = {}
+    for name, counts in histogram.items():
+        calls = int(counts.sum())
+        if calls:
+            median_bin = int(np.searchsorted(np.cumsum(counts), (calls + 1) / 2))
+            out[name] = CalculatorTime(calls, total_us[name] / calls / 1e3, (median_bin + 0.5) * PROFILE_BIN_US / 1e3)
+    return out
 
 
 def pose_solution(
@@ -157,6 +187,30 @@ def pose_solution(
     )
 
 
+def estimate_from_result(result, width_px: int, height_px: int) -> PoseEstimate:
+    """MediaPipe's ``process()`` result for a ``width_px`` x ``height_px`` image -> :class:`PoseEstimate`.
+
+    Nothing found, or landmarks that are not 33 finite ones, give :meth:`PoseEstimate.nothing`;
+    world landmarks that are not usable give no lift.
+    """
+    if result.pose_landmarks is None:
+        return PoseEstimate.nothing(width_px, height_px)
+    image_lm = np.array([(p.x, p.y, p.visibility) for p in result.pose_landmarks.landmark], dtype=float)
+    if image_lm.shape != (BLAZEPOSE_33.num_source_joints, 3) or not np.all(np.isfinite(image_lm)):
+        return PoseEstimate.nothing(width_px, height_px)
+    pixels = image_lm[:, :2] * (width_px, height_px)
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= width_px) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= height_px)
+    visibility = np.where(inside, np.clip(image_lm[:, 2], 0.0, 1.0), 0.0)
+    keypoints = BLAZEPOSE_33.map_points(pixels)
+    confidence = BLAZEPOSE_33.map_confidence(visibility)
+    lift = lift_conf = None
+    if result.pose_world_landmarks is not None:
+        world = np.array([(p.x, p.y, p.z) for p in result.pose_world_landmarks.landmark], dtype=float)
+        if world.shape == (BLAZEPOSE_33.num_source_joints, 3) and np.all(np.isfinite(world)):
+            lift, lift_conf = lift_from_mediapipe_world(world, np.clip(image_lm[:, 2], 0.0, 1.0))
+    return PoseEstimate(keypoints, confidence, lift, lift_conf)
+
+
 class MediaPipeBackend:
     """BlazePose full (33 landmarks) mapped to the 15 joints, with the world landmarks as the lift.
 
@@ -195,6 +249,11 @@ class MediaPipeBackend:
             profile_dir=profile_dir or None,
         )
 
+    @property
+    def graph(self):
+        """The MediaPipe graph this backend runs (a SolutionBase: ``process({"image": rgb})``), None once closed."""
+        return self._pose
+
     def estimate(self, image_bgr: np.ndarray) -> PoseEstimate:
         image = check_image(image_bgr)
         return self.estimate_rgb(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
@@ -204,24 +263,7 @@ class MediaPipeBackend:
         image = check_image(image_rgb)
         if self._pose is None:
             raise BackendError("backend mediapipe: already closed")
-        height, width = image.shape[:2]
-        result = self._pose.process({"image": image})
-        if result.pose_landmarks is None:
-            return PoseEstimate.nothing(width, height)
-        image_lm = np.array([(p.x, p.y, p.visibility) for p in result.pose_landmarks.landmark], dtype=float)
-        if image_lm.shape != (BLAZEPOSE_33.num_source_joints, 3) or not np.all(np.isfinite(image_lm)):
-            return PoseEstimate.nothing(width, height)
-        pixels = image_lm[:, :2] * (width, height)
-        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= width) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= height)
-        visibility = np.where(inside, np.clip(image_lm[:, 2], 0.0, 1.0), 0.0)
-        keypoints = BLAZEPOSE_33.map_points(pixels)
-        confidence = BLAZEPOSE_33.map_confidence(visibility)
-        lift = lift_conf = None
-        if result.pose_world_landmarks is not None:
-            world = np.array([(p.x, p.y, p.z) for p in result.pose_world_landmarks.landmark], dtype=float)
-            if world.shape == (BLAZEPOSE_33.num_source_joints, 3) and np.all(np.isfinite(world)):
-                lift, lift_conf = lift_from_mediapipe_world(world, np.clip(image_lm[:, 2], 0.0, 1.0))
-        return PoseEstimate(keypoints, confidence, lift, lift_conf)
+        return estimate_from_result(self._pose.process({"image": image}), image.shape[1], image.shape[0])
 
     def close(self) -> None:
         if self._pose is not None:

@@ -18,7 +18,10 @@ start=$(date +%s)
 "$venv/bin/python" -m pip install --quiet \
     "mediapipe==0.10.21" "numpy>=1.26,<2" "eclipse-zenoh>=1.0,<2" \
     "onnxruntime>=1.17" "rosbags>=0.10" \
-    "scikit-image>=0.22" "pytest>=8" "pytest-timeout>=2.2" "hypothesis>=6.100"
+    "scikit-image>=0.22" "pytest>=8" "pytest-timeout>=2.2" "hypothesis>=6.100" "threadpoolctl>=3.1"
+# benchmarks/detect.py times the bare landmark network with LiteRT (the floor outside MediaPipe);
+# the benchmark skips that figure without it, nothing else imports it. Same numpy/protobuf pins.
+"$venv/bin/python" -m pip install --quiet "ai-edge-litert>=2.0" "numpy>=1.26,<2" "protobuf<5"
 "$venv/bin/python" -m pip install --quiet --no-deps -e "$repo"
 "$venv/bin/python" - <<'PY'
 import cv2, mediapipe, numpy, zenoh

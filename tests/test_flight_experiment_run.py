@@ -48,6 +48,12 @@ def test_tiny_experiment_through_the_daemon_writes_results_tables_and_plots(tmp_
     rot = np.array(episodes["rotation-cw"]["trajectory"]["drone_m"]) - np.array(episodes["rotation-cw"]["trajectory"]["pelvis_m"])
     bearing = np.unwrap(np.arctan2(rot[:, 1], rot[:, 0]))
     assert abs(bearing[-1] - bearing[0]) > 0.3
+    # ... at its height (sideways candidates keep the elevation; great-circle steps sank ~0.6 m in 20 frames)
+    # and at the target radius around the walking subject (the candidates move relative to it)
+    rot_pelvis = np.array(episodes["rotation-cw"]["trajectory"]["pelvis_m"])
+    start_height_m = 2.0 + rot_pelvis[0, 2]  # the start viewpoint's 2 m altitude above the pelvis (NED down < 0)
+    assert np.all(np.abs(-rot[:, 2] - start_height_m) < 0.3)
+    assert abs(np.linalg.norm(rot, axis=1).mean() - 7.0) < 0.4
     tables = (out / "tables.md").read_text()
     assert "Ours (Active)" in tables and "Constant rotation (CW)" in tables and "| walk |" in tables
     png = out / "trajectories_walk.png"

@@ -67,7 +67,7 @@ def test_candidates_near_sphere_inside_band_and_facing_pelvis(mode):
     assert cands.commanded_velocity_m_s.shape == (9, 3)
     speeds = np.linalg.norm(cands.commanded_velocity_m_s, axis=1)
     np.testing.assert_allclose(speeds[1:], 4.0)
-    assert speeds[0] <= 0.1 + 1e-9
+    assert speeds[0] <= 1e-9  # on the sphere around a standing subject: the centre holds the viewpoint
     dist = np.linalg.norm(cands.positions_m - PELVIS, axis=-1)
     assert np.all(np.abs(dist - 7.0) < 0.35)
     alt = -cands.positions_m[..., 2]
@@ -119,3 +119,38 @@ def test_predicted_pelvis_is_faced_and_bad_input_rejected():
         flight_candidates(drone, np.zeros(3), np.zeros(3), PELVIS, FlightModelParams(), mode="random")
     with pytest.raises(ValueError, match="pelvis"):
         flight_candidates(PELVIS, np.zeros(3), np.zeros(3), PELVIS, FlightModelParams())
+
+
+def test_candidates_move_relative_to_a_walking_subject():
+    drone = _drone_on_sphere(0.0, 2.0)
+    params = FlightModelParams()
+    walking = np.array([0.0, 1.0, 0.0])  # east at 1 m/s
+    bob = np.array([0.0, 0.0, -0.04])  # the forecast pelvis also rises 4 cm per step
+    future = PELVIS + (walking * params.dt_s + bob) * np.arange(1, 4)[:, None]
+    cands = flight_candidates(drone, np.zeros(3), np.zeros(3), PELVIS, params, predicted_pelvis_m=future)
+    # the sphere moves with the pelvis' horizontal displacement over one control step, not with its bob
+    np.testing.assert_allclose(np.linalg.norm(cands.target_m - (PELVIS + walking * params.dt_s), axis=1), 7.0, atol=1e-9)
+    for side in ("left", "right"):
+        assert cands.target_m[CANDIDATE_NAMES.index(side), 2] == pytest.approx(drone[2], abs=1e-9)
+    centre = cands.commanded_velocity_m_s[0]
+    np.testing.assert_allclose(centre, walking, atol=0.05)  # holding the viewpoint = following the subject
+    moving = cands.commanded_velocity_m_s[1:]
+    np.testing.assert_allclose(np.linalg.norm(moving, axis=1), params.top_speed_m_s)
+    # relative to the subject, each moves straight at its target (seen from where the drone coasts to)
+    coast = drone - walking * params.dt_s
+    relative = moving - walking
+    np.testing.assert_allclose(np.cross(relative, cands.target_m[1:] - coast), 0.0, atol=1e-9)
+    assert np.all(np.einsum("ij,ij->i", relative, cands.target_m[1:] - coast) > 0)
+
+
+def test_steering_leads_a_drone_that_already_orbits():
+    drone = _drone_on_sphere(0.0, 2.0)
+    radial = (drone - PELVIS) / np.linalg.norm(drone - PELVIS)
+    tangent = np.cross([0.0, 0.0, 1.0], radial)
+    tangent /= np.linalg.norm(tangent)
+    params = FlightModelParams()
+    still = flight_candidates(drone, np.zeros(3), np.zeros(3), PELVIS, params)
+    orbiting = flight_candidates(drone, 4.0 * tangent, np.zeros(3), PELVIS, params)
+    side = max(range(1, 3), key=lambda i: still.commanded_velocity_m_s[i] @ tangent)  # the candidate ahead
+    # already moving along the orbit, the command turns further inwards to hold the radius
+    assert orbiting.commanded_velocity_m_s[side] @ radial < still.commanded_velocity_m_s[side] @ radial < 0

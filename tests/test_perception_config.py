@@ -14,7 +14,7 @@ def test_defaults_describe_the_offline_mediapipe_backend():
     assert cfg.get_key("detector.backend") == "mediapipe" and cfg.get_key("detector.lift") == "backend"
     assert backend_options(cfg, "mediapipe") == {
         "model_complexity": 1, "static_image_mode": False, "smooth_landmarks": True,
-        "min_detection_confidence": 0.5, "min_tracking_confidence": 0.5,
+        "min_detection_confidence": 0.5, "min_tracking_confidence": 0.5, "threads": 1,
     }
 
 
@@ -24,6 +24,7 @@ def test_defaults_describe_the_offline_mediapipe_backend():
     ("detector.onnx.output", "regression"),
     ("detector.onnx.box_padding", 0.5),
     ("detector.mediapipe.min_detection_confidence", 1.5),
+    ("detector.mediapipe.threads", 0),
     ("detector.lift", "magic"),
 ])
 def test_bad_values_are_refused_with_the_key_named(key, value):

@@ -14,6 +14,8 @@ shoulders and the neck (the suit hides the joints; 40 px is a third of the neck-
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -92,6 +94,68 @@ def test_detector_turns_a_jpeg_frame_into_an_observation(backend, astronaut_bgr)
     assert (obs.frame_id, obs.timestamp_s, obs.source) == (7, 1.25, "mediapipe")
     assert np.hypot(*(obs.keypoints_px[HEAD] - EXPECTED_PX[HEAD])) <= TOLERANCE_PX[HEAD]
     assert obs.lift_confidence[NECK] > 0.5
+
+
+def _mediapipe_threads() -> int:
+    """Threads of this process that MediaPipe started (its executor names them "mediapipe/<id>")."""
+    names = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                names.append(f.read().strip())
+        except FileNotFoundError:  # a thread that ended while we looked
+            pass
+    return sum(name.startswith("mediapipe") for name in names)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc to count threads")
+def test_one_thread_means_one_mediapipe_thread(astronaut_bgr):
+    """MediaPipe's own default is one executor thread per core (and XNNPACK picks its own count)."""
+    tracker = create_backend("mediapipe", {"threads": 1})
+    try:
+        assert tracker.estimate(astronaut_bgr).confidence[HEAD] > 0.5  # every thread has started and named itself
+        assert _mediapipe_threads() == 1
+    finally:
+        tracker.close()
+
+
+def test_the_one_thread_graph_finds_what_solutions_pose_finds(astronaut_bgr):
+    """Our graph is the wheel's own with the thread counts set: the estimate ``solutions.pose.Pose`` gives."""
+    import cv2
+    from mediapipe.python.solutions import pose as mp_pose
+
+    from perception.mediapipe_backend import estimate_from_result
+
+    rgb = cv2.cvtColor(astronaut_bgr, cv2.COLOR_BGR2RGB)
+    with mp_pose.Pose(static_image_mode=True, model_complexity=1) as reference:
+        expected = estimate_from_result(reference.process(rgb), 512, 512)
+    ours = create_backend("mediapipe", {"static_image_mode": True, "threads": 1})
+    try:
+        est = ours.estimate_rgb(rgb)
+    finally:
+        ours.close()
+    np.testing.assert_allclose(est.keypoints_px, expected.keypoints_px, atol=1e-3)
+    np.testing.assert_allclose(est.confidence, expected.confidence, atol=1e-4)
+    np.testing.assert_allclose(est.lift_m, expected.lift_m, atol=1e-4)
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True])
+def test_a_thread_count_that_is_not_a_positive_integer_is_refused(threads):
+    with pytest.raises(BackendError, match="threads"):
+        create_backend("mediapipe", {"threads": threads})
+
+
+def test_the_profiler_reports_the_landmark_network(tmp_path, astronaut_bgr):
+    from perception.mediapipe_backend import LANDMARK_INFERENCE_NODE, read_profile
+
+    profiled = create_backend("mediapipe", {"profile_dir": str(tmp_path)})
+    try:
+        for _ in range(3):
+            profiled.estimate(astronaut_bgr)
+    finally:
+        profiled.close()
+    landmarks = read_profile(tmp_path)[LANDMARK_INFERENCE_NODE]
+    assert landmarks.calls == 3 and 0 < landmarks.median_ms <= landmarks.mean_ms * 3
 
 
 @pytest.mark.parametrize("complexity", [0, 2])

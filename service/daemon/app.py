@@ -26,6 +26,7 @@ so a lockstep clock, an in-process vehicle and an inline planner drive this very
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import math
 import time
@@ -77,8 +78,13 @@ class Daemon:
     """
 
     def __init__(self, settings: DaemonSettings, vehicle, clock: Clock, inputs, outputs, *, planner, flight_params,
-                 flight_log_path: str | Path | None = None, keep_decisions: bool = False):
+                 flight_log_path: str | Path | None = None, keep_decisions: bool = False, freeze_heap: bool = False):
         self.s = settings
+        self.freeze_heap = freeze_heap
+        """Real time: after start-up, move every live object out of the garbage collector's generations
+        (``gc.freeze``) so a full collection never walks the start-up heap (torch, MAVSDK, Zenoh): one
+        such collection stalled the event loop for 106 ms. Undone when :meth:`run` returns."""
+        self._heap_frozen = False
         self.vehicle = vehicle
         self.clock = clock
         self.inputs = inputs
@@ -200,6 +206,9 @@ class Daemon:
                             log.error("task %s ended with %s", task.get_name(), exc)
             if self._log_writer is not None:
                 self._log_writer.close()
+            if self._heap_frozen:
+                gc.unfreeze()
+                self._heap_frozen = False
         return DaemonResult(self.mission.outcome, self.frames_captured, list(self.mission.history),
                             self.health_counters(), self.decisions if self.keep_decisions else [], self.error)
 
@@ -225,12 +234,18 @@ class Daemon:
             except Exception:  # noqa: BLE001
                 self._gimbal = False
         log.info("camera: %s", "gimbal aimed at the pelvis" if self._gimbal else f"fixed pitch {self.s.gimbal_pitch_rad:.3f} rad")
+        if self._gimbal and hasattr(self.planner, "aim_pitch_at_subject"):
+            self.planner.aim_pitch_at_subject()  # the candidates' cameras get the pitch the gimbal will have
         if self.s.loop.detector == "none":
             log.info("no detector configured: raw frames are recorded and counted, not detected; "
                      "the daemon flies on observation messages")
         await self.planner.start()
         if getattr(self.planner, "warm_up_s", 0.0):
             log.info("planner worker ready (warmed up in %.1f s)", self.planner.warm_up_s)
+        if self.freeze_heap and not self._heap_frozen:
+            gc.collect()
+            gc.freeze()
+            self._heap_frozen = True
         self._open_flight_log()
         self._to(State.WAITING_ARMABLE, f"connected to {getattr(self.vehicle, 'url', 'the vehicle')}")
 

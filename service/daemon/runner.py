@@ -87,6 +87,12 @@ def flight_params(settings: DaemonSettings):
     params = load_params(path) if path else FlightModelParams()
     if params.top_speed_m_s != settings.mission.top_speed_m_s:
         params = params.with_values(top_speed_m_s=settings.mission.top_speed_m_s)
+    # The envelope clips every command before it leaves, so predict with the vertical limits it enforces
+    # (a "down" candidate predicted at PX4's 1.5 m/s would really descend at the envelope's 1 m/s).
+    s = settings.safety
+    climb, descent = min(params.max_climb_m_s, s.max_climb_speed_m_s), min(params.max_descent_m_s, s.max_descent_speed_m_s)
+    if (climb, descent) != (params.max_climb_m_s, params.max_descent_m_s):
+        params = params.with_values(max_climb_m_s=climb, max_descent_m_s=descent)
     return params
 
 
@@ -102,7 +108,10 @@ def build_daemon(cfg: Config, settings: DaemonSettings, vehicle, clock, inputs, 
                              dt_s=1.0 / settings.loop.frame_rate_hz, radius_m=settings.mission.start_radius_m)
     params = flight_params(settings)
     pipe = pipeline_settings(cfg, settings)
-    planner = InlinePlanner(policy, params, pipe) if lockstep else ProcessPlanner(policy, params, pipe, warm_up=True)
+    if lockstep:
+        planner = InlinePlanner(policy, params, pipe)
+    else:
+        planner = ProcessPlanner(policy, params, pipe, warm_up=True, niceness=settings.loop.worker_niceness)
     return Daemon(settings, vehicle, clock, inputs, outputs, planner=planner, flight_params=params, **kwargs)
 
 
@@ -122,7 +131,7 @@ async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=No
         raise StartupError(str(exc)) from None
     try:
         daemon = build_daemon(cfg, settings, vehicle, clock, ports, ports, flight_log_path=flight_log_path,
-                              keep_decisions=keep_decisions, policy=policy)
+                              keep_decisions=keep_decisions, policy=policy, freeze_heap=True)
     except BaseException:
         ports.close()
         raise

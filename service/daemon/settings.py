@@ -64,6 +64,7 @@ class LoopSettings:
     refit_holdout_steps: int = 15
     health_interval_s: float = 1.0
     seed: int = 0
+    worker_niceness: int = 0
 
 
 @dataclass(frozen=True)

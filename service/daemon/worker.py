@@ -6,6 +6,12 @@ refit are long numpy / C++ calls that hold the GIL, so in a thread they would st
 policy, lives there). :class:`InlinePlanner` runs the very same functions in the caller's
 thread, for lockstep experiments where time only moves in the clock's sleeps.
 
+The worker is one spawned process behind a pipe (not a ``ProcessPoolExecutor``): a request is
+pickled straight into the pipe and the event loop wakes on the pipe's file descriptor
+(``loop.add_reader``) when the answer is there. The executor's extra hops (a queue feeder thread
+and a result-management thread in the daemon's process, each needing the GIL the event loop
+holds) cost 3 ms per frame at the median and 10-25 ms in the tail on the shared 2-core machine.
+
 Both offer the same async methods: ``start`` (spawn and warm up), ``calibration_fuse``,
 ``calibrate``, ``start_capture``, ``step``, ``refit``, and ``close``. Both pin BLAS and torch to
 one thread in the process that computes (small factorisations only lose from threading, and on
@@ -15,7 +21,7 @@ a busy machine they lose by an order of magnitude).
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
+import dataclasses
 import multiprocessing as mp
 
 import numpy as np
@@ -26,8 +32,11 @@ from service.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
 
 _STATE: dict = {}
 
-WORKER_NICENESS = 5
-"""The worker process runs this much nicer than the daemon, so a busy CPU delays planning, not setpoints."""
+WORKER_NICENESS = 0
+"""Default niceness of the worker process (config ``daemon.worker_niceness``). The planner is the
+frame-to-setpoint latency path; a nicer worker lost the CPU to every other busy process on a shared
+machine (pipeline p99 2.5-4x its median at niceness 5). The event loop needs little CPU and, waking
+from its sleeps, is scheduled promptly anyway."""
 
 
 def _single_thread_blas():
@@ -113,6 +122,10 @@ class InlinePlanner:
     async def start(self) -> None:
         """Nothing to start: the state lives in this process."""
 
+    def aim_pitch_at_subject(self) -> None:
+        """The camera has a gimbal aimed at the pelvis: score each candidate with its aimed pitch, not the fixed one."""
+        _STATE["settings"] = dataclasses.replace(_STATE["settings"], fixed_pitch_rad=None)
+
     async def calibration_fuse(self, obs):
         return _calibration_fuse(obs)
 
@@ -141,22 +154,110 @@ class InlinePlanner:
             self._torch_threads = None
 
 
-class ProcessPlanner:
-    """Runs the worker functions in one spawned worker process (real time: the loop keeps the GIL)."""
+class WorkerDied(RuntimeError):
+    """The planner worker process exited or its pipe broke; the message says how."""
 
-    def __init__(self, policy, flight_params, settings: PipelineSettings, warm_up: bool = True):
-        self._args = (policy, flight_params, settings, warm_up, WORKER_NICENESS)
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+
+def _serve(conn) -> None:
+    """The worker process: answer ``(request_id, function, args)`` with ``(request_id, ok, result)`` until ``None``."""
+    import gc
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the daemon stops, then closes us
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        request_id, fn, args = request
+        try:
+            reply = (request_id, True, fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
+            reply = (request_id, False, exc)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # noqa: BLE001 - an unpicklable result or exception
+            conn.send((request_id, False, RuntimeError(f"planner worker: cannot send the result back: {exc!r}")))
+        if fn is _init:
+            gc.freeze()  # the warmed-up state (torch, caches) is never garbage: keep it out of every later collection
+
+
+class ProcessPlanner:
+    """Runs the worker functions in one spawned worker process (real time: the loop keeps the GIL).
+
+    Calls are serialised (one at a time, like a one-worker pool); a call cancelled while the
+    worker computes leaves its answer in the pipe, where the next call recognises it by its
+    request id and discards it.
+    """
+
+    def __init__(self, policy, flight_params, settings: PipelineSettings, warm_up: bool = True,
+                 niceness: int = WORKER_NICENESS):
+        self._args = (policy, flight_params, settings, warm_up, int(niceness))
+        self._process = None
+        self._conn = None
+        self._lock: asyncio.Lock | None = None
+        self._next_id = 0
         self.warm_up_s = 0.0
+
+    def aim_pitch_at_subject(self) -> None:
+        """The camera has a gimbal aimed at the pelvis: score each candidate with its aimed pitch, not the
+        fixed one. Call before :meth:`start` (the settings travel to the worker with its start)."""
+        if self._process is not None:
+            raise RuntimeError("planner worker: aim_pitch_at_subject must be called before start")
+        policy, flight_params, settings, warm, niceness = self._args
+        self._args = (policy, flight_params, dataclasses.replace(settings, fixed_pitch_rad=None), warm, niceness)
 
     async def start(self) -> None:
         """Spawn the worker and warm it up (seconds; the event loop keeps running meanwhile)."""
-        if self._pool is None:
-            self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        if self._process is None:
+            ctx = mp.get_context("spawn")
+            parent, child = ctx.Pipe(duplex=True)
+            self._process = ctx.Process(target=_serve, args=(child,), name="activemocap-planner", daemon=True)
+            self._process.start()
+            child.close()
+            self._conn = parent
+            self._lock = asyncio.Lock()
             self.warm_up_s = await self._call(_init, *self._args)
 
     async def _call(self, fn, *args):
-        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+        if self._conn is None:
+            raise WorkerDied("planner worker: not started or already closed")
+        async with self._lock:
+            self._next_id += 1
+            request_id = self._next_id
+            try:
+                self._conn.send((request_id, fn, args))
+            except (OSError, EOFError) as exc:
+                raise WorkerDied(f"planner worker: cannot send the request: {exc}") from None
+            while True:
+                await self._readable()
+                try:
+                    reply_id, ok, result = self._conn.recv()
+                except (OSError, EOFError):
+                    code = self._process.exitcode if self._process is not None else None
+                    raise WorkerDied(f"planner worker exited (exit code {code})") from None
+                if reply_id == request_id:
+                    break  # older ids: answers to cancelled calls
+        if not ok:
+            raise result
+        return result
+
+    async def _readable(self) -> None:
+        """Wait until the pipe has data (or hung up) without a thread: the loop watches its file descriptor."""
+        if self._conn.poll():
+            return
+        loop = asyncio.get_running_loop()
+        ready = loop.create_future()
+        fd = self._conn.fileno()
+        loop.add_reader(fd, lambda: ready.done() or ready.set_result(None))
+        try:
+            await ready
+        finally:
+            loop.remove_reader(fd)
 
     async def calibration_fuse(self, obs):
         return await self._call(_calibration_fuse, obs)
@@ -173,7 +274,19 @@ class ProcessPlanner:
     async def refit(self, params, steps, window_steps, holdout_steps):
         return await self._call(_refit, params, steps, window_steps, holdout_steps)
 
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Ask the worker to exit (it finishes the call in progress first), then make sure it did."""
+        conn, process = self._conn, self._process
+        self._conn = self._process = None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (OSError, EOFError):
+                pass
+        if process is not None:
+            process.join(timeout_s)
+            if process.is_alive():
+                process.terminate()
+                process.join(1.0)
+        if conn is not None:
+            conn.close()
