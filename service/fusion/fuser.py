@@ -163,41 +163,20 @@ class PoseFuser:
         return np.broadcast_to(refined, (window.num_frames,) + refined.shape).copy()
 
     def _warm_start(self, prev: FusionResult, window: WindowData, dropped_oldest: bool) -> np.ndarray:
-        """Previous observed poses (shifted), the new frame, then the future frames: the new frame moving at the pelvis's velocity.
-
-        The new frame: the pelvis at the previous pelvis's constant velocity, slid across the new
-        camera's view (its depth kept) so the new lift placed there lands on the new 2D joints on
-        average; where the lift is missing, the joint continues at its own velocity. The future
-        frames carry the new frame's shape rigidly: extrapolating each limb linearly would stretch
-        its bones, which the MAP then undoes over several more iterations.
-        """
+        """Previous observed poses (shifted), then the new frames: pelvis at constant velocity, shape from the new lift."""
         observed = prev.poses_m[: prev.current_index + 1]
         if dropped_oldest:
             observed = observed[1:]
         last = prev.poses_m[prev.current_index]
         velocity = last - prev.poses_m[prev.current_index - 1] if prev.current_index >= 1 else np.zeros_like(last)
+        steps = np.arange(1, self.settings.future_frames + 2)[:, None, None]
+        extrapolated = last + steps * velocity  # (M + 1, 15, 3)
         new = observed.shape[0]
-        pelvis = last[PELVIS] + velocity[PELVIS]
         lift = window.lift_world_m[new]
         use = window.lift_confidence[new] > 0
-        pelvis = pelvis + self._lateral_offset(window, new, pelvis + lift)
-        current = np.where(use[:, None], pelvis + lift, last + velocity)
-        steps = np.arange(1, self.settings.future_frames + 1)[:, None, None]
-        return np.concatenate([observed, current[None], current + steps * velocity[PELVIS]])
-
-    @staticmethod
-    def _lateral_offset(window: WindowData, frame: int, points_m: np.ndarray) -> np.ndarray:
-        """(3,) NED shift across frame ``frame``'s optical axis that moves ``points_m`` (15, 3) onto its 2D joints on average."""
-        conf = window.confidence[frame]
-        if not np.any(conf > 0):
-            return np.zeros(3)
-        cam = window.camera[frame]
-        pc = (points_m - cam.position_m) @ cam.rotation
-        depth = np.maximum(pc[:, 2], 1e-3)
-        intr = window.intrinsics
-        target = np.stack([(window.keypoints_px[frame, :, 0] - intr.cx_px) * depth, (window.keypoints_px[frame, :, 1] - intr.cy_px) * depth], -1)
-        shift_cam = np.sum(conf[:, None] * (target / intr.focal_px - pc[:, :2]), axis=0) / np.sum(conf)
-        return cam.rotation[:, :2] @ shift_cam
+        shaped = extrapolated[:, PELVIS : PELVIS + 1, :] + lift
+        extrapolated = np.where(use[None, :, None], shaped, extrapolated)
+        return np.concatenate([observed, extrapolated])
 
     def _result(self, window: WindowData, solved: SolveResult) -> FusionResult:
         n_obs = int(np.sum(window.observed))
