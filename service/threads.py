@@ -23,11 +23,14 @@ class NumericThreads:
 
     blas_limiter: object
     previous_torch_threads: int | None
+    variables_set: tuple[str, ...]
 
     def restore(self) -> None:
         self.blas_limiter.restore_original_limits()
         if self.previous_torch_threads is not None and "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(self.previous_torch_threads)
+        for name in self.variables_set:
+            os.environ.pop(name, None)
 
 
 def limit_numeric_threads(threads: int = 1) -> NumericThreads:
@@ -38,12 +41,13 @@ def limit_numeric_threads(threads: int = 1) -> NumericThreads:
     """
     from threadpoolctl import threadpool_limits
 
-    for name in _THREAD_VARIABLES:
-        os.environ.setdefault(name, str(threads))
+    variables_set = tuple(name for name in _THREAD_VARIABLES if name not in os.environ)
+    for name in variables_set:
+        os.environ[name] = str(threads)
     limiter = threadpool_limits(limits=threads)
     previous = None
     torch = sys.modules.get("torch")
     if torch is not None:
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
-    return NumericThreads(limiter, previous)
+    return NumericThreads(limiter, previous, variables_set)

@@ -25,10 +25,10 @@ import dataclasses
 import multiprocessing as mp
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from service.daemon.capture import CapturePipeline, Decision, Kinematics, PipelineSettings, warm_up
 from service.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
+from service.threads import limit_numeric_threads
 
 _STATE: dict = {}
 
@@ -39,23 +39,6 @@ machine (pipeline p99 2.5-4x its median at niceness 5). The event loop needs lit
 from its sleeps, is scheduled promptly anyway."""
 
 
-def _single_thread_blas():
-    """Limit BLAS (numpy) to one thread; returns the limiter (its ``restore_original_limits()`` undoes it)."""
-    return threadpool_limits(limits=1)
-
-
-def _single_thread_torch() -> int | None:
-    """Pin torch to one intra-op thread (the scorer's small factorisations only lose from threading,
-    and badly so on a busy machine); returns the previous count, or None when torch is absent."""
-    try:
-        import torch
-    except ImportError:
-        return None
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    return previous
-
-
 def _init(policy, flight_params, settings: PipelineSettings, do_warm_up: bool, niceness: int = 0) -> float:
     from service.fusion.fuser import PoseFuser
 
@@ -63,13 +46,9 @@ def _init(policy, flight_params, settings: PipelineSettings, do_warm_up: bool, n
         import os
 
         os.nice(niceness)  # the worker yields the CPU to the event loop that streams the setpoints
-    _single_thread_torch()
-    if "blas" not in _STATE:
-        _STATE["blas"] = _single_thread_blas()
-    blas = _STATE.get("blas")
+    threads = _STATE.get("threads") or limit_numeric_threads(1)  # service/threads.py: one thread is faster here
     _STATE.clear()
-    if blas is not None:
-        _STATE["blas"] = blas
+    _STATE["threads"] = threads
     _STATE.update(policy=policy, flight_params=flight_params, settings=settings, pipeline=None,
                   calib_fuser=PoseFuser(AVERAGE_BONE_LENGTHS_M, settings.fuser))
     if do_warm_up:
@@ -116,7 +95,6 @@ class InlinePlanner:
     """Runs the worker functions in the calling thread (lockstep: time must not move while it thinks)."""
 
     def __init__(self, policy, flight_params, settings: PipelineSettings, warm_up: bool = False):
-        self._torch_threads = _single_thread_torch()
         self.warm_up_s = _init(policy, flight_params, settings, warm_up)
 
     async def start(self) -> None:
@@ -142,16 +120,11 @@ class InlinePlanner:
         return _refit(params, steps, window_steps, holdout_steps)
 
     def close(self) -> None:
-        """Forget the state and give torch its thread count back."""
-        blas = _STATE.pop("blas", None)
-        if blas is not None:
-            blas.restore_original_limits()
+        """Forget the state and give BLAS and torch their thread counts back."""
+        threads = _STATE.pop("threads", None)
+        if threads is not None:
+            threads.restore()
         _STATE.clear()
-        if self._torch_threads is not None:
-            import torch
-
-            torch.set_num_threads(self._torch_threads)
-            self._torch_threads = None
 
 
 class WorkerDied(RuntimeError):
