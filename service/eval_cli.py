@@ -53,7 +53,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--motion", nargs="+", default=None, metavar="NAME|PATH",
                    help="procedural motions (walk, run_circle, dance, stand) or CMU .amc/.bvh files (default: walk)")
-    p.add_argument("--policies", default=None, help="comma-separated: active,random,rotation,angle,oracle (default: [teleport] policies)")
+    p.add_argument("--policies", default=None, help="comma-separated: active,random,rotation,angle,oracle,oracle-expected (default: [teleport] policies)")
     p.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: teleport.seeds)")
     p.add_argument("--frames", type=int, default=None, help="frames per episode (default: teleport.frames)")
     p.add_argument("--block", default=None, help="covariance block: window, first_future, middle (default: planning.block)")

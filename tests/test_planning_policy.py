@@ -92,6 +92,25 @@ def test_oracle_uses_the_callback_on_valid_candidates_only():
     assert np.isinf(policy.last_errors_m[9])
 
 
+def test_expected_error_oracle_averages_other_noise_draws():
+    valid = np.ones(18, bool)
+    valid[3] = False
+    calls = []
+
+    def evaluate(i, draw=None):
+        calls.append((i, draw))
+        if draw is None:  # the real draw: candidate 5 is lucky, which this oracle must not see
+            return 0.0 if i == 5 else 1.0
+        return abs(i - 12) + 0.1 * draw
+
+    policy = make_policy("oracle-expected")
+    assert policy.choose(DecisionContext(_ring(valid), 0.0, evaluate=evaluate)) == 12
+    assert all(draw is not None for _, draw in calls) and len(calls) == 17 * 2
+    assert policy.last_errors_m[12] == pytest.approx(0.05) and np.isinf(policy.last_errors_m[3])
+    with pytest.raises(ValueError, match="draws"):
+        type(policy)(draws=0)
+
+
 def test_no_valid_candidate_raises():
     ctx = DecisionContext(_ring(np.zeros(18, bool)), 0.0, uncertainty=np.zeros(18))
     for name in POLICY_NAMES:

@@ -39,6 +39,16 @@ def test_oracle_is_best_per_decision():
     assert e.rank_correlations.size == 2 and np.all(np.abs(e.rank_correlations) <= 1.0)
 
 
+def test_expected_error_oracle_is_observed_with_the_real_draw():
+    clip = load_motion("walk", rate_hz=5.0, num_frames=4)
+    real = run_episode(clip, "oracle", 0)
+    expected = run_episode(clip, "oracle-expected", 0)
+    assert expected.candidate_errors_m.shape == (2, 18)
+    # from the same first state it picks by other draws, so it can do no better than the oracle that sees the real one
+    assert expected.frame_errors_m[0] >= real.frame_errors_m[0] - 1e-12
+    assert not np.allclose(expected.candidate_errors_m, real.candidate_errors_m, equal_nan=True)
+
+
 def test_cli_tiny_run_writes_outputs(tmp_path):
     from activemocap.cli import main
 

@@ -12,8 +12,9 @@ A decision offers C candidates as a :class:`Candidates`:
 
 and a :class:`DecisionContext` with the current camera's bearing around the subject, the
 uncertainty score of every candidate (only computed for policies with ``needs_uncertainty``)
-and, for evaluation only, an ``evaluate(index) -> error_m`` callback that runs the real next
-observation from candidate ``index`` (only given to policies with ``needs_oracle``).
+and, for evaluation only, an ``evaluate(index, draw=None) -> error_m`` callback that runs the
+real next observation from candidate ``index`` (``draw`` None), or the same frame seen from there
+with an independent noise draw ``draw`` = 0, 1, ... (only given to policies with ``needs_oracle``).
 
 A policy is a small object with ``name``, ``needs_uncertainty``, ``needs_oracle``,
 ``reset(start_bearing_rad)`` (called once at the start of an episode) and
@@ -33,7 +34,7 @@ import numpy as np
 from service.camera import CameraPose
 from service.observation import InputError, checked_array
 
-POLICY_NAMES = ("active", "random", "rotation", "angle", "oracle")
+POLICY_NAMES = ("active", "random", "rotation", "angle", "oracle", "oracle-expected")
 
 
 class NoValidCandidate(RuntimeError):
@@ -91,13 +92,13 @@ class DecisionContext:
 
     * ``current_bearing_rad``: bearing of the current camera around the subject, radians.
     * ``uncertainty`` (C,) or None: candidate scores, lower = better (policies that need it get it).
-    * ``evaluate``: oracle callback ``index -> error_m`` (evaluation only), or None.
+    * ``evaluate``: oracle callback ``(index, draw=None) -> error_m`` (evaluation only), or None.
     """
 
     candidates: Candidates
     current_bearing_rad: float
     uncertainty: np.ndarray | None = None
-    evaluate: Callable[[int], float] | None = None
+    evaluate: Callable[..., float] | None = None
 
 
 class Policy(Protocol):
@@ -241,6 +242,34 @@ class OraclePolicy:
         return _argmin_valid(errors, idx)
 
 
+class ExpectedErrorOraclePolicy(OraclePolicy):
+    """Evaluation only: picks by each valid candidate's mean error over ``draws`` independent noise draws.
+
+    The plain oracle scores a candidate with the very noise the next frame will have, so part of
+    its lead is luck no predictor can have; this one picks by the error to expect there (the same
+    frame, other noise draws), which is what a perfect uncertainty would rank by, and is then
+    observed with the real draw like every other policy.
+    """
+
+    name = "oracle-expected"
+
+    def __init__(self, draws: int = 2) -> None:
+        super().__init__()
+        if draws < 1:
+            raise ValueError(f"oracle-expected: draws must be >= 1, got {draws}")
+        self.draws = int(draws)
+
+    def choose(self, context: DecisionContext) -> int:
+        idx = _valid_indices(context)
+        if context.evaluate is None:
+            raise ValueError("oracle-expected policy: the context carries no evaluate callback")
+        errors = np.full(context.candidates.count, np.inf)
+        for i in idx:
+            errors[i] = float(np.mean([context.evaluate(int(i), draw) for draw in range(self.draws)]))
+        self.last_errors_m = errors
+        return _argmin_valid(errors, idx)
+
+
 def make_policy(name: str, seed: int = 0, rotation_direction: str = "cw", rotation_step_rad: float | None = None) -> Policy:
     """A policy by name (one of :data:`POLICY_NAMES`)."""
     if name == "active":
@@ -253,4 +282,6 @@ def make_policy(name: str, seed: int = 0, rotation_direction: str = "cw", rotati
         return ConstantAnglePolicy()
     if name == "oracle":
         return OraclePolicy()
+    if name == "oracle-expected":
+        return ExpectedErrorOraclePolicy()
     raise ValueError(f"unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)}")

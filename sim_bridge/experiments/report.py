@@ -18,6 +18,7 @@ from sim_bridge.experiments.teleport import ExperimentResult
 
 POLICY_LABELS = {
     "oracle": "Oracle",
+    "oracle-expected": "Oracle (expected error)",
     "active": "Ours (Active)",
     "random": "Random",
     "rotation": "Constant Rotation",
@@ -80,7 +81,7 @@ def markdown_table(result: ExperimentResult) -> str:
     clips = list(result.clips)
     header = "| policy | " + " | ".join(Path(c).name for c in clips) + " |"
     lines = [header, "|---|" + "---|" * len(clips)]
-    order = [p for p in ("oracle", "active", "random", "rotation", "angle") if p in result.policies]
+    order = [p for p in ("oracle", "oracle-expected", "active", "random", "rotation", "angle") if p in result.policies]
     order += [p for p in result.policies if p not in order]
     for policy in order:
         cells = []

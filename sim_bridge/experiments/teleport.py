@@ -22,7 +22,9 @@ Protocol (docs/planning.md):
   window t-1, t, t+1), averaged over the decisions of the episode.
 * Decision at frame t: the last k = 2 fused frames, forecast M = 1 frame, score the candidates
   (decision weights), let the policy choose. The oracle tries every valid candidate with the
-  real next observation (a copy of the fuser) and keeps the lowest error; in its episodes the
+  real next observation (a copy of the fuser) and keeps the lowest error; the expected-error
+  oracle (``oracle-expected``) scores each with two other noise draws of that frame
+  (``default_rng([seed, 2, t, d])``) instead, so it cannot pick the luckiest draw; in their episodes the
   rank correlation (Spearman) between the predicted uncertainty and the actual error across
   the valid candidates is recorded per decision.
 * Seeds vary the noise and the starting viewpoint (``default_rng([seed, 1])``); the motion
@@ -178,8 +180,8 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
     policy.reset(float(bearings[start]))
     needs_scores = policy.needs_uncertainty or policy.needs_oracle
 
-    def observe(frame: int, camera: CameraPose):
-        rng = np.random.default_rng([seed, 0, frame])
+    def observe(frame: int, camera: CameraPose, draw: int | None = None):
+        rng = np.random.default_rng([seed, 0, frame] if draw is None else [seed, 2, frame, draw])
         return simulate_observation(truth[frame], camera, settings.intrinsics, settings.noise, rng, float(clip.times_s[frame]), frame)
 
     camera_positions = np.zeros((n_frames, 3))
@@ -203,9 +205,9 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
             visible, uncertainty = visible_candidates(window, cams, settings.planner.uncertainty.visibility_margin_px), None
         candidates = ring.with_valid(visible)
 
-        def evaluate(index: int, _cams=cams, _frame=frame + 1) -> float:
+        def evaluate(index: int, draw: int | None = None, _cams=cams, _frame=frame + 1) -> float:
             trial = copy.deepcopy(fuser)
-            return _middle_error(trial.update(observe(_frame, _cams[index, 0])), truth, _frame)
+            return _middle_error(trial.update(observe(_frame, _cams[index, 0], draw)), truth, _frame)
 
         context = DecisionContext(candidates, current_bearing, uncertainty, evaluate if policy.needs_oracle else None)
         try:
