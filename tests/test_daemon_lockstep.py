@@ -114,6 +114,45 @@ def test_pilot_takeover_stops_commanding(tmp_path):
     assert ep.sim.vehicle.mode.name == "AUTO.LOITER", "the daemon must not change the pilot's mode"
 
 
+def test_pilot_takeover_before_a_heartbeat_showed_offboard(tmp_path):
+    """PX4 is in Hold when the take-off ends; the pilot switches back to Hold the moment OFFBOARD is
+    acknowledged, before a 1 Hz heartbeat could show OFFBOARD: the reported mode never changes, yet
+    it is a takeover."""
+    from service.daemon.app import OFFBOARD_CONFIRM_S
+    from sim_bridge.emulator.vehicle import HOLD
+
+    ep, settings = _episode(tmp_path, frames=1000)
+    ep.link.mode_period_s = 1.0
+    marks = {}
+    acknowledged = ep.link.start_offboard
+
+    async def start_offboard_then_pilot(setpoint):
+        await acknowledged(setpoint)
+        assert ep.sim.vehicle.set_mode(HOLD).accepted  # the pilot, before the next heartbeat
+        marks["takeover"] = ep.clock.now_s()
+
+    ep.link.start_offboard = start_offboard_then_pilot
+
+    async def during(ep):
+        while ep.daemon.mission.state is not State.TAKING_OFF or ep.link.state().altitude_m < 0.9 * settings.mission.takeoff_altitude_m:
+            await sleep(ep.clock, 0.01)
+        assert ep.sim.vehicle.set_mode(HOLD).accepted  # the take-off ends in Hold, as PX4's does
+        while "takeover" not in marks:
+            await sleep(ep.clock, 0.01)
+        marks["shown"] = ep.link.state().flight_mode
+        while ep.daemon.mission.state is not State.PILOT_TAKEOVER and ep.clock.now_s() < marks["takeover"] + 10.0:
+            await sleep(ep.clock, 0.05)
+        ep.daemon.request_stop("test over")
+
+    result = asyncio.run(run_episode(ep, max_time_s=200.0, during=during))
+    assert marks["shown"] == "HOLD"  # the case: the telemetry never showed OFFBOARD
+    takeover = _times(result, State.PILOT_TAKEOVER)
+    assert takeover and result.outcome == "pilot_takeover", [(t.target.value, t.reason) for t in result.transitions]
+    assert takeover[0] - marks["takeover"] < OFFBOARD_CONFIRM_S + 0.2
+    assert not [s for s in ep.daemon.streamer.sent if s.time_s > takeover[0]]
+    assert ep.sim.vehicle.mode.name == "AUTO.LOITER"
+
+
 def test_planner_exception_hovers_and_keeps_running(tmp_path):
     from service.planning.policy import ActivePolicy
 

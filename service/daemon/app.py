@@ -51,6 +51,10 @@ log = logging.getLogger("activemocap.daemon")
 
 OFFBOARD_PRESTREAM_S = 1.3
 """Hover setpoints stream this long before asking for OFFBOARD (PX4 wants > 1 s of them), seconds."""
+OFFBOARD_CONFIRM_S = 2.5
+"""After PX4 acknowledged OFFBOARD its telemetry (1 Hz heartbeat) must show OFFBOARD, or some other
+change of mode, within this, seconds; still showing the mode it had at the acknowledgement means
+it left offboard again before a heartbeat could say so (a pilot, or PX4's own failsafe)."""
 PELVIS_HEIGHT_M = 0.95
 """Prior pelvis height above the ground before the subject has been fused, metres."""
 
@@ -116,6 +120,7 @@ class Daemon:
         """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
         self._mode_change_requested = False
         self._offboard_confirmed = False
+        self._offboard_ack_s: float | None = None
         self._mode_at_offboard_ack: str | None = None
         self._took_off = False
         self._gimbal = False
@@ -360,6 +365,7 @@ class Daemon:
         # leaving offboard even when it happens before the telemetry ever showed OFFBOARD.
         st = self.vehicle.state()
         self._mode_at_offboard_ack = st.flight_mode if st is not None else None
+        self._offboard_ack_s = self.clock.now_s()
 
     def _in(self, *states: State) -> bool:
         return self.mission.state in states
@@ -718,6 +724,11 @@ class Daemon:
         watching_subject = state in (State.CALIBRATING, State.CAPTURING) or (
             state is State.HOVER and resume in (State.CALIBRATING, State.CAPTURING))
         st = self.vehicle.state()
+        if self._offboard_never_shown(now, st) and state not in (
+                State.CONNECTING, State.FINISHING, State.FAILSAFE_ACTION, State.PILOT_TAKEOVER, State.LINK_LOST):
+            self._pilot_takeover(f"PX4 acknowledged OFFBOARD {now - self._offboard_ack_s:.1f} s ago and still shows "
+                                 f"{st.flight_mode}: it left offboard before a heartbeat showed it")
+            return
         x = Inputs(
             now_s=now, last_telemetry_s=self.vehicle.last_telemetry_s(),
             flight_mode=st.flight_mode if st is not None else "UNKNOWN",
@@ -833,6 +844,12 @@ class Daemon:
                 await self._finish(self.s.mission.finish_action)
         except VehicleError as exc:
             log.error("mission step failed after reconnecting: %s", exc)
+
+    def _offboard_never_shown(self, now: float, st) -> bool:
+        """Streaming, OFFBOARD acknowledged more than OFFBOARD_CONFIRM_S ago, and the telemetry never left the mode it had then."""
+        return (self.streamer.enabled and not self._offboard_confirmed and self._mode_at_offboard_ack is not None
+                and self._offboard_ack_s is not None and now - self._offboard_ack_s > OFFBOARD_CONFIRM_S
+                and st is not None and st.flight_mode == self._mode_at_offboard_ack)
 
     def _pilot_takeover(self, reason: str) -> None:
         if self._sequence is not None:

@@ -31,13 +31,26 @@ class InProcessVehicle:
 
     url = "in-process emulator"
 
-    def __init__(self, vehicle, clock, history_s: float = 5.0):
+    def __init__(self, vehicle, clock, history_s: float = 5.0, mode_period_s: float = 0.0):
         self._vehicle = vehicle
         self._clock = clock
         self.history = PoseHistory(history_s)
         self.connected = False
         self.link_up = True
         self.sent: list[Setpoint] = []
+        self.mode_period_s = float(mode_period_s)
+        """> 0: the flight mode is reported as it was at the last tick of this period, as PX4's 1 Hz
+        HEARTBEAT reports it (0: at once)."""
+        self._shown_mode: str | None = None
+        self._next_mode_s = -float("inf")
+
+    def _reported_mode(self, mode: str, now: float) -> str:
+        if self.mode_period_s <= 0.0:
+            return mode
+        if now >= self._next_mode_s:
+            self._shown_mode = mode
+            self._next_mode_s = now + self.mode_period_s
+        return self._shown_mode
 
     def _check(self, what: str, result) -> None:
         if not result.accepted:
@@ -63,7 +76,8 @@ class InProcessVehicle:
         home = np.array(snap.home_ned_m if snap.home_ned_m is not None else (position[0], position[1], self._vehicle.airframe.ground_down_m))
         return VehicleState(
             time_s=now, position_m=position, velocity_m_s=np.array(snap.velocity_ned_m_s, dtype=float),
-            yaw_rad=float(snap.yaw_rad), home_m=home, flight_mode=mavsdk_mode_name(snap.mode.name), armed=bool(snap.armed),
+            yaw_rad=float(snap.yaw_rad), home_m=home, flight_mode=self._reported_mode(mavsdk_mode_name(snap.mode.name), now),
+            armed=bool(snap.armed),
             in_air=int(snap.landed_state) in (2, 3, 4), armable=bool(snap.armable), connected=self.link_up,
         )
 
