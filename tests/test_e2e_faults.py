@@ -68,32 +68,10 @@ def test_px4_leaving_offboard_is_not_fought(loopback, tmp_path):
     takeover = _times(result, State.PILOT_TAKEOVER)
     assert takeover and result.outcome == "pilot_takeover", [(t.target.value, t.reason) for t in result.transitions]
     # PX4 reports its mode in the 1 Hz heartbeat; a switch before any heartbeat showed OFFBOARD is
-    # recognised OFFBOARD_CONFIRM_S after the acknowledgement (the next test)
+    # recognised OFFBOARD_CONFIRM_S after the acknowledgement (test_daemon_lockstep.py makes that case)
     assert takeover[0] - marks["mode"] < OFFBOARD_CONFIRM_S + 0.5
     assert not [s for s in daemon.streamer.sent if s.time_s > takeover[0] + 0.06]
     assert marks["snap"]["mode"] == "AUTO.LOITER" and marks["snap"]["armed"]
-    assert loopback.command("snapshot")["mode"] == "AUTO.LOITER", "the daemon must leave the pilot's mode alone"
-
-
-def test_px4_leaving_offboard_before_a_heartbeat_showed_it_is_not_fought(loopback, tmp_path):
-    """The pilot switches to Hold right after PX4 acknowledged OFFBOARD, before its 1 Hz heartbeat
-    could ever show OFFBOARD: the telemetry shows the same mode throughout, yet it is a takeover."""
-    marks = {}
-
-    async def during(daemon):
-        before = (State.CONNECTING, State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF)
-        await wait_until(lambda: daemon.mission.state not in before, 90.0, "offboard to start", period_s=0.01)
-        reply = await asyncio.to_thread(loopback.command, "set_mode", "HOLD")
-        assert reply.startswith("ACCEPTED"), reply
-        marks["mode"] = time.time()
-        await wait_until(lambda: daemon.mission.state is State.PILOT_TAKEOVER, OFFBOARD_CONFIRM_S + 3.0, "the takeover")
-        daemon.request_stop("test over")
-
-    result, daemon = fly(loopback, tmp_path, during=during, **{"mission.calibration": "skip", "mission.capture_frames": 1000})
-    takeover = _times(result, State.PILOT_TAKEOVER)
-    assert takeover and result.outcome == "pilot_takeover", [(t.target.value, t.reason) for t in result.transitions]
-    assert takeover[0] - marks["mode"] < OFFBOARD_CONFIRM_S + 1.5
-    assert not [s for s in daemon.streamer.sent if s.time_s > takeover[0] + 0.06]
     assert loopback.command("snapshot")["mode"] == "AUTO.LOITER", "the daemon must leave the pilot's mode alone"
 
 
