@@ -9,6 +9,7 @@ import pytest
 
 import config
 import sim_bridge.emulator.mavlink_server  # noqa: F401  (sets MAVLINK20 on import)
+from service.daemon.lockstep import with_side_task
 from service.daemon.loopback import SimProcess, SimSpec
 from service.daemon.runner import run_async
 from service.daemon.settings import DaemonSettings
@@ -57,22 +58,15 @@ def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, **over
         while "d" not in holder and not run.done():
             await asyncio.sleep(0.01)
         extra = asyncio.create_task(during(holder["d"])) if during is not None and "d" in holder else None
-        try:
+
+        async def run_to_end():
             done, _ = await asyncio.wait({run}, timeout=timeout_s)
             if not done:
                 holder["d"].request_stop("test timeout")
                 await asyncio.wait_for(run, 60.0)
-            result = await run
-            if extra is not None and extra.done() and not extra.cancelled() and extra.exception() is not None:
-                raise extra.exception()
-            return result
-        finally:
-            if extra is not None:
-                extra.cancel()
-                try:
-                    await extra
-                except (asyncio.CancelledError, Exception):  # noqa: BLE001
-                    pass
+            return await run
+
+        return await with_side_task(run_to_end, extra)
 
     result = asyncio.run(main())
     return result, holder["d"]

@@ -185,6 +185,18 @@ class _Vehicle:
         self.sent.append((self.clock.t, sp))
 
 
+async def _run_until(coro, done) -> None:
+    """Run ``coro`` as a task until ``done()``, then cancel it and wait for it to end."""
+    task = asyncio.create_task(coro)
+    while not done():
+        await asyncio.sleep(0)
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+
+
 def test_streamer_streams_at_its_rate_and_hovers_when_the_planner_stalls():
     async def main():
         clock = _Clock()
@@ -192,14 +204,7 @@ def test_streamer_streams_at_its_rate_and_hovers_when_the_planner_stalls():
         streamer = SetpointStreamer(vehicle, clock, ENV, rate_hz=20.0, hover_after_s=0.5, subject=lambda: np.array([7.0, 0.0, -1.0]))
         streamer.enabled = True
         streamer.command(Command(np.array([0.0, 2.0, 0.0]), None, 0.0))
-        task = asyncio.create_task(streamer.run())
-        while clock.t < 2.0:
-            await asyncio.sleep(0)
-        task.cancel()
-        try:
-            await task
-        except asyncio.CancelledError:
-            pass
+        await _run_until(streamer.run(), lambda: clock.t >= 2.0)
         return vehicle.sent, streamer
 
     sent, streamer = asyncio.run(main())
@@ -305,14 +310,7 @@ def test_refit_is_adopted_only_when_it_predicts_the_held_out_steps_better(caplog
         d._step_buffer = StepBuffer(capacity=30)
         for k in range(25):
             d._step_buffer.append(0.2 * k, [0.1 * k, 0, -2], [0.5, 0, 0], 0.0, [1.0, 0, 0], 0.0)
-        task = asyncio.create_task(d._refit())
-        while Planner.calls < 3:
-            await asyncio.sleep(0)
-        task.cancel()
-        try:
-            await task
-        except asyncio.CancelledError:
-            pass
+        await _run_until(d._refit(), lambda: Planner.calls >= 3)
         return d
 
     with caplog.at_level("INFO", logger="activemocap.daemon"):

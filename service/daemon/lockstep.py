@@ -126,24 +126,39 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     return Episode(daemon, sim, link, clock, episode_truth, feed)
 
 
+async def with_side_task(run_to_end, side: asyncio.Task | None):
+    """``await run_to_end()`` (the daemon's run, to its result) while ``side`` runs alongside.
+
+    A side task that failed by then has its exception raised (a test's ``during`` assertion must
+    not be lost); it is cancelled and awaited either way.
+    """
+    try:
+        result = await run_to_end()
+        if side is not None and side.done() and not side.cancelled() and side.exception() is not None:
+            raise side.exception()
+        return result
+    finally:
+        if side is not None:
+            side.cancel()
+            try:
+                await side
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                pass
+
+
 async def run_episode(episode: Episode, max_time_s: float = 600.0, during=None):
     """Run the daemon to DONE (or ``max_time_s`` of simulated time); ``during(episode)`` is awaited alongside."""
     task = asyncio.create_task(episode.daemon.run(), name="daemon")
     extra = asyncio.create_task(during(episode)) if during is not None else None
-    try:
+
+    async def run_to_end():
         await episode.clock.drive(task.done, max_time_s)
         if not task.done():
             episode.daemon.request_stop("lockstep time limit")
             await episode.clock.drive(task.done, max_time_s + 120.0)
-        result = await task
-        if extra is not None and extra.done() and not extra.cancelled() and extra.exception() is not None:
-            raise extra.exception()
-        return result
+        return await task
+
+    try:
+        return await with_side_task(run_to_end, extra)
     finally:
-        if extra is not None:
-            extra.cancel()
-            try:
-                await extra
-            except (asyncio.CancelledError, Exception):  # noqa: BLE001
-                pass
         episode.daemon.planner.close()
