@@ -469,15 +469,19 @@ class Daemon:
         while target == 0 or self.frames_captured < target:
             await sleep(self.clock, 0.05)
 
-    async def _finish(self, action: str) -> None:
+    async def _hand_to_px4(self, action: str, why: str) -> None:
+        """Stop streaming setpoints and ask PX4 for ``action`` (hold: offboard stop into Hold, land, return)."""
         self.streamer.enabled = False
         self._mode_change_requested = True
         if action == "hold":
-            await self._safe_call(self.vehicle.stop_offboard(), "offboard stop (Hold)")
+            await self._safe_call(self.vehicle.stop_offboard(), f"{why}: offboard stop (Hold)")
         elif action == "land":
-            await self._safe_call(self.vehicle.land(), "land")
+            await self._safe_call(self.vehicle.land(), f"{why}: land")
         else:
-            await self._safe_call(self.vehicle.return_to_launch(), "return to launch")
+            await self._safe_call(self.vehicle.return_to_launch(), f"{why}: return to launch")
+
+    async def _finish(self, action: str) -> None:
+        await self._hand_to_px4(action, "finish")
         if action in ("land", "return"):
             await self._wait_landed(120.0)
         if not self.mission.finished:
@@ -869,15 +873,10 @@ class Daemon:
         self._action_task = asyncio.create_task(self._failsafe_action(action), name="failsafe-action")
 
     async def _failsafe_action(self, action: str) -> None:
-        self.streamer.enabled = False
-        self._mode_change_requested = True
-        if action == "hold":
-            await self._safe_call(self.vehicle.stop_offboard(), "failsafe hold")
-        elif action == "land":
-            await self._safe_call(self.vehicle.land(), "failsafe land")
+        await self._hand_to_px4(action, "failsafe")
+        if action == "land":
             await self._wait_landed(120.0)
-        else:
-            await self._safe_call(self.vehicle.return_to_launch(), "failsafe return")
+        elif action == "return":
             await self._wait_landed(180.0)
         if self.mission.state is State.FAILSAFE_ACTION:
             self._to(State.DONE, f"failsafe {action} complete")
