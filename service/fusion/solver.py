@@ -262,6 +262,8 @@ class _SkeletonFactoriser:
         self.index = np.concatenate((layout.entry_index[keep], layout.kron_index[nonzero], layout.padding_index, layout.diagonal_index))
         self.base_values = np.concatenate((kron[nonzero], np.ones(layout.padding_index.size)))
         self.sign = np.where(np.arange(layout.entry_index.size) < layout.num_positive, 1.0, -1.0)[keep]
+        for shared in (self.entry_keep, self.index, self.base_values, self.sign):  # cached and shared (_factoriser)
+            shared.setflags(write=False)
 
     def solve(self, ne: SkeletonNormalEquations, damping: float) -> np.ndarray:
         layout = self.layout
@@ -304,6 +306,18 @@ class _SkeletonFactoriser:
         return x.reshape(NUM_JOINTS, n_frames, 3).transpose(1, 0, 2)
 
 
+def _factoriser(frame_coupling: np.ndarray) -> _SkeletonFactoriser:
+    """The factoriser for a frame coupling (F, F); windows of one size and weights share one."""
+    coupling = np.ascontiguousarray(frame_coupling, dtype=float)
+    return _cached_factoriser(coupling.shape[0], coupling.tobytes())
+
+
+@lru_cache(maxsize=32)
+def _cached_factoriser(num_frames: int, coupling_bytes: bytes) -> _SkeletonFactoriser:
+    coupling = np.frombuffer(coupling_bytes, dtype=float).reshape(num_frames, num_frames)
+    return _SkeletonFactoriser(num_frames, coupling)
+
+
 def solve_skeleton_system(ne: SkeletonNormalEquations, damping: float = 0.0) -> np.ndarray:
     """Solve ``(J^T J + damping I) x = -J^T r`` for the step x (F, 15, 3) by joint elimination.
 
@@ -314,7 +328,7 @@ def solve_skeleton_system(ne: SkeletonNormalEquations, damping: float = 0.0) -> 
     dense block (:class:`_SkeletonFactoriser`).
     Raises ``numpy.linalg.LinAlgError`` when the damped matrix is not positive definite.
     """
-    return _SkeletonFactoriser(ne.jtr.shape[0], ne.frame_coupling).solve(ne, damping)
+    return _factoriser(ne.frame_coupling).solve(ne, damping)
 
 
 def solve_map(
@@ -339,7 +353,7 @@ def solve_map(
     if not np.isfinite(initial_cost):
         return SolveResult(_frozen(x), initial_cost, initial_cost, 0, False, "energy is not finite at the initial poses")
     ne = model.linearise(point, bone_curvature=True)
-    factoriser = _SkeletonFactoriser(data.num_frames, ne.frame_coupling)
+    factoriser = _factoriser(ne.frame_coupling)
     cost_now = initial_cost
     diagonal = np.diagonal(ne.joint_blocks, axis1=-2, axis2=-1) + np.diag(ne.frame_coupling)[:, None, None]
     scale = max(float(np.max(diagonal)), 1e-300)
