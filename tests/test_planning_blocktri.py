@@ -60,3 +60,37 @@ def test_indefinite_entry_is_flagged_and_stays_finite():
     assert np.all(np.isfinite(factor.pivots)) and np.all(np.isfinite(sigma)) and np.all(np.isfinite(column))
     good = _dense(blocks[[0, 2]], beta)
     assert np.allclose(factor.logdet[[0, 2]], np.linalg.slogdet(good)[1], rtol=1e-12)
+
+
+def _spd(rng, b: int) -> np.ndarray:
+    q = rng.normal(size=(b, b))
+    return q @ q.T + b * np.eye(b)
+
+
+def test_inverse_trace_matches_the_dense_weighted_trace():
+    rng = np.random.default_rng(3)
+    blocks, beta = _random_system(rng, (4,), n=3, b=5)
+    weight = _spd(rng, 5)
+    dense = _dense(blocks, beta)
+    w = np.eye(15)
+    w[:5, :5] = weight
+    inv = np.linalg.inv(dense)
+    expected = np.trace(inv @ w, axis1=-2, axis2=-1)
+    result = blocktri.inverse_trace(blocks, beta, first_weight=weight, last_inverse=True)
+    assert result.ok.all()
+    np.testing.assert_allclose(result.trace, expected, rtol=1e-12)
+    np.testing.assert_allclose(result.pivots, np.diagonal(np.linalg.cholesky(dense), axis1=-2, axis2=-1) ** 2, rtol=1e-12)
+    # What it hands on: A^-1[n-1, n-1] = P_{n-1}^-1, and P^-1 V P^-1 = (A^-1 W A^-1)[n-1, n-1].
+    np.testing.assert_allclose(result.last_inverse, inv[:, 10:, 10:], rtol=1e-10, atol=1e-14)
+    handed = result.last_inverse @ result.last_weight @ result.last_inverse
+    np.testing.assert_allclose(handed, (inv @ w @ inv)[:, 10:, 10:], rtol=1e-10, atol=1e-14)
+    assert np.allclose(blocktri.inverse_trace(blocks, beta).trace, np.trace(inv, axis1=-2, axis2=-1), rtol=1e-12)
+
+
+def test_inverse_trace_of_one_block_with_a_shared_weight_takes_the_triangular_solve():
+    rng = np.random.default_rng(4)
+    blocks, beta = _random_system(rng, (6,), n=1, b=7)
+    weight = _spd(rng, 7)
+    result = blocktri.inverse_trace(blocks, beta, first_weight=weight)
+    assert result.last_inverse is None  # no inverse formed
+    np.testing.assert_allclose(result.trace, np.trace(np.linalg.inv(blocks[:, 0]) @ weight, axis1=-2, axis2=-1), rtol=1e-12)

@@ -74,3 +74,21 @@ def test_converges_to_a_minimum_of_the_forecast_energy(m, tolerance_m):
     start = (past[-1] + step * np.arange(1, m + 1)[:, None, None]).reshape(-1)
     assert np.max(np.abs(grad)) < max(10.0 * tolerance_m, 1e-8)  # |grad| ~ |H step| with the last step below the tolerance
     assert _forecast_energy(x, past, lengths, m) < _forecast_energy(start, past, lengths, m)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_default_tolerance_holds_against_a_tight_solve(m):
+    """The early stop (quadratic convergence) leaves the forecast within the tolerance of the minimiser."""
+    from service.planning.forecast import ForecastSettings
+
+    lengths = bone_lengths(_T_POSE)
+    settings = ForecastSettings()
+    tight = ForecastSettings(tolerance_m=1e-12, max_iterations=60)
+    worst = 0.0
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        step = np.array([0.25, 0.05, 0.0]) + rng.normal(scale=0.08, size=(15, 3))
+        past = np.stack([_T_POSE, _T_POSE + step])
+        diff = forecast_poses(past, lengths, m, settings) - forecast_poses(past, lengths, m, tight)
+        worst = max(worst, float(np.max(np.abs(diff))))
+    assert worst <= settings.tolerance_m

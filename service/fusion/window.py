@@ -35,6 +35,10 @@ from service.observation import InputError, Observation, checked_array
 from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 
+_NO_ANCHORS = np.zeros((0, NUM_JOINTS, 3))
+_NO_ANCHORS.setflags(write=False)
+
+
 def _frozen(arr: np.ndarray) -> np.ndarray:
     arr = np.array(arr)
     arr.setflags(write=False)
@@ -97,6 +101,35 @@ class WindowData:
     def replace(self, **changes) -> "WindowData":
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
+
+    def frames(self, index: slice) -> "WindowData":
+        """The window of frames ``index`` (a slice), without anchors; no re-validation (slices of checked arrays stay valid)."""
+        return WindowData.from_checked(
+            keypoints_px=self.keypoints_px[index],
+            confidence=self.confidence[index],
+            lift_world_m=self.lift_world_m[index],
+            lift_confidence=self.lift_confidence[index],
+            camera=self.camera[index],
+            intrinsics=self.intrinsics,
+            bone_lengths_m=self.bone_lengths_m,
+            observed=self.observed[index],
+            times_s=self.times_s[index],
+        )
+
+    @classmethod
+    def from_checked(cls, **fields) -> "WindowData":
+        """A window from arrays that are already valid (built from a checked window), without the checks.
+
+        For the planner's per-decision windows, where the checks cost more than the arithmetic.
+        The arrays are taken over and made read-only in place; ``anchor_poses_m`` defaults to none.
+        """
+        window = object.__new__(cls)
+        fields.setdefault("anchor_poses_m", _NO_ANCHORS)
+        for name, value in fields.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(window, name, value)
+        return window
 
 
 def lift_scale(

@@ -14,6 +14,12 @@ gives exactly the pivots of the dense Cholesky (the diagonal of L_ii) and
     Sigma_ii        = P_i^-1 + beta_i^2 P_i^-1 Sigma_{i+1,i+1} P_i^-1,
     Sigma_{i,n-1}   = -beta_i P_i^-1 Sigma_{i+1,n-1}            (the last block column).
 
+The trace needs no backward sweep. With the block LDL^T factorisation (L_{i+1,i} = beta_i P_i^-1),
+``tr(H^-1 W) = sum_i tr(P_i^-1 V_i)`` for W = diag(V_0, I, ..., I), where V_i is the diagonal
+block of L^-1 diag(V_0, I, ...) L^-T, which the elimination carries forward::
+
+    V_{i+1} = I + beta_i^2 P_i^-1 V_i P_i^-1          (:func:`inverse_trace`).
+
 A few (b, b) products per frame replace a dense (n b)^3 factorisation and inverse, and every
 step is batched over leading dimensions (the candidates). Pure numerics; the LAPACK calls go
 through torch (batched Cholesky and triangular solves).
@@ -26,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BlockTridiagonalFactor", "factorise", "selected_inverse"]
+__all__ = ["BlockTridiagonalFactor", "InverseTrace", "factorise", "inverse_trace", "selected_inverse"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,67 @@ def factorise(diagonal_blocks: np.ndarray, couplings: np.ndarray) -> BlockTridia
     pivots *= pivots
     pivots = pivots.reshape(lead + (n * b,))
     return BlockTridiagonalFactor(ok, pivots, np.sum(np.log(pivots), axis=-1), p_inv, beta)
+
+
+@dataclass(frozen=True)
+class InverseTrace:
+    """``tr(H^-1 W)`` of a batch (...,) of block-tridiagonal matrices by one forward sweep (:func:`inverse_trace`).
+
+    * ``ok`` (...,) bool, ``pivots`` (..., n b): as in :class:`BlockTridiagonalFactor`.
+    * ``trace`` (...,): tr(H^-1 W), W = diag(V_0, I, ..., I).
+    * ``last_inverse`` (..., b, b): P_{n-1}^-1 (the Schur complement's inverse for the frames after these),
+      or None where it was not asked for; ``last_weight`` (..., b, b): V_{n-1}.
+    """
+
+    ok: np.ndarray
+    pivots: np.ndarray
+    trace: np.ndarray
+    last_inverse: np.ndarray | None
+    last_weight: np.ndarray
+
+
+def inverse_trace(diagonal_blocks: np.ndarray, couplings: np.ndarray, first_weight: np.ndarray | None = None,
+                  last_inverse: bool = False) -> InverseTrace:
+    """tr(H^-1 W) for matrices as in :func:`factorise`, W = diag(``first_weight`` (b, b) SPD, default I; I, ..., I).
+
+    Where the last V is shared by the whole batch (one block and an unbatched ``first_weight``) its
+    term is ``|L^-1 R|_F^2`` with R R^T = V: one triangular solve instead of an inverse.
+    """
+    import torch
+
+    t = np.asarray(diagonal_blocks, dtype=float)
+    beta = np.asarray(couplings, dtype=float).reshape(-1)
+    n, b = t.shape[-3], t.shape[-1]
+    if beta.shape != (n - 1,):
+        raise ValueError(f"blocktri: expected {n - 1} couplings for {n} blocks, got {beta.shape}")
+    lead = t.shape[:-3]
+    eye = _eye(b)
+    ok = np.ones(lead, dtype=bool)
+    pivots = np.empty(lead + (n, b))
+    trace = np.zeros(lead)
+    weight = np.eye(b) if first_weight is None else np.asarray(first_weight, dtype=float)
+    p = np.ascontiguousarray(t[..., 0, :, :])
+    inv = None
+    for i in range(n):
+        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
+        if bool(info.any()):
+            good = np.asarray(info.numpy() == 0)
+            ok &= good
+            chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)  # flagged; kept finite
+        pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
+        if i == n - 1 and not last_inverse and weight.ndim == 2:
+            root = torch.linalg.cholesky(torch.from_numpy(0.5 * (weight + weight.T)))
+            x = torch.linalg.solve_triangular(chol, root.expand(chol.shape), upper=False)
+            trace = trace + (x * x).sum((-2, -1)).numpy()
+            inv = None
+            break
+        inv = _inverse_from_cholesky(chol, eye).numpy()
+        trace = trace + np.sum(inv * weight, axis=(-2, -1))
+        if i + 1 < n:
+            p = t[..., i + 1, :, :] - beta[i] ** 2 * inv
+            weight = np.eye(b) + beta[i] ** 2 * (inv @ weight @ inv)
+    pivots *= pivots
+    return InverseTrace(ok, pivots.reshape(lead + (n * b,)), trace, inv, weight)
 
 
 @functools.lru_cache(maxsize=4)

@@ -42,7 +42,7 @@ class ForecastSettings:
     acceleration_weight: float = 1.0
     bone_weight: float = 1.0
     max_iterations: int = 20
-    tolerance_m: float = 1e-5
+    tolerance_m: float = 1e-4
 
     def __post_init__(self) -> None:
         for name in ("acceleration_weight", "bone_weight", "tolerance_m"):
@@ -192,16 +192,24 @@ def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: 
 
 
 def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:
-    """Damped Newton (Levenberg-Marquardt) from y0 (M, 15, 3); stops when a step moves no coordinate more than the tolerance.
+    """Damped Newton (Levenberg-Marquardt) from y0 (M, 15, 3), to within ``tolerance_m`` of the minimiser.
 
     Newton steps are tried undamped first (the problem is nearly quadratic near the start); a
     Hessian that is not positive definite, or a step that raises the cost, is retried with
     damping (tenfold each time, from 1e-6 of the diagonal), and an accepted step lowers it
     a hundredfold (back to none below 1e-4). The linear solves are Cholesky (torch's LAPACK).
+
+    It stops when a step moves no coordinate more than the tolerance, or after an accepted
+    undamped step s with ``|s|^2 <= tolerance * 0.1 * shortest bone``: Newton converges
+    quadratically here (the error after a step is about |s|^2 / R, R the radius of the bone
+    spheres, at least the shortest bone), so the step that would follow is below the tolerance
+    and is not computed (saves one Cholesky of 45 M in most forecasts; tests hold the result
+    within the tolerance of a tight solve).
     """
     import torch
 
     problem = _ForecastProblem(past, bones, y0.shape[0], settings)
+    quadratic_scale_m = 0.1 * float(np.min(bones))
     y = y0
     cost, r_acc, v, length = problem.cost(y)
     grad, hess = problem.derivatives(r_acc, v, length)
@@ -218,12 +226,15 @@ def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: Foreca
                 break
             continue
         step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0]
-        if np.max(np.abs(step)) < settings.tolerance_m:
+        moved = float(np.max(np.abs(step)))
+        if moved < settings.tolerance_m:
             break
         trial = y + step.reshape(y.shape)
         new = problem.cost(trial)
         if new[0] <= cost:
             y, (cost, r_acc, v, length) = trial, new
+            if damping == 0.0 and moved * moved <= settings.tolerance_m * quadratic_scale_m:
+                break  # in Newton's quadratic regime the next step would be below the tolerance
             grad, hess = problem.derivatives(r_acc, v, length)
             damping = 0.0 if damping < 1e-4 else 0.01 * damping
         else:

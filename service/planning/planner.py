@@ -67,17 +67,7 @@ def last_frames(data: WindowData, poses_m, count: int) -> tuple[WindowData, np.n
     last = int(observed[-1]) + 1
     first = max(0, last - count)
     sl = slice(first, last)
-    sub = WindowData(
-        keypoints_px=data.keypoints_px[sl],
-        confidence=data.confidence[sl],
-        lift_world_m=data.lift_world_m[sl],
-        lift_confidence=data.lift_confidence[sl],
-        camera=data.camera[sl],
-        intrinsics=data.intrinsics,
-        bone_lengths_m=data.bone_lengths_m,
-        observed=data.observed[sl],
-        times_s=data.times_s[sl],
-    )
+    sub = data if (first, last) == (0, data.num_frames) and data.num_anchor_frames == 0 else data.frames(sl)
     return sub, np.asarray(poses_m, dtype=float)[sl]
 
 

@@ -156,7 +156,7 @@ def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times
         np.concatenate([past.camera.position_m, np.broadcast_to(past.camera.position_m[-1], (m, 3))]),
         np.concatenate([past.camera.rotation, np.broadcast_to(past.camera.rotation[-1], (m, 3, 3))]),
     )
-    data = WindowData(
+    data = WindowData.from_checked(
         keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
         confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
         lift_world_m=np.concatenate([past.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
@@ -324,7 +324,8 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
     a_p = term_scales(settings.weights, window.num_frames, window.data.num_anchor_frames).projection
     weight = np.where(visible, 2.0 * a_p, 0.0)
-    return weight[..., None, None] * np.einsum("...ki,...kj->...ij", jac, jac), visible
+    wjac = weight[..., None, None] * jac
+    return np.swapaxes(wjac, -1, -2) @ jac, visible
 
 
 @dataclass(frozen=True)
@@ -451,7 +452,7 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     cameras = _check_cameras(window, cameras)
     u, visible = candidate_projection_blocks(window, cameras, settings)
     blocks, coupling = shared_frame_blocks(window, settings)
-    if np.all(np.triu(coupling, 2) == 0.0):
+    if not np.any(np.triu(coupling, 2)):
         scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
     else:
         scores, regularised, cond = _scores_dense(window, settings, _factorise_dense(window, settings, blocks, coupling), u)
@@ -497,12 +498,16 @@ def _scores_dense(window: PlanningWindow, settings: UncertaintySettings, shared:
 def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, blocks: np.ndarray, coupling: np.ndarray, u: np.ndarray):
     """Scores, regularised flags and condition estimates (C,) when K is tridiagonal (first differences), frame by frame.
 
-    Past block A (frames 0..k-1): factorised once, with the diagonal blocks of A^-1 and its last
-    block column C_m = A^-1[m, k-1]. The only coupling to the future is beta I between frames
-    k-1 and k (beta = K[k-1, k]), so the candidates' Schur complements are block tridiagonal
-    with first block T_k + U_c,k - beta^2 A^-1[k-1, k-1], and with G_m = beta C_m^T::
+    Past block A (frames 0..k-1) is eliminated once. The only coupling to the future is beta I
+    between frames k-1 and k (beta = K[k-1, k]), so the candidates' Schur complements are block
+    tridiagonal with first block T_k + U_c,k - beta^2 A^-1[k-1, k-1].
 
-        tr(H_c^-1)  = tr(A^-1) + sum_f tr(S^-1[f, f]) + beta^2 <S^-1[0, 0], sum_m C_m^T C_m>
+    The default score (trace of the whole window) continues the forward sweep of
+    :func:`~service.planning.blocktri.inverse_trace` from the past into each candidate's future
+    frames (no backward sweep; the past hands on A^-1[k-1, k-1] and its V). The other blocks and
+    scores take the diagonal blocks of A^-1, its last block column C_m = A^-1[m, k-1] and the
+    selected inverse of S, with G_m = beta C_m^T::
+
         Sigma_c[m, m] = A^-1[m, m] + beta^2 C_m S^-1[0, 0] C_m^T   (m a past frame)
     """
     n_c, m_f = u.shape[:2]
@@ -512,44 +517,48 @@ def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, b
     scores = np.zeros(n_c)
     regularised = np.zeros(n_c, dtype=bool)
     cond = np.zeros(n_c)
-    past = blocktri.factorise(blocks[:k] + eye, np.diagonal(coupling[:k, :k], 1))
     ok = np.zeros(n_c, dtype=bool)
+    block, score = settings.block, settings.score
+    window_trace = block == "window" and score == "trace"
+    beta = coupling[k - 1, k]
+    past_betas, future_betas = np.diagonal(coupling[:k, :k], 1), np.diagonal(coupling[k:, k:], 1)
+    if window_trace:
+        past = blocktri.inverse_trace(blocks[:k] + eye, past_betas, last_inverse=True)
+        last_inverse = past.last_inverse
+    else:
+        past = blocktri.factorise(blocks[:k] + eye, past_betas)
+        if past.ok:
+            a_sigma, a_column = blocktri.selected_inverse(past, last_column=True)
+            last_inverse = a_sigma[k - 1]
     if past.ok:
-        a_sigma, a_column = blocktri.selected_inverse(past, last_column=True)
-        beta = coupling[k - 1, k]
         first = blocks[k:] + eye
-        first[0] -= beta**2 * a_sigma[k - 1]
+        first[0] -= beta**2 * last_inverse
         t = np.empty((n_c, m_f, FRAME_VARS * FRAME_VARS))
         t[:] = first.reshape(m_f, -1)
         t[:, :, hz.JOINT_BLOCK_INDEX] += u.reshape(n_c, m_f, -1)  # U_c: a 3x3 block per joint on the diagonal
         t = t.reshape(n_c, m_f, FRAME_VARS, FRAME_VARS)
-        future = blocktri.factorise(t, np.diagonal(coupling[k:, k:], 1))
-        ok = future.ok
-        cond = np.maximum(future.pivots.max(-1), past.pivots.max()) / np.minimum(future.pivots.min(-1), past.pivots.min())
-        block, score = settings.block, settings.score
-        if block == "window" and score == "logdet":
-            scores = -(past.logdet + future.logdet)
-        elif block == "window" and score == "max_eigenvalue":
-            dense = _shared_dense(blocks, coupling, eps)
-            for c in np.flatnonzero(ok):
-                scores[c] = 1.0 / np.linalg.eigvalsh(_with_candidate(dense, window, u[c]))[0]
+        if window_trace:
+            first_weight = _EYE_FRAME + beta**2 * (last_inverse @ past.last_weight @ last_inverse)
+            future = blocktri.inverse_trace(t, future_betas, first_weight=first_weight)
+            scores = past.trace + future.trace
         else:
-            s_sigma, _ = blocktri.selected_inverse(future)
-            if block == "window":
-                flat_column = a_column.reshape(k * FRAME_VARS, FRAME_VARS)
-                ctc = flat_column.T @ flat_column  # sum_m C_m^T C_m
-                scores = (
-                    np.trace(a_sigma, axis1=-2, axis2=-1).sum()
-                    + np.trace(s_sigma, axis1=-2, axis2=-1).sum(-1)
-                    + beta**2 * (s_sigma[:, 0].reshape(n_c, -1) @ ctc.reshape(-1))
-                )
+            future = blocktri.factorise(t, future_betas)
+            if block == "window" and score == "logdet":
+                scores = -(past.logdet + future.logdet)
+            elif block == "window" and score == "max_eigenvalue":
+                dense = _shared_dense(blocks, coupling, eps)
+                for c in np.flatnonzero(future.ok):
+                    scores[c] = 1.0 / np.linalg.eigvalsh(_with_candidate(dense, window, u[c]))[0]
             else:
+                s_sigma, _ = blocktri.selected_inverse(future)
                 frame = k if block == "first_future" else middle_frame_index(window.num_frames)
                 if frame >= k:
                     scores = _scalar(s_sigma[:, frame - k], score)
                 else:
                     c_m = a_column[frame]
                     scores = _scalar(a_sigma[frame] + beta**2 * (c_m @ s_sigma[:, 0] @ c_m.T), score)
+        ok = future.ok
+        cond = np.maximum(future.pivots.max(-1), past.pivots.max()) / np.minimum(future.pivots.min(-1), past.pivots.min())
         scores = np.where(ok, scores, 0.0)
         cond = np.where(ok, cond, 0.0)
     if not ok.all():
