@@ -26,7 +26,7 @@ import numpy as np
 from service.fusion.energy import EnergyWeights
 from service.fusion.initialise import anchored_lift_pose
 from service.fusion.solver import SolveResult, SolverOptions, solve_map
-from service.fusion.window import WindowData, window_from_observations
+from service.fusion.window import PreparedFrame, WindowData, prepare_frame, window_from_frames
 from service.observation import InputError, Observation, checked_array
 from service.skeleton import NUM_BONES, PELVIS
 
@@ -112,13 +112,13 @@ class PoseFuser:
         if np.any(self.bone_lengths_m <= 0):
             raise InputError("bone_lengths_m: must be positive")
         self.settings = settings
-        self._observations: deque[Observation] = deque(maxlen=settings.past_frames)
+        self._frames: deque[PreparedFrame] = deque(maxlen=settings.past_frames)  # the window's observations, prepared once
         self._previous: FusionResult | None = None
         self._anchors: deque[np.ndarray] = deque(maxlen=settings.anchor_frames)
 
     def reset(self) -> None:
         """Forget the window (the next observation is a first frame again)."""
-        self._observations.clear()
+        self._frames.clear()
         self._anchors.clear()
         self._previous = None
 
@@ -130,25 +130,25 @@ class PoseFuser:
         """Add one observation (later than the previous one) and solve the window; InputError on bad input."""
         if not isinstance(observation, Observation):
             raise InputError(f"observation: expected an Observation, got {type(observation).__name__}")
-        if self._observations:
-            last = self._observations[-1]
+        if self._frames:
+            last = self._frames[-1].observation
             if observation.timestamp_s <= last.timestamp_s:
                 raise InputError(
                     f"timestamp_s: {observation.timestamp_s} is not after the previous frame's {last.timestamp_s}"
                 )
             if observation.intrinsics != last.intrinsics:
                 raise InputError("intrinsics: differ from the previous frame's (reset the fuser first)")
-        full = len(self._observations) == self._observations.maxlen
+        full = len(self._frames) == self._frames.maxlen
         if full and self._previous is not None and self._anchors.maxlen:
             self._anchors.append(self._previous.poses_m[0])
-        self._observations.append(observation)
-        window = window_from_observations(
-            list(self._observations), self.bone_lengths_m, num_future=self.settings.future_frames,
-            lift_noise_std_m=self.settings.lift_noise_std_m,
+        frame = prepare_frame(observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
+        self._frames.append(frame)
+        window = window_from_frames(
+            self._frames, num_future=self.settings.future_frames,
             anchor_poses_m=np.array(self._anchors) if self._anchors else None,
         )
         if self._previous is None:
-            initial = self._first_frame(observation, window)
+            initial = self._first_frame(frame, window)
         else:
             initial = self._warm_start(self._previous, window, dropped_oldest=full)
         solved = solve_map(window, self.settings.weights, initial, self.settings.solver)
@@ -156,9 +156,9 @@ class PoseFuser:
         self._previous = result
         return result
 
-    def _first_frame(self, observation: Observation, window: WindowData) -> np.ndarray:
-        pose = anchored_lift_pose(observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
-        single = window_from_observations([observation], self.bone_lengths_m, lift_noise_std_m=self.settings.lift_noise_std_m)
+    def _first_frame(self, frame: PreparedFrame, window: WindowData) -> np.ndarray:
+        pose = anchored_lift_pose(frame.observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
+        single = window_from_frames([frame])
         refined = solve_map(single, self.settings.weights, pose[None], self.settings.solver).poses_m[0]
         return np.broadcast_to(refined, (window.num_frames,) + refined.shape).copy()
 

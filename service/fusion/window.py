@@ -179,6 +179,31 @@ def scaled_world_lift(
     return world, lc
 
 
+@dataclass(frozen=True)
+class PreparedFrame:
+    """One observation readied for windows (:func:`prepare_frame`): its lift re-centred, scaled to
+    ``bone_lengths_m`` and turned into NED. The fuser prepares each observation once, on arrival,
+    rather than once for every window it is part of.
+
+    * ``lift_world_m`` (15, 3), ``lift_confidence`` (15,) (zeroed where no scale was found), as in
+      :func:`scaled_world_lift`; ``bone_lengths_m`` (14,) the bones they were scaled to.
+    """
+
+    observation: Observation
+    lift_world_m: np.ndarray
+    lift_confidence: np.ndarray
+    bone_lengths_m: np.ndarray
+
+
+def prepare_frame(observation: Observation, bone_lengths_m, lift_noise_std_m: float = 0.0) -> PreparedFrame:
+    """The window frame of one observation; ``lift_noise_std_m`` as in :func:`lift_scale`."""
+    if not isinstance(observation, Observation):
+        raise InputError(f"observation: expected an Observation, got {type(observation).__name__}")
+    bones = _frozen(checked_array("bone_lengths_m", bone_lengths_m, (NUM_BONES,)))
+    lift, lconf = scaled_world_lift(observation.lift_m, observation.camera, bones, observation.lift_confidence, lift_noise_std_m)
+    return PreparedFrame(observation, _frozen(lift), _frozen(lconf), bones)
+
+
 def window_from_observations(
     observations: Sequence[Observation],
     bone_lengths_m,
@@ -198,44 +223,59 @@ def window_from_observations(
     if len(observations) == 0:
         raise InputError("observations: need at least one observation")
     bones = checked_array("bone_lengths_m", bone_lengths_m, (NUM_BONES,))
-    obs_cams = CameraPose.stack([o.camera for o in observations])
-    intrinsics = observations[-1].intrinsics
-    kp = np.stack([o.keypoints_px for o in observations])
-    conf = np.stack([o.confidence for o in observations])
-    lift_raw = np.stack([o.lift_m for o in observations])
-    lconf = np.stack([o.lift_confidence for o in observations])
+    frames = [prepare_frame(o, bones, lift_noise_std_m) for o in observations]
+    return window_from_frames(frames, future_cameras, future_times_s, num_future, anchor_poses_m)
+
+
+def window_from_frames(
+    frames: Sequence[PreparedFrame],
+    future_cameras: CameraPose | None = None,
+    future_times_s=None,
+    num_future: int | None = None,
+    anchor_poses_m=None,
+) -> WindowData:
+    """:func:`window_from_observations` from prepared frames (all scaled to the same bones).
+
+    Every array comes from validated observations, so the window is built without re-checking
+    them (only the anchors and future times given here are checked).
+    """
+    if len(frames) == 0:
+        raise InputError("frames: need at least one frame")
+    bones = frames[-1].bone_lengths_m
+    if any(f.bone_lengths_m is not bones and not np.array_equal(f.bone_lengths_m, bones) for f in frames):
+        raise InputError("frames: were prepared with different bone_lengths_m")
+    observations = [f.observation for f in frames]
+    positions = np.stack([o.camera.position_m for o in observations])
+    rotations = np.stack([o.camera.rotation for o in observations])
     times = np.array([o.timestamp_s for o in observations])
-    lift, lconf = scaled_world_lift(lift_raw, obs_cams, bones, lconf, lift_noise_std_m)
     if future_cameras is not None:
         m = future_cameras.batch_shape[0] if future_cameras.batch_shape else 0
         if future_cameras.batch_shape != (m,):
             raise InputError(f"future_cameras: expected batch shape (M,), got {future_cameras.batch_shape}")
+        future_positions, future_rotations = future_cameras.position_m, future_cameras.rotation
     else:
         m = int(num_future or 0)
-        future_cameras = CameraPose(
-            np.broadcast_to(obs_cams.position_m[-1], (m, 3)), np.broadcast_to(obs_cams.rotation[-1], (m, 3, 3))
-        )
+        future_positions, future_rotations = np.broadcast_to(positions[-1], (m, 3)), np.broadcast_to(rotations[-1], (m, 3, 3))
     if future_times_s is None:
         dt = float(times[-1] - times[-2]) if len(times) > 1 and times[-1] > times[-2] else 0.2
         future_times = times[-1] + dt * np.arange(1, m + 1)
     else:
         future_times = checked_array("future_times_s", future_times_s, (m,))
-    cams = CameraPose(
-        np.concatenate([obs_cams.position_m, future_cameras.position_m]),
-        np.concatenate([obs_cams.rotation, future_cameras.rotation]),
-    )
-    n = len(observations)
-    return WindowData(
-        keypoints_px=np.concatenate([kp, np.zeros((m, NUM_JOINTS, 2))]),
-        confidence=np.concatenate([conf, np.zeros((m, NUM_JOINTS))]),
-        lift_world_m=np.concatenate([lift, np.zeros((m, NUM_JOINTS, 3))]),
-        lift_confidence=np.concatenate([lconf, np.zeros((m, NUM_JOINTS))]),
-        camera=cams,
-        intrinsics=intrinsics,
+    n = len(frames)
+    fields = {}
+    if anchor_poses_m is not None:
+        fields["anchor_poses_m"] = np.array(checked_array("anchor_poses_m", anchor_poses_m, (None, NUM_JOINTS, 3)))
+    return WindowData.from_checked(
+        keypoints_px=np.concatenate([np.stack([o.keypoints_px for o in observations]), np.zeros((m, NUM_JOINTS, 2))]),
+        confidence=np.concatenate([np.stack([o.confidence for o in observations]), np.zeros((m, NUM_JOINTS))]),
+        lift_world_m=np.concatenate([np.stack([f.lift_world_m for f in frames]), np.zeros((m, NUM_JOINTS, 3))]),
+        lift_confidence=np.concatenate([np.stack([f.lift_confidence for f in frames]), np.zeros((m, NUM_JOINTS))]),
+        camera=CameraPose(np.concatenate([positions, future_positions]), np.concatenate([rotations, future_rotations])),
+        intrinsics=observations[-1].intrinsics,
         bone_lengths_m=bones,
         observed=np.arange(n + m) < n,
         times_s=np.concatenate([times, future_times]),
-        anchor_poses_m=anchor_poses_m,
+        **fields,
     )
 
 
