@@ -286,11 +286,10 @@ class _SkeletonFactoriser:
             (buf[o_coupling:o_chain_rhs].reshape(n_chains, ln, 2 * n), buf[o_chain_rhs:o_hub].reshape(n_chains, ln, 1)), axis=2
         )
         chol, info = torch.linalg.cholesky_ex(chains)
-        if bool(torch.any(info != 0)):
+        if info.any():
             raise np.linalg.LinAlgError("a limb block is not positive definite")
         v = torch.linalg.solve_triangular(chol, torch.from_numpy(right), upper=False)  # L^-1 [to hubs | rhs]
-        stacked = v.reshape(n_chains * ln, 2 * n + 1)
-        taken = (stacked[:, : 2 * n].T @ stacked).numpy()  # what eliminating the chains takes off the hubs
+        taken = (v[:, :, : 2 * n].mT @ v).sum(0).numpy()  # what eliminating the chains takes off the hubs
         hub = buf[o_hub:o_hub_rhs].reshape(2 * n, 2 * n) - taken[:, : 2 * n]
         hub_rhs = buf[o_hub_rhs:] - taken[:, 2 * n]
         hub_chol, info = torch.linalg.cholesky_ex(torch.from_numpy(hub))
