@@ -94,3 +94,13 @@ def test_inverse_trace_of_one_block_with_a_shared_weight_takes_the_triangular_so
     result = blocktri.inverse_trace(blocks, beta, first_weight=weight)
     assert result.last_inverse is None  # no inverse formed
     np.testing.assert_allclose(result.trace, np.trace(np.linalg.inv(blocks[:, 0]) @ weight, axis1=-2, axis2=-1), rtol=1e-12)
+
+
+def test_inverse_trace_flags_an_indefinite_entry_and_stays_finite():
+    rng = np.random.default_rng(5)
+    blocks, beta = _random_system(rng, (3,), n=2, b=4)
+    blocks[2, 1] -= 100.0 * np.eye(4)
+    result = blocktri.inverse_trace(blocks, beta)
+    assert result.ok.tolist() == [True, True, False]
+    assert np.all(np.isfinite(result.trace)) and np.all(np.isfinite(result.pivots))
+    np.testing.assert_allclose(result.trace[:2], np.trace(np.linalg.inv(_dense(blocks[:2], beta)), axis1=-2, axis2=-1), rtol=1e-12)

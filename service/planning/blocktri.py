@@ -55,26 +55,15 @@ class BlockTridiagonalFactor:
 
 def factorise(diagonal_blocks: np.ndarray, couplings: np.ndarray) -> BlockTridiagonalFactor:
     """Factorise matrices with diagonal blocks (..., n, b, b) and off-diagonal blocks ``couplings[i] I`` on (i, i+1), (i+1, i)."""
-    import torch
-
-    t = np.asarray(diagonal_blocks, dtype=float)
-    beta = np.asarray(couplings, dtype=float).reshape(-1)
-    n, b = t.shape[-3], t.shape[-1]
-    if beta.shape != (n - 1,):
-        raise ValueError(f"blocktri: expected {n - 1} couplings for {n} blocks, got {beta.shape}")
-    lead = t.shape[:-3]
+    t, beta = _blocks_and_couplings(diagonal_blocks, couplings)
+    n, b, lead = t.shape[-3], t.shape[-1], t.shape[:-3]
     ok = np.ones(lead, dtype=bool)
     pivots = np.empty(lead + (n, b))
     p_inv = np.empty_like(t)
     eye = _eye(b)
     p = np.ascontiguousarray(t[..., 0, :, :])
     for i in range(n):
-        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
-        if bool(info.any()):
-            good = np.asarray(info.numpy() == 0)
-            ok &= good
-            # Failed entries continue on the identity so that nothing non-finite appears; they are flagged.
-            chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)
+        chol = _pivot_cholesky(p, ok, eye)
         pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
         inv = _inverse_from_cholesky(chol, eye).numpy()
         p_inv[..., i, :, :] = inv
@@ -83,6 +72,28 @@ def factorise(diagonal_blocks: np.ndarray, couplings: np.ndarray) -> BlockTridia
     pivots *= pivots
     pivots = pivots.reshape(lead + (n * b,))
     return BlockTridiagonalFactor(ok, pivots, np.sum(np.log(pivots), axis=-1), p_inv, beta)
+
+
+def _blocks_and_couplings(diagonal_blocks, couplings) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(diagonal_blocks, dtype=float)
+    beta = np.asarray(couplings, dtype=float).reshape(-1)
+    n = t.shape[-3]
+    if beta.shape != (n - 1,):
+        raise ValueError(f"blocktri: expected {n - 1} couplings for {n} blocks, got {beta.shape}")
+    return t, beta
+
+
+def _pivot_cholesky(p: np.ndarray, ok: np.ndarray, eye):
+    """Cholesky factors (torch) of pivots p (..., b, b); entries that are not positive definite are
+    flagged in ``ok`` (in place) and continue on the identity, so that nothing non-finite appears."""
+    import torch
+
+    chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
+    if bool(info.any()):
+        good = np.asarray(info.numpy() == 0)
+        ok &= good
+        chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)
+    return chol
 
 
 @dataclass(frozen=True)
@@ -111,12 +122,8 @@ def inverse_trace(diagonal_blocks: np.ndarray, couplings: np.ndarray, first_weig
     """
     import torch
 
-    t = np.asarray(diagonal_blocks, dtype=float)
-    beta = np.asarray(couplings, dtype=float).reshape(-1)
-    n, b = t.shape[-3], t.shape[-1]
-    if beta.shape != (n - 1,):
-        raise ValueError(f"blocktri: expected {n - 1} couplings for {n} blocks, got {beta.shape}")
-    lead = t.shape[:-3]
+    t, beta = _blocks_and_couplings(diagonal_blocks, couplings)
+    n, b, lead = t.shape[-3], t.shape[-1], t.shape[:-3]
     eye = _eye(b)
     ok = np.ones(lead, dtype=bool)
     pivots = np.empty(lead + (n, b))
@@ -125,11 +132,7 @@ def inverse_trace(diagonal_blocks: np.ndarray, couplings: np.ndarray, first_weig
     p = np.ascontiguousarray(t[..., 0, :, :])
     inv = None
     for i in range(n):
-        chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
-        if bool(info.any()):
-            good = np.asarray(info.numpy() == 0)
-            ok &= good
-            chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)  # flagged; kept finite
+        chol = _pivot_cholesky(p, ok, eye)
         pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
         if i == n - 1 and not last_inverse and weight.ndim == 2:
             root = torch.linalg.cholesky(torch.from_numpy(0.5 * (weight + weight.T)))
