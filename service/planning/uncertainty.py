@@ -42,9 +42,10 @@ Two implementations with identical results (tests: 1e-6 relative):
 
   A is factorised once per decision; S_c is factorised for all candidates at once (batched).
   With first-difference smoothness (the decision default) H_c is block tridiagonal over frames
-  with ``K[i, i+1] I_45`` couplings, and A and S_c are factorised and inverted frame by frame
-  (:mod:`service.planning.blocktri`: the same pivots as the dense Cholesky, diagonal blocks of
-  the inverse by Takahashi's recursion); other orders use dense A and S_c.
+  with ``K[i, i+1] I_45`` couplings, and A and S_c are factorised frame by frame
+  (:mod:`service.planning.blocktri`: the same pivots as the dense Cholesky); the default score
+  (trace of the whole window) follows from the same forward sweep, the other blocks and scores
+  from the diagonal blocks of the inverse by Takahashi's recursion; other orders use dense A and S_c.
   The whole-window largest eigenvalue needs ``eigvalsh`` of every full H_c (slower; batched too).
 """
 
