@@ -7,7 +7,8 @@ reference scorer; building the candidate cameras (the flight model's job, shared
 timed apart (``candidate_cameras_ms_median``), and the fast path's split into forecast and
 scoring is given. One warm-up decision (first calls into torch/LAPACK) is not counted.
 ``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
-MAP solve) that precedes it.
+MAP solve) that precedes it. ``speedup_median`` compares whole decisions (the forecast, the same
+code in both, included); ``scoring_speedup_median`` compares the two scorers alone.
 
 Settings: flight (k=6 observed frames, M=3 forecast, 9 candidates, each a camera per future
 frame along a straight 3-step path) and teleport (k=2, M=1, 18 candidates on the 7 m ring).
@@ -76,7 +77,7 @@ def states(k: int, m: int, decisions: int, seed: int = 0):
 def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, reference_decisions: int) -> dict:
     settings = PlannerSettings(past_frames=k, future_frames=m)
     fast_ms, ref_ms, map_ms_all, agree, fast_cpu_ms, ref_cpu_ms = [], [], [], [], [], []
-    forecast_ms, score_ms, cameras_ms = [], [], []
+    forecast_ms, score_ms, cameras_ms, ref_score_ms = [], [], [], []
     max_rel = 0.0
     for i, (result, map_ms, drone) in enumerate(states(k, m, decisions + 1)):
         if i > decisions:
@@ -103,8 +104,10 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
         if len(ref_ms) < reference_decisions:
             t0, c0 = time.perf_counter(), time.process_time()
             window_r = forecast_window(result.window, result.poses_m, settings)
+            t1 = time.perf_counter()
             ref = score_decision(window_r, cams, settings, reference=True)
             ref_ms.append((time.perf_counter() - t0) * 1e3)
+            ref_score_ms.append((time.perf_counter() - t1) * 1e3)
             ref_cpu_ms.append((time.process_time() - c0) * 1e3)
             max_rel = max(max_rel, float(np.max(np.abs(fast.scores - ref.scores) / np.abs(ref.scores))))
             agree.append(int(np.argmin(fast.scores)) == int(np.argmin(ref.scores)))
@@ -121,9 +124,11 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
         "fast_with_map": {"decision_ms_median": float(np.median(with_map)), "decision_ms_p99": float(np.percentile(with_map, 99)),
                           "map_solve_ms_median": float(np.median(map_a))},
         "reference": {"decision_ms_median": float(np.median(ref_a)), "decision_ms_p99": float(np.percentile(ref_a, 99)),
-                      "cpu_ms_median": float(np.median(ref_c)), "samples": int(ref_a.size)},
+                      "cpu_ms_median": float(np.median(ref_c)), "score_ms_median": float(np.median(ref_score_ms)),
+                      "samples": int(ref_a.size)},
         "speedup_median": float(np.median(ref_a) / np.median(fast_a)),
         "speedup_cpu_median": float(np.median(ref_c) / np.median(fast_c)),
+        "scoring_speedup_median": float(np.median(ref_score_ms) / np.median(score_ms)),
         "max_relative_score_difference": max_rel,
         "same_choice": all(agree),
     }
