@@ -56,6 +56,12 @@ BONES: np.ndarray = np.array(
 """(14, 2) joint indices (parent side first) of each bone."""
 NUM_BONES = len(BONE_NAMES)
 
+BONE_INCIDENCE: np.ndarray = np.zeros((NUM_BONES, len(JOINT_NAMES)))
+"""(14, 15) bone-joint incidence: +1 at a bone's first joint, -1 at its second, so ``v_b = BONE_INCIDENCE[b] @ X``."""
+BONE_INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
+BONE_INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
+BONE_INCIDENCE.setflags(write=False)
+
 SYMMETRIC_BONE_PAIRS: np.ndarray = np.array(
     [[BONE_NAMES.index(left), BONE_NAMES.index(right)] for left, right in (
         ("neck-left_shoulder", "neck-right_shoulder"),

@@ -47,15 +47,13 @@ import numpy as np
 from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, project, world_to_camera
 from service.fusion.window import WindowData
 from service.observation import InputError
-from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from service.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 BONE_EPS_M2 = 1e-12
 """Added under the square root of a bone length so the bone term stays differentiable at zero length (m^2)."""
 
 NORMALISATIONS = ("mean", "coordinate", "sum")
-_INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
-_INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
-_INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
+_INCIDENCE = BONE_INCIDENCE
 FRAME_VARS = NUM_JOINTS * 3
 """Variables per frame (45): joint-major, then x/y/z, as in ``X[f].reshape(-1)``."""
 

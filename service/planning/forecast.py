@@ -13,7 +13,7 @@ the last pose (bones corrected).
 Start: the constant-velocity extrapolation with its bones rescaled to length, then a few cheap
 local-global sweeps (:func:`_local_global`). Solved by damped Newton (Levenberg-Marquardt with
 the exact bone curvature, Cholesky solves); the problem is small (45*M variables) and converges
-in a few iterations (typically 2 for M = 1 and 4 to 5 for M = 3 at 5 Hz walking; Gauss-Newton
+in a few iterations (typically 1-2 Cholesky solves for M = 1 and 4 for M = 3 at 5 Hz walking; Gauss-Newton
 alone converges only linearly here: the residuals stay nonzero).
 """
 
@@ -26,7 +26,8 @@ import numpy as np
 
 from service.fusion.energy import BONE_EPS_M2, FRAME_VARS
 from service.observation import InputError, checked_array
-from service.planning.hessian import INCIDENCE, bone_hessian_blocks_from_vectors
+from service.planning.hessian import bone_hessian_blocks_from_vectors
+from service.skeleton import BONE_INCIDENCE as INCIDENCE
 from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 _INCIDENCE_T = INCIDENCE.T  # (15, 14): joint j's share of bone b's gradient

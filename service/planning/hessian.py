@@ -39,7 +39,7 @@ from service.fusion.energy import (
     term_scales,
 )
 from service.fusion.window import WindowData
-from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from service.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 __all__ = [
     "projection_gauss_newton_blocks",
@@ -55,11 +55,7 @@ __all__ = [
 ]
 
 
-_INCIDENCE = np.zeros((NUM_BONES, NUM_JOINTS))
-_INCIDENCE[np.arange(NUM_BONES), BONES[:, 0]] = 1.0
-_INCIDENCE[np.arange(NUM_BONES), BONES[:, 1]] = -1.0
-INCIDENCE = _INCIDENCE
-"""Bone-joint incidence (14, 15): +1 at a bone's first joint, -1 at its second (``v_b = INCIDENCE[b] @ X``)."""
+_INCIDENCE = BONE_INCIDENCE
 _LIFT_PATTERN = np.zeros((NUM_JOINTS, NUM_JOINTS, NUM_JOINTS))  # per joint j: (e_j - e_pelvis)(e_j - e_pelvis)^T
 for _j in range(NUM_JOINTS):
     if _j != PELVIS:
