@@ -92,3 +92,33 @@ def test_default_tolerance_holds_against_a_tight_solve(m):
         diff = forecast_poses(past, lengths, m, settings) - forecast_poses(past, lengths, m, tight)
         worst = max(worst, float(np.max(np.abs(diff))))
     assert worst <= settings.tolerance_m
+
+
+def test_a_step_that_raises_the_cost_is_halved_without_a_new_factorisation(monkeypatch):
+    """Swinging limbs where full Newton steps overshoot: halving them (cost evaluations only) reaches the
+    same minimiser as the damping fallback alone, with fewer Cholesky factorisations."""
+    import torch
+
+    from service.planning import forecast
+
+    lengths = bone_lengths(_T_POSE)
+    calls = {"n": 0}
+    cholesky = torch.linalg.cholesky_ex
+
+    def counted(*args, **kwargs):
+        calls["n"] += 1
+        return cholesky(*args, **kwargs)
+
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", counted)
+    settings = forecast.ForecastSettings(tolerance_m=1e-6)
+    results, counts, default = {}, {}, forecast._BACKTRACKING_HALVINGS
+    for halvings in (default, 0):
+        monkeypatch.setattr(forecast, "_BACKTRACKING_HALVINGS", halvings)
+        calls["n"], out = 0, []
+        for seed in (2, 3, 7, 8):  # states whose first full Newton step raises the cost
+            rng = np.random.default_rng(seed)
+            step = np.array([0.25, 0.05, 0.0]) + rng.normal(scale=0.08, size=(15, 3))
+            out.append(forecast_poses(np.stack([_T_POSE, _T_POSE + step]), lengths, 3, settings))
+        results[halvings], counts[halvings] = np.array(out), calls["n"]
+    assert np.max(np.abs(results[default] - results[0])) < 1e-5
+    assert counts[default] < counts[0]

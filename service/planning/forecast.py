@@ -43,7 +43,7 @@ class ForecastSettings:
     acceleration_weight: float = 1.0
     bone_weight: float = 1.0
     max_iterations: int = 20
-    tolerance_m: float = 1e-4
+    tolerance_m: float = 1e-3
 
     def __post_init__(self) -> None:
         for name in ("acceleration_weight", "bone_weight", "tolerance_m"):
@@ -149,6 +149,9 @@ def _with_bone_lengths(poses_m: np.ndarray, bones: np.ndarray) -> np.ndarray:
     return poses_m[:, PELVIS : PELVIS + 1, :] + _PATH @ (scale[..., None] * v)
 
 
+_BACKTRACKING_HALVINGS = 4
+"""How often a Newton step that raises the cost is halved before the solve falls back to damping."""
+
 _LOCAL_GLOBAL_ITERATIONS = 8
 """Local-global sweeps before Newton: they halve the Newton iterations for M = 1 (4 -> 2) at a tenth of their cost."""
 
@@ -195,13 +198,16 @@ def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: 
 def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:
     """Damped Newton (Levenberg-Marquardt) from y0 (M, 15, 3), to within ``tolerance_m`` of the minimiser.
 
-    Newton steps are tried undamped first (the problem is nearly quadratic near the start); a
-    Hessian that is not positive definite, or a step that raises the cost, is retried with
-    damping (tenfold each time, from 1e-6 of the diagonal), and an accepted step lowers it
-    a hundredfold (back to none below 1e-4). The linear solves are Cholesky (torch's LAPACK).
+    Newton steps are tried undamped first (the problem is nearly quadratic near the start). A step
+    that raises the cost is halved along its direction (a descent direction while the Hessian is
+    positive definite: cost evaluations only, no new factorisation) up to
+    :data:`_BACKTRACKING_HALVINGS` times; a Hessian that is not positive definite, or a direction
+    that halving does not save, is retried with damping (tenfold each time, from 1e-6 of the
+    diagonal), and an accepted step lowers it a hundredfold (back to none below 1e-4). The linear
+    solves are Cholesky (torch's LAPACK).
 
     It stops when a step moves no coordinate more than the tolerance, or after an accepted
-    undamped step s with ``|s|^2 <= tolerance * 0.1 * shortest bone``: Newton converges
+    undamped full step s with ``|s|^2 <= tolerance * 0.1 * shortest bone``: Newton converges
     quadratically here (the error after a step is about |s|^2 / R, R the radius of the bone
     spheres, at least the shortest bone), so the step that would follow is below the tolerance
     and is not computed (saves one Cholesky of 45 M in most forecasts; tests hold the result
@@ -226,15 +232,19 @@ def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: Foreca
             if damping > 1e8:
                 break
             continue
-        step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0]
+        step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0].reshape(y.shape)
         moved = float(np.max(np.abs(step)))
         if moved < settings.tolerance_m:
             break
-        trial = y + step.reshape(y.shape)
-        new = problem.cost(trial)
+        fraction = 1.0
+        for _ in range(_BACKTRACKING_HALVINGS + 1):
+            new = problem.cost(y + fraction * step)
+            if new[0] <= cost or fraction * moved < settings.tolerance_m:
+                break
+            fraction *= 0.5
         if new[0] <= cost:
-            y, (cost, r_acc, v, length) = trial, new
-            if damping == 0.0 and moved * moved <= settings.tolerance_m * quadratic_scale_m:
+            y, (cost, r_acc, v, length) = y + fraction * step, new
+            if damping == 0.0 and fraction == 1.0 and moved * moved <= settings.tolerance_m * quadratic_scale_m:
                 break  # in Newton's quadratic regime the next step would be below the tolerance
             grad, hess = problem.derivatives(r_acc, v, length)
             damping = 0.0 if damping < 1e-4 else 0.01 * damping
