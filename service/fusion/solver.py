@@ -34,7 +34,7 @@ class SolverOptions:
     """Levenberg-Marquardt settings (config ``[fusion]``)."""
 
     max_iterations: int = 30
-    rel_tolerance: float = 3e-2
+    rel_tolerance: float = 0.3
     step_tolerance_m: float = 1e-3
     initial_damping: float = 1e-5
     """Initial damping, relative to the largest diagonal entry of J^T J."""
@@ -341,8 +341,9 @@ def solve_map(
     ``initial_damping`` times the largest diagonal entry of J^T J and follows the gain ratio
     of actual to predicted decrease. The warm-started window is close to its minimum, so the
     default starts almost undamped (1e-5: about 4 iterations per update at k=6+3 to a relative
-    tolerance of 3e-3, against 6.5 from 1e-2, with the same error; 3 at the default 3e-2, which
-    docs/fusion.md shows costs no accuracy); a bad step only raises the damping. Each step is solved by
+    tolerance of 3e-3, against 6.5 from 1e-2, with the same error; 2.3 at the default 0.3, which
+    docs/fusion.md shows costs no accuracy, since the next windows solve each frame again); a bad
+    step only raises the damping. Each step is solved by
     :func:`solve_skeleton_system`; the energy and its linearisation come from one
     :class:`~service.fusion.energy.WindowEnergy` built for the window.
     """

@@ -142,9 +142,13 @@ def lift_scale(
     lift). ``s = noise_std_m`` is the lift's per-coordinate noise: noise inflates the lift's
     squared bone lengths by ``k_b s^2`` on average (k_b = 3 per noisy endpoint; the pelvis of a
     pelvis-relative lift is exact), so the plain least-squares scale (s = 0) shrinks the lift by
-    several percent at 0.05 m and pulls the fused subject towards the camera; subtracting it
-    is the errors-in-variables correction. The denominator is kept >= a quarter of the plain one.
-    ``lift_m`` is (..., 15, 3) pelvis-relative; ``lift_confidence`` (..., 15).
+    8-10 % at 0.05 m and pulls the fused subject towards the camera. This corrects the
+    denominator only. The numerator is inflated too (``E|l_b| ~ L_b + k_b s^2 / (3 L_b)``, so by
+    ``k_b s^2 / 3`` per bone), so the scale comes out about ``sum_b k_b s^2 / (3 sum_b L_b^2)``
+    large: 5 % predicted, 3-7 % measured (CMU 07_05, 0.05 m); it pushes the subject away from the camera,
+    which offsets the 2D noise's pull towards it; docs/fusion.md ("Where the depth error comes
+    from") measures both and why the default keeps this form. The denominator is kept >= a
+    quarter of the plain one. ``lift_m`` is (..., 15, 3) pelvis-relative; ``lift_confidence`` (..., 15).
     """
     lift_m = np.asarray(lift_m, dtype=float)
     lengths = np.linalg.norm(lift_m[..., BONES[:, 0], :] - lift_m[..., BONES[:, 1], :], axis=-1)
