@@ -13,7 +13,7 @@ the last pose (bones corrected).
 Start: the constant-velocity extrapolation with its bones rescaled to length, then a few cheap
 local-global sweeps (:func:`_local_global`). Solved by damped Newton (Levenberg-Marquardt with
 the exact bone curvature, Cholesky solves); the problem is small (45*M variables) and converges
-in a few iterations (typically 1-2 Cholesky solves for M = 1 and 4 for M = 3 at 5 Hz walking; Gauss-Newton
+in a few iterations (typically 1 Cholesky solve for M = 1 and 3-4 for M = 3 at 5 Hz walking; Gauss-Newton
 alone converges only linearly here: the residuals stay nonzero).
 """
 
@@ -157,42 +157,54 @@ _LOCAL_GLOBAL_ITERATIONS = 8
 
 
 @functools.lru_cache(maxsize=16)
-def _local_global_matrix(num_past: int, num_future: int, wa: float, wb: float) -> np.ndarray | None:
-    """Inverse (15 M, 15 M) of ``wa kron(D_f^T D_f, I_15) + wb kron(I_M, E^T E)``, or None where it is singular."""
+def _local_global_matrices(num_past: int, num_future: int, wa: float, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(A^-1 (15 M, 15 M), A^-1 E^T (15 M, 14 M), E A^-1 E^T (14 M, 14 M))`` with
+    ``A = wa kron(D_f^T D_f, I_15) + wb kron(I_M, E^T E)`` and E the incidence of every future frame,
+    or None where A is singular. Read-only, cached."""
     _, d_future, _ = _operators(num_past, num_future)
-    a = wa * np.kron(d_future.T @ d_future, np.eye(NUM_JOINTS)) + wb * np.kron(np.eye(num_future), INCIDENCE.T @ INCIDENCE)
+    incidence = np.kron(np.eye(num_future), INCIDENCE)
+    a = wa * np.kron(d_future.T @ d_future, np.eye(NUM_JOINTS)) + wb * incidence.T @ incidence
     if np.linalg.matrix_rank(a) < a.shape[0]:
         return None  # one past frame (no acceleration on the first future frame) or no acceleration weight
     inv = np.linalg.inv(a)
-    inv.setflags(write=False)
-    return inv
+    to_joints = inv @ incidence.T
+    to_bones = incidence @ to_joints
+    for m in (inv, to_joints, to_bones):
+        m.setflags(write=False)
+    return inv, to_joints, to_bones
 
 
 def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings, iterations: int) -> np.ndarray:
     """A few local-global (ARAP-style) sweeps from y (M, 15, 3): a cheap way closer to the minimum before Newton.
 
-    Where the sweeps do not apply (see :func:`_local_global_matrix`) the start is y with its bones
+    Where the sweeps do not apply (see :func:`_local_global_matrices`) the start is y with its bones
     rescaled to length (the sweeps only use y's bone directions, which that rescaling keeps).
 
     With unit bone directions u as extra variables, ``|v_b| - L_b`` becomes ``|v_b - L_b u_b|`` at the
-    best u (u = v / |v|): fixing u the energy is quadratic in Y with a constant matrix (prefactored,
-    the same for x, y, z), fixing Y the best u is the normalised bone. Each sweep lowers the
-    energy but converges only linearly, so Newton finishes (and decides convergence).
+    best u (u = v / |v|): fixing u the energy is quadratic in Y with a constant matrix A
+    (prefactored, the same for x, y, z): ``Y = A^-1 (acc + wb E^T (L u))``; fixing Y the best u is
+    the normalised bone. The sweeps run on the bone vectors ``v = E Y`` alone (``E A^-1 E^T``
+    prefactored too), and Y is formed once at the end. Each sweep lowers the energy but converges
+    only linearly (a ratio of about 0.75 per sweep for M = 1 and 0.9 for M = 3 at 5 Hz), so Newton
+    finishes (and decides convergence).
     """
     m, k = y.shape[0], past.shape[0]
     wa, wb = settings.acceleration_weight, settings.bone_weight
-    inv = _local_global_matrix(k, m, wa, wb) if iterations > 0 else None
-    if inv is None:
+    matrices = _local_global_matrices(k, m, wa, wb) if iterations > 0 else None
+    if matrices is None:
         return _with_bone_lengths(y, bones)
+    inv, to_joints, to_bones = matrices
     d_past, d_future, _ = _operators(k, m)
-    acc_rhs = -wa * np.tensordot(d_future.T @ d_past, past, axes=([1], [0]))  # (M, 15, 3): -wa D_f^T (D_p P)
-    wl = wb * bones[:, None]
-    for _ in range(iterations):
-        v = INCIDENCE @ y
-        norm = np.sqrt(np.einsum("mbi,mbi->mb", v, v))
-        u = v / np.maximum(norm, 1e-12)[..., None]
-        y = (inv @ (acc_rhs + _INCIDENCE_T @ (wl * u)).reshape(m * NUM_JOINTS, 3)).reshape(m, NUM_JOINTS, 3)
-    return y
+    acc_rhs = -wa * ((d_future.T @ d_past) @ past.reshape(k, FRAME_VARS))  # (M, 45): -wa D_f^T (D_p P)
+    base = inv @ acc_rhs.reshape(m * NUM_JOINTS, 3)  # (15 M, 3): Y without the bone pull
+    base_bones = (INCIDENCE @ base.reshape(m, NUM_JOINTS, 3)).reshape(m * NUM_BONES, 3)
+    scaled = wb * np.tile(bones, m)[:, None]  # (14 M, 1)
+    v = (INCIDENCE @ y).reshape(m * NUM_BONES, 3)
+    for i in range(iterations):
+        pull = scaled * v / np.maximum(np.sqrt(np.sum(v * v, axis=-1, keepdims=True)), 1e-12)
+        if i + 1 < iterations:
+            v = base_bones + to_bones @ pull
+    return (base + to_joints @ pull).reshape(m, NUM_JOINTS, 3)
 
 
 def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:
@@ -235,6 +247,7 @@ def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: Foreca
         step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0].reshape(y.shape)
         moved = float(np.max(np.abs(step)))
         if moved < settings.tolerance_m:
+            y = y + step  # already computed; it leaves about |step|^2 / R of the distance
             break
         fraction = 1.0
         for _ in range(_BACKTRACKING_HALVINGS + 1):
