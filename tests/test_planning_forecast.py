@@ -122,4 +122,3 @@ def test_a_step_that_raises_the_cost_is_halved_without_a_new_factorisation(monke
         results[halvings], counts[halvings] = np.array(out), calls["n"]
     assert np.max(np.abs(results[default] - results[0])) < 1e-5
     assert counts[default] < counts[0]
-
