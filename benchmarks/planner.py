@@ -5,7 +5,9 @@ a shared machine) are both reported. A decision = forecast of the M future poses
 Hessian's trace over the whole window, the default), timed the same way for the fast and the
 reference scorer; building the candidate cameras (the flight model's job, shared by both) is
 timed apart (``candidate_cameras_ms_median``), and the fast path's split into forecast and
-scoring is given. One warm-up decision (first calls into torch/LAPACK) is not counted.
+scoring is given. One warm-up decision (first calls into torch/LAPACK) is not counted. The
+reference runs on every (decisions / reference-decisions)-th state, spread over the run, so that
+both medians sample the same spells of a machine whose speed drifts.
 ``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
 MAP solve) that precedes it. ``speedup_median`` compares whole decisions (the forecast, the same
 code in both, included); ``scoring_speedup_median`` compares the two scorers alone.
@@ -79,6 +81,7 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
     fast_ms, ref_ms, map_ms_all, agree, fast_cpu_ms, ref_cpu_ms = [], [], [], [], [], []
     forecast_ms, score_ms, cameras_ms, ref_score_ms = [], [], [], []
     max_rel = 0.0
+    spacing = max(decisions // max(reference_decisions, 1), 1)  # reference decisions spread over the run, not bunched at its start
     for i, (result, map_ms, drone) in enumerate(states(k, m, decisions + 1)):
         if i > decisions:
             break
@@ -101,7 +104,7 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
         score_ms.append((t3 - t2) * 1e3)
         cameras_ms.append((t2 - t1) * 1e3)
         map_ms_all.append(map_ms)
-        if len(ref_ms) < reference_decisions:
+        if len(ref_ms) < reference_decisions and (i - 1) % spacing == 0:
             t0, c0 = time.perf_counter(), time.process_time()
             window_r = forecast_window(result.window, result.poses_m, settings)
             t1 = time.perf_counter()
