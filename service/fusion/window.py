@@ -208,6 +208,12 @@ def prepare_frame(observation: Observation, bone_lengths_m, lift_noise_std_m: fl
     return PreparedFrame(observation, _frozen(lift), _frozen(lconf), bones)
 
 
+def continued_times(times_s: np.ndarray, count: int) -> np.ndarray:
+    """``count`` times (s) after ``times_s`` (n,), continuing its last frame interval (0.2 s where there is none)."""
+    dt = float(times_s[-1] - times_s[-2]) if len(times_s) > 1 and times_s[-1] > times_s[-2] else 0.2
+    return times_s[-1] + dt * np.arange(1, count + 1)
+
+
 def window_from_observations(
     observations: Sequence[Observation],
     bone_lengths_m,
@@ -261,8 +267,7 @@ def window_from_frames(
         m = int(num_future or 0)
         future_positions, future_rotations = np.broadcast_to(positions[-1], (m, 3)), np.broadcast_to(rotations[-1], (m, 3, 3))
     if future_times_s is None:
-        dt = float(times[-1] - times[-2]) if len(times) > 1 and times[-1] > times[-2] else 0.2
-        future_times = times[-1] + dt * np.arange(1, m + 1)
+        future_times = continued_times(times, m)
     else:
         future_times = checked_array("future_times_s", future_times_s, (m,))
     n = len(frames)

@@ -57,7 +57,7 @@ import numpy as np
 
 from service.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
-from service.fusion.window import WindowData, with_virtual_observations
+from service.fusion.window import WindowData, continued_times, with_virtual_observations
 from service.observation import InputError, checked_array
 from service.planning import blocktri
 from service.planning import hessian as hz
@@ -150,9 +150,7 @@ def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times
     future = checked_array("future_poses_m", future_poses_m, (None, NUM_JOINTS, 3))
     m = future.shape[0]
     if future_times_s is None:
-        t = past.times_s
-        dt = float(t[-1] - t[-2]) if t.size > 1 and t[-1] > t[-2] else 0.2
-        future_times_s = t[-1] + dt * np.arange(1, m + 1)
+        future_times_s = continued_times(past.times_s, m)
     cams = CameraPose(
         np.concatenate([past.camera.position_m, np.broadcast_to(past.camera.position_m[-1], (m, 3))]),
         np.concatenate([past.camera.rotation, np.broadcast_to(past.camera.rotation[-1], (m, 3, 3))]),
