@@ -98,8 +98,24 @@ class CameraPose:
         """(..., 3) unit viewing direction in NED."""
         return self.rotation[..., :, 2]
 
+    @classmethod
+    def from_checked(cls, position_m: np.ndarray, rotation: np.ndarray) -> "CameraPose":
+        """A pose from float arrays that are already valid (cut or stacked from checked poses), without the checks.
+
+        The arrays are taken over and made read-only in place.
+        """
+        pose = object.__new__(cls)
+        for name, value in (("position_m", position_m), ("rotation", rotation)):
+            value.setflags(write=False)
+            object.__setattr__(pose, name, value)
+        return pose
+
     def __getitem__(self, index) -> "CameraPose":
-        return CameraPose(self.position_m[index], self.rotation[index])
+        """The poses at ``index`` into the batch dimensions (shapes are checked; the values were when the batch was made)."""
+        position, rotation = self.position_m[index], self.rotation[index]
+        if position.shape[-1:] != (3,) or rotation.shape != position.shape + (3,):
+            raise IndexError(f"camera pose: index {index!r} must select whole poses (batch shape {self.batch_shape})")
+        return CameraPose.from_checked(position, rotation)
 
     @staticmethod
     def stack(poses: "list[CameraPose]") -> "CameraPose":

@@ -20,8 +20,8 @@ def checked_array(name: str, value, shape: tuple[int | None, ...], *, allow_nan:
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise InputError(f"{name}: expected shape {want}, got {arr.shape}")
-    bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
-    if np.any(bad):
+    bad = np.isinf(arr).any() if allow_nan else not np.isfinite(arr).all()
+    if bad:
         raise InputError(f"{name}: contains {'infinite' if allow_nan else 'NaN or infinite'} values")
     return arr
 

@@ -89,3 +89,14 @@ def test_bad_camera_inputs_name_the_field():
         CameraPose(np.array([np.nan, 0, 0]), np.eye(3))
     with pytest.raises(ValueError, match="focal_px"):
         Intrinsics(focal_px=-1.0)
+
+
+def test_indexing_cuts_whole_read_only_poses_and_refuses_a_cut_through_the_vector():
+    cams = camera_looking_at(np.array([[7.0, 0.0, -1.0], [0.0, 7.0, -1.0], [-7.0, 0.0, -1.0]]), np.zeros((3, 3)))
+    one = cams[1]
+    assert one.batch_shape == () and np.array_equal(one.position_m, cams.position_m[1])
+    assert np.array_equal(one.rotation, cams.rotation[1])
+    picked = cams[np.array([True, False, True])]
+    assert picked.batch_shape == (2,) and not picked.position_m.flags.writeable and not picked.rotation.flags.writeable
+    with pytest.raises(IndexError, match="whole poses"):
+        cams[:2][..., 0]

@@ -77,3 +77,11 @@ def test_hessian_with_anchor_frames_matches_autograd():
         weights = EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=order)
         ref = _autograd(poses, anchored, weights)
         assert np.max(np.abs(energy_hessian(poses, anchored, weights) - ref)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_the_cached_smoothness_coupling_is_read_only():
+    weights = EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=1)
+    coupling = smoothness_coupling(weights, 3, 1)
+    assert smoothness_coupling(weights, 3, 1) is coupling
+    with pytest.raises(ValueError, match="read-only"):
+        coupling[0, 0] = 0.0

@@ -89,8 +89,9 @@ def _pivot_cholesky(p: np.ndarray, ok: np.ndarray, eye):
     import torch
 
     chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
-    if bool(info.any()):
-        good = np.asarray(info.numpy() == 0)
+    info = info.numpy()
+    if info.any():
+        good = np.asarray(info == 0)
         ok &= good
         chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)
     return chol
@@ -128,25 +129,26 @@ def inverse_trace(diagonal_blocks: np.ndarray, couplings: np.ndarray, first_weig
     ok = np.ones(lead, dtype=bool)
     pivots = np.empty(lead + (n, b))
     trace = np.zeros(lead)
-    weight = np.eye(b) if first_weight is None else np.asarray(first_weight, dtype=float)
+    weight = None if first_weight is None else np.asarray(first_weight, dtype=float)  # None: the identity
     p = np.ascontiguousarray(t[..., 0, :, :])
     inv = None
     for i in range(n):
         chol = _pivot_cholesky(p, ok, eye)
         pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
-        if i == n - 1 and not last_inverse and weight.ndim == 2:
-            root = torch.linalg.cholesky(torch.from_numpy(0.5 * (weight + weight.T)))
-            x = torch.linalg.solve_triangular(chol, root.expand(chol.shape), upper=False)
-            trace = trace + (x * x).sum((-2, -1)).numpy()
-            inv = None
+        if i == n - 1 and not last_inverse and (weight is None or weight.ndim == 2):
+            rhs = eye if weight is None else torch.linalg.cholesky(torch.from_numpy(weight))  # reads the lower triangle only
+            x = torch.linalg.solve_triangular(chol, rhs.expand(chol.shape), upper=False).numpy()
+            trace = trace + np.einsum("...ij,...ij->...", x, x)
             break
         inv = _inverse_from_cholesky(chol, eye).numpy()
-        trace = trace + np.sum(inv * weight, axis=(-2, -1))
+        trace = trace + (np.einsum("...ii->...", inv) if weight is None else np.einsum("...ij,...ij->...", inv, weight))
         if i + 1 < n:
             p = t[..., i + 1, :, :] - beta[i] ** 2 * inv
-            weight = np.eye(b) + beta[i] ** 2 * (inv @ weight @ inv)
+            weight = _np_eye(b) + beta[i] ** 2 * (inv @ inv if weight is None else inv @ weight @ inv)
     pivots *= pivots
-    return InverseTrace(ok, pivots.reshape(lead + (n * b,)), trace, inv, weight)
+    if weight is None:
+        weight = _np_eye(b)
+    return InverseTrace(ok, pivots.reshape(lead + (n * b,)), trace, inv if last_inverse else None, weight)
 
 
 @functools.lru_cache(maxsize=4)
@@ -154,6 +156,13 @@ def _eye(size: int):
     import torch
 
     return torch.eye(size, dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=4)
+def _np_eye(size: int) -> np.ndarray:
+    eye = np.eye(size)
+    eye.setflags(write=False)
+    return eye
 
 
 def _inverse_from_cholesky(chol, eye):

@@ -97,7 +97,7 @@ def forecast_poses(past_poses_m, bone_lengths_m, num_future: int, settings: Fore
     velocity = past[-1] - past[-2] if k == 2 else np.zeros_like(past[-1])
     y0 = _local_global(past[-1] + velocity * np.arange(1, m + 1)[:, None, None], past, bones, settings, _LOCAL_GLOBAL_ITERATIONS)
     out = _solve(y0, past, bones, settings)
-    if not np.all(np.isfinite(out)):
+    if not np.isfinite(out).all():
         raise FloatingPointError("forecast_poses: the solver produced non-finite poses")
     return out
 
@@ -157,21 +157,26 @@ _LOCAL_GLOBAL_ITERATIONS = 8
 
 
 @functools.lru_cache(maxsize=16)
-def _local_global_matrices(num_past: int, num_future: int, wa: float, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(A^-1 (15 M, 15 M), A^-1 E^T (15 M, 14 M), E A^-1 E^T (14 M, 14 M))`` with
-    ``A = wa kron(D_f^T D_f, I_15) + wb kron(I_M, E^T E)`` and E the incidence of every future frame,
-    or None where A is singular. Read-only, cached."""
-    _, d_future, _ = _operators(num_past, num_future)
+def _local_global_matrices(num_past: int, num_future: int, wa: float, wb: float) -> tuple[np.ndarray, ...] | None:
+    """The sweeps' constant maps, read-only and cached, or None where A is singular.
+
+    ``A = wa kron(D_f^T D_f, I_15) + wb kron(I_M, E^T E)`` with E the incidence of every future
+    frame. Returned: the start without the bone pull ``A^-1 kron(-wa D_f^T D_p, I_15)`` from the
+    past joints (15 k,) to the future joints (15 M,), the same to the future bones (14 M,), and
+    the bone pull's maps ``A^-1 E^T`` (15 M, 14 M) and ``E A^-1 E^T`` (14 M, 14 M).
+    """
+    d_past, d_future, _ = _operators(num_past, num_future)
     incidence = np.kron(np.eye(num_future), INCIDENCE)
     a = wa * np.kron(d_future.T @ d_future, np.eye(NUM_JOINTS)) + wb * incidence.T @ incidence
     if np.linalg.matrix_rank(a) < a.shape[0]:
         return None  # one past frame (no acceleration on the first future frame) or no acceleration weight
     inv = np.linalg.inv(a)
+    from_past = inv @ np.kron(-wa * (d_future.T @ d_past), np.eye(NUM_JOINTS))
     to_joints = inv @ incidence.T
-    to_bones = incidence @ to_joints
-    for m in (inv, to_joints, to_bones):
-        m.setflags(write=False)
-    return inv, to_joints, to_bones
+    matrices = (from_past, incidence @ from_past, to_joints, incidence @ to_joints)
+    for matrix in matrices:
+        matrix.setflags(write=False)
+    return matrices
 
 
 def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings, iterations: int) -> np.ndarray:
@@ -193,15 +198,13 @@ def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: 
     matrices = _local_global_matrices(k, m, wa, wb) if iterations > 0 else None
     if matrices is None:
         return _with_bone_lengths(y, bones)
-    inv, to_joints, to_bones = matrices
-    d_past, d_future, _ = _operators(k, m)
-    acc_rhs = -wa * ((d_future.T @ d_past) @ past.reshape(k, FRAME_VARS))  # (M, 45): -wa D_f^T (D_p P)
-    base = inv @ acc_rhs.reshape(m * NUM_JOINTS, 3)  # (15 M, 3): Y without the bone pull
-    base_bones = (INCIDENCE @ base.reshape(m, NUM_JOINTS, 3)).reshape(m * NUM_BONES, 3)
-    scaled = wb * np.tile(bones, m)[:, None]  # (14 M, 1)
+    from_past, from_past_to_bones, to_joints, to_bones = matrices
+    joints = past.reshape(k * NUM_JOINTS, 3)
+    base, base_bones = from_past @ joints, from_past_to_bones @ joints  # Y and its bones without the bone pull
+    scaled = (wb * bones)[None].repeat(m, axis=0).reshape(-1)  # (14 M,)
     v = (INCIDENCE @ y).reshape(m * NUM_BONES, 3)
     for i in range(iterations):
-        pull = scaled * v / np.maximum(np.sqrt(np.sum(v * v, axis=-1, keepdims=True)), 1e-12)
+        pull = v * (scaled / np.sqrt(np.maximum(np.einsum("bi,bi->b", v, v), 1e-24)))[:, None]
         if i + 1 < iterations:
             v = base_bones + to_bones @ pull
     return (base + to_joints @ pull).reshape(m, NUM_JOINTS, 3)
@@ -228,7 +231,7 @@ def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: Foreca
     import torch
 
     problem = _ForecastProblem(past, bones, y0.shape[0], settings)
-    quadratic_scale_m = 0.1 * float(np.min(bones))
+    quadratic_scale_m = 0.1 * float(bones.min())
     y = y0
     cost, r_acc, v, length = problem.cost(y)
     grad, hess = problem.derivatives(r_acc, v, length)
@@ -245,7 +248,7 @@ def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: Foreca
                 break
             continue
         step = torch.cholesky_solve(torch.from_numpy(-grad)[:, None], chol).numpy()[:, 0].reshape(y.shape)
-        moved = float(np.max(np.abs(step)))
+        moved = float(np.abs(step).max())
         if moved < settings.tolerance_m:
             y = y + step  # already computed; it leaves about |step|^2 / R of the distance
             break

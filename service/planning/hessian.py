@@ -26,6 +26,8 @@ that the planner varies). Variable order is ``X.reshape(-1)``: frame, joint, x/y
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, world_to_camera
@@ -64,7 +66,6 @@ for _j in range(NUM_JOINTS):
         _LIFT_PATTERN[_j] = np.outer(_e, _e)
 _LIFT_PATTERN = _LIFT_PATTERN.reshape(NUM_JOINTS, NUM_JOINTS * NUM_JOINTS)
 _JOINT_DIAGONAL = np.arange(NUM_JOINTS) * (NUM_JOINTS + 1)  # flat indices of (j, j) in a 15 x 15 matrix
-_EYE3_SPLIT = np.eye(3)[:, None, :]  # broadcasts (F, 15, 1, 15, 1) to (F, 15, 3, 15, 3)
 JOINT_BLOCK_INDEX = (
     (np.arange(NUM_JOINTS)[:, None, None] * 3 + np.arange(3)[:, None]) * FRAME_VARS + np.arange(NUM_JOINTS)[:, None, None] * 3 + np.arange(3)
 ).reshape(-1)
@@ -144,7 +145,7 @@ def bone_hessian_blocks_from_vectors(bone_vectors_m, lengths_m, bone_lengths_m, 
     (14, 15) and W (14, 45) its rows times the bone vectors: two small matrix products.
     """
     outer, scalar = _bone_parts(np.asarray(bone_vectors_m, dtype=float), np.asarray(lengths_m, dtype=float), bone_lengths_m, scale)
-    return outer + _kron_eye3(scalar)
+    return _add_kron_eye3(outer, scalar)
 
 
 def _bone_parts(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -157,10 +158,12 @@ def _bone_parts(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> t
     return outer, scalar
 
 
-def _kron_eye3(scalar: np.ndarray) -> np.ndarray:
-    """(F, 15, 15) -> (F, 45, 45): each entry times I_3."""
-    n = scalar.shape[0]
-    return (scalar[:, :, None, :, None] * _EYE3_SPLIT).reshape(n, FRAME_VARS, FRAME_VARS)
+def _add_kron_eye3(blocks: np.ndarray, scalar: np.ndarray) -> np.ndarray:
+    """``blocks`` (F, 45, 45) += ``scalar`` (F, 15, 15) with each entry times I_3, in place (three strided adds: no (F, 45, 45) temporary)."""
+    view = blocks.reshape((blocks.shape[0], NUM_JOINTS, 3, NUM_JOINTS, 3), copy=False)
+    for axis in range(3):
+        view[:, :, axis, :, axis] += scalar
+    return blocks
 
 
 def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, projection_frames=None) -> np.ndarray:
@@ -195,20 +198,24 @@ def frame_blocks_from_parts(
     h, scalar = _bone_parts(v, np.sqrt(np.einsum("fbi,fbi->fb", v, v) + BONE_EPS_M2), bone_lengths_m, scales.bone)
     scalar += ((2.0 * scales.lift * np.asarray(lift_confidence, dtype=float)) @ _LIFT_PATTERN).reshape(n, NUM_JOINTS, NUM_JOINTS)
     scalar.reshape(n, -1)[:, _JOINT_DIAGONAL] += np.asarray(coupling_diagonal, dtype=float)[:, None]
-    h += _kron_eye3(scalar)
+    _add_kron_eye3(h, scalar)
     if projection_blocks is not None:
         frames = np.asarray(projection_frames)
         h.reshape(n, -1)[frames[:, None], JOINT_BLOCK_INDEX] += np.asarray(projection_blocks).reshape(frames.size, -1)
     return h
 
 
+@functools.lru_cache(maxsize=32)
 def smoothness_coupling(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> np.ndarray:
     """The frame coupling K = 2 a_s D_x^T D_x (F, F): the smoothness Hessian is ``K kron I_45``.
 
     D runs over the A fixed anchor frames followed by the F window frames; D_x is its window part.
+    Read-only and cached (it depends on the sizes and weights alone).
     """
     d = difference_matrix(num_anchor_frames + num_frames, weights.smoothness_order)[:, num_anchor_frames:]
-    return 2.0 * term_scales(weights, num_frames, num_anchor_frames).smoothness * (d.T @ d)
+    coupling = 2.0 * term_scales(weights, num_frames, num_anchor_frames).smoothness * (d.T @ d)
+    coupling.setflags(write=False)
+    return coupling
 
 
 def assemble_dense(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:

@@ -149,12 +149,9 @@ def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times
     past_poses = checked_array("past_poses_m", past_poses_m, (past.num_frames, NUM_JOINTS, 3))
     future = checked_array("future_poses_m", future_poses_m, (None, NUM_JOINTS, 3))
     m = future.shape[0]
-    if future_times_s is None:
-        future_times_s = continued_times(past.times_s, m)
-    cams = CameraPose(
-        np.concatenate([past.camera.position_m, np.broadcast_to(past.camera.position_m[-1], (m, 3))]),
-        np.concatenate([past.camera.rotation, np.broadcast_to(past.camera.rotation[-1], (m, 3, 3))]),
-    )
+    future_times_s = continued_times(past.times_s, m) if future_times_s is None else checked_array("future_times_s", future_times_s, (m,))
+    repeat_last = np.minimum(np.arange(past.num_frames + m), past.num_frames - 1)  # the past frames, then the last one M times
+    cams = CameraPose.from_checked(past.camera.position_m[repeat_last], past.camera.rotation[repeat_last])
     data = WindowData.from_checked(
         keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
         confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
@@ -164,7 +161,7 @@ def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times
         intrinsics=past.intrinsics,
         bone_lengths_m=past.bone_lengths_m,
         observed=np.concatenate([past.observed, np.zeros(m, dtype=bool)]),
-        times_s=np.concatenate([past.times_s, checked_array("future_times_s", future_times_s, (m,))]),
+        times_s=np.concatenate([past.times_s, future_times_s]),
     )
     return PlanningWindow(data, np.concatenate([past_poses, future]), m)
 
@@ -451,7 +448,7 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     cameras = _check_cameras(window, cameras)
     u, visible = candidate_projection_blocks(window, cameras, settings)
     blocks, coupling = shared_frame_blocks(window, settings)
-    if not np.any(np.triu(coupling, 2)):
+    if settings.weights.smoothness_order == 1:  # first differences couple neighbouring frames only: K is tridiagonal
         scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
     else:
         scores, regularised, cond = _scores_dense(window, settings, _factorise_dense(window, settings, blocks, coupling), u)
@@ -512,25 +509,25 @@ def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, b
     n_c, m_f = u.shape[:2]
     k = window.num_past
     eps = settings.tikhonov_eps
-    eye = eps * _EYE_FRAME
+    regularised_blocks = blocks + eps * _EYE_FRAME
     scores = np.zeros(n_c)
     regularised = np.zeros(n_c, dtype=bool)
     cond = np.zeros(n_c)
     ok = np.zeros(n_c, dtype=bool)
     block, score = settings.block, settings.score
     window_trace = block == "window" and score == "trace"
-    beta = coupling[k - 1, k]
-    past_betas, future_betas = np.diagonal(coupling[:k, :k], 1), np.diagonal(coupling[k:, k:], 1)
+    couplings = np.diagonal(coupling, 1)
+    beta, past_betas, future_betas = couplings[k - 1], couplings[: k - 1], couplings[k:]
     if window_trace:
-        past = blocktri.inverse_trace(blocks[:k] + eye, past_betas, last_inverse=True)
+        past = blocktri.inverse_trace(regularised_blocks[:k], past_betas, last_inverse=True)
         last_inverse = past.last_inverse
     else:
-        past = blocktri.factorise(blocks[:k] + eye, past_betas)
+        past = blocktri.factorise(regularised_blocks[:k], past_betas)
         if past.ok:
             a_sigma, a_column = blocktri.selected_inverse(past, last_column=True)
             last_inverse = a_sigma[k - 1]
     if past.ok:
-        first = blocks[k:] + eye
+        first = regularised_blocks[k:]
         first[0] -= beta**2 * last_inverse
         t = np.empty((n_c, m_f, FRAME_VARS * FRAME_VARS))
         t[:] = first.reshape(m_f, -1)
@@ -558,8 +555,6 @@ def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, b
                     scores = _scalar(a_sigma[frame] + beta**2 * (c_m @ s_sigma[:, 0] @ c_m.T), score)
         ok = future.ok
         cond = np.maximum(future.pivots.max(-1), past.pivots.max()) / np.minimum(future.pivots.min(-1), past.pivots.min())
-        scores = np.where(ok, scores, 0.0)
-        cond = np.where(ok, cond, 0.0)
     if not ok.all():
         dense = _shared_dense(blocks, coupling, eps)
         for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
