@@ -175,7 +175,7 @@ def world_to_camera(points_m, camera: CameraPose) -> np.ndarray:
     """Points (..., J, 3) in NED to the camera frame (..., J, 3)."""
     points = np.asarray(points_m, dtype=float)
     rel = points - camera.position_m[..., None, :]
-    return np.einsum("...ji,...ki->...kj", np.swapaxes(camera.rotation, -1, -2), rel)
+    return rel @ camera.rotation  # row vectors: (R^T rel^T)^T
 
 
 def camera_to_world(points_cam_m, camera: CameraPose) -> np.ndarray:

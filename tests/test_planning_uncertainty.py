@@ -116,7 +116,7 @@ def test_singular_hessian_gives_finite_flagged_result():
     data = window.data.replace(confidence=np.zeros_like(window.data.confidence), lift_confidence=np.zeros_like(window.data.lift_confidence))
     from service.planning.uncertainty import PlanningWindow
 
-    bare = PlanningWindow(data, window.poses_m, 1)
+    bare = PlanningWindow.from_data(data, window.poses_m, 1)
     settings = UncertaintySettings(weights=EnergyWeights(0.0, 0.0, 1.0, 0.0))
     for score in SCORES:
         s = UncertaintySettings(weights=settings.weights, score=score)
@@ -134,7 +134,7 @@ def test_indefinite_hessian_is_clamped_and_flagged_identically():
     data = window.data.replace(bone_lengths_m=window.data.bone_lengths_m * 30.0)
     from service.planning.uncertainty import PlanningWindow
 
-    squeezed = PlanningWindow(data, window.poses_m, 1)
+    squeezed = PlanningWindow.from_data(data, window.poses_m, 1)
     fast = score_candidates(squeezed, cams)
     ref = score_candidates_reference(squeezed, cams)
     assert fast.regularised.all() and ref.regularised.all()
@@ -155,3 +155,21 @@ def test_settings_validation():
         UncertaintySettings(score="nope")
     with pytest.raises(ValueError, match="tikhonov_eps"):
         UncertaintySettings(tikhonov_eps=0.0)
+
+
+def test_the_whole_window_is_built_on_demand_and_round_trips():
+    """The fast scorer reads the observed frames; ``data`` (k + M frames) is what the reference and tests see."""
+    from service.observation import InputError
+    from service.planning.uncertainty import PlanningWindow
+
+    window, _ = random_state(9, k=2, m=2, num_candidates=1)
+    data = window.data
+    assert data.num_frames == 4 and np.array_equal(data.observed, [True, True, False, False])
+    assert np.array_equal(data.camera.position_m[2:], np.stack([window.past.camera.position_m[-1]] * 2))
+    assert np.array_equal(data.times_s[2:], window.future_times_s) and not data.confidence[2:].any()
+    again = PlanningWindow.from_data(data, window.poses_m, 2)
+    assert again.data is data and again.num_past == 2 and np.array_equal(again.past.keypoints_px, window.past.keypoints_px)
+    with pytest.raises(InputError, match="num_future"):
+        PlanningWindow.from_data(data, window.poses_m, 4)
+    with pytest.raises(InputError, match="poses_m"):
+        PlanningWindow(window.past, window.poses_m[:3], window.future_times_s)

@@ -88,8 +88,8 @@ def _pivot_cholesky(p: np.ndarray, ok: np.ndarray, eye):
     flagged in ``ok`` (in place) and continue on the identity, so that nothing non-finite appears."""
     import torch
 
-    chol, info = torch.linalg.cholesky_ex(torch.from_numpy(p))
-    info = info.numpy()
+    upper, info = torch.linalg.cholesky_ex(torch.from_numpy(p), upper=True)  # U^T = L; faster than the lower factor here
+    chol, info = upper.mT, info.numpy()
     if info.any():
         good = np.asarray(info == 0)
         ok &= good

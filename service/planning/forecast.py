@@ -201,13 +201,14 @@ def _local_global(y: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: 
     from_past, from_past_to_bones, to_joints, to_bones = matrices
     joints = past.reshape(k * NUM_JOINTS, 3)
     base, base_bones = from_past @ joints, from_past_to_bones @ joints  # Y and its bones without the bone pull
-    scaled = (wb * bones)[None].repeat(m, axis=0).reshape(-1)  # (14 M,)
+    scaled = (wb * bones)[None].repeat(m, axis=0).reshape(-1)  # (14 M,): the pull wb L_b per unit direction
+    to_bones, to_joints = to_bones * scaled, to_joints * scaled
     v = (INCIDENCE @ y).reshape(m * NUM_BONES, 3)
     for i in range(iterations):
-        pull = v * (scaled / np.sqrt(np.maximum(np.einsum("bi,bi->b", v, v), 1e-24)))[:, None]
+        direction = v * (np.maximum(np.einsum("bi,bi->b", v, v), 1e-24) ** -0.5)[:, None]
         if i + 1 < iterations:
-            v = base_bones + to_bones @ pull
-    return (base + to_joints @ pull).reshape(m, NUM_JOINTS, 3)
+            v = base_bones + to_bones @ direction
+    return (base + to_joints @ direction).reshape(m, NUM_JOINTS, 3)
 
 
 def _solve(y0: np.ndarray, past: np.ndarray, bones: np.ndarray, settings: ForecastSettings) -> np.ndarray:

@@ -160,7 +160,9 @@ def _bone_parts(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> t
 
 def _add_kron_eye3(blocks: np.ndarray, scalar: np.ndarray) -> np.ndarray:
     """``blocks`` (F, 45, 45) += ``scalar`` (F, 15, 15) with each entry times I_3, in place (three strided adds: no (F, 45, 45) temporary)."""
-    view = blocks.reshape((blocks.shape[0], NUM_JOINTS, 3, NUM_JOINTS, 3), copy=False)
+    if not blocks.flags.c_contiguous:
+        raise ValueError("_add_kron_eye3: blocks must be C-contiguous (a reshape must be a view to add in place)")
+    view = blocks.reshape(blocks.shape[0], NUM_JOINTS, 3, NUM_JOINTS, 3)
     for axis in range(3):
         view[:, :, axis, :, axis] += scalar
     return blocks

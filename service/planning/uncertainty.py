@@ -51,6 +51,7 @@ Two implementations with identical results (tests: 1e-6 relative):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,33 +112,71 @@ class UncertaintySettings:
 
 @dataclass(frozen=True)
 class PlanningWindow:
-    """The point where the Hessian is taken.
+    """The point where the Hessian is taken: k observed frames and M forecast ones.
 
-    * ``data``: F = k + M frames; the k observed ones carry their real measurements, the M
-      future ones none yet (their cameras are placeholders).
-    * ``poses_m`` (F, 15, 3): the MAP poses of the observed frames, then the forecast.
-    * ``num_future``: M >= 1.
+    * ``past``: the k observed frames with their real measurements (no anchor frames).
+    * ``poses_m`` (k + M, 15, 3): the MAP poses of the observed frames, then the forecast.
+    * ``future_times_s`` (M,), M >= 1: the forecast frames' times.
+
+    ``data`` is the whole window of k + M frames, the future ones without measurements (their
+    cameras are placeholders, the last observed one). It is built on first use: the reference
+    scorer and the virtual observations need it, the fast scorer reads ``past`` only.
     """
 
-    data: WindowData = field(repr=False)
+    past: WindowData = field(repr=False)
     poses_m: np.ndarray
-    num_future: int
+    future_times_s: np.ndarray
 
     def __post_init__(self) -> None:
-        n = self.data.num_frames
-        poses = checked_array("poses_m", self.poses_m, (n, NUM_JOINTS, 3))
-        if not 1 <= self.num_future < n:
-            raise InputError(f"num_future: must be in [1, {n - 1}] for a window of {n} frames, got {self.num_future}")
-        poses.setflags(write=False)
-        object.__setattr__(self, "poses_m", poses)
+        if self.past.num_anchor_frames:
+            raise InputError("past: a planning window has no anchor frames")
+        times = checked_array("future_times_s", self.future_times_s, (None,))
+        if times.shape[0] < 1:
+            raise InputError("future_times_s: need at least one future frame")
+        poses = checked_array("poses_m", self.poses_m, (self.past.num_frames + times.shape[0], NUM_JOINTS, 3))
+        for name, value in (("future_times_s", times), ("poses_m", poses)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_data(cls, data: WindowData, poses_m, num_future: int) -> "PlanningWindow":
+        """A planning window from a whole window ``data`` of k + M frames (its last M the forecast ones), taken as it is."""
+        if not 1 <= num_future < data.num_frames:
+            raise InputError(f"num_future: must be in [1, {data.num_frames - 1}] for a window of {data.num_frames} frames, got {num_future}")
+        if data.num_anchor_frames:
+            raise InputError("data: a planning window has no anchor frames")
+        k = data.num_frames - num_future
+        window = cls(data.frames(slice(0, k)), poses_m, data.times_s[k:])
+        window.__dict__["data"] = data  # the cached property, as given
+        return window
+
+    @functools.cached_property
+    def data(self) -> WindowData:
+        past, m = self.past, self.num_future
+        repeat_last = np.minimum(np.arange(past.num_frames + m), past.num_frames - 1)  # the past frames, then the last one M times
+        return WindowData.from_checked(
+            keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
+            confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
+            lift_world_m=np.concatenate([past.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
+            lift_confidence=np.concatenate([past.lift_confidence, np.zeros((m, NUM_JOINTS))]),
+            camera=CameraPose.from_checked(past.camera.position_m[repeat_last], past.camera.rotation[repeat_last]),
+            intrinsics=past.intrinsics,
+            bone_lengths_m=past.bone_lengths_m,
+            observed=np.concatenate([past.observed, np.zeros(m, dtype=bool)]),
+            times_s=np.concatenate([past.times_s, self.future_times_s]),
+        )
 
     @property
-    def num_frames(self) -> int:
-        return self.data.num_frames
+    def num_future(self) -> int:
+        return self.future_times_s.shape[0]
 
     @property
     def num_past(self) -> int:
-        return self.data.num_frames - self.num_future
+        return self.past.num_frames
+
+    @property
+    def num_frames(self) -> int:
+        return self.past.num_frames + self.future_times_s.shape[0]
 
     @property
     def future_frames(self) -> np.ndarray:
@@ -150,20 +189,7 @@ def planning_window(past: WindowData, past_poses_m, future_poses_m, future_times
     future = checked_array("future_poses_m", future_poses_m, (None, NUM_JOINTS, 3))
     m = future.shape[0]
     future_times_s = continued_times(past.times_s, m) if future_times_s is None else checked_array("future_times_s", future_times_s, (m,))
-    repeat_last = np.minimum(np.arange(past.num_frames + m), past.num_frames - 1)  # the past frames, then the last one M times
-    cams = CameraPose.from_checked(past.camera.position_m[repeat_last], past.camera.rotation[repeat_last])
-    data = WindowData.from_checked(
-        keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
-        confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
-        lift_world_m=np.concatenate([past.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
-        lift_confidence=np.concatenate([past.lift_confidence, np.zeros((m, NUM_JOINTS))]),
-        camera=cams,
-        intrinsics=past.intrinsics,
-        bone_lengths_m=past.bone_lengths_m,
-        observed=np.concatenate([past.observed, np.zeros(m, dtype=bool)]),
-        times_s=np.concatenate([past.times_s, future_times_s]),
-    )
-    return PlanningWindow(data, np.concatenate([past_poses, future]), m)
+    return PlanningWindow(past, np.concatenate([past_poses, future]), future_times_s)
 
 
 @dataclass(frozen=True)
@@ -196,8 +222,8 @@ def _visibility(window: PlanningWindow, cameras: CameraPose, margin_px: float) -
     """Per-joint visibility (C, M, 15) of the forecast poses in the candidate cameras, as in with_virtual_observations."""
     future = window.poses_m[window.future_frames]
     pts = np.broadcast_to(future, cameras.batch_shape + future.shape[-2:])
-    px = project(pts, cameras, window.data.intrinsics)
-    return in_front(pts, cameras) & in_image(px, window.data.intrinsics, margin_px)
+    px = project(pts, cameras, window.past.intrinsics)
+    return in_front(pts, cameras) & in_image(px, window.past.intrinsics, margin_px)
 
 
 def visible_candidates(window: PlanningWindow, cameras: CameraPose, margin_px: float = 0.0) -> np.ndarray:
@@ -300,7 +326,7 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     :func:`service.planning.hessian.projection_gauss_newton_blocks` (``2 a_p c A^T A``; a visible
     joint is never depth-clamped, and an invisible one has c = 0).
     """
-    intr = window.data.intrinsics
+    intr = window.past.intrinsics
     future = window.poses_m[window.num_past :]
     rot = cameras.rotation  # (C, M, 3, 3), R_world_from_camera: its columns are the camera axes
     pc = (future[None] - cameras.position_m[:, :, None, :]) @ rot  # (C, M, 15, 3): R^T (X - C) per joint
@@ -318,7 +344,7 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     axes = np.swapaxes(rot, -1, -2)[:, :, None]  # (C, M, 1, 3, 3): rows = camera x, y, z axes in NED
     # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (C, M, 15, 2, 3)
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
-    a_p = term_scales(settings.weights, window.num_frames, window.data.num_anchor_frames).projection
+    a_p = term_scales(settings.weights, window.num_frames).projection
     weight = np.where(visible, 2.0 * a_p, 0.0)
     wjac = weight[..., None, None] * jac
     return np.swapaxes(wjac, -1, -2) @ jac, visible
@@ -371,15 +397,14 @@ def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -
     and smoothness terms; future frames with the virtual lift (confidence 1, as
     :func:`with_virtual_observations` sets it), bone and smoothness terms.
     """
-    data, k, n = window.data, window.num_past, window.num_frames
-    scales = term_scales(settings.weights, n, data.num_anchor_frames)
-    coupling = hz.smoothness_coupling(settings.weights, n, data.num_anchor_frames)
-    past = np.arange(k)
+    past, k, n = window.past, window.num_past, window.num_frames
+    scales = term_scales(settings.weights, n)
+    coupling = hz.smoothness_coupling(settings.weights, n)
     proj = hz.projection_hessian_blocks(
-        window.poses_m[:k], data.camera[past], data.intrinsics, data.keypoints_px[:k], data.confidence[:k], scales.projection
+        window.poses_m[:k], past.camera, past.intrinsics, past.keypoints_px, past.confidence, scales.projection
     )
-    lift_conf = np.concatenate([data.lift_confidence[:k], np.ones((n - k, NUM_JOINTS))])
-    blocks = hz.frame_blocks_from_parts(window.poses_m, data.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, past)
+    lift_conf = np.concatenate([past.lift_confidence, np.ones((n - k, NUM_JOINTS))])
+    blocks = hz.frame_blocks_from_parts(window.poses_m, past.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, np.arange(k))
     return blocks, coupling
 
 
@@ -452,7 +477,7 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
         scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
     else:
         scores, regularised, cond = _scores_dense(window, settings, _factorise_dense(window, settings, blocks, coupling), u)
-    return CandidateScores(scores, np.all(visible, axis=(1, 2)), regularised, cond)
+    return CandidateScores(scores, visible.all(axis=(1, 2)), regularised, cond)
 
 
 def _dense_candidate(window: PlanningWindow, settings: UncertaintySettings, shared_dense: np.ndarray, u_c: np.ndarray) -> tuple[float, bool, float]:
