@@ -11,10 +11,6 @@ both medians sample the same spells of a machine whose speed drifts.
 ``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
 MAP solve) that precedes it. ``speedup_median`` compares whole decisions (the forecast, the same
 code in both, included); ``scoring_speedup_median`` compares the two scorers alone.
-``speedup_paired_median`` is the median over the reference's states of reference / fast on the
-same state, the two decisions timed back to back: the machine's speed drifts within seconds, and
-a ratio of medians taken at different moments moves with it (three consecutive runs of the same
-code gave teleport 89x, 99x and 123x), while a ratio taken within a quarter of a second does not.
 
 Settings: flight (k=6 observed frames, M=3 forecast, 9 candidates, each a camera per future
 frame along a straight 3-step path) and teleport (k=2, M=1, 18 candidates on the 7 m ring).
@@ -82,7 +78,7 @@ def states(k: int, m: int, decisions: int, seed: int = 0):
 
 def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, reference_decisions: int) -> dict:
     settings = PlannerSettings(past_frames=k, future_frames=m)
-    fast_ms, ref_ms, map_ms_all, agree, fast_cpu_ms, ref_cpu_ms, paired = [], [], [], [], [], [], []
+    fast_ms, ref_ms, map_ms_all, agree, fast_cpu_ms, ref_cpu_ms = [], [], [], [], [], []
     forecast_ms, score_ms, cameras_ms, ref_score_ms = [], [], [], []
     max_rel = 0.0
     spacing = max(decisions // max(reference_decisions, 1), 1)  # reference decisions spread over the run, not bunched at its start
@@ -114,7 +110,6 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
             t1 = time.perf_counter()
             ref = score_decision(window_r, cams, settings, reference=True)
             ref_ms.append((time.perf_counter() - t0) * 1e3)
-            paired.append(ref_ms[-1] / fast_ms[-1])
             ref_score_ms.append((time.perf_counter() - t1) * 1e3)
             ref_cpu_ms.append((time.process_time() - c0) * 1e3)
             max_rel = max(max_rel, float(np.max(np.abs(fast.scores - ref.scores) / np.abs(ref.scores))))
@@ -136,7 +131,6 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
                       "samples": int(ref_a.size)},
         "speedup_median": float(np.median(ref_a) / np.median(fast_a)),
         "speedup_cpu_median": float(np.median(ref_c) / np.median(fast_c)),
-        "speedup_paired_median": float(np.median(paired)),
         "scoring_speedup_median": float(np.median(ref_score_ms) / np.median(score_ms)),
         "max_relative_score_difference": max_rel,
         "same_choice": all(agree),
