@@ -128,8 +128,8 @@ class PlanningWindow:
     future_times_s: np.ndarray
 
     def __post_init__(self) -> None:
-        if self.past.num_anchor_frames:
-            raise InputError("past: a planning window has no anchor frames")
+        if self.past.num_anchor_frames or self.past.num_frames < 1:
+            raise InputError("past: a planning window has at least one observed frame and no anchor frames")
         times = checked_array("future_times_s", self.future_times_s, (None,))
         if times.shape[0] < 1:
             raise InputError("future_times_s: need at least one future frame")
