@@ -116,6 +116,34 @@ class WindowData:
             times_s=self.times_s[index],
         )
 
+    def with_unmeasured_frames(self, times_s: np.ndarray, cameras: CameraPose | None = None) -> "WindowData":
+        """This window followed by M = len(``times_s``) frames without measurements (all confidences 0, not observed).
+
+        Their cameras are ``cameras`` (batch (M,)) or, by default, the last camera again (it does
+        not enter the energy while the confidences are zero). The times and cameras must already
+        be checked: nothing is re-validated. Anchors are kept.
+        """
+        m = len(times_s)
+        if cameras is None:
+            repeat_last = np.minimum(np.arange(self.num_frames + m), self.num_frames - 1)
+            camera = CameraPose.from_checked(self.camera.position_m[repeat_last], self.camera.rotation[repeat_last])
+        else:
+            camera = CameraPose.from_checked(
+                np.concatenate([self.camera.position_m, cameras.position_m]), np.concatenate([self.camera.rotation, cameras.rotation])
+            )
+        return WindowData.from_checked(
+            keypoints_px=np.concatenate([self.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
+            confidence=np.concatenate([self.confidence, np.zeros((m, NUM_JOINTS))]),
+            lift_world_m=np.concatenate([self.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
+            lift_confidence=np.concatenate([self.lift_confidence, np.zeros((m, NUM_JOINTS))]),
+            camera=camera,
+            intrinsics=self.intrinsics,
+            bone_lengths_m=self.bone_lengths_m,
+            observed=np.concatenate([self.observed, np.zeros(m, dtype=bool)]),
+            times_s=np.concatenate([self.times_s, times_s]),
+            anchor_poses_m=self.anchor_poses_m,
+        )
+
     @classmethod
     def from_checked(cls, **fields) -> "WindowData":
         """A window from arrays that are already valid (built from a checked window), without the checks.
@@ -255,37 +283,35 @@ def window_from_frames(
     if any(f.bone_lengths_m is not bones and not np.array_equal(f.bone_lengths_m, bones) for f in frames):
         raise InputError("frames: were prepared with different bone_lengths_m")
     observations = [f.observation for f in frames]
-    positions = np.stack([o.camera.position_m for o in observations])
-    rotations = np.stack([o.camera.rotation for o in observations])
     times = np.array([o.timestamp_s for o in observations])
     if future_cameras is not None:
         m = future_cameras.batch_shape[0] if future_cameras.batch_shape else 0
         if future_cameras.batch_shape != (m,):
             raise InputError(f"future_cameras: expected batch shape (M,), got {future_cameras.batch_shape}")
-        future_positions, future_rotations = future_cameras.position_m, future_cameras.rotation
     else:
         m = int(num_future or 0)
-        future_positions, future_rotations = np.broadcast_to(positions[-1], (m, 3)), np.broadcast_to(rotations[-1], (m, 3, 3))
     if future_times_s is None:
         future_times = continued_times(times, m)
     else:
         future_times = checked_array("future_times_s", future_times_s, (m,))
-    n = len(frames)
     fields = {}
     if anchor_poses_m is not None:
         fields["anchor_poses_m"] = np.array(checked_array("anchor_poses_m", anchor_poses_m, (None, NUM_JOINTS, 3)))
-    return WindowData.from_checked(
-        keypoints_px=np.concatenate([np.stack([o.keypoints_px for o in observations]), np.zeros((m, NUM_JOINTS, 2))]),
-        confidence=np.concatenate([np.stack([o.confidence for o in observations]), np.zeros((m, NUM_JOINTS))]),
-        lift_world_m=np.concatenate([np.stack([f.lift_world_m for f in frames]), np.zeros((m, NUM_JOINTS, 3))]),
-        lift_confidence=np.concatenate([np.stack([f.lift_confidence for f in frames]), np.zeros((m, NUM_JOINTS))]),
-        camera=CameraPose(np.concatenate([positions, future_positions]), np.concatenate([rotations, future_rotations])),
+    observed = WindowData.from_checked(
+        keypoints_px=np.stack([o.keypoints_px for o in observations]),
+        confidence=np.stack([o.confidence for o in observations]),
+        lift_world_m=np.stack([f.lift_world_m for f in frames]),
+        lift_confidence=np.stack([f.lift_confidence for f in frames]),
+        camera=CameraPose.from_checked(
+            np.stack([o.camera.position_m for o in observations]), np.stack([o.camera.rotation for o in observations])
+        ),
         intrinsics=observations[-1].intrinsics,
         bone_lengths_m=bones,
-        observed=np.arange(n + m) < n,
-        times_s=np.concatenate([times, future_times]),
+        observed=np.ones(len(frames), dtype=bool),
+        times_s=times,
         **fields,
     )
+    return observed.with_unmeasured_frames(future_times, future_cameras)
 
 
 def with_virtual_observations(

@@ -152,19 +152,7 @@ class PlanningWindow:
 
     @functools.cached_property
     def data(self) -> WindowData:
-        past, m = self.past, self.num_future
-        repeat_last = np.minimum(np.arange(past.num_frames + m), past.num_frames - 1)  # the past frames, then the last one M times
-        return WindowData.from_checked(
-            keypoints_px=np.concatenate([past.keypoints_px, np.zeros((m, NUM_JOINTS, 2))]),
-            confidence=np.concatenate([past.confidence, np.zeros((m, NUM_JOINTS))]),
-            lift_world_m=np.concatenate([past.lift_world_m, np.zeros((m, NUM_JOINTS, 3))]),
-            lift_confidence=np.concatenate([past.lift_confidence, np.zeros((m, NUM_JOINTS))]),
-            camera=CameraPose.from_checked(past.camera.position_m[repeat_last], past.camera.rotation[repeat_last]),
-            intrinsics=past.intrinsics,
-            bone_lengths_m=past.bone_lengths_m,
-            observed=np.concatenate([past.observed, np.zeros(m, dtype=bool)]),
-            times_s=np.concatenate([past.times_s, self.future_times_s]),
-        )
+        return self.past.with_unmeasured_frames(self.future_times_s)
 
     @property
     def num_future(self) -> int:
