@@ -63,9 +63,9 @@ def factorise(diagonal_blocks: np.ndarray, couplings: np.ndarray) -> BlockTridia
     eye = _eye(b)
     p = np.ascontiguousarray(t[..., 0, :, :])
     for i in range(n):
-        chol = _pivot_cholesky(p, ok, eye)
-        pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
-        inv = _inverse_from_cholesky(chol, eye).numpy()
+        upper = _pivot_cholesky(p, ok, eye)
+        pivots[..., i, :] = np.diagonal(upper.numpy(), axis1=-2, axis2=-1)
+        inv = _inverse_from_cholesky(upper, eye).numpy()
         p_inv[..., i, :, :] = inv
         if i + 1 < n:
             p = t[..., i + 1, :, :] - beta[i] ** 2 * inv
@@ -84,17 +84,19 @@ def _blocks_and_couplings(diagonal_blocks, couplings) -> tuple[np.ndarray, np.nd
 
 
 def _pivot_cholesky(p: np.ndarray, ok: np.ndarray, eye):
-    """Cholesky factors (torch) of pivots p (..., b, b); entries that are not positive definite are
-    flagged in ``ok`` (in place) and continue on the identity, so that nothing non-finite appears."""
+    """Upper Cholesky factors U (torch, P = U^T U) of pivots p (..., b, b); entries that are not positive
+    definite are flagged in ``ok`` (in place) and continue on the identity, so that nothing non-finite appears.
+
+    The upper factor, because torch computes it faster here and the solves below take it as it is."""
     import torch
 
-    upper, info = torch.linalg.cholesky_ex(torch.from_numpy(p), upper=True)  # U^T = L; faster than the lower factor here
-    chol, info = upper.mT, info.numpy()
+    upper, info = torch.linalg.cholesky_ex(torch.from_numpy(p), upper=True)
+    info = info.numpy()
     if info.any():
         good = np.asarray(info == 0)
         ok &= good
-        chol = torch.where(torch.from_numpy(good)[..., None, None], chol, eye)
-    return chol
+        upper = torch.where(torch.from_numpy(good)[..., None, None], upper, eye)
+    return upper
 
 
 @dataclass(frozen=True)
@@ -133,14 +135,15 @@ def inverse_trace(diagonal_blocks: np.ndarray, couplings: np.ndarray, first_weig
     p = np.ascontiguousarray(t[..., 0, :, :])
     inv = None
     for i in range(n):
-        chol = _pivot_cholesky(p, ok, eye)
-        pivots[..., i, :] = np.diagonal(chol.numpy(), axis1=-2, axis2=-1)
+        upper = _pivot_cholesky(p, ok, eye)
+        pivots[..., i, :] = np.diagonal(upper.numpy(), axis1=-2, axis2=-1)
         if i == n - 1 and not last_inverse and (weight is None or weight.ndim == 2):
-            rhs = eye if weight is None else torch.linalg.cholesky(torch.from_numpy(weight))  # reads the lower triangle only
-            x = torch.linalg.solve_triangular(chol, rhs.expand(chol.shape), upper=False).numpy()
+            # tr(P^-1 V) = |R^T U^-1|_F^2 with V = R R^T: a solve from the right with U, as it is
+            rhs_t = eye if weight is None else torch.linalg.cholesky(torch.from_numpy(weight), upper=True)  # R^T; reads one triangle
+            x = torch.linalg.solve_triangular(upper, rhs_t.expand(upper.shape), upper=True, left=False).numpy()
             trace = trace + np.einsum("...ij,...ij->...", x, x)
             break
-        inv = _inverse_from_cholesky(chol, eye).numpy()
+        inv = _inverse_from_cholesky(upper, eye).numpy()
         trace = trace + (np.einsum("...ii->...", inv) if weight is None else np.einsum("...ij,...ij->...", inv, weight))
         if i + 1 < n:
             p = t[..., i + 1, :, :] - beta[i] ** 2 * inv
@@ -165,15 +168,15 @@ def _np_eye(size: int) -> np.ndarray:
     return eye
 
 
-def _inverse_from_cholesky(chol, eye):
-    """P^-1 = L^-T L^-1 from the factor L (torch, (..., b, b)): one triangular solve and one product.
+def _inverse_from_cholesky(upper, eye):
+    """P^-1 = U^-1 U^-T from the upper factor U (torch, (..., b, b)): one triangular solve and one product.
 
     At these sizes this is ~3x faster than LAPACK's potri (torch.cholesky_inverse).
     """
     import torch
 
-    x = torch.linalg.solve_triangular(chol, eye.expand(chol.shape), upper=False)
-    return x.mT @ x
+    x = torch.linalg.solve_triangular(upper, eye.expand(upper.shape), upper=True, left=False)  # U^-1
+    return x @ x.mT
 
 
 def selected_inverse(factor: BlockTridiagonalFactor, last_column: bool = False) -> tuple[np.ndarray, np.ndarray | None]:

@@ -322,13 +322,10 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     zc = np.maximum(z, MIN_DEPTH_M)
     f = intr.focal_px
     xy_z = pc[..., :2] / zc[..., None]  # (C, M, 15, 2)
-    u_px, v_px = f * xy_z[..., 0] + intr.cx_px, f * xy_z[..., 1] + intr.cy_px
+    px = f * xy_z + (intr.cx_px, intr.cy_px)  # (C, M, 15, 2): u, v
     margin = settings.visibility_margin_px
-    visible = (
-        (z >= _IN_FRONT_M)
-        & (u_px >= margin) & (u_px <= intr.width_px - margin)
-        & (v_px >= margin) & (v_px <= intr.height_px - margin)
-    )
+    inside = (px >= margin) & (px <= (intr.width_px - margin, intr.height_px - margin))
+    visible = (z >= _IN_FRONT_M) & inside.all(axis=-1)
     axes = np.swapaxes(rot, -1, -2)[:, :, None]  # (C, M, 1, 3, 3): rows = camera x, y, z axes in NED
     # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (C, M, 15, 2, 3)
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
