@@ -7,7 +7,10 @@ reference scorer; building the candidate cameras (the flight model's job, shared
 timed apart (``candidate_cameras_ms_median``), and the fast path's split into forecast and
 scoring is given. One warm-up decision (first calls into torch/LAPACK) is not counted. The
 reference runs on every (decisions / reference-decisions)-th state, spread over the run, so that
-both medians sample the same spells of a machine whose speed drifts.
+both medians sample the same spells of a machine whose speed drifts; the defaults (120 and 20,
+about 20 s in all) make the run long enough for that: with 30 and 5 the teleport ratio of
+consecutive runs of the same code spread over 90-130x on a shared 2-core VM, with 120 and 20
+over 98-114x.
 ``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
 MAP solve) that precedes it. ``speedup_median`` compares whole decisions (the forecast, the same
 code in both, included); ``scoring_speedup_median`` compares the two scorers alone.
@@ -16,7 +19,7 @@ Settings: flight (k=6 observed frames, M=3 forecast, 9 candidates, each a camera
 frame along a straight 3-step path) and teleport (k=2, M=1, 18 candidates on the 7 m ring).
 The states come from a procedural walk seen by a camera circling at 7 m with the paper's noise.
 
-    python benchmarks/planner.py [--decisions 30] [--reference-decisions 5]
+    python benchmarks/planner.py [--decisions 120] [--reference-decisions 20]
 """
 
 from __future__ import annotations
@@ -139,8 +142,8 @@ def bench(name: str, k: int, m: int, n_candidates: int, decisions: int, referenc
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--decisions", type=int, default=30)
-    parser.add_argument("--reference-decisions", type=int, default=5)
+    parser.add_argument("--decisions", type=int, default=120)
+    parser.add_argument("--reference-decisions", type=int, default=20)
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = {
