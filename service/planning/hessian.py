@@ -100,11 +100,11 @@ def projection_hessian_blocks(points_m, camera: CameraPose, intrinsics: Intrinsi
     ru = g * x + intrinsics.cx_px - kp[..., 0]
     rv = g * y + intrinsics.cy_px - kp[..., 1]
     # dPi/dp = [[g, 0, a02], [0, g, a12]]; sum_k r_k d2Pi_k/dp2 has entries at (x,z), (y,z), (z,z). Zero where clamped.
-    a02 = np.where(clamped, 0.0, -g * x / zc)
-    a12 = np.where(clamped, 0.0, -g * y / zc)
-    hxz = np.where(clamped, 0.0, -f * ru / zc**2)
-    hyz = np.where(clamped, 0.0, -f * rv / zc**2)
-    hzz = np.where(clamped, 0.0, 2.0 * f * (ru * x + rv * y) / zc**3)
+    a02, a12 = -g * x / zc, -g * y / zc
+    hxz, hyz = -f * ru / zc**2, -f * rv / zc**2
+    hzz = 2.0 * f * (ru * x + rv * y) / zc**3
+    if clamped.any():
+        a02, a12, hxz, hyz, hzz = (np.where(clamped, 0.0, part) for part in (a02, a12, hxz, hyz, hzz))
     m = np.zeros(points.shape[:-1] + (3, 3))
     m[..., 0, 0] = m[..., 1, 1] = g * g
     m[..., 0, 2] = m[..., 2, 0] = g * a02 + hxz
