@@ -10,7 +10,7 @@ reference runs on every (decisions / reference-decisions)-th state, spread over 
 both medians sample the same spells of a machine whose speed drifts; the defaults (120 and 20,
 about 20 s in all) make the run long enough for that: with 30 and 5 the teleport ratio of
 consecutive runs of the same code spread over 90-130x on a shared 2-core VM, with 120 and 20
-over 98-114x.
+over 98-114x (sixteen runs; 73-125x in a spell when the VM's speed swung by half between runs).
 ``decision_ms`` excludes the MAP solve; ``fast_with_map`` adds the fuser's window update (the
 MAP solve) that precedes it. ``speedup_median`` compares whole decisions (the forecast, the same
 code in both, included); ``scoring_speedup_median`` compares the two scorers alone.
