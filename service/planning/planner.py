@@ -14,13 +14,14 @@ import numpy as np
 
 from service.camera import CameraPose
 from service.fusion.energy import EnergyWeights
-from service.fusion.window import WindowData, continued_times
+from service.fusion.window import WindowData
 from service.observation import InputError
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.uncertainty import (
     CandidateScores,
     PlanningWindow,
     UncertaintySettings,
+    planning_window,
     score_candidates,
     score_candidates_reference,
 )
@@ -74,7 +75,7 @@ def forecast_window(data: WindowData, poses_m, settings: PlannerSettings) -> Pla
     """The planning window: the last k observed frames of a fused window (data, MAP poses (F, 15, 3)) + the forecast."""
     past, past_poses = last_frames(data, poses_m, settings.past_frames)
     future = forecast_poses(past_poses, past.bone_lengths_m, settings.future_frames, settings.forecast)
-    return PlanningWindow(past, np.concatenate([past_poses, future]), continued_times(past.times_s, settings.future_frames))
+    return planning_window(past, past_poses, future)
 
 
 def score_decision(window: PlanningWindow, cameras: CameraPose, settings: PlannerSettings, reference: bool = False) -> CandidateScores:
