@@ -158,6 +158,6 @@ def _load_clip(spec: str, cfg, frames: int):
 
     try:
         return load_motion(spec, rate_hz=float(cfg.get_key("teleport.rate_hz")), num_frames=frames,
-                           extend="mirror" if Path(spec).suffix.lower() in (".amc", ".bvh") else "error")
+                           extend="loop" if Path(spec).suffix.lower() in (".amc", ".bvh") else "error")
     except (MotionError, OSError) as exc:
         raise CliError(f"--motion {spec}: {exc}") from None

@@ -93,7 +93,7 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
 
     try:
         clip = load_motion(motion, rate_hz=MOTION_RATE_HZ, num_frames=frames or DEFAULT_FRAMES, seed=seed,
-                           extend="mirror" if frames is not None else "error")
+                           extend="loop" if frames is not None else "error")
     except MotionError:
         if frames is not None:
             raise

@@ -119,5 +119,45 @@ def test_load_motion_extends_a_short_file_only_when_asked(cmu_dir):
         load_motion(cmu_dir / "09_06.amc", num_frames=120)
     clip = load_motion(cmu_dir / "09_06.amc", num_frames=120, extend="mirror")
     assert clip.num_frames == 120
+    assert load_motion(cmu_dir / "09_06.amc", num_frames=120, extend="loop").num_frames == 120
     with pytest.raises(MotionError, match="extend"):
-        load_motion("walk", extend="loop")
+        load_motion("walk", extend="bounce")
+
+
+def _max_joint_acceleration(clip) -> np.ndarray:
+    dt = np.diff(clip.times_s)[0]
+    return np.linalg.norm(np.diff(clip.joints_m, 2, axis=0), axis=-1).max(axis=1) / dt**2
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("name", ["07_05.amc", "09_06.amc"])
+def test_a_looped_clip_keeps_moving_forwards_without_reversals(cmu_dir, name):
+    """Looping continues the root trajectory (the walker keeps walking) and its seams are far
+    smoother than the mirror's reversals; bones keep their lengths."""
+    from service.skeleton import bone_lengths
+    from sim_bridge.motion import load_motion
+
+    native = load_motion(cmu_dir / name, rate_hz=5.0)
+    looped = load_motion(cmu_dir / name, rate_hz=5.0, num_frames=120, extend="loop")
+    mirrored = load_motion(cmu_dir / name, rate_hz=5.0, num_frames=120, extend="mirror")
+    assert looped.num_frames == 120
+    np.testing.assert_allclose(np.diff(looped.times_s), 0.2)
+    np.testing.assert_allclose(looped.joints_m[: native.num_frames // 3], native.joints_m[: native.num_frames // 3], atol=1e-9)
+    pelvis = looped.pelvis_m[:, :2]
+    step = pelvis[1:] - pelvis[:-1]
+    heading = pelvis[-1] - pelvis[0]
+    assert np.linalg.norm(heading) > 3.0 * np.linalg.norm(native.pelvis_m[-1, :2] - native.pelvis_m[0, :2])
+    assert np.mean(step @ heading > 0) > 0.95  # no turning back
+    assert _max_joint_acceleration(looped).max() < 0.6 * _max_joint_acceleration(mirrored).max()
+    lengths = np.array([bone_lengths(p) for p in looped.joints_m])
+    np.testing.assert_allclose(lengths, np.broadcast_to(lengths[0], lengths.shape), atol=1e-6)
+
+
+def test_looping_a_clip_too_short_to_loop_is_refused():
+    from sim_bridge.motion import MotionError, load_motion
+    from sim_bridge.motion.loop import looped
+
+    clip = load_motion("walk", num_frames=4)
+    with pytest.raises(MotionError, match="at least 6 frames"):
+        looped(clip, 10.0)
+    assert looped(clip, 0.1) is clip

@@ -233,12 +233,12 @@ class _MissionWatch:
 
 
 def load_episode_clip(motion: str, *, num_frames: int, rate_hz: float, subject_position_m, heading_rad: float, seed: int = 0):
-    """The motion placed at ``subject_position_m`` (north, east), ``num_frames`` long (files mirrored when short)."""
+    """The motion placed at ``subject_position_m`` (north, east), ``num_frames`` long (files looped when short)."""
     from sim_bridge.motion import load_motion
 
     try:
         return load_motion(motion, rate_hz=rate_hz, position_m=tuple(float(x) for x in subject_position_m),
-                           heading_rad=float(heading_rad), num_frames=int(num_frames), seed=int(seed), extend="mirror")
+                           heading_rad=float(heading_rad), num_frames=int(num_frames), seed=int(seed), extend="loop")
     except (OSError, ValueError) as exc:
         raise FlightExperimentError(f"--motion {motion}: {exc}") from None
 

@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 MAX_RATE_HZ = 1000.0
-EXTEND_MODES = ("error", "mirror")
+EXTEND_MODES = ("error", "loop", "mirror")
 _AMC_WITH_ASF = re.compile(r"^(?P<amc>.+\.amc):(?P<asf>.+\.asf)$", re.IGNORECASE)
 
 
@@ -115,7 +115,9 @@ def load_motion(
     num_frames: frame count; None = the whole file, or DEFAULT_DURATION_S of a procedural motion.
     seed: varies a procedural motion's phase, amplitude and cadence (files ignore it).
     extend: what a file does when ``num_frames`` exceeds its length: ``"error"`` (the default)
-        raises, ``"mirror"`` plays it back and forth (see ``MotionClip.mirrored_to``).
+        raises, ``"loop"`` loops it with a blended seam and a continued root trajectory
+        (:func:`sim_bridge.motion.loop.looped`), ``"mirror"`` plays it back and forth (see
+        ``MotionClip.mirrored_to``; every seam is a reversal of the motion).
     Raises MotionError (a ValueError) naming the file and line or the field.
     """
     if isinstance(spec, os.PathLike):
@@ -140,9 +142,18 @@ def load_motion(
         raise MotionError(
             f"load_motion: num_frames={num_frames} exceeds the {available} frames of {spec!r} at {rate_hz:g} Hz"
         )
+    name = Path(spec.split(":")[0] if _AMC_WITH_ASF.match(spec) else spec).name
+    if num_frames is not None and num_frames > available and extend == "loop":
+        from .loop import looped
+
+        native = motion.joints_ned()
+        placed = place(native, ground_d_m=motion.ground_d_m(), position_m=(north, east), heading_rad=heading_rad)
+        rel_t = dt_s * np.arange(num_frames)
+        long = looped(MotionClip(name, motion.times_s - motion.times_s[0], placed), float(rel_t[-1]))
+        return MotionClip(name, start_time_s + rel_t, long.pose_at(rel_t))
     n = available if num_frames is None else min(num_frames, available)
     rel_t = dt_s * np.arange(n)
     joints = motion.resampled(rel_t).joints_ned()
     placed = place(joints, ground_d_m=motion.ground_d_m(), position_m=(north, east), heading_rad=heading_rad)
-    clip = MotionClip(Path(spec.split(":")[0] if _AMC_WITH_ASF.match(spec) else spec).name, start_time_s + rel_t, placed)
+    clip = MotionClip(name, start_time_s + rel_t, placed)
     return clip if num_frames is None or num_frames <= available else clip.mirrored_to(num_frames)
