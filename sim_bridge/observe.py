@@ -7,8 +7,14 @@
 * Joints behind the camera or projecting outside the image get zero 2D confidence (their
   pixel values stay finite); all lift confidences are 1.
 
-Noise means and stds are scalars or per-joint (15,) arrays. Everything random comes from the
-``numpy.random.Generator`` passed in, so a seed reproduces the observations exactly.
+Noise means and stds are scalars or per-joint (15,) arrays. A real detector's error does not
+average out from frame to frame, so the noise may be correlated in time: each coordinate's noise
+is then a stationary AR(1) process, ``e_t = rho e_{t-1} + sqrt(1 - rho^2) sigma w_t`` with
+``rho = exp(-dt / correlation_s)`` (``ObservationNoise.correlation_s``, config
+``observation.noise_correlation_s``; 0 = white), so every frame keeps the same spread sigma.
+Everything random comes from the ``numpy.random.Generator`` passed in (or the
+:class:`NoiseProcess` that carries the correlation from call to call), so a seed reproduces the
+observations exactly; white noise draws exactly what it drew before correlation existed.
 """
 
 from __future__ import annotations
@@ -36,13 +42,15 @@ class ObservationNoise:
     """Gaussian noise of the simulated detections; each field a scalar or a per-joint (15,) array.
 
     ``mean_2d_px``/``std_2d_px``: on each pixel coordinate; ``mean_3d_m``/``std_3d_m``: on each
-    lift coordinate, metres (camera frame). Stored as (15,) arrays.
+    lift coordinate, metres (camera frame). Stored as (15,) arrays. ``correlation_s``: the AR(1)
+    correlation time of the noise, seconds (0 = white; module docstring).
     """
 
     mean_2d_px: np.ndarray | float = 0.0
     std_2d_px: np.ndarray | float = 3.0
     mean_3d_m: np.ndarray | float = 0.0
     std_3d_m: np.ndarray | float = 0.05
+    correlation_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("mean_2d_px", "std_2d_px", "mean_3d_m", "std_3d_m"):
@@ -50,6 +58,8 @@ class ObservationNoise:
             if name.startswith("std") and np.any(arr < 0):
                 raise InputError(f"{name}: must be >= 0")
             object.__setattr__(self, name, arr)
+        if not np.isfinite(self.correlation_s) or self.correlation_s < 0:
+            raise InputError(f"correlation_s: must be finite and >= 0, got {self.correlation_s!r}")
 
     @classmethod
     def from_config(cls, section: dict) -> "ObservationNoise":
@@ -64,7 +74,41 @@ class ObservationNoise:
             std_2d_px=pick("noise_2d_std_px"),
             mean_3d_m=pick("noise_3d_mean_m"),
             std_3d_m=pick("noise_3d_std_m"),
+            correlation_s=float(section.get("noise_correlation_s", 0.0)),
         )
+
+
+class NoiseProcess:
+    """Unit-variance noise of the 2D joints (15, 2) and the lift (15, 3) of successive frames, AR(1) in time.
+
+    ``draw(times_s)`` continues the process from the last frame it drew (the first frame ever is
+    a fresh draw); with ``correlation_s = 0`` every frame is independent and the draws are
+    ``rng.standard_normal((n, 15, 2))`` then ``rng.standard_normal((n, 15, 3))``, as before.
+    """
+
+    def __init__(self, rng: np.random.Generator, correlation_s: float = 0.0):
+        if not np.isfinite(correlation_s) or correlation_s < 0:
+            raise InputError(f"correlation_s: must be finite and >= 0, got {correlation_s!r}")
+        self.rng = rng
+        self.correlation_s = float(correlation_s)
+        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def draw(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit-variance draws ``(z_2d (n, 15, 2), z_3d (n, 15, 3))`` for frames at ``times_s`` (n,), seconds."""
+        n = len(times_s)
+        z2 = self.rng.standard_normal((n, NUM_JOINTS, 2))
+        z3 = self.rng.standard_normal((n, NUM_JOINTS, 3))
+        if self.correlation_s > 0:
+            last = self._last
+            for i, t in enumerate(np.asarray(times_s, dtype=float)):
+                if last is not None:
+                    rho = float(np.exp(-max(t - last[0], 0.0) / self.correlation_s))
+                    keep = np.sqrt(1.0 - rho * rho)
+                    z2[i] = rho * last[1] + keep * z2[i]
+                    z3[i] = rho * last[2] + keep * z3[i]
+                last = (float(t), z2[i], z3[i])
+            self._last = last
+        return z2, z3
 
 
 def simulate_observations(
@@ -72,13 +116,15 @@ def simulate_observations(
     cameras: CameraPose,
     intrinsics: Intrinsics,
     noise: ObservationNoise,
-    rng: np.random.Generator,
+    rng: np.random.Generator | NoiseProcess,
     times_s,
     first_frame_id: int = 0,
 ) -> list[Observation]:
     """Noisy observations of true poses ``joints_m`` (T, 15, 3) NED seen from ``cameras`` (batch (T,)) at ``times_s`` (T,).
 
-    Vectorised over frames; draws the 2D noise (T, 15, 2) then the lift noise (T, 15, 3) from ``rng``.
+    Vectorised over frames; draws the 2D noise (T, 15, 2) then the lift noise (T, 15, 3). ``rng``:
+    a Generator (the T frames are one sequence, correlated by ``noise.correlation_s``) or a
+    :class:`NoiseProcess` that continues across calls (its own correlation time).
     """
     joints = checked_array("joints_m", joints_m, (None, NUM_JOINTS, 3))
     n = joints.shape[0]
@@ -87,10 +133,12 @@ def simulate_observations(
         raise InputError(f"cameras: expected batch shape ({n},), got {cameras.batch_shape}")
     true_px = project(joints, cameras, intrinsics)
     visible = in_front(joints, cameras) & in_image(true_px, intrinsics)
-    px = true_px + noise.mean_2d_px[:, None] + noise.std_2d_px[:, None] * rng.standard_normal((n, NUM_JOINTS, 2))
+    process = rng if isinstance(rng, NoiseProcess) else NoiseProcess(rng, noise.correlation_s)
+    z2, z3 = process.draw(times)
+    px = true_px + noise.mean_2d_px[:, None] + noise.std_2d_px[:, None] * z2
     relative = joints - joints[:, PELVIS : PELVIS + 1, :]
     lift = world_to_camera(relative, CameraPose(np.zeros((n, 3)), cameras.rotation))
-    lift_noise = noise.mean_3d_m[:, None] + noise.std_3d_m[:, None] * rng.standard_normal((n, NUM_JOINTS, 3))
+    lift_noise = noise.mean_3d_m[:, None] + noise.std_3d_m[:, None] * z3
     lift_noise[:, PELVIS] = 0.0
     lift = lift + lift_noise
     return [
@@ -113,11 +161,12 @@ def simulate_observation(
     camera: CameraPose,
     intrinsics: Intrinsics,
     noise: ObservationNoise,
-    rng: np.random.Generator,
+    rng: np.random.Generator | NoiseProcess,
     time_s: float,
     frame_id: int = 0,
 ) -> Observation:
-    """One noisy observation of a true pose (15, 3) from one camera (batch ())."""
+    """One noisy observation of a true pose (15, 3) from one camera (batch ()); pass a
+    :class:`NoiseProcess` to keep the noise correlated from one call to the next."""
     joints = checked_array("joints_m", joints_m, (NUM_JOINTS, 3))
     if camera.batch_shape != ():
         raise InputError(f"camera: expected a single camera pose, got batch shape {camera.batch_shape}")

@@ -22,7 +22,7 @@ from service.camera import CameraPose, Intrinsics, camera_pose_from_drone
 from service.messages import GroundTruthMsg
 from service.observation import Observation
 from service.skeleton import PELVIS
-from sim_bridge.observe import ObservationNoise, simulate_observation
+from sim_bridge.observe import NoiseProcess, ObservationNoise, simulate_observation
 
 GIMBAL_MODES = ("aim", "fixed", "vehicle")
 GIMBAL_PITCH_LIMITS_RAD = (-math.pi / 2, 0.5236)
@@ -131,7 +131,7 @@ class World:
         self.fixed_pitch_rad = float(fixed_pitch_rad)
         self.camera_offset_body_m = offset
         self.source = source
-        self._rng = np.random.default_rng(seed)
+        self._noise = NoiseProcess(np.random.default_rng(seed), noise.correlation_s)
 
     @property
     def end_time_s(self) -> float:
@@ -164,7 +164,7 @@ class World:
         stamp = float(episode_time_s if timestamp_s is None else timestamp_s)
         joints = self.subject_at(episode_time_s)
         camera, pitch = self.camera_for(vehicle, joints)
-        obs = simulate_observation(joints, camera, self.intrinsics, self.noise, self._rng, stamp, frame_id)
+        obs = simulate_observation(joints, camera, self.intrinsics, self.noise, self._noise, stamp, frame_id)
         truth = GroundTruthMsg(
             frame_id=frame_id,
             timestamp_s=stamp,
