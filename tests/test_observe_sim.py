@@ -108,3 +108,32 @@ def test_noise_from_config_uses_per_joint_overrides():
     assert ObservationNoise.from_config(section).std_2d_px.tolist() == [3.0] * 15
     section["noise_3d_std_m_per_joint"] = [0.01 * (j + 1) for j in range(15)]
     assert ObservationNoise.from_config(section).std_3d_m[14] == pytest.approx(0.15)
+
+
+def test_correlated_noise_keeps_its_spread_and_has_the_ar1_correlation():
+    """AR(1) noise at 15 Hz with a 0.2 s correlation time: per-frame std as configured, lag-1
+    correlation exp(-dt / tau); the stateful process continues the same sequence frame by frame."""
+    from sim_bridge.observe import NoiseProcess
+
+    n, dt, tau = 3000, 1.0 / 15.0, 0.2
+    joints = np.zeros((n, 15, 3))
+    joints[:, :, 0] = 7.0
+    joints[:, :, 2] = -np.linspace(0.0, 1.6, 15)
+    cams = camera_looking_at(np.zeros((n, 3)), joints[:, 14])
+    times = dt * np.arange(n)
+    noise = ObservationNoise(std_2d_px=3.0, std_3d_m=0.05, correlation_s=tau)
+    obs = simulate_observations(joints, cams, Intrinsics(), noise, np.random.default_rng(0), times)
+    err = np.stack([o.keypoints_px for o in obs]) - project(joints, cams, Intrinsics())
+    assert np.std(err) == pytest.approx(3.0, rel=0.1)
+    e = err.reshape(n, -1)
+    lag1 = np.mean(e[1:] * e[:-1]) / np.mean(e * e)
+    assert lag1 == pytest.approx(np.exp(-dt / tau), abs=0.03)
+    process = NoiseProcess(np.random.default_rng(0), tau)
+    frames = np.concatenate([process.draw(times[i : i + 1])[0] for i in range(n)]).reshape(n, -1)  # one call per frame
+    assert np.mean(frames[1:] * frames[:-1]) / np.mean(frames * frames) == pytest.approx(np.exp(-dt / tau), abs=0.03)
+    white = simulate_observations(joints[:4], cams[:4], Intrinsics(), ObservationNoise(), np.random.default_rng(1), times[:4])
+    rng = np.random.default_rng(1)
+    expected = project(joints[:4], cams[:4], Intrinsics()) + 3.0 * rng.standard_normal((4, 15, 2))
+    np.testing.assert_allclose(np.stack([o.keypoints_px for o in white]), expected, atol=1e-12)
+    with pytest.raises(InputError, match="correlation_s"):
+        ObservationNoise(correlation_s=-1.0)
