@@ -18,14 +18,28 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
   With A anchor frames (``WindowData.anchor_poses_m``, constants), D runs over the A + F frames
   [anchors, X]: ``D X`` becomes ``D_x X + D_a anchors`` (:func:`smoothness_operator`), and the
   count below uses A + F in place of F.
+    E_ground = a_g * sum_f g_f * rho( max(X_f,rankle,d, X_f,lankle,d) - t_f )              (metres^2)
+
 * ``lift_world_fj = m_f R_f lift_fj`` is precomputed in the window (constant w.r.t. X).
+* Ground contact (off unless ``EnergyWeights.ground`` > 0 and the window has contact weights):
+  the lower ankle of frame f (the larger NED down coordinate) should sit at the target ``t_f =
+  WindowData.contact_d_m[f]`` (the ground's down coordinate minus the subject's ankle height),
+  weighted by ``g_f = WindowData.contact_weight[f]``; ``rho`` is Huber's loss with threshold
+  ``EnergyWeights.ground_huber_m`` (quadratic below it, linear above: a jump or a step up
+  pulls with a bounded force). The ray of a foot on a known plane fixes the subject's depth
+  along the camera ray, which the other terms leave to the calibrated size (docs/fusion.md).
+* Rates: ``D`` acts on frames, so the smoothness residuals are scaled by
+  ``(REFERENCE_FRAME_INTERVAL_S / dt)^(order - 1/2)`` (``dt`` the window's frame interval): the
+  squared term is then the discretised integral of the squared velocity (order 1) or acceleration
+  (order 2) over the window, the same prior on the same motion at any frame rate, equal to the
+  plain finite differences at 5 Hz (:func:`term_scales`).
 * ``|d|_eps = sqrt(d.d + BONE_EPS_M2)`` keeps the bone term differentiable at zero length.
 * Normalisation (``EnergyWeights.normalisation``, config ``fusion.normalisation``):
   ``"mean"`` divides each term by a count that depends only on the window size, never on the
   confidences: n_p = n_l = F*15 (joint-frames), n_s = max(A + F - order, 1)*15, n_b = F*14;
   ``"coordinate"`` divides by the number of scalar residuals instead: n_p = F*15*2, n_l = F*15*3,
   n_s = max(A + F - order, 1)*15*3, n_b = F*14 (each weight then multiplies a mean squared
-  residual per coordinate); ``"sum"`` uses n = 1 (the paper's formulas literally). Either way the
+  residual per coordinate); n_g = F either way; ``"sum"`` uses n = 1 (the paper's formulas literally). Either way the
   total is ``sum_t a_t * S_t``.
 
 The energy is a sum of squared residuals, ``E = r.r``. :func:`residuals_and_jacobian` gives r
@@ -45,9 +59,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, project, world_to_camera
-from service.fusion.window import WindowData
+from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
 from service.observation import InputError
-from service.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from service.skeleton import BONE_INCIDENCE, BONES, L_ANKLE, NUM_BONES, NUM_JOINTS, PELVIS, R_ANKLE
 
 BONE_EPS_M2 = 1e-12
 """Added under the square root of a bone length so the bone term stays differentiable at zero length (m^2)."""
@@ -56,11 +70,17 @@ NORMALISATIONS = ("mean", "coordinate", "sum")
 _INCIDENCE = BONE_INCIDENCE
 FRAME_VARS = NUM_JOINTS * 3
 """Variables per frame (45): joint-major, then x/y/z, as in ``X[f].reshape(-1)``."""
+ANKLES = np.array([R_ANKLE, L_ANKLE])
+"""The joints the ground-contact term acts on (the lower of the two in each frame)."""
 
 
 @dataclass(frozen=True)
 class EnergyWeights:
-    """Weights of the four terms (dimensionless multipliers of pixels^2 / metres^2) and the normalisation."""
+    """Weights of the terms (dimensionless multipliers of pixels^2 / metres^2) and the normalisation.
+
+    ``ground`` (default 0: off) weighs the ground-contact term, ``ground_huber_m`` its Huber
+    threshold, metres.
+    """
 
     projection: float = 1e-4
     lift: float = 0.1
@@ -68,12 +88,16 @@ class EnergyWeights:
     bone: float = 1.0
     normalisation: str = "mean"
     smoothness_order: int = 2
+    ground: float = 0.0
+    ground_huber_m: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("projection", "lift", "smoothness", "bone"):
+        for name in ("projection", "lift", "smoothness", "bone", "ground"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"energy weights: {name} must be finite and >= 0, got {v!r}")
+        if not np.isfinite(self.ground_huber_m) or self.ground_huber_m <= 0:
+            raise ValueError(f"energy weights: ground_huber_m must be finite and > 0, got {self.ground_huber_m!r}")
         if self.smoothness_order not in (1, 2):
             raise ValueError(f"energy weights: smoothness_order must be 1 or 2, got {self.smoothness_order!r}")
         if self.normalisation not in NORMALISATIONS:
@@ -89,6 +113,8 @@ class EnergyWeights:
             smoothness=float(weights["smoothness"]),
             bone=float(weights["bone"]),
             normalisation=normalisation,
+            ground=float(weights.get("ground", 0.0)),
+            ground_huber_m=float(weights.get("ground_huber_m", 0.1)),
         )
 
     def replace(self, **changes) -> "EnergyWeights":
@@ -97,39 +123,69 @@ class EnergyWeights:
 
 @dataclass(frozen=True)
 class TermScales:
-    """Effective weights a_t = w_t / n_t of the four terms for one window size."""
+    """Effective weights a_t = w_t / n_t of the terms for one window size and frame rate."""
 
     projection: float
     lift: float
     smoothness: float
     bone: float
+    ground: float = 0.0
 
 
-def term_scales(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> TermScales:
-    """The effective weights for a window of ``num_frames`` frames (the one place the normalisation lives)."""
+def term_scales(
+    weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0, frame_interval_s: float = REFERENCE_FRAME_INTERVAL_S
+) -> TermScales:
+    """The effective weights for a window of ``num_frames`` frames ``frame_interval_s`` apart.
+
+    The one place the normalisation and the rate scaling of the smoothness live: a_s carries
+    ``(REFERENCE_FRAME_INTERVAL_S / frame_interval_s)^(2 order - 1)`` (module docstring, "Rates").
+    """
     if weights.normalisation in ("mean", "coordinate"):
         n_p = n_l = num_frames * NUM_JOINTS
         n_s = max(num_anchor_frames + num_frames - weights.smoothness_order, 1) * NUM_JOINTS
         n_b = num_frames * NUM_BONES
+        n_g = num_frames
         if weights.normalisation == "coordinate":
             n_p, n_l, n_s = 2 * n_p, 3 * n_l, 3 * n_s
     else:
-        n_p = n_l = n_s = n_b = 1
-    return TermScales(weights.projection / n_p, weights.lift / n_l, weights.smoothness / n_s, weights.bone / n_b)
+        n_p = n_l = n_s = n_b = n_g = 1
+    rate = (REFERENCE_FRAME_INTERVAL_S / frame_interval_s) ** (2 * weights.smoothness_order - 1)
+    return TermScales(
+        weights.projection / n_p, weights.lift / n_l, rate * weights.smoothness / n_s, weights.bone / n_b, weights.ground / n_g
+    )
+
+
+def ground_contact_residual(poses: np.ndarray, data: WindowData) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower (F,), residual (F,))``: which ankle of each frame is lower (index into :data:`ANKLES`)
+    and its down coordinate minus the frame's target ``contact_d_m``, metres."""
+    d = poses[:, ANKLES, 2]
+    lower = np.argmax(d, axis=1)
+    return lower, d[np.arange(poses.shape[0]), lower] - data.contact_d_m
+
+
+def huber(residual: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber's loss of ``residual`` (...,) as ``(rho, w)``: rho = r^2 below ``threshold``, 2 t |r| - t^2 above,
+    and the IRLS weight w = rho'(r^2) (1 below, t / |r| above), so that the gradient of rho is 2 w r."""
+    a = np.abs(residual)
+    inside = a <= threshold
+    rho = np.where(inside, residual * residual, 2.0 * threshold * a - threshold * threshold)
+    w = np.where(inside, 1.0, threshold / np.maximum(a, threshold))
+    return rho, w
 
 
 @dataclass(frozen=True)
 class EnergyTerms:
-    """The four weighted terms of the energy (already multiplied by their effective weights)."""
+    """The weighted terms of the energy (already multiplied by their effective weights)."""
 
     projection: float
     lift: float
     smoothness: float
     bone: float
+    ground: float = 0.0
 
     @property
     def total(self) -> float:
-        return self.projection + self.lift + self.smoothness + self.bone
+        return self.projection + self.lift + self.smoothness + self.bone + self.ground
 
 
 def difference_matrix(num_frames: int, order: int) -> np.ndarray:
@@ -189,9 +245,9 @@ def _bone_vectors(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def energy_terms(poses_m, data: WindowData, weights: EnergyWeights) -> EnergyTerms:
-    """The four weighted terms at poses (F, 15, 3)."""
+    """The weighted terms at poses (F, 15, 3)."""
     poses = check_poses(poses_m, data.num_frames)
-    s = term_scales(weights, data.num_frames, data.num_anchor_frames)
+    s = term_scales(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
     rp = project(poses, data.camera, data.intrinsics) - data.keypoints_px
     e_p = s.projection * float(np.sum(data.confidence * np.sum(rp * rp, axis=-1)))
     rl = (poses - poses[:, PELVIS : PELVIS + 1, :]) - data.lift_world_m
@@ -201,7 +257,11 @@ def energy_terms(poses_m, data: WindowData, weights: EnergyWeights) -> EnergyTer
     e_s = s.smoothness * float(np.sum(r_s * r_s))
     _, length = _bone_vectors(poses)
     e_b = s.bone * float(np.sum((length - data.bone_lengths_m) ** 2))
-    return EnergyTerms(e_p, e_l, e_s, e_b)
+    e_g = 0.0
+    if s.ground > 0:
+        rho, _ = huber(ground_contact_residual(poses, data)[1], weights.ground_huber_m)
+        e_g = s.ground * float(np.sum(data.contact_weight * rho))
+    return EnergyTerms(e_p, e_l, e_s, e_b, e_g)
 
 
 def energy(poses_m, data: WindowData, weights: EnergyWeights) -> float:
@@ -256,14 +316,16 @@ def frame_residuals_and_jacobians(poses: np.ndarray, data: WindowData, scales: T
 def residuals_and_jacobian(poses_m, data: WindowData, weights: EnergyWeights) -> tuple[np.ndarray, np.ndarray]:
     """All residuals r (R,) with E = r.r, and the dense Jacobian dr/dX (R, F*45).
 
-    R = F*89 + (F-order)*45: the per-frame rows (frame-major, see :func:`frame_residuals_and_jacobians`)
-    followed by the smoothness rows (row of D, then joint, x/y/z).
+    R = F*89 + (F-order)*45 (+ F): the per-frame rows (frame-major, see :func:`frame_residuals_and_jacobians`)
+    followed by the smoothness rows (row of D, then joint, x/y/z) and, when the ground term is on,
+    one row per frame: ``sign(r) sqrt(a_g g_f rho(r_f))`` (:func:`ground_contact_residual`).
     Meant for tests and for whoever needs the full Gauss-Newton matrix; the solver uses
-    :func:`normal_equations`.
+    :func:`normal_equations` (whose ground blocks are the IRLS form ``a_g g_f w_f``, equal to this
+    Jacobian's product wherever the ground residual is inside the Huber threshold).
     """
     poses = check_poses(poses_m, data.num_frames)
     n = poses.shape[0]
-    s = term_scales(weights, n, data.num_anchor_frames)
+    s = term_scales(weights, n, data.num_anchor_frames, data.frame_interval_s)
     r_f, j_f = frame_residuals_and_jacobians(poses, data, s)
     jac_f = np.zeros((n, ROWS_PER_FRAME, n, FRAME_VARS))
     jac_f[np.arange(n), :, np.arange(n), :] = j_f
@@ -271,9 +333,19 @@ def residuals_and_jacobian(poses_m, data: WindowData, weights: EnergyWeights) ->
     d = np.sqrt(s.smoothness) * d_x
     r_s = d @ poses.reshape(n, FRAME_VARS) + np.sqrt(s.smoothness) * const
     jac_s = np.einsum("rf,ij->rifj", d, np.eye(FRAME_VARS))
-    r = np.concatenate([r_f.reshape(-1), r_s.reshape(-1)])
-    jac = np.concatenate([jac_f.reshape(-1, n * FRAME_VARS), jac_s.reshape(-1, n * FRAME_VARS)])
-    return r, jac
+    rows = [r_f.reshape(-1), r_s.reshape(-1)]
+    jacs = [jac_f.reshape(-1, n * FRAME_VARS), jac_s.reshape(-1, n * FRAME_VARS)]
+    if s.ground > 0:
+        lower, res = ground_contact_residual(poses, data)
+        rho, w = huber(res, weights.ground_huber_m)
+        root = np.sqrt(rho)
+        scale = np.sqrt(s.ground * data.contact_weight)
+        rows.append(scale * np.sign(res) * root)
+        jac_g = np.zeros((n, n, NUM_JOINTS, 3))
+        slope = np.where(root > 0, w * np.abs(res) / np.where(root > 0, root, 1.0), 1.0)
+        jac_g[np.arange(n), np.arange(n), ANKLES[lower], 2] = scale * slope
+        jacs.append(jac_g.reshape(n, n * FRAME_VARS))
+    return np.concatenate(rows), np.concatenate(jacs)
 
 
 def gradient(poses_m, data: WindowData, weights: EnergyWeights) -> np.ndarray:
@@ -396,6 +468,7 @@ class EnergyPoint:
     smoothness_residual: np.ndarray  # (R, 45) metres
     bone_vectors: np.ndarray  # (F, 14, 3)
     bone_length: np.ndarray  # (F, 14) the eps-regularised length
+    ground: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (lower ankle, residual, Huber weight), each (F,); None: term off
 
 
 class WindowEnergy:
@@ -411,8 +484,10 @@ class WindowEnergy:
         n = data.num_frames
         self.num_frames = n
         self.data = data
-        self.scales = s = term_scales(weights, n, data.num_anchor_frames)
+        self.scales = s = term_scales(weights, n, data.num_anchor_frames, data.frame_interval_s)
         self.bandwidth = weights.smoothness_order
+        self._ground_w = s.ground * data.contact_weight if s.ground > 0 and np.any(data.contact_weight > 0) else None  # (F,)
+        self._ground_huber_m = weights.ground_huber_m
         self._rotation = data.camera.rotation  # (F, 3, 3): p_cam = rel @ R
         self._position = data.camera.position_m[:, None, :]  # (F, 1, 3)
         self._focal = float(data.intrinsics.focal_px)
@@ -448,7 +523,13 @@ class WindowEnergy:
             + s.smoothness * float(np.einsum("rv,rv->", rs, rs))
             + s.bone * float(np.sum((length - self._bones) ** 2))
         )
-        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length)
+        ground = None
+        if self._ground_w is not None:
+            lower, res = ground_contact_residual(poses, self.data)
+            rho, w = huber(res, self._ground_huber_m)
+            cost += float(np.dot(self._ground_w, rho))
+            ground = (lower, res, w)
+        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length, ground)
 
     def cost(self, poses: np.ndarray) -> float:
         return self.evaluate(poses).cost
@@ -488,4 +569,11 @@ class WindowEnergy:
         diag += np.matmul(_BONE_BOTH, bone.reshape(n, NUM_BONES, 9))
         # Smoothness: a_s D^T r on the gradient; its Hessian is frame_coupling (x) I_45.
         jtr += (self._diff_t_scaled @ point.smoothness_residual).reshape(n, NUM_JOINTS, 3)
+        # Ground contact: a_g g w on the lower ankle's down coordinate (IRLS form of the Huber loss).
+        if point.ground is not None:
+            lower, res, w = point.ground
+            frames, ankles = np.arange(n), ANKLES[lower]
+            gw = self._ground_w * w
+            jtr[frames, ankles, 2] += gw * res
+            blocks[frames, ankles, 2, 2] += gw
         return SkeletonNormalEquations(point.cost, jtr, blocks, bone, self._lift_w_joint, self.frame_coupling, self.bandwidth)

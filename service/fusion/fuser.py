@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.fusion.energy import EnergyWeights
+from service.fusion.ground import GroundSettings, with_ground_contact
 from service.fusion.initialise import anchored_lift_pose
 from service.fusion.solver import SolveResult, SolverOptions, solve_map
 from service.fusion.window import PreparedFrame, WindowData, prepare_frame, window_from_frames
@@ -75,6 +76,8 @@ class FuserSettings:
     """Per-coordinate noise std of the lift, metres, for the de-biased lift scale (0 = plain least squares)."""
     anchor_frames: int = 0
     """How many MAP poses of frames that left the window stay as fixed smoothness anchors (0 = none)."""
+    ground: GroundSettings = GroundSettings()
+    """The ground under the subject (its term counts with ``weights.ground``)."""
 
     def __post_init__(self) -> None:
         if self.past_frames < 1:
@@ -97,6 +100,7 @@ class FuserSettings:
             solver=SolverOptions.from_config(fusion),
             lift_noise_std_m=float(fusion["lift_noise_std_m"]),
             anchor_frames=int(fusion["anchor_frames"]),
+            ground=GroundSettings.from_config(fusion["ground"]),
         )
 
 
@@ -147,6 +151,8 @@ class PoseFuser:
             self._frames, num_future=self.settings.future_frames,
             anchor_poses_m=np.array(self._anchors) if self._anchors else None,
         )
+        if self.settings.weights.ground > 0:
+            window = with_ground_contact(window, self.settings.ground)
         if self._previous is None:
             initial = self._first_frame(frame, window)
         else:
@@ -159,6 +165,8 @@ class PoseFuser:
     def _first_frame(self, frame: PreparedFrame, window: WindowData) -> np.ndarray:
         pose = anchored_lift_pose(frame.observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
         single = window_from_frames([frame])
+        if self.settings.weights.ground > 0:
+            single = with_ground_contact(single, self.settings.ground)
         refined = solve_map(single, self.settings.weights, pose[None], self.settings.solver).poses_m[0]
         return np.broadcast_to(refined, (window.num_frames,) + refined.shape).copy()
 

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from service.camera import MIN_DEPTH_M
-from service.fusion.energy import BONE_EPS_M2, EnergyWeights, term_scales
+from service.fusion.energy import ANKLES, BONE_EPS_M2, EnergyWeights, term_scales
 from service.fusion.window import WindowData
 from service.skeleton import BONES, PELVIS
 
@@ -33,6 +33,8 @@ def window_tensors(data: WindowData, dtype=torch.float64) -> dict[str, torch.Ten
         "camera_rotation": t(data.camera.rotation),
         "bone_lengths_m": t(data.bone_lengths_m),
         "anchor_poses_m": t(data.anchor_poses_m),
+        "contact_d_m": t(data.contact_d_m),
+        "contact_weight": t(data.contact_weight),
     }
 
 
@@ -47,9 +49,9 @@ def project_torch(points: torch.Tensor, position: torch.Tensor, rotation: torch.
 
 
 def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWeights, tensors=None) -> dict[str, torch.Tensor]:
-    """The four weighted terms (each of shape (...)) at poses (..., F, 15, 3)."""
+    """The weighted terms (each of shape (...)) at poses (..., F, 15, 3)."""
     d = tensors if tensors is not None else window_tensors(data, poses.dtype)
-    s = term_scales(weights, data.num_frames, data.num_anchor_frames)
+    s = term_scales(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
     rp = project_torch(poses, d["camera_position_m"], d["camera_rotation"], data.intrinsics) - d["keypoints_px"]
     e_p = s.projection * (d["confidence"] * (rp * rp).sum(-1)).sum((-1, -2))
     rl = (poses - poses[..., PELVIS : PELVIS + 1, :]) - d["lift_world_m"]
@@ -62,10 +64,17 @@ def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWei
     bone = poses[..., _B1, :] - poses[..., _B2, :]
     length = torch.sqrt((bone * bone).sum(-1) + BONE_EPS_M2)
     e_b = s.bone * ((length - d["bone_lengths_m"]) ** 2).sum((-1, -2))
-    return {"projection": e_p, "lift": e_l, "smoothness": e_s, "bone": e_b}
+    e_g = torch.zeros_like(e_b)
+    if s.ground > 0:
+        lower = torch.maximum(poses[..., ANKLES[0], 2], poses[..., ANKLES[1], 2])  # (..., F) the lower ankle's down coordinate
+        r = lower - d["contact_d_m"]
+        t = weights.ground_huber_m
+        rho = torch.where(r.abs() <= t, r * r, 2.0 * t * r.abs() - t * t)
+        e_g = s.ground * (d["contact_weight"] * rho).sum(-1)
+    return {"projection": e_p, "lift": e_l, "smoothness": e_s, "bone": e_b, "ground": e_g}
 
 
 def energy_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWeights, tensors=None) -> torch.Tensor:
     """E(X) at poses (..., F, 15, 3) float64 -> tensor (...). ``tensors``: a cached :func:`window_tensors`."""
     terms = energy_terms_torch(poses, data, weights, tensors)
-    return terms["projection"] + terms["lift"] + terms["smoothness"] + terms["bone"]
+    return terms["projection"] + terms["lift"] + terms["smoothness"] + terms["bone"] + terms["ground"]

@@ -21,6 +21,10 @@ Arrays (F = frames in the window, 15 joints, 14 bones):
 * ``anchor_poses_m`` (A, 15, 3), A >= 0 (default none): fixed poses of the A frames just before the
   window (the fuser passes the last MAP estimates of frames that left it). They enter only the
   smoothness term, as constants, so the window's motion continues the past trajectory.
+* ``contact_d_m`` (F,), ``contact_weight`` (F,) in [0, 1] (default zeros: no ground term): the
+  down coordinate (NED metres) that the lower ankle of frame f should have when the subject
+  stands on the ground, and how much that frame's ground-contact term counts
+  (:func:`with_ground_contact`, docs/fusion.md "Ground contact").
 """
 
 from __future__ import annotations
@@ -59,6 +63,8 @@ class WindowData:
     observed: np.ndarray
     times_s: np.ndarray
     anchor_poses_m: np.ndarray | None = None
+    contact_d_m: np.ndarray | None = None
+    contact_weight: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = np.asarray(self.keypoints_px).shape[0] if np.ndim(self.keypoints_px) == 3 else None
@@ -74,7 +80,9 @@ class WindowData:
             "anchor_poses_m", np.zeros((0, NUM_JOINTS, 3)) if self.anchor_poses_m is None else self.anchor_poses_m,
             (None, NUM_JOINTS, 3),
         )
-        for name, c in (("confidence", conf), ("lift_confidence", lconf)):
+        contact_d = checked_array("contact_d_m", np.zeros(n) if self.contact_d_m is None else self.contact_d_m, (n,))
+        contact_w = checked_array("contact_weight", np.zeros(n) if self.contact_weight is None else self.contact_weight, (n,))
+        for name, c in (("confidence", conf), ("lift_confidence", lconf), ("contact_weight", contact_w)):
             if np.any((c < 0) | (c > 1)):
                 raise InputError(f"{name}: values must lie in [0, 1]")
         if np.any(bones <= 0):
@@ -87,6 +95,7 @@ class WindowData:
         for name, arr in (
             ("keypoints_px", kp), ("confidence", conf), ("lift_world_m", lift), ("lift_confidence", lconf),
             ("bone_lengths_m", bones), ("observed", observed), ("times_s", times), ("anchor_poses_m", anchors),
+            ("contact_d_m", contact_d), ("contact_weight", contact_w),
         ):
             object.__setattr__(self, name, _frozen(arr))
 
@@ -97,6 +106,22 @@ class WindowData:
     @property
     def num_anchor_frames(self) -> int:
         return self.anchor_poses_m.shape[0]
+
+    @property
+    def frame_interval_s(self) -> float:
+        """The window's frame interval (median of its time steps), seconds; 0.2 s (5 Hz) for one frame."""
+        return frame_interval(self.times_s)
+
+    def with_ground_contact(self, contact_d_m: np.ndarray, contact_weight: np.ndarray) -> "WindowData":
+        """This window with the ground-contact targets and weights (F,) set (checked here, nothing else re-validated)."""
+        n = self.num_frames
+        d = checked_array("contact_d_m", contact_d_m, (n,))
+        w = checked_array("contact_weight", contact_weight, (n,))
+        if np.any((w < 0) | (w > 1)):
+            raise InputError("contact_weight: values must lie in [0, 1]")
+        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        fields.update(contact_d_m=_frozen(d), contact_weight=_frozen(w))
+        return WindowData.from_checked(**fields)
 
     def replace(self, **changes) -> "WindowData":
         """A copy with some fields changed (validated again)."""
@@ -114,6 +139,8 @@ class WindowData:
             bone_lengths_m=self.bone_lengths_m,
             observed=self.observed[index],
             times_s=self.times_s[index],
+            contact_d_m=self.contact_d_m[index],
+            contact_weight=self.contact_weight[index],
         )
 
     def with_unmeasured_frames(self, times_s: np.ndarray, cameras: CameraPose | None = None) -> "WindowData":
@@ -142,6 +169,8 @@ class WindowData:
             observed=np.concatenate([self.observed, np.zeros(m, dtype=bool)]),
             times_s=np.concatenate([self.times_s, times_s]),
             anchor_poses_m=self.anchor_poses_m,
+            contact_d_m=np.concatenate([self.contact_d_m, np.zeros(m)]),
+            contact_weight=np.concatenate([self.contact_weight, np.zeros(m)]),
         )
 
     @classmethod
@@ -153,6 +182,9 @@ class WindowData:
         """
         window = object.__new__(cls)
         fields.setdefault("anchor_poses_m", _NO_ANCHORS)
+        n = fields["times_s"].shape[0]
+        fields.setdefault("contact_d_m", np.zeros(n))
+        fields.setdefault("contact_weight", np.zeros(n))
         for name, value in fields.items():
             if isinstance(value, np.ndarray):
                 value.setflags(write=False)
@@ -236,9 +268,22 @@ def prepare_frame(observation: Observation, bone_lengths_m, lift_noise_std_m: fl
     return PreparedFrame(observation, _frozen(lift), _frozen(lconf), bones)
 
 
+REFERENCE_FRAME_INTERVAL_S = 0.2
+"""The frame interval (5 Hz, the paper's) at which the configured smoothness weights hold as written, seconds."""
+
+
+def frame_interval(times_s: np.ndarray) -> float:
+    """The median step of ``times_s`` (n,), seconds; :data:`REFERENCE_FRAME_INTERVAL_S` with fewer than two increasing times."""
+    if len(times_s) < 2:
+        return REFERENCE_FRAME_INTERVAL_S
+    steps = np.diff(times_s)
+    dt = float(np.median(steps))
+    return dt if dt > 0 else REFERENCE_FRAME_INTERVAL_S
+
+
 def continued_times(times_s: np.ndarray, count: int) -> np.ndarray:
     """``count`` times (s) after ``times_s`` (n,), continuing its last frame interval (0.2 s where there is none)."""
-    dt = float(times_s[-1] - times_s[-2]) if len(times_s) > 1 and times_s[-1] > times_s[-2] else 0.2
+    dt = float(times_s[-1] - times_s[-2]) if len(times_s) > 1 and times_s[-1] > times_s[-2] else REFERENCE_FRAME_INTERVAL_S
     return times_s[-1] + dt * np.arange(1, count + 1)
 
 

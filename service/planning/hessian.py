@@ -36,11 +36,13 @@ from service.fusion.energy import (
     FRAME_VARS,
     EnergyWeights,
     TermScales,
+    ANKLES,
     difference_matrix,
+    ground_contact_residual,
     projection_jacobian,
     term_scales,
 )
-from service.fusion.window import WindowData
+from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
 from service.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 __all__ = [
@@ -176,13 +178,20 @@ def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, proj
     """
     poses = np.asarray(poses_m, dtype=float)
     n = data.num_frames
-    s: TermScales = term_scales(weights, n, data.num_anchor_frames)
+    dt = data.frame_interval_s
+    s: TermScales = term_scales(weights, n, data.num_anchor_frames, dt)
     frames = np.arange(n) if projection_frames is None else np.flatnonzero(np.asarray(projection_frames, dtype=bool))
     proj = projection_hessian_blocks(
         poses[frames], data.camera[frames], data.intrinsics, data.keypoints_px[frames], data.confidence[frames], s.projection
     )
-    coupling = smoothness_coupling(weights, n, data.num_anchor_frames)
-    return frame_blocks_from_parts(poses, data.bone_lengths_m, data.lift_confidence, np.diag(coupling), s, proj, frames)
+    coupling = smoothness_coupling(weights, n, data.num_anchor_frames, dt)
+    h = frame_blocks_from_parts(poses, data.bone_lengths_m, data.lift_confidence, np.diag(coupling), s, proj, frames)
+    if s.ground > 0:  # Huber: 2 a_g g inside the threshold, no curvature on its linear part
+        lower, res = ground_contact_residual(poses, data)
+        inside = np.abs(res) <= weights.ground_huber_m
+        var = 3 * ANKLES[lower] + 2
+        h[np.arange(n), var, var] += np.where(inside, 2.0 * s.ground * data.contact_weight, 0.0)
+    return h
 
 
 def frame_blocks_from_parts(
@@ -208,14 +217,17 @@ def frame_blocks_from_parts(
 
 
 @functools.lru_cache(maxsize=32)
-def smoothness_coupling(weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0) -> np.ndarray:
+def smoothness_coupling(
+    weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0, frame_interval_s: float = REFERENCE_FRAME_INTERVAL_S
+) -> np.ndarray:
     """The frame coupling K = 2 a_s D_x^T D_x (F, F): the smoothness Hessian is ``K kron I_45``.
 
-    D runs over the A fixed anchor frames followed by the F window frames; D_x is its window part.
-    Read-only and cached (it depends on the sizes and weights alone).
+    D runs over the A fixed anchor frames followed by the F window frames; D_x is its window part;
+    a_s carries the rate scaling of :func:`service.fusion.energy.term_scales`. Read-only and
+    cached (it depends on the sizes, the frame interval and the weights alone).
     """
     d = difference_matrix(num_anchor_frames + num_frames, weights.smoothness_order)[:, num_anchor_frames:]
-    coupling = 2.0 * term_scales(weights, num_frames, num_anchor_frames).smoothness * (d.T @ d)
+    coupling = 2.0 * term_scales(weights, num_frames, num_anchor_frames, frame_interval_s).smoothness * (d.T @ d)
     coupling.setflags(write=False)
     return coupling
 
@@ -235,5 +247,5 @@ def assemble_dense(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
 
 def energy_hessian(poses_m, data: WindowData, weights: EnergyWeights) -> np.ndarray:
     """The exact Hessian d2E/dX2 (F*45, F*45) of :func:`service.fusion.energy.energy` at poses (F, 15, 3)."""
-    coupling = smoothness_coupling(weights, data.num_frames, data.num_anchor_frames)
+    coupling = smoothness_coupling(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
     return assemble_dense(frame_hessian_blocks(poses_m, data, weights), coupling)

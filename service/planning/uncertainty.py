@@ -58,7 +58,7 @@ import numpy as np
 
 from service.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
-from service.fusion.window import WindowData, continued_times, with_virtual_observations
+from service.fusion.window import WindowData, continued_times, frame_interval, with_virtual_observations
 from service.observation import InputError, checked_array
 from service.planning import blocktri
 from service.planning import hessian as hz
@@ -161,6 +161,11 @@ class PlanningWindow:
     @property
     def num_past(self) -> int:
         return self.past.num_frames
+
+    @property
+    def frame_interval_s(self) -> float:
+        """The frame interval of the whole window (past and future times), seconds (:func:`frame_interval`)."""
+        return frame_interval(np.concatenate([self.past.times_s, self.future_times_s]))
 
     @property
     def num_frames(self) -> int:
@@ -329,7 +334,7 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     axes = np.swapaxes(rot, -1, -2)[:, :, None]  # (C, M, 1, 3, 3): rows = camera x, y, z axes in NED
     # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (C, M, 15, 2, 3)
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
-    a_p = term_scales(settings.weights, window.num_frames).projection
+    a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
     weight = np.where(visible, 2.0 * a_p, 0.0)
     wjac = weight[..., None, None] * jac
     return np.swapaxes(wjac, -1, -2) @ jac, visible
@@ -383,8 +388,9 @@ def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -
     :func:`with_virtual_observations` sets it), bone and smoothness terms.
     """
     past, k, n = window.past, window.num_past, window.num_frames
-    scales = term_scales(settings.weights, n)
-    coupling = hz.smoothness_coupling(settings.weights, n)
+    dt = window.frame_interval_s
+    scales = term_scales(settings.weights, n, frame_interval_s=dt)
+    coupling = hz.smoothness_coupling(settings.weights, n, frame_interval_s=dt)
     proj = hz.projection_hessian_blocks(
         window.poses_m[:k], past.camera, past.intrinsics, past.keypoints_px, past.confidence, scales.projection
     )
