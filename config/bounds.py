@@ -39,6 +39,8 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "fusion.decision_weights.lift": (0.0, 1e6),
     "fusion.decision_weights.smoothness": (0.0, 1e6),
     "fusion.decision_weights.bone": (0.0, 1e6),
+    "fusion.decision_weights.ground": (0.0, 1e6),
+    "fusion.decision_weights.ground_huber_m": (1e-4, 10.0),
     "calibration.projection_weight": (1e-12, 1e6),
     "calibration.symmetry_weight": (0.0, 1e6),
     "calibration.max_iterations": (1, 10000),

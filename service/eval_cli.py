@@ -130,6 +130,7 @@ def teleport_settings(cfg):
     """TeleportSettings from a :class:`config.Config` (``[teleport]``, ``[planning]``, ``[fusion]``, ``[observation]``, ``[camera]``)."""
     from service.camera import Intrinsics
     from service.fusion.energy import EnergyWeights
+    from service.fusion.ground import GroundSettings
     from service.fusion.solver import SolverOptions
     from service.planning.planner import PlannerSettings
     from sim_bridge.experiments.teleport import TeleportSettings
@@ -149,6 +150,7 @@ def teleport_settings(cfg):
         rotation_direction=str(tp["rotation_direction"]),
         ring_centre=str(tp["ring_centre"]),
         anchor_frames=int(tp["anchor_frames"]),
+        ground=GroundSettings.from_config(fusion["ground"]),
     )
 
 

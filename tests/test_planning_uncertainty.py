@@ -69,6 +69,22 @@ def test_fast_equals_reference_several_future_frames(k, m, order):
             assert not fast.regularised.any()
 
 
+@pytest.mark.parametrize(("k", "m", "order"), [(2, 1, 1), (3, 3, 1), (2, 2, 2)])
+def test_fast_equals_reference_with_the_ground_term(k, m, order):
+    """The ground contact on every frame (observed and forecast): both paths agree, and it lowers every score."""
+    from service.skeleton import L_ANKLE, R_ANKLE
+
+    window, cams = random_state(30 + k + m + order, k=k, m=m, num_candidates=3)
+    target = float(np.max(window.poses_m[:, [R_ANKLE, L_ANKLE], 2], axis=1).mean())  # near every frame's lower ankle
+    weights = EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=order, ground=0.3, ground_huber_m=1.0)
+    settings = UncertaintySettings(weights=weights, contact_d_m=target)
+    ref = score_candidates_reference(window, cams, settings)
+    fast = score_candidates(window, cams, settings)
+    assert _rel(fast.scores, ref.scores) <= 1e-6
+    without = score_candidates(window, cams, UncertaintySettings(weights=weights))
+    assert np.all(fast.scores < without.scores)
+
+
 def test_candidate_blocks_equal_the_hessian_modules():
     """The fused per-candidate projection blocks equal projection_gauss_newton_blocks with the virtual visibility."""
     from service.camera import in_front, in_image, project

@@ -68,8 +68,8 @@ def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWei
     if s.ground > 0:
         lower = torch.maximum(poses[..., ANKLES[0], 2], poses[..., ANKLES[1], 2])  # (..., F) the lower ankle's down coordinate
         r = lower - d["contact_d_m"]
-        t = weights.ground_huber_m
-        rho = torch.where(r.abs() <= t, r * r, 2.0 * t * r.abs() - t * t)
+        m = r.clamp(min=-weights.ground_huber_m, max=weights.ground_huber_m)
+        rho = m * (2.0 * r - m)  # Huber: r^2 below the threshold t, 2 t |r| - t^2 above
         e_g = s.ground * (d["contact_weight"] * rho).sum(-1)
     return {"projection": e_p, "lift": e_l, "smoothness": e_s, "bone": e_b, "ground": e_g}
 

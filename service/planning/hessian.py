@@ -38,7 +38,6 @@ from service.fusion.energy import (
     TermScales,
     ANKLES,
     difference_matrix,
-    ground_contact_residual,
     projection_jacobian,
     term_scales,
 )
@@ -53,6 +52,7 @@ __all__ = [
     "bone_hessian_blocks_from_vectors",
     "frame_hessian_blocks",
     "frame_blocks_from_parts",
+    "add_ground_hessian",
     "smoothness_coupling",
     "assemble_dense",
     "energy_hessian",
@@ -186,12 +186,22 @@ def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, proj
     )
     coupling = smoothness_coupling(weights, n, data.num_anchor_frames, dt)
     h = frame_blocks_from_parts(poses, data.bone_lengths_m, data.lift_confidence, np.diag(coupling), s, proj, frames)
-    if s.ground > 0:  # Huber: 2 a_g g inside the threshold, no curvature on its linear part
-        lower, res = ground_contact_residual(poses, data)
-        inside = np.abs(res) <= weights.ground_huber_m
-        var = 3 * ANKLES[lower] + 2
-        h[np.arange(n), var, var] += np.where(inside, 2.0 * s.ground * data.contact_weight, 0.0)
+    if s.ground > 0:
+        add_ground_hessian(h, poses, data.contact_d_m, data.contact_weight, s.ground, weights.ground_huber_m)
     return h
+
+
+def add_ground_hessian(blocks: np.ndarray, poses_m: np.ndarray, contact_d_m: np.ndarray, contact_weight: np.ndarray,
+                       scale: float, huber_m: float) -> np.ndarray:
+    """``blocks`` (F, 45, 45) += the ground-contact term's exact Hessian, in place: ``2 a_g g_f`` on the lower
+    ankle's down coordinate where its residual is inside the Huber threshold (the linear part has no curvature)."""
+    n = blocks.shape[0]
+    d = poses_m[:, ANKLES, 2]
+    lower = np.argmax(d, axis=1)
+    inside = np.abs(d[np.arange(n), lower] - contact_d_m) <= huber_m
+    var = 3 * ANKLES[lower] + 2
+    blocks[np.arange(n), var, var] += np.where(inside, 2.0 * scale * contact_weight, 0.0)
+    return blocks
 
 
 def frame_blocks_from_parts(

@@ -51,11 +51,14 @@ class PlannerSettings:
         weights = EnergyWeights.from_config(
             fusion["decision_weights"], fusion["normalisation"], int(planning["decision_smoothness_order"])
         )
+        from service.fusion.ground import GroundSettings
+
+        ground = GroundSettings.from_config(fusion["ground"])
         return cls(
             past_frames=past_frames,
             future_frames=future_frames,
             forecast=ForecastSettings.from_config(planning["forecast"]),
-            uncertainty=UncertaintySettings.from_config(planning, weights),
+            uncertainty=UncertaintySettings.from_config(planning, weights, ground.ankle_d_m if ground.enabled else None),
         )
 
 

@@ -87,6 +87,10 @@ class UncertaintySettings:
     score: str = "trace"
     tikhonov_eps: float = 1e-9
     visibility_margin_px: float = 0.0
+    contact_d_m: float | None = None
+    """The down coordinate of an ankle on the ground (``GroundSettings.ankle_d_m``), NED metres: with
+    ``weights.ground`` > 0 every frame of the window, observed and forecast, carries the
+    ground-contact term (the subject keeps standing on the ground); None = no ground term."""
 
     def __post_init__(self) -> None:
         if self.block not in BLOCKS:
@@ -97,17 +101,32 @@ class UncertaintySettings:
             raise ValueError(f"uncertainty: tikhonov_eps must be finite and > 0, got {self.tikhonov_eps!r}")
         if not np.isfinite(self.visibility_margin_px) or self.visibility_margin_px < 0:
             raise ValueError(f"uncertainty: visibility_margin_px must be >= 0, got {self.visibility_margin_px!r}")
+        if self.contact_d_m is not None and not np.isfinite(self.contact_d_m):
+            raise ValueError(f"uncertainty: contact_d_m must be finite or None, got {self.contact_d_m!r}")
+
+    @property
+    def ground_on(self) -> bool:
+        return self.contact_d_m is not None and self.weights.ground > 0
 
     @classmethod
-    def from_config(cls, planning: dict, weights: EnergyWeights = DECISION_WEIGHTS) -> "UncertaintySettings":
-        """From the ``[planning]`` table and the decision weights."""
+    def from_config(cls, planning: dict, weights: EnergyWeights = DECISION_WEIGHTS, contact_d_m: float | None = None) -> "UncertaintySettings":
+        """From the ``[planning]`` table, the decision weights and the ground's ankle target (None: no ground term)."""
         return cls(
             weights=weights,
             block=str(planning["block"]),
             score=str(planning["score"]),
             tikhonov_eps=float(planning["tikhonov_eps"]),
             visibility_margin_px=float(planning["visibility_margin_px"]),
+            contact_d_m=contact_d_m,
         )
+
+
+def decision_data(window: "PlanningWindow", settings: UncertaintySettings) -> WindowData:
+    """The whole planning window as the decision energy sees it: with the ground contact on every frame when it is on."""
+    if not settings.ground_on:
+        return window.data
+    n = window.num_frames
+    return window.data.with_ground_contact(np.full(n, float(settings.contact_d_m)), np.ones(n))
 
 
 @dataclass(frozen=True)
@@ -277,10 +296,9 @@ def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: Un
     n_var = window.num_frames * FRAME_VARS
     x0 = torch.tensor(np.array(window.poses_m), dtype=torch.float64)
     out = np.zeros((cameras.batch_shape[0], n_var, n_var))
+    data = decision_data(window, settings)
     for c in range(cameras.batch_shape[0]):
-        data_c = with_virtual_observations(
-            window.data, window.poses_m, window.future_frames, cameras[c], settings.visibility_margin_px
-        )
+        data_c = with_virtual_observations(data, window.poses_m, window.future_frames, cameras[c], settings.visibility_margin_px)
         tensors = window_tensors(data_c)
         h = torch.autograd.functional.hessian(lambda x: energy_torch(x, data_c, settings.weights, tensors), x0, vectorize=True)
         out[c] = h.reshape(n_var, n_var).numpy()
@@ -396,6 +414,9 @@ def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -
     )
     lift_conf = np.concatenate([past.lift_confidence, np.ones((n - k, NUM_JOINTS))])
     blocks = hz.frame_blocks_from_parts(window.poses_m, past.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, np.arange(k))
+    if settings.ground_on:
+        hz.add_ground_hessian(blocks, window.poses_m, np.full(n, float(settings.contact_d_m)), np.ones(n), scales.ground,
+                              settings.weights.ground_huber_m)
     return blocks, coupling
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from service.camera import CameraPose, Intrinsics, camera_looking_at
 from service.fusion.energy import EnergyWeights
 from service.fusion.fuser import FuserSettings, PoseFuser
+from service.fusion.ground import GroundSettings
 from service.fusion.solver import SolverOptions
 from service.planning.planner import PlannerSettings, forecast_window, score_decision
 from service.planning.policy import Candidates, DecisionContext, NoValidCandidate, make_policy
@@ -69,6 +70,7 @@ class TeleportSettings:
     rotation_direction: str = "cw"
     ring_centre: str = "subject"
     anchor_frames: int = 0
+    ground: GroundSettings = GroundSettings()
 
     def __post_init__(self) -> None:
         if self.ring_centre not in RING_CENTRES:
@@ -172,7 +174,8 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
     fuser = PoseFuser(
         lengths,
         FuserSettings(past_frames=k + m, future_frames=0, weights=settings.reconstruction_weights,
-                      solver=settings.solver, lift_noise_std_m=settings.lift_noise_std_m, anchor_frames=settings.anchor_frames),
+                      solver=settings.solver, lift_noise_std_m=settings.lift_noise_std_m, anchor_frames=settings.anchor_frames,
+                      ground=settings.ground),
     )
     policy = make_policy(policy_name, seed=seed, rotation_direction=settings.rotation_direction)
     start = int(np.random.default_rng([seed, 1]).integers(settings.num_candidates))
