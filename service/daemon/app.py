@@ -611,6 +611,13 @@ class Daemon:
             self.streamer.hover_now()
             return
         self.planner_failed = False
+        if not decision.planned:  # a frame between two control steps: fused only, the command stands
+            self.frames_captured += 1
+            self._subject_m = np.array(decision.pelvis_m)
+            if self.keep_decisions:
+                self.decisions.append(decision)
+            self._publish_fused(decision)
+            return
         self.last_plan_s = self.clock.now_s()
         self.frame_planner_s[obs.frame_id] = (handed_s, self.last_plan_s, float(decision.timings_ms.get("total", 0.0)) / 1e3)
         if len(self.frame_planner_s) > 10000:
@@ -659,11 +666,19 @@ class Daemon:
         except ValueError:
             pass
 
-    def _publish_decision(self, d: Decision) -> None:
-        from service.messages import FusedPoseMsg, PlanMsg
+    def _publish_fused(self, d: Decision) -> None:
+        from service.messages import FusedPoseMsg
 
         try:
             self.outputs.publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
+
+    def _publish_decision(self, d: Decision) -> None:
+        from service.messages import PlanMsg
+
+        self._publish_fused(d)
+        try:
             self.outputs.publish("plan", PlanMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, candidate_names=d.candidate_names,
                                                  positions_m=d.positions_m, uncertainty=np.clip(d.uncertainty, -1e300, 1e300),
                                                  valid=d.valid, chosen_index=d.chosen_index, policy=d.policy))

@@ -15,10 +15,18 @@ Stages:
    window if the next frames were taken from each candidate's predicted cameras.
 5. The policy picks one valid candidate; its commanded velocity and the yaw towards the
    predicted pelvis are the decision.
+
+Rates: the fuser takes every frame (a detector runs at up to 30 Hz); stages 2-5 run once per
+control step of the flight model (``FlightModelParams.dt_s``, 0.2 s: 5 Hz), on the fused window
+taken at that step (every r-th frame back from the newest, r = control step / frame interval), so
+the forecast frames fall on the candidates' predicted steps and a decision costs what it costs at
+5 Hz. The frames in between return the last plan with the new fused pose (``Decision.planned``
+False).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -81,6 +89,8 @@ class Decision:
     gimbal_pitch_rad: float
     policy: str
     timings_ms: dict
+    planned: bool = True
+    """False: a frame between two control steps, fused only (the candidates and the command are the last plan's)."""
 
 
 @dataclass(frozen=True)
@@ -94,11 +104,12 @@ class PipelineSettings:
     """Camera pitch of the candidate cameras when there is no gimbal; None: each candidate's aimed pitch."""
 
 
-def observed_window(result: FusionResult) -> tuple[WindowData, np.ndarray]:
-    """The observed frames of a fusion window (k frames) and their MAP poses (k, 15, 3)."""
+def observed_window(result: FusionResult, stride: int = 1) -> tuple[WindowData, np.ndarray]:
+    """The observed frames of a fusion window and their MAP poses (n, 15, 3): every ``stride``-th frame
+    back from the newest (all k with stride 1)."""
     w = result.window
     k = result.current_index + 1
-    sl = slice(0, k)
+    sl = slice((k - 1) % stride, k, stride)
     data = WindowData(
         keypoints_px=w.keypoints_px[sl], confidence=w.confidence[sl], lift_world_m=w.lift_world_m[sl],
         lift_confidence=w.lift_confidence[sl], camera=w.camera[sl], intrinsics=w.intrinsics,
@@ -117,6 +128,7 @@ class CapturePipeline:
         self.policy = policy
         self.flight_params = flight_params
         self._started = False
+        self._last_plan: Decision | None = None
 
     def set_flight_params(self, params: FlightModelParams) -> None:
         self.flight_params = params
@@ -137,12 +149,33 @@ class CapturePipeline:
         except NoValidCandidate:
             return -1
 
+    def reset(self) -> None:
+        """Forget the fused window and the last plan (a new capture)."""
+        self.fuser.reset()
+        self._last_plan = None
+
+    def _plan_due(self, fused: FusionResult, timestamp_s: float) -> tuple[bool, int]:
+        """Whether this frame starts a control step, and the stride that samples the window at that step."""
+        frame_dt = fused.window.frame_interval_s if fused.current_index > 0 else self.flight_params.dt_s
+        stride = max(1, int(round(self.flight_params.dt_s / frame_dt)))
+        last = self._last_plan
+        due = last is None or timestamp_s - last.timestamp_s >= self.flight_params.dt_s - 0.5 * frame_dt
+        return due, stride
+
     def step(self, observation: Observation, kin: Kinematics) -> Decision:
         s = self.settings
         t0 = time.perf_counter()
         fused = self.fuser.update(observation)
         t1 = time.perf_counter()
-        past, past_poses = observed_window(fused)
+        due, stride = self._plan_due(fused, observation.timestamp_s)
+        if not due:
+            last = self._last_plan
+            return dataclasses.replace(
+                last, frame_id=observation.frame_id, timestamp_s=observation.timestamp_s, fused=fused,
+                pose_m=fused.current_pose_m.copy(), pelvis_m=fused.current_pose_m[PELVIS].copy(), planned=False,
+                timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 0.0, "score": 0.0, "choose": 0.0, "total": 1e3 * (t1 - t0)},
+            )
+        past, past_poses = observed_window(fused, stride)
         steps = s.candidates.steps
         future = forecast_poses(past_poses, self.bone_lengths_m, steps, s.forecast)
         pelvis = fused.current_pose_m[PELVIS]
@@ -169,7 +202,7 @@ class CapturePipeline:
             yaw = float(np.arctan2(d[1], d[0]))
             gimbal = float(np.arctan2(-d[2], np.hypot(d[0], d[1])))
         t4 = time.perf_counter()
-        return Decision(
+        self._last_plan = Decision(
             frame_id=observation.frame_id, timestamp_s=observation.timestamp_s, fused=fused,
             pose_m=fused.current_pose_m.copy(), pelvis_m=pelvis.copy(), predicted_pelvis_m=predicted_pelvis.copy(),
             candidate_names=tuple(cands.names), positions_m=np.array(cands.positions_m), uncertainty=np.asarray(scored.scores, float),
@@ -178,6 +211,7 @@ class CapturePipeline:
             timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2),
                         "choose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)},
         )
+        return self._last_plan
 
 
 def warm_up(pipeline: "CapturePipeline", frames: int = 4) -> float:
@@ -198,5 +232,5 @@ def warm_up(pipeline: "CapturePipeline", frames: int = 4) -> float:
                           lift_m=world_to_camera(joints - joints[PELVIS] + camera.position_m, camera), camera=camera,
                           intrinsics=intrinsics, frame_id=k)
         pipeline.step(obs, Kinematics(drone, np.zeros(3), np.zeros(3), yaw, np.zeros(3)))
-    pipeline.fuser.reset()
+    pipeline.reset()
     return time.perf_counter() - start

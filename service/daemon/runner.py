@@ -51,7 +51,9 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
 
         order = int(planning.get("decision_smoothness_order", DECISION_WEIGHTS.smoothness_order)) if planning else DECISION_WEIGHTS.smoothness_order
         weights = EnergyWeights.from_config(fusion["decision_weights"], fusion.get("normalisation", "mean"), order)
-    uncertainty = UncertaintySettings.from_config(planning, weights) if planning else UncertaintySettings(weights=weights)
+    contact_d_m = fuser.ground.ankle_d_m if fuser.ground.enabled else None
+    uncertainty = (UncertaintySettings.from_config(planning, weights, contact_d_m) if planning
+                   else UncertaintySettings(weights=weights, contact_d_m=contact_d_m))
     forecast = ForecastSettings.from_config(planning["forecast"]) if planning and "forecast" in planning else ForecastSettings()
     cand_section = _section(cfg, "candidates")
     cands = CandidateSettings.from_config(cand_section) if cand_section else CandidateSettings()
@@ -103,10 +105,10 @@ def build_daemon(cfg: Config, settings: DaemonSettings, vehicle, clock, inputs, 
     ``lockstep``: the planner runs inline (time moves only in the clock's sleeps); otherwise in a
     worker process, warmed up first. ``policy``: a policy object instead of ``daemon.policy``.
     """
-    if policy is None:
-        policy = make_policy(settings.loop.policy, settings.loop.seed, top_speed_m_s=settings.mission.top_speed_m_s,
-                             dt_s=1.0 / settings.loop.frame_rate_hz, radius_m=settings.mission.start_radius_m)
     params = flight_params(settings)
+    if policy is None:  # the policy decides once per control step of the flight model (capture.py, "Rates")
+        policy = make_policy(settings.loop.policy, settings.loop.seed, top_speed_m_s=settings.mission.top_speed_m_s,
+                             dt_s=params.dt_s, radius_m=settings.mission.start_radius_m)
     pipe = pipeline_settings(cfg, settings)
     if lockstep:
         planner = InlinePlanner(policy, params, pipe)

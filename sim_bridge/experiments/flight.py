@@ -243,13 +243,20 @@ def load_episode_clip(motion: str, *, num_frames: int, rate_hz: float, subject_p
         raise FlightExperimentError(f"--motion {motion}: {exc}") from None
 
 
+def planning_steps(exp: FlightExperimentSettings) -> int:
+    """The candidates' predicted control steps covering the window's future (M frames at the camera rate)."""
+    from flightmodel.params import FlightModelParams
+
+    return max(1, int(round(exp.future_frames / exp.rate_hz / FlightModelParams().dt_s)))
+
+
 def episode_config(cfg, exp: FlightExperimentSettings, policy_name: str, seed: int, flight_log_dir: str,
                    calibration_file: str = ""):
     """The config one episode's daemon reads: the user's, with the experiment's settings over it
     (``calibration_file``: a saved calibration the daemon loads instead of orbiting)."""
     overrides = {
         "fusion.past_frames": int(exp.past_frames), "fusion.future_frames": int(exp.future_frames),
-        "candidates.steps": int(exp.future_frames), "candidates.radius_m": float(exp.radius_m),
+        "candidates.steps": planning_steps(exp), "candidates.radius_m": float(exp.radius_m),
         "flightmodel.top_speed_m_s": float(exp.top_speed_m_s), "mission.top_speed_m_s": float(exp.top_speed_m_s),
         "mission.start_radius_m": float(exp.radius_m), "mission.calibration": "load" if calibration_file else "orbit",
         "mission.calibration_file": str(calibration_file),
@@ -304,6 +311,8 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
                                                            cost=0.0, num_frames=0, converged=True, iterations=0))
         cfg = episode_config(user_cfg, exp, policy_name, seed, tmp, calibration_file)
+        if exp.calibration == "true":  # the subject's true ankle height goes with its true bones
+            cfg = cfg.with_overrides({"fusion.ground.ankle_height_m": min(clip.ankle_contact_height_m, 0.5)}, source="flight experiment")
         settings = DaemonSettings.from_config(cfg)
         deferred = _DeferredClip(clip)
         # No gimbal in-process: the daemon models the fixed camera pitch, so the world films with it.
