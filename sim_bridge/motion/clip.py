@@ -81,6 +81,14 @@ class MotionClip:
         """(14,) bone lengths of frame 0 in metres (the same in every frame for the clips built here)."""
         return bone_lengths(self.joints_m[0])
 
+    @property
+    def ankle_contact_height_m(self) -> float:
+        """The lower ankle's median height above the ground (d = 0), metres: how high the ankle of the
+        foot on the ground is over the clip, the subject parameter of the fusion's ground term."""
+        from service.skeleton import L_ANKLE, R_ANKLE
+
+        return float(np.median(-np.max(self.joints_m[:, [R_ANKLE, L_ANKLE], 2], axis=1)))
+
     def pose_at(self, t_s):
         """Pose (15, 3) at time ``t_s`` (or (K, 15, 3) for times (K,)), linearly interpolated between frames.
 
