@@ -25,6 +25,13 @@ spherical coordinates about the pelvis (azimuth psi, elevation theta above the p
 All candidates thus stay at the target radius: a walking subject does not bring a hovering
 drone closer (a closer camera is more accurate, which would bias the policy comparison).
 
+Distance (``radial_step_m`` > 0; 0 = the paper's 9): pixel noise costs depth and joint position
+in proportion to the distance, so the distance is a choice that changes the error. Two more
+candidates, ``closer`` and ``farther``, aim at the sphere ``radial_step_m`` inside or outside the
+current one (within ``[min_radius_m, max_radius_m]``), at the drone's height above the pelvis
+where the new radius allows it; the sphere's radius is an argument (the radius the last choice
+flew to), so a drone that moved in stays in. Their ``radius_m`` says which sphere each aims at.
+
 Constant-elevation sideways steps matter: a step in the tangent plane pushed back onto the
 sphere (a great circle) loses height above the pelvis at every step, so an orbit of "left"
 choices sank towards pelvis height; on the constant-elevation circle it keeps its height,
@@ -50,6 +57,8 @@ from flightmodel.params import FlightModelParams
 from service.camera import look_at
 
 CANDIDATE_NAMES = ("center", "left", "right", "up", "down", "left_up", "left_down", "right_up", "right_down")
+RADIAL_NAMES = ("closer", "farther")
+"""The two distance candidates appended when ``CandidateSettings.radial_step_m`` > 0."""
 _D = 0.7071067811865476
 # (w_side, w_down) per candidate: side = drone's right, down = towards the ground along the meridian.
 CANDIDATE_WEIGHTS = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (-_D, -_D), (-_D, _D), (_D, -_D), (_D, _D)], dtype=float)
@@ -72,6 +81,14 @@ class CandidateSettings:
     geofence_radius_m: float = 30.0
     geofence_max_altitude_m: float = 10.0
     mode: str = "flight_model"
+    radial_step_m: float = 0.0
+    min_radius_m: float = 4.0
+    max_radius_m: float = 9.0
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The candidates' names in order: the 9 directions, then closer and farther when ``radial_step_m`` > 0."""
+        return CANDIDATE_NAMES + (RADIAL_NAMES if self.radial_step_m > 0 else ())
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -85,6 +102,10 @@ class CandidateSettings:
             raise ValueError(f"candidates: min_altitude_m ({self.min_altitude_m}) must be below max_altitude_m ({self.max_altitude_m})")
         if int(self.steps) < 1:
             raise ValueError(f"candidates: steps must be >= 1, got {self.steps}")
+        if not (np.isfinite(self.radial_step_m) and self.radial_step_m >= 0):
+            raise ValueError(f"candidates: radial_step_m must be >= 0, got {self.radial_step_m}")
+        if not 0 < self.min_radius_m <= self.max_radius_m:
+            raise ValueError(f"candidates: need 0 < min_radius_m ({self.min_radius_m}) <= max_radius_m ({self.max_radius_m})")
         object.__setattr__(self, "home_ne_m", tuple(float(x) for x in self.home_ne_m))
 
     @classmethod
@@ -105,7 +126,8 @@ class CandidateSet:
     aims at; positions_m (C, N, 3) predicted NED positions; yaw_rad, pitch_rad (C, N): camera
     heading and gimbal pitch facing the predicted pelvis; valid (C,) bool; violation_m (C,):
     the largest distance outside the altitude band or geofence over the N positions (0 when
-    inside); flagged: no candidate was inside, the least violating one is kept as valid.
+    inside); flagged: no candidate was inside, the least violating one is kept as valid;
+    radius_m (C,): the radius of the sphere each aims at (the same for all but closer/farther), metres.
     """
 
     names: tuple[str, ...]
@@ -118,9 +140,12 @@ class CandidateSet:
     violation_m: np.ndarray
     flagged: bool
     mode: str = field(default="flight_model")
+    radius_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("commanded_velocity_m_s", "target_m", "positions_m", "yaw_rad", "pitch_rad", "valid", "violation_m"):
+        if self.radius_m is None:
+            object.__setattr__(self, "radius_m", np.full(len(self.names), np.nan))
+        for name in ("commanded_velocity_m_s", "target_m", "positions_m", "yaw_rad", "pitch_rad", "valid", "violation_m", "radius_m"):
             arr = np.array(getattr(self, name))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -130,12 +155,15 @@ _MAX_AZIMUTH_STEP_RAD = 0.5
 _MAX_ELEVATION_RAD = 1.4
 
 
-def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, centre_m=None) -> tuple[np.ndarray, np.ndarray]:
-    """Target points (C, 3) on the sphere and unit directions (C, 3) from the drone to them (zero where they coincide).
+def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, centre_m=None,
+                      radius_m: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Target points (C, 3), unit directions (C, 3) from the drone to them (zero where they coincide) and
+    the radius (C,) of the sphere each aims at.
 
     The steps are taken in the drone's spherical coordinates about ``pelvis_m`` (3,); the sphere
-    is centred on ``centre_m`` (3,) (default: the pelvis), e.g. where the pelvis will be one step on,
-    so the centre candidate keeps the drone's bearing and elevation relative to a moving subject.
+    (radius ``radius_m``, default ``settings.radius_m``) is centred on ``centre_m`` (3,) (default: the
+    pelvis), e.g. where the pelvis will be one step on, so the centre candidate keeps the drone's
+    bearing and elevation relative to a moving subject.
     """
     drone = np.asarray(drone_position_m, dtype=float)
     pelvis = np.asarray(pelvis_m, dtype=float)
@@ -144,7 +172,7 @@ def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, c
     dist = float(np.linalg.norm(d))
     if not np.isfinite(dist) or dist < 1e-6:
         raise ValueError("candidates: the drone must not be at the pelvis (direction to the subject undefined)")
-    radius = settings.radius_m
+    radius = float(settings.radius_m if radius_m is None else radius_m)
     azimuth = float(np.arctan2(d[1], d[0]))
     # The elevation on the target sphere at the drone's height: a drone off the sphere is corrected horizontally.
     elevation = float(np.clip(np.arcsin(np.clip(-d[2] / radius, -1.0, 1.0)), -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD))
@@ -153,21 +181,30 @@ def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, c
                         -_MAX_AZIMUTH_STEP_RAD, _MAX_AZIMUTH_STEP_RAD)
     new_elevation = np.clip(elevation - w_down * settings.plane_step_m / radius, -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD)
     new_azimuth = azimuth + d_azimuth
+    radii = np.full(len(CANDIDATE_NAMES), radius)
+    if settings.radial_step_m > 0:  # closer and farther: the centre's bearing, the drone's height where the radius allows
+        radial = np.clip(radius + settings.radial_step_m * np.array([-1.0, 1.0]), settings.min_radius_m, settings.max_radius_m)
+        radial_elevation = np.clip(np.arcsin(np.clip(-d[2] / radial, -1.0, 1.0)), -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD)
+        new_azimuth = np.concatenate([new_azimuth, [azimuth, azimuth]])
+        new_elevation = np.concatenate([new_elevation, radial_elevation])
+        radii = np.concatenate([radii, radial])
     unit = np.stack([np.cos(new_elevation) * np.cos(new_azimuth), np.cos(new_elevation) * np.sin(new_azimuth),
                      -np.sin(new_elevation)], axis=1)
-    targets = centre + radius * unit
+    targets = centre + radii[:, None] * unit
     delta = targets - drone
     norm = np.linalg.norm(delta, axis=1, keepdims=True)
     directions = np.where(norm > 1e-9, delta / np.maximum(norm, 1e-12), 0.0)
-    return targets, directions
+    return targets, directions, radii
 
 
 def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pelvis_m, params: FlightModelParams,
-                      settings: CandidateSettings | None = None, predicted_pelvis_m=None, mode: str | None = None) -> CandidateSet:
-    """The 9 candidates from the current drone state (3,) each and the subject's pelvis (3,), NED.
+                      settings: CandidateSettings | None = None, predicted_pelvis_m=None, mode: str | None = None,
+                      radius_m: float | None = None) -> CandidateSet:
+    """The 9 (11 with distance) candidates from the current drone state (3,) each and the subject's pelvis (3,), NED.
 
     predicted_pelvis_m: (N, 3) pelvis at each of the next N steps (e.g. from the pose
-    forecast); default: the current pelvis throughout. ``mode`` overrides ``settings.mode``.
+    forecast); default: the current pelvis throughout. ``mode`` overrides ``settings.mode``;
+    ``radius_m`` the sphere's radius (default ``settings.radius_m``).
     """
     settings = settings or CandidateSettings()
     mode = mode or settings.mode
@@ -185,7 +222,7 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
     # The sphere moves to where the subject will be when the command has acted, horizontally only:
     # following the pelvis' vertical bob (or the forecast's noise in it) would integrate into the altitude.
     shift = (pelvis_future[0] - np.asarray(pelvis_m, float)) * np.array([1.0, 1.0, 0.0])
-    targets, _ = candidate_targets(drone, pelvis_m, settings, centre_m=np.asarray(pelvis_m, float) + shift)
+    targets, _, radii = candidate_targets(drone, pelvis_m, settings, centre_m=np.asarray(pelvis_m, float) + shift, radius_m=radius_m)
     subject_velocity = shift / params.dt_s
     # Steer from where the drone coasts to (relative to the subject) in one control step.
     coast = drone + (np.asarray(drone_velocity_m_s, float) - subject_velocity) * params.dt_s
@@ -206,7 +243,7 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
     if flagged:
         valid = np.zeros_like(valid)
         valid[int(np.argmin(violation))] = True
-    return CandidateSet(CANDIDATE_NAMES, commands, targets, positions, yaw, pitch, valid, violation, flagged, mode)
+    return CandidateSet(settings.names, commands, targets, positions, yaw, pitch, valid, violation, flagged, mode, radii)
 
 
 def _with_subject_velocity(directions: np.ndarray, subject_velocity_m_s: np.ndarray, speed_m_s: float) -> np.ndarray:

@@ -21,7 +21,7 @@ def _drone_on_sphere(bearing_rad, altitude_m, radius_m=7.0):
 @pytest.mark.parametrize("bearing", [0.0, 1.0, -2.5])
 def test_targets_on_sphere_and_directions_as_named(bearing):
     drone = _drone_on_sphere(bearing, 2.0)
-    targets, directions = candidate_targets(drone, PELVIS, CandidateSettings())
+    targets, directions, _ = candidate_targets(drone, PELVIS, CandidateSettings())
     np.testing.assert_allclose(np.linalg.norm(targets - PELVIS, axis=1), 7.0, atol=1e-9)
     np.testing.assert_allclose(targets[0], drone, atol=1e-9)  # on the sphere already: centre = stay
     radial = (drone - PELVIS) / 7.0
@@ -40,7 +40,7 @@ def test_targets_on_sphere_and_directions_as_named(bearing):
 @pytest.mark.parametrize("altitude", [0.5, 2.0, 3.4])
 def test_sideways_targets_keep_the_height_and_vertical_ones_the_bearing(altitude):
     drone = _drone_on_sphere(0.7, altitude)
-    targets, _ = candidate_targets(drone, PELVIS, CandidateSettings())
+    targets, _, _ = candidate_targets(drone, PELVIS, CandidateSettings())
     name = dict(zip(CANDIDATE_NAMES, targets))
     for side in ("left", "right"):  # constant elevation: an orbit of sideways steps does not sink
         np.testing.assert_allclose(name[side][2], drone[2], atol=1e-9)
@@ -53,7 +53,7 @@ def test_sideways_targets_keep_the_height_and_vertical_ones_the_bearing(altitude
 
 def test_targets_correct_the_distance_to_the_sphere():
     drone = PELVIS + np.array([-7.8, 0.0, -1.0])  # drifted outside the 7 m sphere
-    targets, directions = candidate_targets(drone, PELVIS, CandidateSettings())
+    targets, directions, _ = candidate_targets(drone, PELVIS, CandidateSettings())
     np.testing.assert_allclose(np.linalg.norm(targets - PELVIS, axis=1), 7.0, atol=1e-9)
     assert directions[0] @ (PELVIS - drone) > 0  # the centre candidate heads back in
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightmodel.candidates import CandidateSettings, flight_candidates
+from flightmodel.candidates import CANDIDATE_NAMES, CandidateSettings, flight_candidates
 from flightmodel.params import FlightModelParams
 from service.camera import camera_pose_from_drone
 from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
@@ -129,6 +129,8 @@ class CapturePipeline:
         self.flight_params = flight_params
         self._started = False
         self._last_plan: Decision | None = None
+        self._radius_m = float(settings.candidates.radius_m)
+        """The sphere the drone flies on: the configured radius until a distance candidate moves it."""
 
     def set_flight_params(self, params: FlightModelParams) -> None:
         self.flight_params = params
@@ -153,6 +155,7 @@ class CapturePipeline:
         """Forget the fused window and the last plan (a new capture)."""
         self.fuser.reset()
         self._last_plan = None
+        self._radius_m = float(self.settings.candidates.radius_m)
 
     def _plan_due(self, fused: FusionResult, timestamp_s: float) -> tuple[bool, int]:
         """Whether this frame starts a control step, and the stride that samples the window at that step."""
@@ -182,7 +185,7 @@ class CapturePipeline:
         predicted_pelvis = future[:, PELVIS]
         t2 = time.perf_counter()
         cands = flight_candidates(kin.position_m, kin.velocity_m_s, kin.prev_accel_m_s2, pelvis, self.flight_params,
-                                  s.candidates, predicted_pelvis_m=predicted_pelvis)
+                                  s.candidates, predicted_pelvis_m=predicted_pelvis, radius_m=self._radius_m)
         pitch = cands.pitch_rad if s.fixed_pitch_rad is None else np.full_like(cands.yaw_rad, s.fixed_pitch_rad)
         cameras = camera_pose_from_drone(cands.positions_m, cands.yaw_rad, pitch, s.offset_body_m)
         window = planning_window(past, past_poses, future)
@@ -190,9 +193,12 @@ class CapturePipeline:
         valid = np.asarray(cands.valid, bool) & np.asarray(scored.visible, bool)
         if not valid.any():
             valid = np.asarray(cands.valid, bool).copy()
+        if not getattr(self.policy, "needs_uncertainty", False):  # the fixed policies fly the paper's fixed sphere
+            valid[len(CANDIDATE_NAMES):] = False
         t3 = time.perf_counter()
         chosen = self._choose(cands, cameras, valid, np.asarray(scored.scores, float), kin.position_m, pelvis)
         if chosen >= 0:
+            self._radius_m = float(cands.radius_m[chosen])
             velocity = np.array(cands.commanded_velocity_m_s[chosen], dtype=float)
             yaw = float(cands.yaw_rad[chosen, 0])
             gimbal = float(cands.pitch_rad[chosen, 0])

@@ -64,6 +64,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
         min_altitude_m=max(cands.min_altitude_m, s.min_altitude_m),
         max_altitude_m=min(cands.max_altitude_m, s.ceiling_m),
         geofence_radius_m=min(cands.geofence_radius_m, s.geofence_radius_m),
+        min_radius_m=min(max(cands.min_radius_m, s.min_subject_distance_m), cands.max_radius_m),
+        max_radius_m=min(cands.max_radius_m, s.max_subject_distance_m),
         geofence_max_altitude_m=min(cands.geofence_max_altitude_m, s.geofence_ceiling_m),
     )
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
