@@ -1,8 +1,9 @@
 """Milliseconds per window update of the pose fuser on one CPU thread; prints JSON.
 
-Scenario: the procedural walk at 5 Hz seen from a camera circling the pelvis at 7 m (0.7 rad/s,
-1.5 m above it), default observation noise and the config's fusion settings, with the window
-sizes of the paper: k = 6 past + M = 3 future frames (drone flight) and k = 2 + 1 (teleport).
+Scenario: the procedural walk seen from a camera circling the pelvis at 7 m (0.7 rad/s, 1.5 m
+above it), default observation noise and the config's fusion settings, with the window sizes of
+the paper at 5 Hz: k = 6 past + M = 3 future frames (drone flight) and k = 2 + 1 (teleport), and
+the same 1.2 s + 0.6 s flight window at 15 Hz (k = 18 + M = 9).
 Each case warms the window up (k + M + 4 updates, not timed), then times ``--updates`` calls of
 ``PoseFuser.update`` (window build + warm start + Levenberg-Marquardt to convergence).
 
@@ -26,10 +27,11 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-CASES = ((6, 3), (2, 1))
+CASES = ((5.0, 6, 3), (5.0, 2, 1), (15.0, 18, 9))
+"""(rate_hz, k, M) of each case."""
 
 
-def run_case(past: int, future: int, updates: int, seed: int, config_path: str | None = None) -> dict:
+def run_case(rate_hz: float, past: int, future: int, updates: int, seed: int, config_path: str | None = None) -> dict:
     import dataclasses
 
     import config
@@ -40,7 +42,7 @@ def run_case(past: int, future: int, updates: int, seed: int, config_path: str |
     from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observations
 
     warmup = past + future + 4
-    clip = load_motion("walk", rate_hz=5.0, num_frames=warmup + updates, seed=seed)
+    clip = load_motion("walk", rate_hz=rate_hz, num_frames=warmup + updates, seed=seed)
     cams = orbit_cameras(clip.joints_m[:, PELVIS], clip.times_s, 7.0, 1.5, 0.7)
     obs = simulate_observations(clip.joints_m, cams, Intrinsics(), ObservationNoise(), np.random.default_rng(seed), clip.times_s)
     settings = dataclasses.replace(FuserSettings.from_config(config.load(config_path)), past_frames=past, future_frames=future)
@@ -57,6 +59,7 @@ def run_case(past: int, future: int, updates: int, seed: int, config_path: str |
         converged += result.converged
     wall_ms = 1000.0 * np.array(wall)
     return {
+        "rate_hz": rate_hz,
         "past_frames": past,
         "future_frames": future,
         "updates": updates,
@@ -79,7 +82,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     load_before = os.getloadavg()
-    cases = [run_case(k, m, args.updates, args.seed, args.config) for k, m in CASES]
+    cases = [run_case(rate, k, m, args.updates, args.seed, args.config) for rate, k, m in CASES]
     print(json.dumps({
         "benchmark": "fusion_window_update",
         "target_ms": 5.0,

@@ -40,8 +40,10 @@ def register(subparsers) -> None:
                    help="procedural motion (walk, run_circle, dance, stand; options as 'run_circle:radius_m=5') or a "
                    ".amc/.bvh file (default: walk)")
     p.add_argument("--views", choices=("fixed", "orbit"), default="orbit", help="camera path during the capture (default: orbit)")
-    p.add_argument("--frames", type=int, default=None, help=f"captured frames at {MOTION_RATE_HZ:g} Hz (default: {DEFAULT_FRAMES}, "
+    p.add_argument("--frames", type=int, default=None, help=f"captured frames (default: {DEFAULT_FRAMES}, "
                    "or the whole file if shorter)")
+    p.add_argument("--rate-hz", type=float, default=MOTION_RATE_HZ, help=f"camera frame rate of the capture, Hz (default: {MOTION_RATE_HZ:g}); "
+                   "the window keeps fusion.past_frames / future_frames frames")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise and the procedural motion (default: 0)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON to FILE (atomically)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="config file over the built-in defaults")
@@ -56,9 +58,11 @@ def handler(args: argparse.Namespace) -> int:
 
     if args.frames is not None and args.frames < 1:
         raise CliError(f"--frames must be a positive integer, got {args.frames}")
+    if not 0.5 <= args.rate_hz <= 60.0:
+        raise CliError(f"--rate-hz must be between 0.5 and 60 Hz, got {args.rate_hz:g}")
     try:
         cfg = config.load(args.config)
-        results = run_fuse(cfg, args.motion, args.views, args.frames, args.seed, progress=True)
+        results = run_fuse(cfg, args.motion, args.views, args.frames, args.seed, progress=True, rate_hz=args.rate_hz)
     except (config.ConfigError, MotionError, InputError) as exc:
         raise CliError(str(exc)) from None
     print(format_results(results))
@@ -72,8 +76,9 @@ def handler(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progress: bool = False) -> dict:
-    """The whole demo on config ``cfg``; returns the JSON-ready results (errors in metres)."""
+def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progress: bool = False,
+             rate_hz: float = MOTION_RATE_HZ) -> dict:
+    """The whole demo on config ``cfg`` with the camera at ``rate_hz``; returns the JSON-ready results (errors in metres)."""
     import numpy as np
     from tqdm import tqdm
 
@@ -92,12 +97,12 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
     rng = np.random.default_rng(seed)
 
     try:
-        clip = load_motion(motion, rate_hz=MOTION_RATE_HZ, num_frames=frames or DEFAULT_FRAMES, seed=seed,
+        clip = load_motion(motion, rate_hz=rate_hz, num_frames=frames or DEFAULT_FRAMES, seed=seed,
                            extend="loop" if frames is not None else "error")
     except MotionError:
         if frames is not None:
             raise
-        clip = load_motion(motion, rate_hz=MOTION_RATE_HZ, seed=seed)
+        clip = load_motion(motion, rate_hz=rate_hz, seed=seed)
     joints, times = clip.joints_m, clip.times_s
 
     still = joints[0]
@@ -146,6 +151,7 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
         "motion": clip.name,
         "views": views,
         "frames": int(joints.shape[0]),
+        "rate_hz": float(rate_hz),
         "seed": int(seed),
         "calibration": {
             "views": n_views,
