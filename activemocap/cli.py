@@ -23,6 +23,8 @@ COMMAND_MODULES = (
     "sim_bridge.cli",
     "service.daemon.cli",
     "perception.cli",
+    "activemocap.record_cli",
+    "activemocap.view_cli",
 )
 
 

@@ -200,6 +200,11 @@ def _set(msg: Any, name: str, value: Any) -> None:
     object.__setattr__(msg, name, value)
 
 
+def _shaped(*shape: int | None, items: str = "number"):
+    """A dataclass field whose array has ``shape`` (None = any size) of JSON ``items``: for the recorder's JSON schemas."""
+    return field(metadata={"shape": shape, "items": items})
+
+
 # --------------------------------------------------------------------------------------------
 # Envelope: size, UTF-8, JSON, schema, version.
 
@@ -310,10 +315,10 @@ class ObservationMsg(_JsonMessage):
 
     frame_id: int
     timestamp_s: float
-    keypoints_px: np.ndarray
-    confidence: np.ndarray
-    lift_m: np.ndarray
-    lift_confidence: np.ndarray
+    keypoints_px: np.ndarray = _shaped(NUM_JOINTS, 2)
+    confidence: np.ndarray = _shaped(NUM_JOINTS)
+    lift_m: np.ndarray = _shaped(NUM_JOINTS, 3)
+    lift_confidence: np.ndarray = _shaped(NUM_JOINTS)
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     camera: CameraPose | None = None
     source: str = ""
@@ -396,9 +401,9 @@ class GroundTruthMsg(_JsonMessage):
 
     frame_id: int
     timestamp_s: float
-    joints_m: np.ndarray
+    joints_m: np.ndarray = _shaped(NUM_JOINTS, 3)
     camera: CameraPose
-    vehicle_position_m: np.ndarray
+    vehicle_position_m: np.ndarray = _shaped(3)
     vehicle_yaw_rad: float
     gimbal_pitch_rad: float
     motion_time_s: float = 0.0
@@ -542,7 +547,7 @@ class FusedPoseMsg(_JsonMessage):
 
     frame_id: int
     timestamp_s: float
-    joints_m: np.ndarray
+    joints_m: np.ndarray = _shaped(NUM_JOINTS, 3)
 
     def __post_init__(self) -> None:
         def check() -> None:
@@ -573,9 +578,9 @@ class PlanMsg(_JsonMessage):
     frame_id: int
     timestamp_s: float
     candidate_names: tuple[str, ...]
-    positions_m: np.ndarray
-    uncertainty: np.ndarray
-    valid: np.ndarray
+    positions_m: np.ndarray = _shaped(None, None, 3)
+    uncertainty: np.ndarray = _shaped(None)
+    valid: np.ndarray = _shaped(None, items="boolean")
     chosen_index: int
     policy: str
 
@@ -616,6 +621,47 @@ class PlanMsg(_JsonMessage):
 
 
 @dataclass(frozen=True, eq=False)
+class WindowMsg(_JsonMessage):
+    """The fusion window behind one decision, for viewers: what was fused, what was forecast, what was commanded.
+
+    * ``times_s`` (F,) and ``joints_m`` (F, 15, 3) NED metres, oldest first: frames 0..``current_index``
+      were observed (fused), the rest are the window's forecast frames.
+    * ``velocity_m_s`` (3,) NED and ``yaw_rad``: the setpoint the decision commanded (before the envelope).
+    """
+
+    SCHEMA: ClassVar[str] = "activemocap.window"
+    VERSION: ClassVar[int] = 1
+
+    frame_id: int
+    timestamp_s: float
+    times_s: np.ndarray = _shaped(None)
+    joints_m: np.ndarray = _shaped(None, NUM_JOINTS, 3)
+    current_index: int
+    velocity_m_s: np.ndarray = _shaped(3)
+    yaw_rad: float
+
+    def __post_init__(self) -> None:
+        def check() -> None:
+            _set(self, "frame_id", _int("frame_id", self.frame_id, lo=0, hi=MAX_FRAME_ID))
+            _set(self, "timestamp_s", _float("timestamp_s", self.timestamp_s))
+            times = _array("times_s", self.times_s, (None,))
+            if times.size == 0:
+                raise MessageError("times_s: the window has no frames")
+            _set(self, "times_s", times)
+            _set(self, "joints_m", _array("joints_m", self.joints_m, (times.size, NUM_JOINTS, 3), lo=-1e7, hi=1e7))
+            _set(self, "current_index", _int("current_index", self.current_index, lo=0, hi=times.size - 1))
+            _set(self, "velocity_m_s", _array("velocity_m_s", self.velocity_m_s, (3,), lo=-1e4, hi=1e4))
+            _set(self, "yaw_rad", _float("yaw_rad", self.yaw_rad, lo=-100.0, hi=100.0))
+
+        _wrap_init(self.SCHEMA, check)
+
+    def _to_json(self) -> dict:
+        return {"frame_id": self.frame_id, "timestamp_s": self.timestamp_s, "times_s": self.times_s.tolist(),
+                "joints_m": self.joints_m.tolist(), "current_index": self.current_index,
+                "velocity_m_s": self.velocity_m_s.tolist(), "yaw_rad": self.yaw_rad}
+
+
+@dataclass(frozen=True, eq=False)
 class VehicleMsg(_JsonMessage):
     """The vehicle's state as the daemon sees it: NED ``position_m`` (3,), ``velocity_m_s`` (3,), ``yaw_rad``,
     PX4's ``flight_mode`` name (e.g. "OFFBOARD", "HOLD") and ``armed``, at ``timestamp_s`` (s)."""
@@ -624,8 +670,8 @@ class VehicleMsg(_JsonMessage):
     VERSION: ClassVar[int] = 1
 
     timestamp_s: float
-    position_m: np.ndarray
-    velocity_m_s: np.ndarray
+    position_m: np.ndarray = _shaped(3)
+    velocity_m_s: np.ndarray = _shaped(3)
     yaw_rad: float
     flight_mode: str
     armed: bool
@@ -715,12 +761,12 @@ class HealthMsg(_JsonMessage):
 
 
 JSON_MESSAGES: tuple[type, ...] = (
-    ObservationMsg, GroundTruthMsg, FusedPoseMsg, PlanMsg, VehicleMsg, MissionMsg, HealthMsg,
+    ObservationMsg, GroundTruthMsg, FusedPoseMsg, PlanMsg, WindowMsg, VehicleMsg, MissionMsg, HealthMsg,
 )
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in JSON_MESSAGES + (FrameMsg,)}
 """Schema name -> message class."""
 
-Message = ObservationMsg | GroundTruthMsg | FrameMsg | FusedPoseMsg | PlanMsg | VehicleMsg | MissionMsg | HealthMsg
+Message = ObservationMsg | GroundTruthMsg | FrameMsg | FusedPoseMsg | PlanMsg | WindowMsg | VehicleMsg | MissionMsg | HealthMsg
 
 
 def decode_any(payload: bytes | bytearray | memoryview, attachment: bytes | bytearray | memoryview | None = None) -> Message:
@@ -765,6 +811,10 @@ class Keys:
     @property
     def plan(self) -> str:
         return f"{self.prefix}/plan"
+
+    @property
+    def window(self) -> str:
+        return f"{self.prefix}/window"
 
     @property
     def vehicle(self) -> str:

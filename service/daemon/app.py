@@ -137,6 +137,8 @@ class Daemon:
         self._step_buffer = None
         self._refits_adopted = 0
         self.error = ""
+        self.recorder = None
+        """With ``daemon.record_mcap``: the flight's MCAP recorder (service.daemon.recording), from the flight log's opening."""
 
     # --- small helpers -------------------------------------------------------------------
     def subject_estimate(self) -> np.ndarray | None:
@@ -211,6 +213,10 @@ class Daemon:
                             log.error("task %s ended with %s", task.get_name(), exc)
             if self._log_writer is not None:
                 self._log_writer.close()
+            if self.recorder is not None:
+                path = self.recorder.close()
+                if path is not None:
+                    log.info("flight recording: %s", path)
             if self._heap_frozen:
                 gc.unfreeze()
                 self._heap_frozen = False
@@ -282,6 +288,22 @@ class Daemon:
             log.info("flight log: %s", path)
         except (OSError, FileExistsError) as exc:
             log.warning("cannot write the flight log %s: %s", path, exc)
+        if self.s.loop.record_mcap and self.recorder is None:
+            self._open_recorder(path)
+
+    def _open_recorder(self, flight_log_path: Path) -> None:
+        from service.daemon.recording import RecordingInputs, RecordingOutputs, open_flight_recorder
+        from service.messages import Keys
+
+        keys = Keys(self.s.zenoh.key_prefix)
+        try:
+            self.recorder = open_flight_recorder(flight_log_path, keys)
+        except OSError as exc:
+            log.warning("cannot record the flight next to %s: %s", flight_log_path, exc)
+            return
+        self.inputs = RecordingInputs(self.inputs, self.recorder, keys)
+        self.outputs = RecordingOutputs(self.outputs, self.recorder, keys)
+        log.info("flight recording (MCAP): %s", self.recorder.path)
 
     # --- the mission's normal path -------------------------------------------------------------
     async def _mission_sequence(self) -> None:
@@ -660,13 +682,16 @@ class Daemon:
             pass
 
     def _publish_decision(self, d: Decision) -> None:
-        from service.messages import FusedPoseMsg, PlanMsg
+        from service.messages import FusedPoseMsg, PlanMsg, WindowMsg
 
         try:
             self.outputs.publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
             self.outputs.publish("plan", PlanMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, candidate_names=d.candidate_names,
                                                  positions_m=d.positions_m, uncertainty=np.clip(d.uncertainty, -1e300, 1e300),
                                                  valid=d.valid, chosen_index=d.chosen_index, policy=d.policy))
+            self.outputs.publish("window", WindowMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, times_s=d.fused.times_s,
+                                                     joints_m=d.fused.poses_m, current_index=d.fused.current_index,
+                                                     velocity_m_s=d.velocity_m_s, yaw_rad=d.yaw_rad))
         except Exception as exc:  # noqa: BLE001
             self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
 

@@ -5,7 +5,7 @@ Inputs: :class:`~service.messages.ObservationMsg` (newest only when the planner 
 set, saved). Malformed samples are counted and dropped by :mod:`service.zenoh_io` (the first of
 each kind logged); the port never raises into the loop.
 
-Outputs: fused pose, plan, vehicle, mission and health messages. A failed publish is counted
+Outputs: fused pose, plan, window, vehicle, mission and health messages. A failed publish is counted
 and logged once per kind, never raised.
 """
 
@@ -86,7 +86,7 @@ class MemoryOutputs:
 class ZenohPorts:
     """Zenoh session + subscriptions + publishers of the daemon (both ports in one object)."""
 
-    KINDS = ("fused_pose", "plan", "vehicle", "mission", "health")
+    KINDS = ("fused_pose", "plan", "window", "vehicle", "mission", "health")
 
     def __init__(self, session, keys: Keys, frames_dir: str = "") -> None:
         from service.zenoh_io import Publisher, subscribe_messages

@@ -84,11 +84,13 @@ class Episode:
 
 
 def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, seed: int = 0, policy=None,
-                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None) -> Episode:
+                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None, record_frames: bool = False) -> Episode:
     """The daemon's loop over a lockstep world: emulator ``Vehicle`` in-process, frames straight into the daemon.
 
     The world's camera keeps the daemon's fixed pitch (``camera.gimbal_pitch_rad``), as with a
-    vehicle without a gimbal. Drive it with :func:`run_episode`.
+    vehicle without a gimbal. Drive it with :func:`run_episode`. When the daemon records its flight
+    (``daemon.record_mcap``), the simulation's ground truth goes into the recording too, and with
+    ``record_frames`` a rendered JPEG of every frame (as the bridge's ``--render``).
     """
     from sim_bridge.emulator.vehicle import Vehicle, VehicleConfig
     from sim_bridge.lockstep import LockstepSim
@@ -99,7 +101,7 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     from service.daemon.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs, MemoryOutputs
     from service.daemon.runner import build_daemon
-    from service.messages import ObservationMsg
+    from service.messages import Keys, ObservationMsg
 
     clip = load_clip(motion, rate_hz=settings.loop.frame_rate_hz, still_s=still_s, seed=seed,
                      subject_position_m=cfg.get_key("sim.subject_position_m"),
@@ -113,8 +115,12 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     inputs, outputs = MemoryInputs(), MemoryOutputs()
     episode_truth: dict = {}
 
+    keys = Keys(settings.zenoh.key_prefix)
+
     def on_capture(capture) -> None:
         episode_truth[capture.frame_id] = (float(capture.observation.timestamp_s), capture.joints_m)
+        if daemon.recorder is not None:
+            record_capture(daemon.recorder, keys, capture, world, render=record_frames)
         if feed["on"]:
             inputs.put(ObservationMsg.from_observation(capture.observation, include_camera=False))
 
@@ -124,6 +130,20 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     daemon = build_daemon(cfg, settings, link, clock, inputs, outputs, lockstep=True, policy=policy,
                           flight_log_path=flight_log_path, keep_decisions=True)
     return Episode(daemon, sim, link, clock, episode_truth, feed)
+
+
+def record_capture(recorder, keys, capture, world, *, render: bool = False) -> None:
+    """Record a simulated capture's ground truth (and with ``render`` its rendered JPEG) into a flight recording."""
+    recorder.write(keys.ground_truth, capture.ground_truth)
+    if render:
+        from service.messages import FrameMsg
+        from sim_bridge.render import encode_jpeg, render_frame
+
+        k = world.intrinsics
+        image = encode_jpeg(render_frame(capture.joints_m, capture.camera, k))
+        recorder.write(keys.frame, FrameMsg(frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s,
+                                            encoding="jpeg", width_px=k.width_px, height_px=k.height_px, image=image,
+                                            intrinsics=k, camera=capture.camera, source=world.source))
 
 
 async def with_side_task(run_to_end, side: asyncio.Task | None):

@@ -65,6 +65,7 @@ class LoopSettings:
     health_interval_s: float = 1.0
     seed: int = 0
     worker_niceness: int = 0
+    record_mcap: bool = False
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,193 @@
+"""Foxglove well-known messages derived from ours, so Foxglove's 3D, Image and Plot panels show a flight as is.
+
+:func:`derived` maps one message on key ``{prefix}/<kind>`` to ``(topic, foxglove message)`` pairs
+(protobuf, from ``foxglove-sdk``; the MCAP schema is the SDK's own descriptor):
+
+* vehicle -> ``foxglove.FrameTransform`` ned -> drone (yaw about down) and ``foxglove.PoseInFrame``;
+* observation / frame with a camera pose -> FrameTransform ned -> camera (the optical frame: x right,
+  y down, z forward, as Foxglove's cameras); ground truth -> ned -> camera_true and the true skeleton;
+* frame -> ``foxglove.CompressedImage`` (the frame key's own channel, written by the recorder) and
+  ``foxglove.CameraCalibration``; observation -> ``foxglove.ImageAnnotations`` (the 2D joints);
+* fused pose, ground truth -> ``foxglove.SceneUpdate`` skeletons; plan -> the candidates' predicted
+  paths coloured by uncertainty, the chosen one marked; window -> the forecast frames' skeletons.
+
+:func:`static_transforms` gives the ENU display frame above NED (Foxglove draws z up).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from foxglove import messages as fm
+
+from service.camera import CameraPose
+from service.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, ObservationMsg, PlanMsg, VehicleMsg,
+                              WindowMsg)
+from service.recording import style
+from service.skeleton import BONES
+
+WORLD_FRAME = "ned"
+"""The world frame's id: NED metres, the project's world (docs/conventions.md)."""
+DISPLAY_FRAME = "enu"
+"""A z-up frame above ``ned`` for Foxglove's 3D panel (pick it as the display frame)."""
+CAMERA_FRAME = "camera"
+TRUE_CAMERA_FRAME = "camera_true"
+DRONE_FRAME = "drone"
+# Prefixes of the entity ids in the scene updates, one per layer.
+_LIFETIME_S = 1.0
+
+
+def stamp(time_s: float) -> fm.Timestamp:
+    """A Foxglove timestamp of ``time_s`` seconds (clamped at 0: MCAP times are unsigned)."""
+    ns = max(0, int(round(time_s * 1e9)))
+    return fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def quaternion(rotation: np.ndarray) -> fm.Quaternion:
+    """The unit quaternion of a 3x3 rotation matrix (Shepperd's method)."""
+    r = np.asarray(rotation, dtype=float)
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return fm.Quaternion(x=x / n, y=y / n, z=z / n, w=w / n)
+
+
+def _vector(v) -> fm.Vector3:
+    return fm.Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _point(v) -> fm.Point3:
+    return fm.Point3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _colour(rgba) -> fm.Color:
+    return fm.Color(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]), a=float(rgba[3]))
+
+
+def _yaw_rotation(yaw_rad: float) -> np.ndarray:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def static_transforms(time_s: float) -> list[fm.FrameTransform]:
+    """enu -> ned: the rotation that maps NED coordinates to ENU ones (x <-> y, z flipped)."""
+    half = math.sqrt(0.5)
+    return [fm.FrameTransform(timestamp=stamp(time_s), parent_frame_id=DISPLAY_FRAME, child_frame_id=WORLD_FRAME,
+                              translation=_vector((0.0, 0.0, 0.0)), rotation=fm.Quaternion(x=half, y=half, z=0.0, w=0.0))]
+
+
+def _transform(time_s: float, child: str, position_m, rotation) -> fm.FrameTransform:
+    return fm.FrameTransform(timestamp=stamp(time_s), parent_frame_id=WORLD_FRAME, child_frame_id=child,
+                             translation=_vector(position_m), rotation=quaternion(rotation))
+
+
+def _pose(time_s: float, position_m, rotation) -> fm.PoseInFrame:
+    return fm.PoseInFrame(timestamp=stamp(time_s), frame_id=WORLD_FRAME,
+                          pose=fm.Pose(position=_vector(position_m), orientation=quaternion(rotation)))
+
+
+def skeleton_entity(time_s: float, entity_id: str, joints_m: np.ndarray, rgba, lifetime_s: float = _LIFETIME_S) -> fm.SceneEntity:
+    """One skeleton: a sphere per joint and a line list of the bones, in the world frame."""
+    joints = np.asarray(joints_m, dtype=float)
+    size = _vector((2 * style.JOINT_RADIUS_M,) * 3)
+    identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+    spheres = [fm.SpherePrimitive(pose=fm.Pose(position=_vector(j), orientation=identity), size=size, color=_colour(rgba))
+               for j in joints]
+    bones = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=style.BONE_WIDTH_M,
+                             points=[_point(joints[i]) for pair in BONES for i in pair], color=_colour(rgba))
+    return fm.SceneEntity(timestamp=stamp(time_s), frame_id=WORLD_FRAME, id=entity_id,
+                          lifetime=fm.Duration(sec=int(lifetime_s), nsec=int((lifetime_s % 1) * 1e9)),
+                          spheres=spheres, lines=[bones])
+
+
+def candidates_entity(msg: PlanMsg) -> fm.SceneEntity:
+    """Each candidate's predicted path coloured by uncertainty; the chosen one thicker with a red end marker."""
+    colours = style.candidate_colours(msg.uncertainty, msg.valid)
+    lines, spheres, texts = [], [], []
+    identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+    for c, path in enumerate(np.asarray(msg.positions_m)):
+        if path.shape[0] == 0:
+            continue
+        chosen = c == msg.chosen_index
+        lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.08 if chosen else 0.03,
+                                      points=[_point(p) for p in path], color=_colour(colours[c])))
+        end = path[-1]
+        spheres.append(fm.SpherePrimitive(pose=fm.Pose(position=_vector(end), orientation=identity),
+                                          size=_vector((0.3 if chosen else 0.15,) * 3),
+                                          color=_colour(style.CHOSEN_RGBA if chosen else colours[c])))
+        texts.append(fm.TextPrimitive(pose=fm.Pose(position=_vector(end - np.array([0.0, 0.0, 0.3])), orientation=identity),
+                                      billboard=True, font_size=12.0, scale_invariant=True, color=_colour((1, 1, 1, 1)),
+                                      text=f"{msg.candidate_names[c]} {msg.uncertainty[c]:.3g}" + (" (chosen)" if chosen else "")))
+    return fm.SceneEntity(timestamp=stamp(msg.timestamp_s), frame_id=WORLD_FRAME, id="candidates",
+                          lifetime=fm.Duration(sec=int(_LIFETIME_S), nsec=0), lines=lines, spheres=spheres, texts=texts)
+
+
+def _image_points(msg: ObservationMsg) -> fm.ImageAnnotations:
+    seen = np.asarray(msg.confidence) > 0
+    kp = np.asarray(msg.keypoints_px)
+    colour = _colour(style.OBSERVED_2D_RGBA)
+    points = fm.PointsAnnotation(timestamp=stamp(msg.timestamp_s), type=fm.PointsAnnotationType.Points,
+                                 points=[fm.Point2(x=float(u), y=float(v)) for (u, v), s in zip(kp, seen) if s],
+                                 outline_color=colour, fill_color=colour, thickness=6.0)
+    pairs = [(a, b) for a, b in BONES if seen[a] and seen[b]]
+    bones = fm.PointsAnnotation(timestamp=stamp(msg.timestamp_s), type=fm.PointsAnnotationType.LineList,
+                                points=[fm.Point2(x=float(kp[i, 0]), y=float(kp[i, 1])) for pair in pairs for i in pair],
+                                outline_color=colour, thickness=2.0)
+    return fm.ImageAnnotations(points=[points, bones])
+
+
+def _calibration(msg: FrameMsg) -> fm.CameraCalibration:
+    k = msg.intrinsics
+    return fm.CameraCalibration(timestamp=stamp(msg.timestamp_s), frame_id=CAMERA_FRAME, width=k.width_px,
+                                height=k.height_px, distortion_model="plumb_bob", D=[0.0] * 5,
+                                K=[k.focal_px, 0.0, k.cx_px, 0.0, k.focal_px, k.cy_px, 0.0, 0.0, 1.0],
+                                R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                                P=[k.focal_px, 0.0, k.cx_px, 0.0, 0.0, k.focal_px, k.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0])
+
+
+def compressed_image(msg: FrameMsg) -> fm.CompressedImage:
+    """The frame as Foxglove's CompressedImage (the image bytes unchanged) in the camera frame."""
+    return fm.CompressedImage(timestamp=stamp(msg.timestamp_s), frame_id=CAMERA_FRAME, data=msg.image, format=msg.encoding)
+
+
+def _camera_records(key: str, time_s: float, camera: CameraPose | None, child: str) -> list[tuple[str, object]]:
+    if camera is None:
+        return []
+    return [(f"{key}/tf", _transform(time_s, child, camera.position_m, camera.rotation)),
+            (f"{key}/camera_pose", _pose(time_s, camera.position_m, camera.rotation))]
+
+
+def derived(key: str, msg) -> list[tuple[str, object]]:
+    """The Foxglove messages derived from ``msg`` received on ``key``: ``(topic, message)`` pairs, topics under ``key``."""
+    t = float(msg.timestamp_s)
+    if isinstance(msg, VehicleMsg):
+        rot = _yaw_rotation(msg.yaw_rad)
+        return [(f"{key}/tf", _transform(t, DRONE_FRAME, msg.position_m, rot)), (f"{key}/pose", _pose(t, msg.position_m, rot))]
+    if isinstance(msg, FusedPoseMsg):
+        return [(f"{key}/scene", fm.SceneUpdate(entities=[skeleton_entity(t, "fused", msg.joints_m, style.FUSED_RGBA)]))]
+    if isinstance(msg, GroundTruthMsg):
+        return [(f"{key}/scene", fm.SceneUpdate(entities=[skeleton_entity(t, "true", msg.joints_m, style.TRUE_RGBA)])),
+                *_camera_records(key, t, msg.camera, TRUE_CAMERA_FRAME)]
+    if isinstance(msg, PlanMsg):
+        return [(f"{key}/scene", fm.SceneUpdate(entities=[candidates_entity(msg)]))]
+    if isinstance(msg, WindowMsg):
+        future = range(msg.current_index + 1, msg.times_s.size)
+        return [(f"{key}/scene", fm.SceneUpdate(entities=[
+            skeleton_entity(t, f"forecast/{i - msg.current_index}", msg.joints_m[i], style.FORECAST_RGBA) for i in future]))]
+    if isinstance(msg, ObservationMsg):
+        return [(f"{key}/annotations", _image_points(msg)), *_camera_records(key, t, msg.camera, CAMERA_FRAME)]
+    if isinstance(msg, FrameMsg):
+        return [(f"{key}/calibration", _calibration(msg)), *_camera_records(key, t, msg.camera, CAMERA_FRAME)]
+    return []

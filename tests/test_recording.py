@@ -1,0 +1,130 @@
+"""Recording a flight to MCAP and viewing it: a lockstep capture with the daemon's recorder on, the bridge over
+real Zenoh into ``activemocap record``'s recorder, each read back with the ``mcap`` reader."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+
+import config
+from service.daemon.lockstep import make_episode, run_episode
+from service.daemon.settings import DaemonSettings
+from service.messages import MESSAGE_TYPES, Keys
+from service.recording.schema import message_schema
+
+jsonschema = pytest.importorskip("jsonschema")
+mcap_reader = pytest.importorskip("mcap.reader")
+cv2 = pytest.importorskip("cv2")
+
+FRAMES = 10
+PREFIX = "test/rec"
+
+
+def _protobuf_decoder(schema):
+    """A decoder of the protobuf channel's messages built from the MCAP schema's FileDescriptorSet alone."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    return cls.FromString
+
+
+def read_back(path):
+    """{topic: (schema, channel, [(log_time_ns, data)])} in file order."""
+    out = {}
+    with open(path, "rb") as f:
+        reader = mcap_reader.make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, (schema, channel, []))[2].append((message.log_time, message.data))
+    return out
+
+
+def check_every_record(topics) -> dict:
+    """Each JSON record validates against its channel's schema (which equals the message class's), each
+    protobuf one decodes with its schema; per channel the log times never decrease. Returns decoded JSON."""
+    decoded = {}
+    for topic, (schema, channel, records) in topics.items():
+        times = [t for t, _ in records]
+        assert times == sorted(times), f"{topic}: log times go back"
+        if channel.message_encoding == "json":
+            assert schema.encoding == "jsonschema"
+            js = json.loads(schema.data)
+            assert js == message_schema(MESSAGE_TYPES[schema.name])
+            validator = jsonschema.Draft202012Validator(js)
+            objs = [json.loads(d) for _, d in records]
+            for obj in objs:
+                validator.validate(obj)
+            assert [round(o["timestamp_s"] * 1e9) for o in objs] == times, f"{topic}: log time is the message's time"
+            decoded[topic] = objs
+        else:
+            assert channel.message_encoding == "protobuf" and schema.name.startswith("foxglove.")
+            decode = _protobuf_decoder(schema)
+            decoded[topic] = [decode(d) for _, d in records]
+    return decoded
+
+
+@pytest.fixture(scope="module")
+def lockstep_flight(tmp_path_factory):
+    """A short lockstep capture with ``daemon.record_mcap`` on, ground truth and rendered frames recorded too."""
+    tmp = tmp_path_factory.mktemp("flight")
+    cfg = config.load(overrides={"mission.capture_frames": FRAMES, "mission.calibration": "skip",
+                                 "daemon.online_refit": False, "daemon.flight_log_dir": str(tmp),
+                                 "daemon.record_mcap": True, "zenoh.key_prefix": PREFIX})
+    settings = DaemonSettings.from_config(cfg)
+    ep = make_episode(cfg, settings, still_s=20.0, flight_log_path=tmp / "flight.csv", record_frames=True)
+    result = asyncio.run(run_episode(ep, max_time_s=200.0))
+    assert result.outcome == "completed", result.transitions
+    return ep, tmp / "flight.mcap"
+
+
+@pytest.mark.slow
+def test_daemon_records_its_flight_next_to_the_flight_log(lockstep_flight):
+    ep, path = lockstep_flight
+    assert path.is_file() and (path.stat().st_mode & 0o777) == 0o644
+    keys = Keys(PREFIX)
+    topics = read_back(path)
+    decoded = check_every_record(topics)
+    published = ep.daemon.outputs.counters()
+    # One channel per key, as many records as the daemon published (its output port counts them).
+    for kind in ("fused_pose", "plan", "window", "vehicle", "mission", "health"):
+        key = f"{PREFIX}/{kind}"
+        assert key in topics, sorted(topics)
+        assert len(topics[key][2]) == published[f"published.{kind}"] > 0, kind
+    assert len(topics[keys.fused_pose][2]) == FRAMES
+    # Every observation the daemon took in, and the simulation's truth and frames, one per captured frame.
+    received = ep.daemon.inputs.counters()["observation.received"] - ep.daemon.inputs.counters()["observation.dropped"]
+    assert len(topics[keys.observation][2]) == received
+    n_frames = len(ep.truth)
+    assert len(topics[keys.ground_truth][2]) == n_frames
+    assert len(topics[keys.frame][2]) == n_frames == len(topics[keys.frame + "/metadata"][2])
+    # The frame channel is foxglove.CompressedImage; its bytes decode to the camera's image.
+    schema = topics[keys.frame][0]
+    assert schema.name == "foxglove.CompressedImage"
+    image = decoded[keys.frame][-1]
+    assert image.format == "jpeg" and image.frame_id == "camera"
+    pixels = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
+    assert pixels.shape == (settings_height(), settings_width(), 3)
+    # Foxglove well-known channels: transforms, poses, scenes.
+    assert topics[keys.vehicle + "/tf"][0].name == "foxglove.FrameTransform"
+    assert topics[keys.vehicle + "/pose"][0].name == "foxglove.PoseInFrame"
+    for key in (keys.fused_pose, keys.ground_truth, keys.plan, keys.window):
+        assert topics[key + "/scene"][0].name == "foxglove.SceneUpdate"
+    scene = decoded[keys.plan + "/scene"][-1]
+    assert len(scene.entities[0].lines) == len(decoded[keys.plan][-1]["candidate_names"])
+    fused = decoded[keys.fused_pose][-1]
+    sphere = decoded[keys.fused_pose + "/scene"][-1].entities[0].spheres[0].pose.position
+    assert np.allclose([sphere.x, sphere.y, sphere.z], fused["joints_m"][0])
+
+
+def settings_width() -> int:
+    return int(config.load().get_key("camera.width_px"))
+
+
+def settings_height() -> int:
+    return int(config.load().get_key("camera.height_px"))
