@@ -44,7 +44,7 @@ def run_record(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     try:
-        session = open_session(connect=list(connect), mode="peer", gossip=cfg.get_key("zenoh.gossip"))
+        session = open_session(connect=list(connect), mode="client")  # a leaf: the router forwards everything to a client
     except ZenohError as exc:
         raise CliError(str(exc)) from None
     try:

@@ -8,9 +8,15 @@ to the worker process, fusion + forecast + candidates + scoring + policy (also r
 ``pipeline_ms_in_worker``), and the send of the new setpoint (at once, not at the next tick). Memory: resident set of the daemon process plus
 its planner worker (the loopback child is the simulator, not the daemon, and is excluded).
 
-    python benchmarks/loop.py [--frames N] [--calibration orbit|skip]
+    python benchmarks/loop.py [--frames N] [--calibration orbit|skip] [--no-recording-flight]
 
-Targets: p99 latency under 50 ms; memory under 600 MB.
+Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
+to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs per captured
+frame: the event loop's time in the recorder's ``write`` (enqueueing) and the writer thread's time
+encoding and writing that frame's messages (observation, fused pose, plan, window, and the vehicle,
+health and mission messages of the frame period), the sum's p99, and the file's size per minute.
+
+Targets: p99 latency under 50 ms; memory under 600 MB; recording under 2 ms p99 per frame.
 """
 
 from __future__ import annotations
@@ -53,13 +59,74 @@ def _free_port(kind) -> int:
         return s.getsockname()[1]
 
 
+class RecorderTimer:
+    """Times the recorder's calls per captured frame: on the event loop (enqueue) and on the writer thread."""
+
+    def __init__(self) -> None:
+        import threading
+
+        from service.recording.mcap_file import BackgroundRecorder, McapRecorder
+
+        self.enqueue_s: list[tuple[float, float]] = []
+        self.write_s: list[tuple[float, float]] = []
+        self._lock = threading.Lock()
+        timer = self
+        real_enqueue, real_write = BackgroundRecorder.write, McapRecorder.write
+
+        def enqueue(self, key, msg):
+            t0 = time.perf_counter()
+            real_enqueue(self, key, msg)
+            timer.enqueue_s.append((float(msg.timestamp_s), time.perf_counter() - t0))
+
+        def write(self, key, msg):
+            t0 = time.perf_counter()
+            real_write(self, key, msg)
+            with timer._lock:
+                timer.write_s.append((float(msg.timestamp_s), time.perf_counter() - t0))
+
+        BackgroundRecorder.write, McapRecorder.write = enqueue, write
+
+    def per_frame_ms(self, frame_times_s) -> dict:
+        """p50/p99/max of the loop's and the writer's milliseconds per frame period (each message to the last frame at or before it)."""
+        import numpy as np
+
+        edges = np.sort(np.asarray(frame_times_s, dtype=float))
+        if edges.size == 0:
+            return {}
+
+        def per_frame(samples):
+            out = np.zeros(edges.size)
+            for t, dt in samples:
+                i = np.searchsorted(edges, t, side="right") - 1
+                if 0 <= i < edges.size:
+                    out[i] += dt
+            return out * 1e3
+
+        with self._lock:
+            loop, writer = per_frame(self.enqueue_s), per_frame(self.write_s)
+        stats = lambda v: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}  # noqa: E731
+        return {"event_loop_ms_per_frame": stats(loop), "writer_thread_ms_per_frame": stats(writer),
+                "total_ms_per_frame": stats(loop + writer), "frames": int(edges.size)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--calibration", default="skip", choices=("orbit", "skip"))
+    parser.add_argument("--no-recording-flight", action="store_true", help="fly once, without daemon.record_mcap")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    flights = {"without_recording": flight_report(args, record=False)}
+    if not args.no_recording_flight:
+        flights["with_recording"] = flight_report(args, record=True)
+        a, b = (flights[k]["latency_ms"]["p99"] for k in ("without_recording", "with_recording"))
+        flights["latency_p99_difference_ms"] = None if a is None or b is None else b - a
+    flights["targets"] = {"latency_p99_ms": 50.0, "memory_mb": 600.0, "recording_total_ms_per_frame_p99": 2.0}
+    print(json.dumps(flights, indent=2))
 
+
+def flight_report(args, record: bool) -> dict:
+    """One real-time loopback flight; its latency, memory and (with ``record``) recording figures."""
     import numpy as np
 
     import config
@@ -73,8 +140,9 @@ def main() -> None:
     cfg = config.load(overrides={
         "vehicle.connection_url": f"udpin://127.0.0.1:{mav}", "zenoh.connect": [f"tcp/127.0.0.1:{zen}"],
         "daemon.flight_log_dir": logs, "mission.capture_frames": args.frames, "mission.calibration": args.calibration,
-        "mission.calibration_duration_s": 5.0,
+        "mission.calibration_duration_s": 5.0, "daemon.record_mcap": record,
     })
+    timer = RecorderTimer() if record else None
     settings = DaemonSettings.from_config(cfg)
     holder, peak = {}, {"rss": 0}
     gc_pauses_ms, gc_start = [], [0.0]
@@ -114,7 +182,20 @@ def main() -> None:
     capture_gc = [(g, ms) for g, ms, at in gc_pauses_ms if received and received[0] <= at <= received[-1] + 1.0]
     breakdown = {name: {"p50": float(np.percentile(v * 1e3, 50)), "p99": float(np.percentile(v * 1e3, 99)),
                         "max": float(v.max() * 1e3)} for name, v in daemon.latency_breakdown_s().items() if v.size}
-    print(json.dumps({
+    gc.callbacks.remove(on_gc)
+    recording = None
+    if record:
+        path = Path(daemon.flight_log_path).with_suffix(".mcap")
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            stats = make_reader(f).get_summary().statistics
+        minutes = (stats.message_end_time - stats.message_start_time) / 60e9
+        recording = {**timer.per_frame_ms([d.timestamp_s for d in result.decisions]),
+                     "file_bytes": path.stat().st_size, "messages": stats.message_count, "minutes": minutes,
+                     "mb_per_minute": path.stat().st_size / 2**20 / minutes if minutes > 0 else None,
+                     "failed_writes": daemon.recorder.failed if daemon.recorder is not None else None}
+    return {
         "frames_captured": result.frames_captured,
         "outcome": result.outcome,
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
@@ -134,8 +215,8 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         "load_average_at_start_1min": load_at_start,
-        "targets": {"latency_p99_ms": 50.0, "memory_mb": 600.0},
-    }, indent=2))
+        "recording": recording,
+    }
 
 
 if __name__ == "__main__":

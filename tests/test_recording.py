@@ -128,3 +128,114 @@ def settings_width() -> int:
 
 def settings_height() -> int:
     return int(config.load().get_key("camera.height_px"))
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_record_command_keeps_every_sample_of_the_bridge_over_zenoh(tmp_path, tcp_port):
+    """``activemocap record`` against the simulation bridge on real Zenoh: every published sample recorded."""
+    import subprocess
+    import sys
+    import time
+
+    from conftest_bridge import small_world
+    from service.zenoh_io import close_quietly, open_session
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.lockstep import HoverVehicle
+
+    endpoint = f"tcp/127.0.0.1:{tcp_port}"
+    keys = Keys("test/zrec")
+    out = tmp_path / "zenoh.mcap"
+    session = open_session(listen=[endpoint], mode="router")
+    bridge = Bridge(session, keys, small_world(still_s=0.5, rate_hz=10.0), render=True, jpeg_quality=70)
+    proc = subprocess.Popen([sys.executable, "-m", "activemocap", "record", "--zenoh", endpoint, "--key-prefix", keys.prefix,
+                             "--out", str(out), "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        async def main():
+            for _ in range(3000):
+                if bridge.has_subscribers() or proc.poll() is not None:
+                    break
+                await asyncio.sleep(0.01)
+            assert proc.poll() is None, proc.stdout.read()
+            counters = await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=10.0, max_frames=12)
+            bridge.publish_health(time.time(), force=True)
+            return counters
+
+        counters = asyncio.run(main())
+        time.sleep(1.0)  # the last samples cross the loopback
+        proc.send_signal(__import__("signal").SIGINT)
+        text, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        bridge.close()
+        close_quietly(session)
+    assert proc.returncode == 0, text
+    assert f"wrote {out}" in text
+    topics = read_back(out)
+    check_every_record(topics)
+    assert len(topics[keys.observation][2]) == counters.observations == 12
+    assert len(topics[keys.ground_truth][2]) == counters.ground_truths == 12
+    assert len(topics[keys.frame][2]) == counters.rendered == 12
+    assert len(topics[keys.health][2]) >= 1
+    schema, _, records = topics[keys.frame]
+    image = _protobuf_decoder(schema)(records[0][1])
+    assert cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR).shape[2] == 3
+
+
+def read_rrd(path):
+    """{entity path: temporal rows} and the set of values on the ``frame`` timeline, with rerun's own RRD reader."""
+    from rerun.chunk import RrdReader
+
+    rows, frames = {}, set()
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            continue
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        if "frame" in chunk.timeline_names:
+            frames.update(v for v in chunk.to_record_batch().column("frame").to_pylist() if v is not None)
+    return rows, frames
+
+
+@pytest.mark.slow
+@pytest.mark.optional
+def test_view_save_writes_an_rrd_that_rerun_reads_back(lockstep_flight, tmp_path, capsys):
+    pytest.importorskip("rerun")
+    from activemocap.cli import main
+
+    _, mcap_path = lockstep_flight
+    out = tmp_path / "flight.rrd"
+    assert main(["view", str(mcap_path), "--save", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert (out.stat().st_mode & 0o777) == 0o644
+    rows, frames = read_rrd(out)
+    expected = {"/world/fused/joints", "/world/fused/bones", "/world/truth/joints", "/world/truth/bones",
+                "/world/forecast/joints", "/world/forecast/bones", "/world/drone", "/world/drone/trail",
+                "/world/candidates", "/world/candidates/chosen", "/world/camera", "/world/camera/image",
+                "/world/camera/image/observed", "/world/camera/image/reprojected", "/plots/error_m",
+                "/plots/uncertainty", "/plots/setpoint_speed_m_s", "/plots/mission_state", "/mission"}
+    assert expected <= set(rows), sorted(expected - set(rows))
+    # Every recorded frame is on the frame timeline; one fused skeleton per captured frame.
+    recorded = {m.frame_id for _, m in _messages(mcap_path) if hasattr(m, "frame_id")}
+    assert frames == recorded and len(frames) >= FRAMES
+    assert rows["/world/fused/joints"] == FRAMES == rows["/world/camera/image/reprojected"]
+    assert rows["/plots/error_m"] == FRAMES
+
+
+def _messages(path):
+    from service.recording.reader import read_messages
+
+    return list(read_messages(path))
+
+
+def test_view_says_in_one_line_when_rerun_is_missing(monkeypatch, capsys, tmp_path):
+    import importlib.util
+
+    from activemocap import view_cli
+    from activemocap.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
+    assert main(["view", str(tmp_path / "x.mcap"), "--save", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"activemocap view: error: {view_cli.MISSING_RERUN}"

@@ -33,6 +33,8 @@ def register(subparsers) -> None:
     demo.add_argument("--calibration-s", type=float, default=None, help="calibration orbit, seconds (default mission.calibration_duration_s)")
     demo.add_argument("--seed", type=int, default=None, help="seed of the motion and the noise (default sim.seed)")
     demo.add_argument("--json", metavar="FILE", help="also write the result as JSON ('-' for stdout)")
+    demo.add_argument("--record", metavar="FILE.mcap",
+                      help="also record the flight (every Zenoh key, rendered frames) as MCAP for Foxglove or `activemocap view`")
     demo.set_defaults(func=_demo)
 
 
@@ -80,7 +82,7 @@ def _demo(args) -> int:
 
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
-                       seed=args.seed)
+                       seed=args.seed, record_path=args.record)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     print(f"mission outcome: {out['outcome']}")
@@ -99,6 +101,9 @@ def _demo(args) -> int:
             from flightmodel.params import atomic_write_text
 
             atomic_write_text(args.json, text + "\n")
+            print(f"wrote {args.json}")
+    if out.get("recording"):
+        print(f"wrote {out['recording']}")
     return 0 if out["outcome"] == "completed" else 1
 
 

@@ -40,6 +40,8 @@ class SimSpec:
     gimbal: bool = False
     key_prefix: str = "activemocap/drone1"
     overrides: dict = field(default_factory=dict)
+    render: bool = False
+    """Also publish rendered JPEG frames (``{prefix}/frame``), e.g. for a recording of the demo."""
 
 
 def _child(spec: SimSpec) -> None:
@@ -100,7 +102,8 @@ def _child(spec: SimSpec) -> None:
     world = World(clip, still_s=spec.still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                   noise=ObservationNoise.from_config(cfg.section("observation")),
                   gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
-    bridge = RecordingBridge(session, Keys(spec.key_prefix), world)
+    bridge = RecordingBridge(session, Keys(spec.key_prefix), world, render=spec.render,
+                             jpeg_quality=cfg.get_key("sim.jpeg_quality"))
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
 
     async def main() -> None:

@@ -243,8 +243,13 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
     return cfg, DaemonSettings.from_config(cfg)
 
 
-def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None) -> dict:
-    """The loopback demo; returns the result as a JSON-ready dict."""
+def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
+             record_path=None) -> dict:
+    """The loopback demo; returns the result as a JSON-ready dict.
+
+    ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
+    then renders frames too), as ``activemocap record`` would.
+    """
     from service.daemon.loopback import SimProcess, SimSpec
 
     mav_port, z_port = _free_port(2), _free_port(1)
@@ -254,11 +259,16 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     still_s = settings.mission.calibration_duration_s + 25.0
     spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
                    seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
-                   gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix)
+                   gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
+                   render=record_path is not None)
     holder = {}
     with SimProcess(spec) as sim:
-        result = asyncio.run(run_async(cfg, settings, keep_decisions=True, on_daemon=lambda d: holder.setdefault("d", d),
-                                       policy=policy))
+        recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
+        try:
+            result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
+                                           on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
+        finally:
+            recorded = _stop_recording(recording)
         truth = sim.ground_truth()
     daemon = holder["d"]
     err, n = mean_joint_error(result.decisions, truth)
@@ -280,7 +290,34 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
         "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
         "motion": spec.motion,
         "seed": spec.seed,
+        "recording": recorded,
     }
+
+
+def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
+    """A Zenoh session on the loopback router and a recorder of ``{prefix}/**`` into ``path``."""
+    from service.messages import Keys
+    from service.recording.mcap_file import BackgroundRecorder, McapRecorder
+    from service.recording.zenoh_recorder import ZenohRecorder
+    from service.zenoh_io import open_session
+
+    # A client: the router forwards the daemon's samples to it (a second peer behind the router would not get them).
+    session = open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"], mode="client")
+    keys = Keys(settings.zenoh.key_prefix)
+    return session, ZenohRecorder(session, keys, BackgroundRecorder(McapRecorder(path, keys.prefix)))
+
+
+def _stop_recording(recording) -> str | None:
+    if recording is None:
+        return None
+    from service.zenoh_io import close_quietly
+
+    session, recorder = recording
+    try:
+        path = recorder.close()
+    finally:
+        close_quietly(session)
+    return None if path is None else str(path)
 
 
 def _median_ms(decisions) -> dict[str, float]:

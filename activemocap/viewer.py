@@ -1,0 +1,175 @@
+"""The Rerun view of one flight: every message of a recording (or of a live drone) logged as Rerun entities.
+
+Entity paths (NED world, z down; timelines ``frame`` = the camera frame id and ``flight_time`` =
+seconds since the first message):
+
+* ``world/fused/{joints,bones}``: the fused skeleton (orange); ``world/truth/{joints,bones}``: the
+  simulation's true one (blue); ``world/forecast/{joints,bones}``: the window's forecast frames (violet).
+* ``world/drone`` and ``world/drone/trail``: the vehicle and the path it flew (black).
+* ``world/candidates``: each candidate's predicted path, viridis by predicted uncertainty within the
+  plan (dark = lowest), grey when invalid; ``world/candidates/chosen``: the chosen one's end (red).
+* ``world/camera``: the camera pose; ``world/camera/image``: a pinhole with the frame's image,
+  ``.../observed`` (green) and ``.../reprojected`` (the fused pose projected, orange) 2D joints.
+* ``plots/error_m`` (mean per-joint error against the truth, when there is one),
+  ``plots/uncertainty`` (the chosen candidate's), ``plots/setpoint_speed_m_s``, ``plots/mission_state``
+  (the state's index in :class:`~service.daemon.mission.State`) and ``mission`` (a text log).
+
+:class:`FlightView` does the logging (pure over a Rerun recording stream); ``activemocap view`` feeds it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.camera import project
+from service.daemon.mission import State
+from service.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, MissionMsg, ObservationMsg, PlanMsg, VehicleMsg,
+                              WindowMsg)
+from service.recording import style
+from service.skeleton import BONES
+
+STATE_INDEX = {s.value: i for i, s in enumerate(State)}
+FRAME_TIMELINE = "frame"
+TIME_TIMELINE = "flight_time"
+TRAIL_POINTS = 20000
+"""The trail keeps at most this many vehicle positions (about 17 minutes at 20 Hz)."""
+
+
+def _rgba8(rgba) -> list[int]:
+    return [int(round(255 * c)) for c in rgba]
+
+
+class FlightView:
+    """Logs messages into the Rerun recording ``rec`` (a ``rerun.RecordingStream``)."""
+
+    def __init__(self, rec) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rec
+        self._t0: float | None = None
+        self._trail: list[np.ndarray] = []
+        self._fused: dict[int, np.ndarray] = {}
+        self._truth: dict[int, np.ndarray] = {}
+        self._camera: dict[int, tuple] = {}
+        self._reprojected: set[int] = set()
+        self._intrinsics = None
+        self.frames: set[int] = set()
+        self.logged = 0
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+        for path, name in (("plots/error_m", "mean per-joint error, m"), ("plots/uncertainty", "chosen candidate's uncertainty"),
+                           ("plots/setpoint_speed_m_s", "setpoint speed, m/s"), ("plots/mission_state", "mission state index")):
+            rec.log(path, rr.SeriesLines(names=name), static=True)
+
+    # --- time ------------------------------------------------------------------------------
+    def _time(self, time_s: float, frame_id: int | None = None) -> None:
+        if self._t0 is None:
+            self._t0 = time_s
+        self.rec.reset_time()
+        self.rec.set_time(TIME_TIMELINE, duration=max(0.0, time_s - self._t0))
+        if frame_id is not None:
+            self.rec.set_time(FRAME_TIMELINE, sequence=frame_id)
+            self.frames.add(frame_id)
+
+    # --- pieces ----------------------------------------------------------------------------
+    def _skeleton(self, path: str, joints_m: np.ndarray, rgba) -> None:
+        rr = self.rr
+        joints = np.asarray(joints_m, dtype=float).reshape(-1, 15, 3)
+        colour = _rgba8(rgba)
+        self.rec.log(f"{path}/joints", rr.Points3D(joints.reshape(-1, 3), radii=style.JOINT_RADIUS_M, colors=colour))
+        strips = [pose[list(pair)] for pose in joints for pair in BONES]
+        self.rec.log(f"{path}/bones", rr.LineStrips3D(strips, radii=style.BONE_WIDTH_M / 2, colors=colour))
+
+    def _log_camera(self, frame_id: int, camera, intrinsics) -> None:
+        rr = self.rr
+        self._camera[frame_id] = (camera, intrinsics)
+        self.rec.log("world/camera", rr.Transform3D(translation=camera.position_m, mat3x3=camera.rotation))
+        self.rec.log("world/camera/image", rr.Pinhole(focal_length=intrinsics.focal_px, principal_point=[intrinsics.cx_px, intrinsics.cy_px],
+                                                     resolution=[intrinsics.width_px, intrinsics.height_px],
+                                                     camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.0))
+        self._maybe_reproject(frame_id)
+
+    def _maybe_reproject(self, frame_id: int) -> None:
+        if frame_id in self._reprojected or frame_id not in self._fused or frame_id not in self._camera:
+            return
+        camera, intrinsics = self._camera[frame_id]
+        pixels = project(self._fused[frame_id], camera, intrinsics)
+        self.rec.log("world/camera/image/reprojected", self.rr.Points2D(pixels, radii=4.0, colors=_rgba8(style.REPROJECTED_2D_RGBA)))
+        self._reprojected.add(frame_id)
+
+    def _error(self, frame_id: int) -> None:
+        if frame_id in self._fused and frame_id in self._truth:
+            err = float(np.mean(np.linalg.norm(self._fused[frame_id] - self._truth[frame_id], axis=-1)))
+            self.rec.log("plots/error_m", self.rr.Scalars(err))
+
+    # --- messages --------------------------------------------------------------------------
+    def log(self, key: str, msg) -> None:
+        """Log one message received on ``key`` (its kind is the message's type)."""
+        rr = self.rr
+        frame_id = getattr(msg, "frame_id", None)
+        self._time(float(msg.timestamp_s), frame_id)
+        self.logged += 1
+        if isinstance(msg, FusedPoseMsg):
+            self._fused[frame_id] = np.asarray(msg.joints_m)
+            self._skeleton("world/fused", msg.joints_m, style.FUSED_RGBA)
+            self._error(frame_id)
+            self._maybe_reproject(frame_id)
+        elif isinstance(msg, GroundTruthMsg):
+            self._truth[frame_id] = np.asarray(msg.joints_m)
+            self._skeleton("world/truth", msg.joints_m, style.TRUE_RGBA)
+            self._error(frame_id)
+            if frame_id not in self._camera and self._intrinsics is not None:
+                # No frame or observation carried this frame's camera pose: the simulation's true one.
+                self._log_camera(frame_id, msg.camera, self._intrinsics)
+        elif isinstance(msg, WindowMsg):
+            future = np.asarray(msg.joints_m)[msg.current_index + 1:]
+            if future.size:
+                self._skeleton("world/forecast", future, style.FORECAST_RGBA)
+            else:
+                self.rec.log("world/forecast", rr.Clear(recursive=True))
+            self.rec.log("plots/setpoint_speed_m_s", rr.Scalars(float(np.linalg.norm(msg.velocity_m_s))))
+        elif isinstance(msg, PlanMsg):
+            self._plan(msg)
+        elif isinstance(msg, VehicleMsg):
+            p = np.asarray(msg.position_m, dtype=float)
+            self._trail.append(p)
+            del self._trail[:-TRAIL_POINTS]
+            self.rec.log("world/drone", rr.Points3D([p], radii=0.15, colors=_rgba8(style.DRONE_RGBA), labels=[msg.flight_mode]))
+            if len(self._trail) >= 2:
+                self.rec.log("world/drone/trail", rr.LineStrips3D([np.array(self._trail)], radii=0.02, colors=_rgba8(style.DRONE_RGBA)))
+        elif isinstance(msg, MissionMsg):
+            self.rec.log("plots/mission_state", rr.Scalars(float(STATE_INDEX.get(msg.state, -1))))
+            self.rec.log("mission", rr.TextLog(f"{msg.previous_state or '-'} -> {msg.state}: {msg.reason}", level="INFO"))
+        elif isinstance(msg, FrameMsg):
+            self._intrinsics = msg.intrinsics
+            self.rec.log("world/camera/image", rr.EncodedImage(contents=msg.image, media_type=f"image/{msg.encoding}"))
+            if msg.camera is not None and frame_id not in self._camera:
+                self._log_camera(frame_id, msg.camera, msg.intrinsics)
+        elif isinstance(msg, ObservationMsg):
+            self._intrinsics = msg.intrinsics
+            seen = np.asarray(msg.confidence) > 0
+            kp = np.asarray(msg.keypoints_px)
+            colour = _rgba8(style.OBSERVED_2D_RGBA)
+            self.rec.log("world/camera/image/observed", rr.Points2D(kp[seen], radii=4.0, colors=colour))
+            camera = msg.camera
+            if camera is not None and frame_id not in self._camera:
+                self._log_camera(frame_id, camera, msg.intrinsics)
+
+    def _plan(self, msg: PlanMsg) -> None:
+        rr = self.rr
+        paths = np.asarray(msg.positions_m)
+        if paths.shape[0] == 0 or paths.shape[1] == 0:
+            self.rec.log("world/candidates", rr.Clear(recursive=True))
+            return
+        colours = style.candidate_colours(msg.uncertainty, msg.valid)
+        labels = [f"{n} {u:.3g}" for n, u in zip(msg.candidate_names, msg.uncertainty)]
+        radii = [0.06 if c == msg.chosen_index else 0.02 for c in range(paths.shape[0])]
+        self.rec.log("world/candidates", rr.LineStrips3D(list(paths), radii=radii, colors=(colours * 255).astype(np.uint8),
+                                                          labels=labels))
+        if msg.chosen_index >= 0:
+            self.rec.log("world/candidates/chosen", rr.Points3D([paths[msg.chosen_index, -1]], radii=0.2,
+                                                                colors=_rgba8(style.CHOSEN_RGBA),
+                                                                labels=[f"chosen: {msg.candidate_names[msg.chosen_index]}"]))
+            self.rec.log("plots/uncertainty", rr.Scalars(float(msg.uncertainty[msg.chosen_index])))
+        else:
+            self.rec.log("world/candidates/chosen", rr.Clear(recursive=False))
