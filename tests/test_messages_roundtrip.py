@@ -22,6 +22,7 @@ from service.messages import (
     ObservationMsg,
     PlanMsg,
     VehicleMsg,
+    WindowMsg,
     decode_any,
 )
 from service.observation import Observation
@@ -60,6 +61,7 @@ def _all_messages(rng):
         PlanMsg(9, 5.0, ["a", "b", "c"], rng.normal(size=(3, 4, 3)), np.array([0.3, 1e6, 0.0]),
                 np.array([True, True, False]), 1, "active"),
         PlanMsg(9, 5.0, [], np.zeros((0, 3, 3)), [], [], -1, "active"),
+        WindowMsg(9, 5.0, np.array([4.6, 4.8, 5.0, 5.2]), rng.normal(size=(4, 15, 3)), 2, [1.0, -0.5, 0.0], 0.3),
         VehicleMsg(2.0, [1.0, 2.0, -5.0], [0.1, -0.2, 0.0], -1.0, "OFFBOARD", True),
         MissionMsg(2.0, "capture", "calibrate", "bone lengths estimated"),
         HealthMsg(2.0, "daemon", {"observation.dropped": 3, "observation.malformed": 0}),
@@ -266,3 +268,13 @@ def test_keys():
     for bad in ("", "/x", "x/", "a/*/b", "a/**"):
         with pytest.raises(ValueError, match="key_prefix"):
             Keys(bad)
+
+
+def test_window_message_checks_its_frames():
+    joints = np.zeros((3, 15, 3))
+    with pytest.raises(MessageError, match="activemocap.window.joints_m"):
+        WindowMsg(1, 1.0, [0.0, 0.2], joints, 1, [0.0, 0.0, 0.0], 0.0)
+    with pytest.raises(MessageError, match="activemocap.window.current_index"):
+        WindowMsg(1, 1.0, [0.0, 0.2, 0.4], joints, 3, [0.0, 0.0, 0.0], 0.0)
+    with pytest.raises(MessageError, match="activemocap.window.times_s"):
+        WindowMsg(1, 1.0, [], np.zeros((0, 15, 3)), 0, [0.0, 0.0, 0.0], 0.0)
