@@ -46,12 +46,16 @@ def register(subparsers) -> None:
                         "orbit: the daemon's calibration orbit (flight_experiment.calibration, true)")
     p.add_argument("--jobs", type=int, default=1, help="episodes run at once, one worker process each (default 1)")
     p.add_argument("--no-plots", action="store_true", help="skip the trajectory PNGs")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap, its flight log beside it) "
+                        "to open in Foxglove or `activemocap view`")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=handler)
 
 
 def handler(args) -> int:
     import logging
+    from pathlib import Path
 
     import config
     from activemocap.cli import CliError
@@ -95,10 +99,14 @@ def handler(args) -> int:
 
     try:
         results = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
-                                        on_episode=keep, jobs=args.jobs)
+                                        on_episode=keep, jobs=args.jobs, record_dir=args.record)
     except flight.FlightExperimentError as exc:
         raise CliError(str(exc)) from None
     paths = flight.write_outputs(args.out, results, record, plots=not args.no_plots)
     print(flight.tables_markdown(results, record))
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    for path in paths.values():
+        print(f"wrote {path}")
+    if args.record:
+        for r in results:
+            print(f"wrote {Path(args.record) / (flight.recording_name(r.motion, r.policy, r.seed) + '.mcap')}")
     return 0

@@ -23,8 +23,9 @@ def _result(motion, policy, seed, error):
 def test_tiny_experiment_through_the_daemon_writes_results_tables_and_plots(tmp_path, capsys):
     out = tmp_path / "flight"
     rc = main(["eval", "flight", "--motion", "walk", "--policies", "active,rotation-cw", "--seeds", "1",
-               "--frames", "20", "--out", str(out), "--no-progress"])
+               "--frames", "20", "--out", str(out), "--no-progress", "--record", str(tmp_path / "rec")])
     assert rc == 0
+    printed = capsys.readouterr().out
     doc = json.loads((out / "results.json").read_text())
     assert doc["settings"]["frames"] == 20 and doc["settings"]["past_frames"] == 6 and doc["settings"]["future_frames"] == 3
     assert doc["settings"]["radius_m"] == 7.0 and doc["settings"]["top_speed_m_s"] == 4.0 and doc["settings"]["code_version"]
@@ -58,7 +59,18 @@ def test_tiny_experiment_through_the_daemon_writes_results_tables_and_plots(tmp_
     assert "Ours (Active)" in tables and "Constant rotation (CW)" in tables and "| walk |" in tables
     png = out / "trajectories_walk.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "Ours (Active)" in capsys.readouterr().out
+    # --record: one MCAP per episode, the daemon's messages and the simulation's truth, announced.
+    from mcap.reader import make_reader
+
+    for policy in ("active", "rotation-cw"):
+        path = tmp_path / "rec" / f"walk_{policy}_seed0.mcap"
+        assert f"wrote {path}" in printed
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+        assert counts["activemocap/drone1/fused_pose"] == 20
+        assert counts["activemocap/drone1/ground_truth"] >= 20
+    assert "Ours (Active)" in printed
     assert not list(out.glob("*.tmp*"))
     again = flight.results_from_json(doc)
     assert [(r.policy, r.mean_error_m) for r in again] == [(e["policy"], e["mean_error_m"]) for e in doc["episodes"]]

@@ -267,22 +267,33 @@ def episode_config(cfg, exp: FlightExperimentSettings, policy_name: str, seed: i
         raise FlightExperimentError(f"flight experiment settings: {exc}") from None
 
 
-def run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, cfg=None) -> EpisodeResult:
-    """One episode of ``motion`` with ``policy_name`` and ``seed`` through the daemon's loop in lockstep."""
+def recording_name(motion: str, policy_name: str, seed: int) -> str:
+    """The file stem of an episode's recording: ``{motion}_{policy}_seed{seed}`` (one naming for every command)."""
+    return f"{motion_label(motion)}_{policy_name}_seed{int(seed)}"
+
+
+def run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, cfg=None,
+                record_dir: str | Path | None = None) -> EpisodeResult:
+    """One episode of ``motion`` with ``policy_name`` and ``seed`` through the daemon's loop in lockstep.
+
+    ``record_dir``: the daemon records the episode (``daemon.record_mcap``, with the simulation's
+    truth) into ``record_dir/{recording_name}.mcap``, its flight log beside it.
+    """
     import config as config_mod
 
     cfg = cfg if cfg is not None else config_mod.load()
-    return asyncio.run(_run_episode(motion, policy_name, int(seed), exp, cfg))
+    return asyncio.run(_run_episode(motion, policy_name, int(seed), exp, cfg, record_dir))
 
 
-async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, user_cfg) -> EpisodeResult:
+async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, user_cfg,
+                       record_dir: str | Path | None = None) -> EpisodeResult:
     from service.camera import Intrinsics
     from service.daemon.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs
-    from service.daemon.lockstep import EventClock
+    from service.daemon.lockstep import EventClock, record_capture
     from service.daemon.runner import build_daemon
     from service.daemon.settings import DaemonSettings
-    from service.messages import ObservationMsg
+    from service.messages import Keys, ObservationMsg
     from sim_bridge.lockstep import LockstepSim, lockstep_vehicle
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World
@@ -304,7 +315,12 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
                                                            cost=0.0, num_frames=0, converged=True, iterations=0))
         cfg = episode_config(user_cfg, exp, policy_name, seed, tmp, calibration_file)
+        flight_log_path = Path(tmp) / "flight.csv"
+        if record_dir is not None:
+            cfg = cfg.with_overrides({"daemon.record_mcap": True}, source="flight experiment --record")
+            flight_log_path = Path(record_dir) / f"{recording_name(motion, policy_name, seed)}.csv"
         settings = DaemonSettings.from_config(cfg)
+        keys = Keys(settings.zenoh.key_prefix)
         deferred = _DeferredClip(clip)
         # No gimbal in-process: the daemon models the fixed camera pitch, so the world films with it.
         world = World(deferred, still_s=0.0, intrinsics=Intrinsics.from_config(cfg.section("camera")),
@@ -327,6 +343,8 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         def on_capture(capture) -> None:
             truth[capture.frame_id] = np.asarray(capture.joints_m)
             true_cameras[capture.frame_id] = capture.camera
+            if daemon.recorder is not None:
+                record_capture(daemon.recorder, keys, capture, world)
             if outputs.capturing:
                 drone_track.append(np.asarray(capture.vehicle.position_m, dtype=float))
                 pelvis_track.append(np.asarray(capture.joints_m[PELVIS], dtype=float))
@@ -335,7 +353,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         sim.on_capture(on_capture)
         # The daemon's own policy from daemon.policy and daemon.seed (runner.make_policy), as in a real flight.
         daemon = build_daemon(cfg, settings, link, clock, inputs, outputs, lockstep=True,
-                              flight_log_path=Path(tmp) / "flight.csv", keep_decisions=True)
+                              flight_log_path=flight_log_path, keep_decisions=True)
         try:
             task = asyncio.create_task(daemon.run(), name="daemon")
             await clock.drive(task.done, exp.max_episode_s)
@@ -432,14 +450,15 @@ several times faster single-threaded, above all on a shared machine."""
 
 
 def _episode_job(job):
-    motion, policy, seed, exp, cfg = job
-    return run_episode(motion, policy, seed, exp, cfg)
+    motion, policy, seed, exp, cfg, record_dir = job
+    return run_episode(motion, policy, seed, exp, cfg, record_dir)
 
 
 def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=None, progress: bool = True,
-                   on_episode=None, jobs: int = 1) -> list[EpisodeResult]:
+                   on_episode=None, jobs: int = 1, record_dir: str | Path | None = None) -> list[EpisodeResult]:
     """Every (motion, policy, seed) episode, seed by seed, in ``jobs`` worker processes; ``on_episode(result)``
-    after each (in completion order). Workers are fresh interpreters (spawn) with single-threaded BLAS."""
+    after each (in completion order). Workers are fresh interpreters (spawn) with single-threaded BLAS.
+    ``record_dir``: one MCAP recording per episode there (:func:`run_episode`)."""
     import concurrent.futures
     import multiprocessing
     import os
@@ -461,7 +480,8 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
     try:
         with concurrent.futures.ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool, \
                 tqdm(total=len(order), desc="flight episodes", unit="ep", disable=not progress) as bar:
-            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg)): i for i, (m, p, s) in enumerate(order)}
+            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg, None if record_dir is None else str(record_dir))): i
+                       for i, (m, p, s) in enumerate(order)}
             for fut in concurrent.futures.as_completed(futures):
                 i = futures[fut]
                 try:
