@@ -61,6 +61,8 @@ def register(subparsers) -> None:
     p.add_argument("--jobs", type=int, default=1, help="episodes run in parallel processes (default 1)")
     p.add_argument("--config", default=None, help="a TOML config file over the defaults")
     p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap) to open in Foxglove or `activemocap view`")
     p.set_defaults(func=_teleport)
 
 
@@ -94,17 +96,20 @@ def _teleport(args) -> int:
     clips = [_load_clip(spec, cfg, frames) for spec in (args.motion or ["walk"])]
     seeds = list(range(n_seeds))
     snapshot = int(cfg.get_key("teleport.snapshot_decision"))
-    jobs = [(clip, policy, seed, snapshot if (seed == 0 and policy == "oracle") else None)
+    def record_path(clip, policy, seed):
+        return None if args.record is None else str(Path(args.record) / f"{clip.name}_{policy}_seed{seed}.mcap")
+
+    jobs = [(clip, policy, seed, snapshot if (seed == 0 and policy == "oracle") else None, record_path(clip, policy, seed))
             for clip in clips for policy in policies for seed in seeds]
     episodes = []
     with tqdm(total=len(jobs), desc="teleport episodes", unit="episode") as bar:
         if args.jobs == 1:
-            for clip, policy, seed, snap in jobs:
-                episodes.append(run_episode(clip, policy, seed, settings, snap))
+            for clip, policy, seed, snap, rec in jobs:
+                episodes.append(run_episode(clip, policy, seed, settings, snap, rec))
                 bar.update()
         else:
             with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                futures = [pool.submit(run_episode, clip, policy, seed, settings, snap) for clip, policy, seed, snap in jobs]
+                futures = [pool.submit(run_episode, clip, policy, seed, settings, snap, rec) for clip, policy, seed, snap, rec in jobs]
                 for fut in futures:
                     episodes.append(fut.result())
                     bar.update()
@@ -122,7 +127,11 @@ def _teleport(args) -> int:
     from sim_bridge.experiments.report import markdown_table
 
     print(markdown_table(result))
-    print("wrote " + ", ".join(str(p) for p in written))
+    for path in written:
+        print(f"wrote {path}")
+    for _, _, _, _, rec in jobs:
+        if rec is not None:
+            print(f"wrote {rec}")
     return 0
 
 

@@ -54,7 +54,7 @@ def test_cli_tiny_run_writes_outputs(tmp_path):
 
     out = tmp_path / "tp"
     rc = main(["eval", "teleport", "--motion", "walk", "--frames", "5", "--seeds", "1",
-               "--policies", "active,random", "--out", str(out)])
+               "--policies", "active,random", "--out", str(out), "--record", str(tmp_path / "rec")])
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
     assert {e["policy"] for e in doc["episodes"]} == {"active", "random"}
@@ -64,6 +64,15 @@ def test_cli_tiny_run_writes_outputs(tmp_path):
     assert "Ours (Active)" in table and "Random" in table
     assert (out / "trajectories_00_walk.png").stat().st_size > 1000
     assert not list(out.glob(".*.tmp"))
+    # --record: one MCAP per episode that reads back as the episode's messages.
+    from service.recording.reader import read_messages
+
+    for policy in ("active", "random"):
+        kinds = {}
+        for key, msg in read_messages(tmp_path / "rec" / f"walk_{policy}_seed0.mcap"):
+            kinds[key.rpartition("/")[2]] = kinds.get(key.rpartition("/")[2], 0) + 1
+        assert kinds["observation"] == kinds["ground_truth"] == kinds["fused_pose"] == kinds["vehicle"] == 5
+        assert kinds["plan"] == kinds["window"] == 3
 
 
 def test_cli_rejects_bad_policy(tmp_path, capsys):

@@ -161,8 +161,66 @@ def _middle_error(result, truth: np.ndarray, frame: int) -> float:
     return float(np.mean(np.linalg.norm(result.poses_m[result.middle_index] - truth[clip_frame], axis=-1)))
 
 
-def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: TeleportSettings = TeleportSettings(), snapshot_decision: int | None = None) -> EpisodeResult:
-    """Run one episode of ``policy_name`` on ``clip`` (at its own rate; T >= k + 2 frames)."""
+class EpisodeRecording:
+    """One teleport episode as a flight recording (MCAP, docs/viewer.md): the camera teleported from ring
+    viewpoint to ring viewpoint is the "vehicle"; each decision's ring is the plan (one step per candidate)."""
+
+    def __init__(self, path, policy_name: str) -> None:
+        from service.messages import Keys
+        from service.recording.mcap_file import McapRecorder
+
+        self.keys = Keys()
+        self.policy = policy_name
+        self.recorder = McapRecorder(path, self.keys.prefix, metadata={"experiment": "teleport", "policy": policy_name})
+
+    def frame(self, observation, truth_m: np.ndarray) -> None:
+        from service.messages import GroundTruthMsg, ObservationMsg, VehicleMsg
+
+        cam, t = observation.camera, float(observation.timestamp_s)
+        axis = cam.rotation[:, 2]  # the optical axis in NED
+        yaw, pitch = float(np.arctan2(axis[1], axis[0])), float(np.arctan2(-axis[2], np.hypot(axis[0], axis[1])))
+        k = self.keys
+        self.recorder.write(k.observation, ObservationMsg.from_observation(observation, source="teleport"))
+        self.recorder.write(k.ground_truth, GroundTruthMsg(observation.frame_id, t, truth_m, cam, cam.position_m, yaw, pitch,
+                                                           t, "teleport"))
+        self.recorder.write(k.vehicle, VehicleMsg(t, cam.position_m, np.zeros(3), yaw, "TELEPORT", True))
+
+    def fused(self, frame: int, result) -> None:
+        from service.messages import FusedPoseMsg
+
+        self.recorder.write(self.keys.fused_pose, FusedPoseMsg(frame, float(result.times_s[-1]), result.poses_m[-1]))
+
+    def decision(self, frame: int, time_s: float, ring: Candidates, uncertainty, index: int, window) -> None:
+        from service.messages import PlanMsg, WindowMsg
+
+        valid = np.asarray(ring.valid, dtype=bool)
+        scores = np.zeros(valid.size) if uncertainty is None else np.clip(np.nan_to_num(uncertainty, posinf=1e300), -1e300, 1e300)
+        names = [f"{np.degrees(b) % 360:.0f} deg" for b in ring.bearing_rad]
+        self.recorder.write(self.keys.plan, PlanMsg(frame, time_s, names, np.asarray(ring.positions_m)[:, None, :], scores,
+                                                    valid, index if valid[index] else -1, self.policy))
+        times = np.concatenate([window.past.times_s, window.future_times_s])
+        self.recorder.write(self.keys.window, WindowMsg(frame, time_s, times, window.poses_m, window.num_past - 1, np.zeros(3), 0.0))
+
+    def close(self):
+        return self.recorder.close()
+
+
+def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: TeleportSettings = TeleportSettings(),
+                snapshot_decision: int | None = None, record_path=None) -> EpisodeResult:
+    """Run one episode of ``policy_name`` on ``clip`` (at its own rate; T >= k + 2 frames).
+
+    ``record_path``: also write the episode as an MCAP recording there (:class:`EpisodeRecording`).
+    """
+    recording = EpisodeRecording(record_path, policy_name) if record_path is not None else None
+    try:
+        return _run_episode(clip, policy_name, seed, settings, snapshot_decision, recording)
+    finally:
+        if recording is not None:
+            recording.close()
+
+
+def _run_episode(clip: MotionClip, policy_name: str, seed: int, settings: TeleportSettings, snapshot_decision: int | None,
+                 recording: EpisodeRecording | None) -> EpisodeResult:
     truth = clip.joints_m
     n_frames = truth.shape[0]
     k, m = settings.planner.past_frames, settings.planner.future_frames
@@ -184,11 +242,20 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
         rng = np.random.default_rng([seed, 0, frame] if draw is None else [seed, 2, frame, draw])
         return simulate_observation(truth[frame], camera, settings.intrinsics, settings.noise, rng, float(clip.times_s[frame]), frame)
 
+    def take(frame: int, camera: CameraPose):
+        """The frame actually filmed: fused (and recorded)."""
+        obs = observe(frame, camera)
+        result = fuser.update(obs)
+        if recording is not None:
+            recording.frame(obs, truth[frame])
+            recording.fused(frame, result)
+        return result
+
     camera_positions = np.zeros((n_frames, 3))
     for frame in range(k):
         ring = ring_candidates(truth[frame, PELVIS], settings.radius_m, settings.num_candidates)
         camera_positions[frame] = ring.positions_m[start]
-        fuser.update(observe(frame, ring.cameras[start, 0]))
+        take(frame, ring.cameras[start, 0])
     current_bearing = float(bearings[start])
     errors, frames, chosen, correlations, all_scores, all_errors = [], [], [], [], [], []
     snapshot = None
@@ -233,7 +300,9 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
                     "previous_bearing_rad": current_bearing,
                     "spearman": rho,
                 }
-        result = fuser.update(observe(frame + 1, cams[index, 0]))
+        if recording is not None:
+            recording.decision(frame, float(clip.times_s[frame]), candidates, uncertainty, index, window)
+        result = take(frame + 1, cams[index, 0])
         camera_positions[frame + 1] = ring.positions_m[index]
         current_bearing = float(ring.bearing_rad[index])
         errors.append(_middle_error(result, truth, frame + 1))
