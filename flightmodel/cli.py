@@ -74,6 +74,7 @@ def _fit(args) -> int:
 
         _, test = train_test_horizons(logs, args.block_steps)
         plot_predictions(args.plot, result.params, test, title="held-out 3-step predictions")
+        print(f"wrote {args.plot}")
     fit_meta = {
         "logs": [str(p) for p in args.logs],
         "split": f"alternating {args.block_steps}-step blocks, even train / odd test",
@@ -82,8 +83,10 @@ def _fit(args) -> int:
         "two_stage": result.two_stage.as_dict(),
     }
     save_params(args.out, result.params, fit_meta)
+    print(f"wrote {args.out}")
     if args.json:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -111,8 +114,10 @@ def _eval(args) -> int:
         from flightmodel.plot import plot_predictions
 
         plot_predictions(args.plot, params, Horizons.concatenate([make_horizons(s) for s in logs]), title="3-step predictions")
+        print(f"wrote {args.plot}")
     if args.json:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 

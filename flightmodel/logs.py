@@ -403,6 +403,7 @@ class FlightLogWriter:
             fh.write(header)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; flight logs are meant to be shared
         os.replace(tmp, self.path)
         self._fh = self.path.open("a", encoding="utf-8")
         self._fsync_every = max(1, int(fsync_every))

@@ -148,6 +148,7 @@ def atomic_write_text(path: str | Path, text: str) -> None:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results and parameters are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         try:

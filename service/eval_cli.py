@@ -49,7 +49,7 @@ def register(subparsers) -> None:
     p = add_eval_command(
         subparsers, "teleport",
         help="the teleportation experiment (paper Table 1): policies on an 18-view ring",
-        description="Run the teleportation experiment on motions and write results.json, table.md and plots to --out.",
+        description="Run the teleportation experiment on motions and write results.json, tables.md and plots to --out.",
     )
     p.add_argument("--motion", nargs="+", default=None, metavar="NAME|PATH",
                    help="procedural motions (walk, run_circle, dance, stand) or CMU .amc/.bvh files (default: walk)")

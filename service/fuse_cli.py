@@ -69,6 +69,7 @@ def handler(args: argparse.Namespace) -> int:
             write_json_atomic(args.json, results)
         except OSError as exc:
             raise CliError(f"--json {args.json}: {exc}") from None
+        print(f"wrote {args.json}")
     return 0
 
 

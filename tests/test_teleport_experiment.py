@@ -60,9 +60,9 @@ def test_cli_tiny_run_writes_outputs(tmp_path):
     assert {e["policy"] for e in doc["episodes"]} == {"active", "random"}
     assert all(len(e["frame_errors_m"]) == 3 for e in doc["episodes"])
     assert doc["settings"]["past_frames"] == 2 and doc["settings"]["num_candidates"] == 18
-    table = (out / "table.md").read_text()
+    table = (out / "tables.md").read_text()
     assert "Ours (Active)" in table and "Random" in table
-    assert (out / "trajectories_00_walk.png").stat().st_size > 1000
+    assert (out / "trajectories_walk.png").stat().st_size > 1000
     assert not list(out.glob(".*.tmp"))
     # --record: one MCAP per episode that reads back as the episode's messages.
     from service.recording.reader import read_messages

@@ -107,7 +107,11 @@ def _save_figure(fig, path: Path) -> None:
 
 
 def plot_trajectories(result: ExperimentResult, clip: str, path: Path, seed: int | None = None) -> None:
-    """Top-down (east right, north up) subject and camera trajectories, one panel per policy, for one seed."""
+    """Top-down (east right, north up) subject and camera trajectories, one panel per policy, for one seed.
+
+    The subject's pelvis is the black line; the camera's ring viewpoints are dots coloured by frame
+    (colour bar), joined in order by a thin blue line.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,17 +121,24 @@ def plot_trajectories(result: ExperimentResult, clip: str, path: Path, seed: int
     episodes = [e for e in result.episodes if e.clip == clip and e.seed == seed]
     if not episodes:
         return
-    fig, axes = plt.subplots(1, len(episodes), figsize=(3.6 * len(episodes), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(episodes), figsize=(3.3 * len(episodes) + 1.2, 3.9), squeeze=False, sharey=True,
+                             layout="constrained")
+    sc = None
     for ax, e in zip(axes[0], episodes):
-        ax.plot(e.pelvis_m[:, 1], e.pelvis_m[:, 0], "k-", lw=1.5, label="subject")
-        ax.plot(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], "-", color="tab:blue", lw=0.6, alpha=0.6)
-        ax.scatter(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], c=np.arange(len(e.camera_positions_m)), cmap="viridis", s=8, label="camera")
-        ax.set_title(f"{POLICY_LABELS.get(e.policy, e.policy)}\n{e.mean_error_m:.3f} m")
-        ax.set_aspect("equal")
+        ax.plot(e.pelvis_m[:, 1], e.pelvis_m[:, 0], "k-", lw=1.5, label="subject (true pelvis)")
+        ax.plot(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], "-", color="tab:blue", lw=0.6, alpha=0.6,
+                label="camera path (teleports)")
+        sc = ax.scatter(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], c=np.arange(len(e.camera_positions_m)),
+                        cmap="viridis", s=8, label="camera viewpoint")
+        ax.set_title(f"{POLICY_LABELS.get(e.policy, e.policy)}\n{e.mean_error_m:.3f} m", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-    fig.suptitle(f"{Path(clip).name}, seed {seed}: top-down trajectories (colour = time)")
-    fig.tight_layout()
+        ax.grid(True, lw=0.3)
+    axes[0][0].set_ylabel("north (m)")
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.colorbar(sc, ax=axes[0].tolist(), shrink=0.8, label="frame")
+    fig.suptitle(f"Teleport experiment, {Path(clip).name}, seed {seed}: top-down trajectories "
+                 f"(title: mean middle-frame error)", fontsize=10)
     _save_figure(fig, path)
     plt.close(fig)
 
@@ -143,37 +154,43 @@ def plot_uncertainty_vs_error(snapshot: dict, clip: str, path: Path) -> None:
     subject = np.asarray(snapshot["subject_m"])
     unc = np.asarray(snapshot["uncertainty"], dtype=float)
     err = np.asarray([np.nan if v is None else v for v in snapshot["actual_error_m"]], dtype=float)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
-    for ax, values, title in ((axes[0], unc, "predicted uncertainty"), (axes[1], err, "actual error (m)")):
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 4.4), layout="constrained")
+    for ax, values, title, unit in ((axes[0], unc, "predicted uncertainty", "policy score (lower is better)"),
+                                    (axes[1], err, "actual error", "middle-frame error (m)")):
         ok = np.isfinite(values)
-        sc = ax.scatter(pos[ok, 1], pos[ok, 0], c=values[ok], cmap="coolwarm", s=90)
-        ax.scatter(pos[~ok, 1], pos[~ok, 0], marker="x", color="grey", s=40)
+        sc = ax.scatter(pos[ok, 1], pos[ok, 0], c=values[ok], cmap="coolwarm", s=90, label="candidate")
+        if (~ok).any():
+            ax.scatter(pos[~ok, 1], pos[~ok, 0], marker="x", color="grey", s=40, label="invalid candidate")
         best = int(np.nanargmin(values))
-        ax.scatter(pos[best, 1], pos[best, 0], s=300, facecolors="none", edgecolors="k", lw=2)
-        ax.plot(subject[1], subject[0], "k*", ms=14)
-        fig.colorbar(sc, ax=ax, shrink=0.8)
+        ax.scatter(pos[best, 1], pos[best, 0], s=300, facecolors="none", edgecolors="k", lw=2, label="lowest")
+        ax.plot(subject[1], subject[0], "k*", ms=14, label="subject (forecast pelvis)")
+        fig.colorbar(sc, ax=ax, shrink=0.8, label=unit)
         ax.set_title(title)
         ax.set_aspect("equal")
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
+    axes[0].legend(fontsize=7, loc="best")
     rho = snapshot.get("spearman")
     fig.suptitle(f"{Path(clip).name}, frame {snapshot['frame']}: Spearman {rho:+.2f}" if rho is not None else f"{Path(clip).name}, frame {snapshot['frame']}")
-    fig.tight_layout()
     _save_figure(fig, path)
     plt.close(fig)
 
 
 def write_outputs(result: ExperimentResult, out_dir: Path, settings: dict) -> list[Path]:
-    """results.json, table.md, trajectories_<clip>.png, uncertainty_<clip>.png in ``out_dir``; returns the paths."""
+    """results.json, tables.md, trajectories_<clip>.png, uncertainty_<clip>.png in ``out_dir`` (the flight
+    experiment's names); returns the paths. Two clips of one name get a numeric suffix."""
     out_dir = Path(out_dir)
     written = []
     doc = results_document(result, settings)
     atomic_write_bytes(out_dir / "results.json", (json.dumps(doc, indent=1) + "\n").encode())
     written.append(out_dir / "results.json")
-    atomic_write_bytes(out_dir / "table.md", markdown_table(result).encode())
-    written.append(out_dir / "table.md")
-    for i, clip in enumerate(result.clips):
-        stem = f"{i:02d}_{Path(clip).stem}"
+    atomic_write_bytes(out_dir / "tables.md", markdown_table(result).encode())
+    written.append(out_dir / "tables.md")
+    stems: list[str] = []
+    for clip in result.clips:
+        stem = Path(clip).stem
+        stem = stem if stem not in stems else f"{stem}_{stems.count(stem) + 1}"
+        stems.append(Path(clip).stem)
         p = out_dir / f"trajectories_{stem}.png"
         plot_trajectories(result, clip, p)
         written.append(p)
