@@ -11,10 +11,14 @@ its planner worker (the loopback child is the simulator, not the daemon, and is 
     python benchmarks/loop.py [--frames N] [--calibration orbit|skip] [--no-recording-flight]
 
 Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
-to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs per captured
-frame: the event loop's time in the recorder's ``write`` (enqueueing) and the writer thread's time
-encoding and writing that frame's messages (observation, fused pose, plan, window, and the vehicle,
-health and mission messages of the frame period), the sum's p99, and the file's size per minute.
+to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs the daemon's
+process per captured frame: the event loop's wall time in the recorder's ``write`` (enqueueing) and
+the sender thread's CPU time (``time.thread_time``: the GIL time it can take from the loop; its wall
+time too, inflated by waiting for the CPU on a loaded machine) turning that frame's messages
+(observation, fused pose, plan, window, and the vehicle, health and mission messages of the frame
+period) into samples for the recording process, their sum's p99; the recording process's own CPU
+per frame (it decodes, derives the Foxglove channels, compresses: a share of a core, not of the
+daemon's GIL); and the file's size per minute.
 
 Targets: p99 latency under 50 ms; memory under 600 MB; recording under 2 ms p99 per frame.
 """
@@ -43,6 +47,15 @@ def _rss_bytes(pid: int) -> int:
     return 0
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
@@ -60,18 +73,19 @@ def _free_port(kind) -> int:
 
 
 class RecorderTimer:
-    """Times the recorder's calls per captured frame: on the event loop (enqueue) and on the writer thread."""
+    """Times the recorder's calls per captured frame: on the event loop (enqueue) and on the sender thread."""
 
     def __init__(self) -> None:
         import threading
 
-        from service.recording.mcap_file import BackgroundRecorder, McapRecorder
+        from service.recording.process import ProcessRecorder
 
         self.enqueue_s: list[tuple[float, float]] = []
         self.write_s: list[tuple[float, float]] = []
+        self.write_wall_s: list[tuple[float, float]] = []
         self._lock = threading.Lock()
         timer = self
-        real_enqueue, real_write = BackgroundRecorder.write, McapRecorder.write
+        real_enqueue, real_send = ProcessRecorder.write, ProcessRecorder._send_one
 
         def enqueue(self, key, msg):
             t0 = time.perf_counter()
@@ -79,12 +93,14 @@ class RecorderTimer:
             timer.enqueue_s.append((float(msg.timestamp_s), time.perf_counter() - t0))
 
         def write(self, key, msg):
-            t0 = time.perf_counter()
-            real_write(self, key, msg)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            real_send(self, key, msg)
+            c1, t1 = time.thread_time(), time.perf_counter()
             with timer._lock:
-                timer.write_s.append((float(msg.timestamp_s), time.perf_counter() - t0))
+                timer.write_s.append((float(msg.timestamp_s), c1 - c0))
+                timer.write_wall_s.append((float(msg.timestamp_s), t1 - t0))
 
-        BackgroundRecorder.write, McapRecorder.write = enqueue, write
+        ProcessRecorder.write, ProcessRecorder._send_one = enqueue, write
 
     def per_frame_ms(self, frame_times_s) -> dict:
         """p50/p99/max of the loop's and the writer's milliseconds per frame period (each message to the last frame at or before it)."""
@@ -103,9 +119,10 @@ class RecorderTimer:
             return out * 1e3
 
         with self._lock:
-            loop, writer = per_frame(self.enqueue_s), per_frame(self.write_s)
+            loop, writer, writer_wall = per_frame(self.enqueue_s), per_frame(self.write_s), per_frame(self.write_wall_s)
         stats = lambda v: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}  # noqa: E731
-        return {"event_loop_ms_per_frame": stats(loop), "writer_thread_ms_per_frame": stats(writer),
+        return {"event_loop_ms_per_frame": stats(loop), "sender_thread_cpu_ms_per_frame": stats(writer),
+                "sender_thread_wall_ms_per_frame": stats(writer_wall),
                 "total_ms_per_frame": stats(loop + writer), "frames": int(edges.size)}
 
 
@@ -161,6 +178,9 @@ def flight_report(args, record: bool) -> dict:
                 pids = [os.getpid()] + [c for c in _children(os.getpid())
                                         if "service.daemon.loopback" not in Path(f"/proc/{c}/cmdline").read_text(errors="ignore")]
                 peak["rss"] = max(peak["rss"], sum(_rss_bytes(p) for p in pids))
+                rec = getattr(holder.get("d"), "recorder", None)
+                if rec is not None and rec.pid is not None:
+                    peak["recorder_cpu_s"] = max(peak.get("recorder_cpu_s", 0.0), _cpu_seconds(rec.pid))
                 await asyncio.sleep(0.5)
 
         sampler = asyncio.create_task(sample_memory())
@@ -194,7 +214,9 @@ def flight_report(args, record: bool) -> dict:
         recording = {**timer.per_frame_ms([d.timestamp_s for d in result.decisions]),
                      "file_bytes": path.stat().st_size, "messages": stats.message_count, "minutes": minutes,
                      "mb_per_minute": path.stat().st_size / 2**20 / minutes if minutes > 0 else None,
-                     "failed_writes": daemon.recorder.failed if daemon.recorder is not None else None}
+                     "failed_writes": daemon.recorder.failed if daemon.recorder is not None else None,
+                     "recording_process_cpu_ms_per_frame_mean": 1e3 * peak.get("recorder_cpu_s", 0.0) / max(1, len(result.decisions)),
+                     "recording_process_note": "the whole process's CPU (start-up imports included, sampled every 0.5 s) over the captured frames"}
     return {
         "frames_captured": result.frames_captured,
         "outcome": result.outcome,

@@ -247,10 +247,15 @@ class _JsonMessage:
     VERSION: ClassVar[int]
 
     def encode(self) -> bytes:
-        """UTF-8 JSON with "schema" and "version" first."""
-        body = {"schema": self.SCHEMA, "version": self.VERSION}
-        body.update(self._to_json())
-        return _dump_json(body, self.SCHEMA)
+        """UTF-8 JSON with "schema" and "version" first (encoded once: a message is immutable, and the
+        daemon both publishes and records what it sends)."""
+        out = self.__dict__.get("_encoded")
+        if out is None:
+            body = {"schema": self.SCHEMA, "version": self.VERSION}
+            body.update(self._to_json())
+            out = _dump_json(body, self.SCHEMA)
+            object.__setattr__(self, "_encoded", out)
+        return out
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview | str):

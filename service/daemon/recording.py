@@ -2,9 +2,9 @@
 
 :class:`RecordingInputs` records every observation the daemon takes in, :class:`RecordingOutputs`
 every message it publishes, each on its Zenoh key, through a
-:class:`~service.recording.mcap_file.BackgroundRecorder` (the loop only enqueues; the writer
-thread encodes and compresses). The file sits next to the flight log: ``flight_X.csv`` ->
-``flight_X.mcap``.
+:class:`~service.recording.process.ProcessRecorder` (the loop only enqueues; a child process
+decodes, derives the Foxglove channels and compresses). The file sits next to the flight log:
+``flight_X.csv`` -> ``flight_X.mcap``.
 """
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ from service.messages import Keys
 
 
 def open_flight_recorder(flight_log_path: Path, keys: Keys):
-    """A background MCAP recorder for the flight whose log is ``flight_log_path`` (same name, ``.mcap``)."""
-    from service.recording.mcap_file import BackgroundRecorder, McapRecorder
+    """An MCAP recorder (in its own process) for the flight whose log is ``flight_log_path`` (same name, ``.mcap``)."""
+    from service.recording.process import ProcessRecorder
 
     path = Path(flight_log_path).with_suffix(".mcap")
-    return BackgroundRecorder(McapRecorder(path, keys.prefix, metadata={"flight_log": str(flight_log_path)}))
+    return ProcessRecorder(path, keys.prefix, metadata={"flight_log": str(flight_log_path)})
 
 
 class RecordingInputs:

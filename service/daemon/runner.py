@@ -297,14 +297,14 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
 def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
     """A Zenoh session on the loopback router and a recorder of ``{prefix}/**`` into ``path``."""
     from service.messages import Keys
-    from service.recording.mcap_file import BackgroundRecorder, McapRecorder
+    from service.recording.process import ProcessRecorder
     from service.recording.zenoh_recorder import ZenohRecorder
     from service.zenoh_io import open_session
 
     # A client: the router forwards the daemon's samples to it (a second peer behind the router would not get them).
     session = open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"], mode="client")
     keys = Keys(settings.zenoh.key_prefix)
-    return session, ZenohRecorder(session, keys, BackgroundRecorder(McapRecorder(path, keys.prefix)))
+    return session, ZenohRecorder(session, keys, ProcessRecorder(path, keys.prefix))  # frames decode off the daemon's process
 
 
 def _stop_recording(recording) -> str | None:

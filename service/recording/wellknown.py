@@ -34,8 +34,9 @@ DISPLAY_FRAME = "enu"
 CAMERA_FRAME = "camera"
 TRUE_CAMERA_FRAME = "camera_true"
 DRONE_FRAME = "drone"
-# Prefixes of the entity ids in the scene updates, one per layer.
 _LIFETIME_S = 1.0
+_IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+_BONE_INDICES = [int(i) for pair in BONES for i in pair]
 
 
 def stamp(time_s: float) -> fm.Timestamp:
@@ -100,13 +101,13 @@ def _pose(time_s: float, position_m, rotation) -> fm.PoseInFrame:
 
 def skeleton_entity(time_s: float, entity_id: str, joints_m: np.ndarray, rgba, lifetime_s: float = _LIFETIME_S) -> fm.SceneEntity:
     """One skeleton: a sphere per joint and a line list of the bones, in the world frame."""
-    joints = np.asarray(joints_m, dtype=float)
+    joints = np.asarray(joints_m, dtype=float).tolist()
     size = _vector((2 * style.JOINT_RADIUS_M,) * 3)
-    identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
-    spheres = [fm.SpherePrimitive(pose=fm.Pose(position=_vector(j), orientation=identity), size=size, color=_colour(rgba))
-               for j in joints]
+    colour = _colour(rgba)
+    spheres = [fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=_IDENTITY), size=size,
+                                  color=colour) for x, y, z in joints]
     bones = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=style.BONE_WIDTH_M,
-                             points=[_point(joints[i]) for pair in BONES for i in pair], color=_colour(rgba))
+                             points=[fm.Point3(x=x, y=y, z=z) for x, y, z in joints], indices=_BONE_INDICES, color=colour)
     return fm.SceneEntity(timestamp=stamp(time_s), frame_id=WORLD_FRAME, id=entity_id,
                           lifetime=fm.Duration(sec=int(lifetime_s), nsec=int((lifetime_s % 1) * 1e9)),
                           spheres=spheres, lines=[bones])
@@ -116,7 +117,7 @@ def candidates_entity(msg: PlanMsg) -> fm.SceneEntity:
     """Each candidate's predicted path coloured by uncertainty; the chosen one thicker with a red end marker."""
     colours = style.candidate_colours(msg.uncertainty, msg.valid)
     lines, spheres, texts = [], [], []
-    identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+    identity = _IDENTITY
     for c, path in enumerate(np.asarray(msg.positions_m)):
         if path.shape[0] == 0:
             continue

@@ -1,4 +1,4 @@
-"""The thin Zenoh layer of the recorder: every sample on ``{prefix}/**`` into a :class:`BackgroundRecorder`.
+"""The thin Zenoh layer of the recorder: every sample on ``{prefix}/**`` into a background or process recorder.
 
 Unlike the daemon's newest-only inputs, a recording keeps every sample: Zenoh's handler thread
 copies the bytes into the recorder's queue and returns; the writer thread decodes and writes.
@@ -10,13 +10,14 @@ import threading
 from collections import Counter
 
 from service.messages import Keys
-from service.recording.mcap_file import BackgroundRecorder
 
 
 class ZenohRecorder:
     """Records every sample under ``keys.all`` from ``session`` until :meth:`close` (which finishes the file)."""
 
-    def __init__(self, session, keys: Keys, recorder: BackgroundRecorder) -> None:
+    def __init__(self, session, keys: Keys, recorder) -> None:
+        """``recorder``: a :class:`~service.recording.mcap_file.BackgroundRecorder` or
+        :class:`~service.recording.process.ProcessRecorder` (anything with ``write_sample`` and ``close``)."""
         self.keys = keys
         self.recorder = recorder
         self.received: Counter[str] = Counter()
