@@ -43,29 +43,39 @@ def run_view(args: argparse.Namespace) -> int:
 
     from activemocap.viewer import FlightView
 
-    source = args.recording if args.recording is not None else ", ".join(args.zenoh)
-    rec = rr.RecordingStream("activemocap", recording_id=None)
-    if args.save:
-        from pathlib import Path
+    import os
+    from pathlib import Path
 
+    source = args.recording if args.recording is not None else ", ".join(args.zenoh)
+    if args.recording is not None and not Path(args.recording).is_file():
+        raise CliError(f"{args.recording}: no such file")
+    rec = rr.RecordingStream("activemocap", recording_id=None)
+    partial = None
+    if args.save:
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
-        rec.save(args.save)
+        partial = f"{args.save}.part"
+        rec.save(partial)
     else:
         try:
             rec.spawn()
         except Exception as exc:  # noqa: BLE001 - no display, no viewer binary
             raise CliError(f"cannot start the Rerun viewer ({exc}); on a headless machine use --save FILE.rrd") from None
     view = FlightView(rec)
-    if args.recording is not None:
-        _replay(args.recording, view)
-    else:
-        _live(args, view)
-    rec.flush()
+    try:
+        if args.recording is not None:
+            _replay(args.recording, view)
+        else:
+            _live(args, view)
+        rec.flush()
+    except BaseException:
+        if partial is not None:
+            rec.disconnect()
+            Path(partial).unlink(missing_ok=True)
+        raise
     if args.save:
         rec.disconnect()
-        import os
-
-        os.chmod(args.save, 0o644)
+        os.chmod(partial, 0o644)
+        os.replace(partial, args.save)
         print(f"activemocap view: {view.logged} messages, {len(view.frames)} frames from {source}")
         print(f"wrote {args.save}")
     return 0
@@ -73,16 +83,15 @@ def run_view(args: argparse.Namespace) -> int:
 
 def _replay(path: str, view) -> None:
     from activemocap.cli import CliError
-    from service.messages import MessageError
-    from service.recording.reader import read_messages
+    from service.recording.reader import RecordingError, read_messages
 
     try:
         for key, msg in read_messages(path):
             view.log(key, msg)
-    except FileNotFoundError:
-        raise CliError(f"{path}: no such file") from None
-    except (MessageError, ValueError, OSError) as exc:
-        raise CliError(f"{path}: not a readable recording ({exc})") from None
+    except RecordingError as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"{path}: {exc}") from None
 
 
 def _live(args, view) -> None:

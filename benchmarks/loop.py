@@ -12,11 +12,13 @@ its planner worker (the loopback child is the simulator, not the daemon, and is 
 
 Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
 to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs the daemon's
-process per captured frame: the event loop's wall time in the recorder's ``write`` (enqueueing) and
-the sender thread's CPU time (``time.thread_time``: the GIL time it can take from the loop; its wall
-time too, inflated by waiting for the CPU on a loaded machine) turning that frame's messages
+process per captured frame: the event loop's CPU time in the recorder's ``write`` (enqueueing) and
+the sender thread's CPU time (``time.thread_time``; the most GIL time it can take from the loop)
+turning that frame's messages
 (observation, fused pose, plan, window, and the vehicle, health and mission messages of the frame
-period) into samples for the recording process, their sum's p99; the recording process's own CPU
+period) into samples for the recording process, and their sum (``total_cpu_ms_per_frame``, the
+figure held to 2 ms at the p99). Wall times are given too: on a loaded machine they measure the
+scheduler more than the recorder (a thread that waits for a core). Then the recording process's own CPU
 per frame (it decodes, derives the Foxglove channels, compresses: a share of a core, not of the
 daemon's GIL); and the file's size per minute.
 
@@ -81,6 +83,7 @@ class RecorderTimer:
         from service.recording.process import ProcessRecorder
 
         self.enqueue_s: list[tuple[float, float]] = []
+        self.enqueue_wall_s: list[tuple[float, float]] = []
         self.write_s: list[tuple[float, float]] = []
         self.write_wall_s: list[tuple[float, float]] = []
         self._lock = threading.Lock()
@@ -88,9 +91,11 @@ class RecorderTimer:
         real_enqueue, real_send = ProcessRecorder.write, ProcessRecorder._send_one
 
         def enqueue(self, key, msg):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             real_enqueue(self, key, msg)
-            timer.enqueue_s.append((float(msg.timestamp_s), time.perf_counter() - t0))
+            c1, t1 = time.thread_time(), time.perf_counter()
+            timer.enqueue_s.append((float(msg.timestamp_s), c1 - c0))
+            timer.enqueue_wall_s.append((float(msg.timestamp_s), t1 - t0))
 
         def write(self, key, msg):
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -119,11 +124,13 @@ class RecorderTimer:
             return out * 1e3
 
         with self._lock:
-            loop, writer, writer_wall = per_frame(self.enqueue_s), per_frame(self.write_s), per_frame(self.write_wall_s)
+            loop, writer = per_frame(self.enqueue_s), per_frame(self.write_s)
+            loop_wall, writer_wall = per_frame(self.enqueue_wall_s), per_frame(self.write_wall_s)
         stats = lambda v: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}  # noqa: E731
-        return {"event_loop_ms_per_frame": stats(loop), "sender_thread_cpu_ms_per_frame": stats(writer),
-                "sender_thread_wall_ms_per_frame": stats(writer_wall),
-                "total_ms_per_frame": stats(loop + writer), "frames": int(edges.size)}
+        return {"event_loop_cpu_ms_per_frame": stats(loop), "sender_thread_cpu_ms_per_frame": stats(writer),
+                "total_cpu_ms_per_frame": stats(loop + writer),
+                "event_loop_wall_ms_per_frame": stats(loop_wall), "sender_thread_wall_ms_per_frame": stats(writer_wall),
+                "frames": int(edges.size)}
 
 
 def main() -> None:
@@ -138,7 +145,7 @@ def main() -> None:
         flights["with_recording"] = flight_report(args, record=True)
         a, b = (flights[k]["latency_ms"]["p99"] for k in ("without_recording", "with_recording"))
         flights["latency_p99_difference_ms"] = None if a is None or b is None else b - a
-    flights["targets"] = {"latency_p99_ms": 50.0, "memory_mb": 600.0, "recording_total_ms_per_frame_p99": 2.0}
+    flights["targets"] = {"latency_p99_ms": 50.0, "memory_mb": 600.0, "recording_total_cpu_ms_per_frame_p99": 2.0}
     print(json.dumps(flights, indent=2))
 
 

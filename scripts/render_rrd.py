@@ -124,13 +124,23 @@ def render(path: str, out: str, frame: int | None = None) -> int:
 
         pixels = cv2.imdecode(np.frombuffer(bytes(bytearray(img["blob"][0])), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
         axi.imshow(pixels)
-    for entity, label, colour in (("/world/camera/image/observed", "observed 2D joints", "tab:green"),
-                                  ("/world/camera/image/reprojected", "fused pose reprojected", "tab:orange")):
+    shown = []
+    for entity, label, style in (("/world/camera/image/reprojected", "fused pose reprojected", dict(marker="x", s=40, color="tab:orange")),
+                                 ("/world/camera/image/observed", "observed 2D joints", dict(marker="o", s=40, facecolors="none",
+                                                                                            edgecolors="tab:green", linewidths=1.5))):
         r = _at_frame(ents.get(entity), frame, "positions")
         if r is not None:
             p = np.asarray(r["positions"], dtype=float).reshape(-1, 2)
-            axi.scatter(p[:, 0], p[:, 1], s=14, color=colour, label=label)
-    axi.set_title("camera image (pinhole)")
+            axi.scatter(p[:, 0], p[:, 1], label=label, **style)
+            shown.append(p)
+    if shown:  # crop around the subject: at 7 m it fills a small part of the 1024 x 576 image
+        p = np.concatenate(shown)
+        (u0, v0), (u1, v1) = p.min(axis=0), p.max(axis=0)
+        half = max(u1 - u0, v1 - v0) * 0.5 + 40
+        cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
+        axi.set_xlim(cu - 1.6 * half, cu + 1.6 * half)
+        axi.set_ylim(cv + half, cv - half)
+    axi.set_title("camera image (pinhole), cropped around the subject")
     axi.legend(fontsize=7, loc="lower right")
     axi.set_xticks([])
     axi.set_yticks([])

@@ -239,3 +239,17 @@ def test_view_says_in_one_line_when_rerun_is_missing(monkeypatch, capsys, tmp_pa
     assert main(["view", str(tmp_path / "x.mcap"), "--save", str(tmp_path / "x.rrd")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"activemocap view: error: {view_cli.MISSING_RERUN}"
+
+
+@pytest.mark.optional
+def test_view_of_a_file_that_is_not_a_recording_is_one_line_and_leaves_no_rrd(tmp_path, capsys):
+    pytest.importorskip("rerun")
+    from activemocap.cli import main
+
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    out = tmp_path / "bad.rrd"
+    assert main(["view", str(bad), "--save", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "not a readable MCAP file" in err[0]
+    assert not list(tmp_path.glob("bad.rrd*"))

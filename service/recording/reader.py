@@ -10,11 +10,16 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from service.messages import MESSAGE_TYPES, FrameMsg, MessageError
 
 COMPRESSED_IMAGE = "foxglove.CompressedImage"
+
+
+class RecordingError(ValueError):
+    """A file is not a readable recording (not MCAP, truncated, or a message in it is malformed); names the file."""
 
 
 def _varint(data: bytes, i: int) -> tuple[int, int]:
@@ -55,7 +60,19 @@ def compressed_image_data(data: bytes) -> bytes:
 
 
 def read_messages(path: str | Path) -> Iterator[tuple[str, object]]:
-    """Every message of the recording at ``path`` as ``(key, message)``, in log-time order."""
+    """Every message of the recording at ``path`` as ``(key, message)``, in log-time order.
+
+    Raises :class:`RecordingError` naming the file (and the topic) for anything unreadable.
+    """
+    try:
+        yield from _read(path)
+    except McapError as exc:
+        raise RecordingError(f"{path}: not a readable MCAP file ({exc})") from None
+    except MessageError as exc:
+        raise RecordingError(f"{path}: {exc}") from None
+
+
+def _read(path: str | Path) -> Iterator[tuple[str, object]]:
     pending_images: dict[tuple[str, int], bytes] = {}
     pending_meta: dict[tuple[str, int], bytes] = {}
     with open(path, "rb") as f:
