@@ -253,3 +253,53 @@ def test_view_of_a_file_that_is_not_a_recording_is_one_line_and_leaves_no_rrd(tm
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(bad) in err[0] and "not a readable MCAP file" in err[0]
     assert not list(tmp_path.glob("bad.rrd*"))
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.optional
+def test_view_watches_a_live_drone_over_zenoh(tmp_path, tcp_port):
+    """``activemocap view --zenoh`` against the bridge on real Zenoh: every frame on the timeline, saved as .rrd."""
+    pytest.importorskip("rerun")
+    import signal
+    import subprocess
+    import sys
+
+    from conftest_bridge import small_world
+    from service.zenoh_io import close_quietly, open_session
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.lockstep import HoverVehicle
+
+    endpoint = f"tcp/127.0.0.1:{tcp_port}"
+    keys = Keys("test/live")
+    out = tmp_path / "live.rrd"
+    session = open_session(listen=[endpoint], mode="router")
+    bridge = Bridge(session, keys, small_world(still_s=0.5, rate_hz=10.0), render=True, jpeg_quality=70)
+    proc = subprocess.Popen([sys.executable, "-m", "activemocap", "view", "--zenoh", endpoint, "--key-prefix", keys.prefix,
+                             "--save", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        async def main():
+            for _ in range(3000):
+                if bridge.has_subscribers() or proc.poll() is not None:
+                    break
+                await asyncio.sleep(0.01)
+            assert proc.poll() is None, proc.stdout.read()
+            return await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=10.0, max_frames=8)
+
+        counters = asyncio.run(main())
+        import time
+
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        bridge.close()
+        close_quietly(session)
+    assert proc.returncode == 0 and f"wrote {out}" in text, text
+    rows, frames = read_rrd(out)
+    assert counters.frames == 8 and len(frames) == 8
+    for entity in ("/world/truth/joints", "/world/camera/image/observed", "/world/camera"):
+        assert rows[entity] == 8, (entity, rows)
+    assert rows["/world/camera/image"] >= 8  # the image and the pinhole
