@@ -169,9 +169,10 @@ def plot_uncertainty_vs_error(snapshot: dict, clip: str, path: Path) -> None:
         ax.set_aspect("equal")
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
-    axes[0].legend(fontsize=7, loc="best")
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=4, fontsize=8)
     rho = snapshot.get("spearman")
-    fig.suptitle(f"{Path(clip).name}, frame {snapshot['frame']}: Spearman {rho:+.2f}" if rho is not None else f"{Path(clip).name}, frame {snapshot['frame']}")
+    title = f"Teleport experiment, {Path(clip).name}: the ring of candidates at frame {snapshot['frame']}"
+    fig.suptitle(title + (f" (Spearman of uncertainty and error {rho:+.2f})" if rho is not None else ""), fontsize=10)
     _save_figure(fig, path)
     plt.close(fig)
 
