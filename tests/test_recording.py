@@ -303,3 +303,23 @@ def test_view_watches_a_live_drone_over_zenoh(tmp_path, tcp_port):
     for entity in ("/world/truth/joints", "/world/camera/image/observed", "/world/camera"):
         assert rows[entity] == 8, (entity, rows)
     assert rows["/world/camera/image"] >= 8  # the image and the pinhole
+
+
+def test_generated_schemas_accept_every_message_and_reject_what_the_decoder_rejects():
+    """The JSON schema of each message class, generated from its fields, agrees with its decoder on samples."""
+    from test_messages_roundtrip import _all_messages
+
+    from service.messages import FrameMsg
+
+    seen = set()
+    for msg in _all_messages(np.random.default_rng(3)):
+        validator = jsonschema.Draft202012Validator(message_schema(type(msg)))
+        obj = json.loads(msg.to_sample()[1] if isinstance(msg, FrameMsg) else msg.encode())
+        validator.validate(obj)
+        seen.add(msg.SCHEMA)
+        for bad in ({**obj, "extra": 1}, {k: v for k, v in obj.items() if k != "timestamp_s"},
+                    {**obj, "timestamp_s": "now"}, {**obj, "version": obj["version"] + 1}):
+            assert not validator.is_valid(bad)
+    assert seen == set(MESSAGE_TYPES)
+    shape = message_schema(MESSAGE_TYPES["activemocap.fused_pose"])["properties"]["joints_m"]
+    assert shape["minItems"] == shape["maxItems"] == 15 and shape["items"]["minItems"] == 3
