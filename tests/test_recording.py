@@ -323,3 +323,32 @@ def test_generated_schemas_accept_every_message_and_reject_what_the_decoder_reje
     assert seen == set(MESSAGE_TYPES)
     shape = message_schema(MESSAGE_TYPES["activemocap.fused_pose"])["properties"]["joints_m"]
     assert shape["minItems"] == shape["maxItems"] == 15 and shape["items"]["minItems"] == 3
+
+
+def test_process_recorder_counts_what_it_cannot_record_and_never_raises(tmp_path):
+    """Malformed samples are counted by the recording process; a dead one is counted by the sender, not raised."""
+    import time
+
+    from service.messages import MissionMsg
+    from service.recording.process import ProcessRecorder
+
+    keys = Keys("test/proc")
+    rec = ProcessRecorder(tmp_path / "ok.mcap", keys.prefix)
+    rec.write(keys.mission, MissionMsg(1.0, "capturing", "calibrating", "test"))
+    rec.write_sample(keys.health, b"{not json")
+    assert rec.close() == tmp_path / "ok.mcap"
+    assert (rec.written, rec.malformed, rec.failed) == (2, 1, 0)  # the mission message and its tf_static
+    topics = read_back(tmp_path / "ok.mcap")
+    assert len(topics[keys.mission][2]) == 1 and keys.health not in topics
+
+    dead = ProcessRecorder(tmp_path / "dead.mcap", keys.prefix)
+    dead._proc.kill()
+    dead._proc.join()
+    for i in range(3):
+        dead.write(keys.mission, MissionMsg(float(i), "capturing"))
+    for _ in range(200):
+        if dead.failed:
+            break
+        time.sleep(0.01)
+    assert dead.close(timeout_s=1.0) is None
+    assert dead.failed >= 1
