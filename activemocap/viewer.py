@@ -31,8 +31,18 @@ from service.skeleton import BONES
 STATE_INDEX = {s.value: i for i, s in enumerate(State)}
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "flight_time"
-TRAIL_POINTS = 20000
-"""The trail keeps at most this many vehicle positions (about 17 minutes at 20 Hz)."""
+TRAIL_POINTS = 1000
+"""The trail keeps the last this many vehicle positions (about 17 minutes at the default 1 Hz): each
+update logs the whole strip, so a longer one would make a long flight's .rrd grow quadratically."""
+KEEP_FRAMES = 200
+"""Per-frame state (fused pose, truth, camera) is kept for the latest this many frames: enough to pair
+messages of one frame that arrive apart, bounded for a live view that runs for hours."""
+
+
+def _remember(table: dict, frame_id: int, value) -> None:
+    table[frame_id] = value
+    while len(table) > KEEP_FRAMES:
+        table.pop(next(iter(table)))
 
 
 def _rgba8(rgba) -> list[int]:
@@ -52,7 +62,7 @@ class FlightView:
         self._fused: dict[int, np.ndarray] = {}
         self._truth: dict[int, np.ndarray] = {}
         self._camera: dict[int, tuple] = {}
-        self._reprojected: set[int] = set()
+        self._reprojected: dict[int, bool] = {}
         self._intrinsics = None
         self.frames: set[int] = set()
         self.logged = 0
@@ -82,7 +92,7 @@ class FlightView:
 
     def _log_camera(self, frame_id: int, camera, intrinsics) -> None:
         rr = self.rr
-        self._camera[frame_id] = (camera, intrinsics)
+        _remember(self._camera, frame_id, (camera, intrinsics))
         self.rec.log("world/camera", rr.Transform3D(translation=camera.position_m, mat3x3=camera.rotation))
         self.rec.log("world/camera/image", rr.Pinhole(focal_length=intrinsics.focal_px, principal_point=[intrinsics.cx_px, intrinsics.cy_px],
                                                      resolution=[intrinsics.width_px, intrinsics.height_px],
@@ -95,7 +105,7 @@ class FlightView:
         camera, intrinsics = self._camera[frame_id]
         pixels = project(self._fused[frame_id], camera, intrinsics)
         self.rec.log("world/camera/image/reprojected", self.rr.Points2D(pixels, radii=4.0, colors=_rgba8(style.REPROJECTED_2D_RGBA)))
-        self._reprojected.add(frame_id)
+        _remember(self._reprojected, frame_id, True)
 
     def _error(self, frame_id: int) -> None:
         if frame_id in self._fused and frame_id in self._truth:
@@ -110,12 +120,12 @@ class FlightView:
         self._time(float(msg.timestamp_s), frame_id)
         self.logged += 1
         if isinstance(msg, FusedPoseMsg):
-            self._fused[frame_id] = np.asarray(msg.joints_m)
+            _remember(self._fused, frame_id, np.asarray(msg.joints_m))
             self._skeleton("world/fused", msg.joints_m, style.FUSED_RGBA)
             self._error(frame_id)
             self._maybe_reproject(frame_id)
         elif isinstance(msg, GroundTruthMsg):
-            self._truth[frame_id] = np.asarray(msg.joints_m)
+            _remember(self._truth, frame_id, np.asarray(msg.joints_m))
             self._skeleton("world/truth", msg.joints_m, style.TRUE_RGBA)
             self._error(frame_id)
             if frame_id not in self._camera and self._intrinsics is not None:

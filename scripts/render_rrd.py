@@ -115,7 +115,7 @@ def render(path: str, out: str, frame: int | None = None) -> int:
     ax3.set_title(f"world (NED drawn z-up) at frame {frame}")
     ax3.legend(fontsize=7, loc="upper left")
     sm = plt.cm.ScalarMappable(cmap="viridis")
-    fig.colorbar(sm, ax=ax3, shrink=0.4, location="bottom", label="candidate's predicted uncertainty, ranked in the plan (0 = lowest)")
+    fig.colorbar(sm, ax=ax3, shrink=0.4, location="bottom", label="candidate's predicted uncertainty, scaled within the plan (0 = lowest, 1 = highest)")
 
     axi = fig.add_subplot(grid[:2, 1])
     img = _at_frame(ents.get("/world/camera/image"), frame, "blob")

@@ -1,7 +1,7 @@
 """How a flight looks, shared by the MCAP recorder's Foxglove scene and the Rerun viewer: colours, sizes.
 
 Colours are RGBA in [0, 1]. Candidates are coloured by their predicted uncertainty on a viridis
-ramp, ranked within one plan (dark purple = lowest, the policy's favourite; yellow = highest);
+ramp, scaled between the plan's lowest (dark purple) and highest (yellow) valid candidate;
 invalid candidates are grey.
 """
 
