@@ -41,7 +41,7 @@ def run_view(args: argparse.Namespace) -> int:
         raise CliError(MISSING_RERUN)
     import rerun as rr
 
-    from activemocap.viewer import FlightView
+    from activemocap.viewer import FlightView, blueprint
 
     import os
     from pathlib import Path
@@ -60,6 +60,7 @@ def run_view(args: argparse.Namespace) -> int:
             rec.spawn()
         except Exception as exc:  # noqa: BLE001 - no display, no viewer binary
             raise CliError(f"cannot start the Rerun viewer ({exc}); on a headless machine use --save FILE.rrd") from None
+    rec.send_blueprint(blueprint())
     view = FlightView(rec)
     try:
         if args.recording is not None:

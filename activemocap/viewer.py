@@ -45,6 +45,28 @@ def _remember(table: dict, frame_id: int, value) -> None:
         table.pop(next(iter(table)))
 
 
+def blueprint():
+    """The view's layout: the 3D world left; the camera image, the time series and the mission log right."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="world (NED)"),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="/world/camera/image", name="camera"),
+                rrb.Horizontal(rrb.TimeSeriesView(origin="/plots/error_m", name="error (m)"),
+                               rrb.TimeSeriesView(origin="/plots/uncertainty", name="uncertainty")),
+                rrb.Horizontal(rrb.TimeSeriesView(origin="/plots/setpoint_speed_m_s", name="setpoint speed (m/s)"),
+                               rrb.TimeSeriesView(origin="/plots/mission_state", name="mission state")),
+                rrb.TextLogView(origin="/mission", name="mission"),
+                row_shares=[3, 2, 2, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
 def _rgba8(rgba) -> list[int]:
     return [int(round(255 * c)) for c in rgba]
 
