@@ -130,10 +130,11 @@ def settings_height() -> int:
     return int(config.load().get_key("camera.height_px"))
 
 
-@pytest.mark.network
-@pytest.mark.slow
-def test_record_command_keeps_every_sample_of_the_bridge_over_zenoh(tmp_path, tcp_port):
-    """``activemocap record`` against the simulation bridge on real Zenoh: every published sample recorded."""
+def bridge_to_command(tcp_port: int, keys: Keys, frames: int, argv: list[str]):
+    """The simulation bridge (rendering, 10 Hz) on a loopback Zenoh router, ``activemocap ARGV --zenoh ... --key-prefix ...``
+    in a subprocess; once it is subscribed, ``frames`` frames and a health message, then SIGINT.
+    Returns (the bridge's counters, the command's exit status, its output)."""
+    import signal
     import subprocess
     import sys
     import time
@@ -144,12 +145,10 @@ def test_record_command_keeps_every_sample_of_the_bridge_over_zenoh(tmp_path, tc
     from sim_bridge.lockstep import HoverVehicle
 
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
-    keys = Keys("test/zrec")
-    out = tmp_path / "zenoh.mcap"
     session = open_session(listen=[endpoint], mode="router")
     bridge = Bridge(session, keys, small_world(still_s=0.5, rate_hz=10.0), render=True, jpeg_quality=70)
-    proc = subprocess.Popen([sys.executable, "-m", "activemocap", "record", "--zenoh", endpoint, "--key-prefix", keys.prefix,
-                             "--out", str(out), "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "activemocap", *argv, "--zenoh", endpoint, "--key-prefix", keys.prefix],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         async def main():
             for _ in range(3000):
@@ -157,20 +156,30 @@ def test_record_command_keeps_every_sample_of_the_bridge_over_zenoh(tmp_path, tc
                     break
                 await asyncio.sleep(0.01)
             assert proc.poll() is None, proc.stdout.read()
-            counters = await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=10.0, max_frames=12)
+            counters = await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=10.0, max_frames=frames)
             bridge.publish_health(time.time(), force=True)
             return counters
 
         counters = asyncio.run(main())
         time.sleep(1.0)  # the last samples cross the loopback
-        proc.send_signal(__import__("signal").SIGINT)
+        proc.send_signal(signal.SIGINT)
         text, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
         bridge.close()
         close_quietly(session)
-    assert proc.returncode == 0, text
+    return counters, proc.returncode, text
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_record_command_keeps_every_sample_of_the_bridge_over_zenoh(tmp_path, tcp_port):
+    """``activemocap record`` against the simulation bridge on real Zenoh: every published sample recorded."""
+    keys = Keys("test/zrec")
+    out = tmp_path / "zenoh.mcap"
+    counters, returncode, text = bridge_to_command(tcp_port, keys, 12, ["record", "--out", str(out), "--duration", "60"])
+    assert returncode == 0, text
     assert f"wrote {out}" in text
     topics = read_back(out)
     check_every_record(topics)
@@ -261,43 +270,10 @@ def test_view_of_a_file_that_is_not_a_recording_is_one_line_and_leaves_no_rrd(tm
 def test_view_watches_a_live_drone_over_zenoh(tmp_path, tcp_port):
     """``activemocap view --zenoh`` against the bridge on real Zenoh: every frame on the timeline, saved as .rrd."""
     pytest.importorskip("rerun")
-    import signal
-    import subprocess
-    import sys
-
-    from conftest_bridge import small_world
-    from service.zenoh_io import close_quietly, open_session
-    from sim_bridge.bridge import Bridge
-    from sim_bridge.lockstep import HoverVehicle
-
-    endpoint = f"tcp/127.0.0.1:{tcp_port}"
     keys = Keys("test/live")
     out = tmp_path / "live.rrd"
-    session = open_session(listen=[endpoint], mode="router")
-    bridge = Bridge(session, keys, small_world(still_s=0.5, rate_hz=10.0), render=True, jpeg_quality=70)
-    proc = subprocess.Popen([sys.executable, "-m", "activemocap", "view", "--zenoh", endpoint, "--key-prefix", keys.prefix,
-                             "--save", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        async def main():
-            for _ in range(3000):
-                if bridge.has_subscribers() or proc.poll() is not None:
-                    break
-                await asyncio.sleep(0.01)
-            assert proc.poll() is None, proc.stdout.read()
-            return await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=10.0, max_frames=8)
-
-        counters = asyncio.run(main())
-        import time
-
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        text, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        bridge.close()
-        close_quietly(session)
-    assert proc.returncode == 0 and f"wrote {out}" in text, text
+    counters, returncode, text = bridge_to_command(tcp_port, keys, 8, ["view", "--save", str(out)])
+    assert returncode == 0 and f"wrote {out}" in text, text
     rows, frames = read_rrd(out)
     assert counters.frames == 8 and len(frames) == 8
     for entity in ("/world/truth/joints", "/world/camera/image/observed", "/world/camera"):
