@@ -8,9 +8,21 @@ to the worker process, fusion + forecast + candidates + scoring + policy (also r
 ``pipeline_ms_in_worker``), and the send of the new setpoint (at once, not at the next tick). Memory: resident set of the daemon process plus
 its planner worker (the loopback child is the simulator, not the daemon, and is excluded).
 
-    python benchmarks/loop.py [--frames N] [--calibration orbit|skip]
+    python benchmarks/loop.py [--frames N] [--calibration orbit|skip] [--no-recording-flight]
 
-Targets: p99 latency under 50 ms; memory under 600 MB.
+Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
+to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs the daemon's
+process per captured frame: the event loop's CPU time in the recorder's ``write`` (enqueueing) and
+the sender thread's CPU time (``time.thread_time``; the most GIL time it can take from the loop)
+turning that frame's messages
+(observation, fused pose, plan, window, and the vehicle, health and mission messages of the frame
+period) into samples for the recording process, and their sum (``total_cpu_ms_per_frame``, the
+figure held to 2 ms at the p99). Wall times are given too: on a loaded machine they measure the
+scheduler more than the recorder (a thread that waits for a core). Then the recording process's own CPU
+per frame (it decodes, derives the Foxglove channels, compresses: a share of a core, not of the
+daemon's GIL); and the file's size per minute.
+
+Targets: p99 latency under 50 ms; memory under 600 MB; recording under 2 ms p99 per frame.
 """
 
 from __future__ import annotations
@@ -37,6 +49,15 @@ def _rss_bytes(pid: int) -> int:
     return 0
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
@@ -53,13 +74,83 @@ def _free_port(kind) -> int:
         return s.getsockname()[1]
 
 
+class RecorderTimer:
+    """Times the recorder's calls per captured frame: on the event loop (enqueue) and on the sender thread."""
+
+    def __init__(self) -> None:
+        import threading
+
+        from service.recording.process import ProcessRecorder
+
+        self.enqueue_s: list[tuple[float, float]] = []
+        self.enqueue_wall_s: list[tuple[float, float]] = []
+        self.write_s: list[tuple[float, float]] = []
+        self.write_wall_s: list[tuple[float, float]] = []
+        self._lock = threading.Lock()
+        timer = self
+        real_enqueue, real_send = ProcessRecorder.write, ProcessRecorder._send_one
+
+        def enqueue(self, key, msg):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            real_enqueue(self, key, msg)
+            c1, t1 = time.thread_time(), time.perf_counter()
+            timer.enqueue_s.append((float(msg.timestamp_s), c1 - c0))
+            timer.enqueue_wall_s.append((float(msg.timestamp_s), t1 - t0))
+
+        def write(self, key, msg):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            real_send(self, key, msg)
+            c1, t1 = time.thread_time(), time.perf_counter()
+            with timer._lock:
+                timer.write_s.append((float(msg.timestamp_s), c1 - c0))
+                timer.write_wall_s.append((float(msg.timestamp_s), t1 - t0))
+
+        ProcessRecorder.write, ProcessRecorder._send_one = enqueue, write
+
+    def per_frame_ms(self, frame_times_s) -> dict:
+        """p50/p99/max of the loop's and the writer's milliseconds per frame period (each message to the last frame at or before it)."""
+        import numpy as np
+
+        edges = np.sort(np.asarray(frame_times_s, dtype=float))
+        if edges.size == 0:
+            return {}
+
+        def per_frame(samples):
+            out = np.zeros(edges.size)
+            for t, dt in samples:
+                i = np.searchsorted(edges, t, side="right") - 1
+                if 0 <= i < edges.size:
+                    out[i] += dt
+            return out * 1e3
+
+        with self._lock:
+            loop, writer = per_frame(self.enqueue_s), per_frame(self.write_s)
+            loop_wall, writer_wall = per_frame(self.enqueue_wall_s), per_frame(self.write_wall_s)
+        stats = lambda v: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}  # noqa: E731
+        return {"event_loop_cpu_ms_per_frame": stats(loop), "sender_thread_cpu_ms_per_frame": stats(writer),
+                "total_cpu_ms_per_frame": stats(loop + writer),
+                "event_loop_wall_ms_per_frame": stats(loop_wall), "sender_thread_wall_ms_per_frame": stats(writer_wall),
+                "frames": int(edges.size)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--calibration", default="skip", choices=("orbit", "skip"))
+    parser.add_argument("--no-recording-flight", action="store_true", help="fly once, without daemon.record_mcap")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    flights = {"without_recording": flight_report(args, record=False)}
+    if not args.no_recording_flight:
+        flights["with_recording"] = flight_report(args, record=True)
+        a, b = (flights[k]["latency_ms"]["p99"] for k in ("without_recording", "with_recording"))
+        flights["latency_p99_difference_ms"] = None if a is None or b is None else b - a
+    flights["targets"] = {"latency_p99_ms": 50.0, "memory_mb": 600.0, "recording_total_cpu_ms_per_frame_p99": 2.0}
+    print(json.dumps(flights, indent=2))
 
+
+def flight_report(args, record: bool) -> dict:
+    """One real-time loopback flight; its latency, memory and (with ``record``) recording figures."""
     import numpy as np
 
     import config
@@ -73,8 +164,9 @@ def main() -> None:
     cfg = config.load(overrides={
         "vehicle.connection_url": f"udpin://127.0.0.1:{mav}", "zenoh.connect": [f"tcp/127.0.0.1:{zen}"],
         "daemon.flight_log_dir": logs, "mission.capture_frames": args.frames, "mission.calibration": args.calibration,
-        "mission.calibration_duration_s": 5.0,
+        "mission.calibration_duration_s": 5.0, "daemon.record_mcap": record,
     })
+    timer = RecorderTimer() if record else None
     settings = DaemonSettings.from_config(cfg)
     holder, peak = {}, {"rss": 0}
     gc_pauses_ms, gc_start = [], [0.0]
@@ -93,6 +185,9 @@ def main() -> None:
                 pids = [os.getpid()] + [c for c in _children(os.getpid())
                                         if "service.daemon.loopback" not in Path(f"/proc/{c}/cmdline").read_text(errors="ignore")]
                 peak["rss"] = max(peak["rss"], sum(_rss_bytes(p) for p in pids))
+                rec = getattr(holder.get("d"), "recorder", None)
+                if rec is not None and rec.pid is not None:
+                    peak["recorder_cpu_s"] = max(peak.get("recorder_cpu_s", 0.0), _cpu_seconds(rec.pid))
                 await asyncio.sleep(0.5)
 
         sampler = asyncio.create_task(sample_memory())
@@ -114,7 +209,22 @@ def main() -> None:
     capture_gc = [(g, ms) for g, ms, at in gc_pauses_ms if received and received[0] <= at <= received[-1] + 1.0]
     breakdown = {name: {"p50": float(np.percentile(v * 1e3, 50)), "p99": float(np.percentile(v * 1e3, 99)),
                         "max": float(v.max() * 1e3)} for name, v in daemon.latency_breakdown_s().items() if v.size}
-    print(json.dumps({
+    gc.callbacks.remove(on_gc)
+    recording = None
+    if record:
+        path = Path(daemon.flight_log_path).with_suffix(".mcap")
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            stats = make_reader(f).get_summary().statistics
+        minutes = (stats.message_end_time - stats.message_start_time) / 60e9
+        recording = {**timer.per_frame_ms([d.timestamp_s for d in result.decisions]),
+                     "file_bytes": path.stat().st_size, "messages": stats.message_count, "minutes": minutes,
+                     "mb_per_minute": path.stat().st_size / 2**20 / minutes if minutes > 0 else None,
+                     "failed_writes": daemon.recorder.failed if daemon.recorder is not None else None,
+                     "recording_process_cpu_ms_per_frame_mean": 1e3 * peak.get("recorder_cpu_s", 0.0) / max(1, len(result.decisions)),
+                     "recording_process_note": "the whole process's CPU (start-up imports included, sampled every 0.5 s) over the captured frames"}
+    return {
         "frames_captured": result.frames_captured,
         "outcome": result.outcome,
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
@@ -134,8 +244,8 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         "load_average_at_start_1min": load_at_start,
-        "targets": {"latency_p99_ms": 50.0, "memory_mb": 600.0},
-    }, indent=2))
+        "recording": recording,
+    }
 
 
 if __name__ == "__main__":
