@@ -36,6 +36,8 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "fusion.reconstruction_weights.bone": (0.0, 1e6),
     "fusion.reconstruction_weights.ground": (0.0, 1e6),
     "fusion.reconstruction_weights.ground_huber_m": (1e-4, 10.0),
+    "fusion.reconstruction_weights.projection_huber_px": (0.0, 1e4),
+    "fusion.reconstruction_weights.lift_huber_m": (0.0, 10.0),
     "fusion.ground.ground_d_m": (-1e4, 1e4),
     "fusion.ground.ankle_height_m": (0.0, 0.5),
     "fusion.decision_weights.projection": (0.0, 1e6),

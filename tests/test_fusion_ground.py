@@ -171,3 +171,74 @@ def test_ground_contact_keeps_the_depth_bounded_over_a_two_minute_episode():
     assert ground.max() < 0.35
     assert np.mean(ground[-150:]) < 0.1 and np.mean(ground[-150:]) < 1.5 * np.mean(ground[:150]) + 0.02
     assert np.mean(ground) < 0.6 * np.mean(plain)
+
+
+ROBUST = EnergyWeights(projection_huber_px=6.0, lift_huber_m=0.1, ground=0.5, ground_huber_m=0.05)
+
+
+def _outlier_window(scene, rng):
+    """The ground window with two joints' 2D detections and one joint's lift far off (beyond the thresholds)."""
+    data, poses = _window(scene, rng)
+    kp = np.array(data.keypoints_px)
+    kp[0, 4] += (40.0, -25.0)
+    kp[2, 9] += (-30.0, 10.0)
+    lift = np.array(data.lift_world_m)
+    lift[1, 7] += (0.4, -0.2, 0.1)
+    return data.replace(keypoints_px=kp, lift_world_m=lift), poses
+
+
+def test_robust_terms_match_autograd_finite_differences_and_their_dense_jacobian(scene):
+    data, poses = _outlier_window(scene, np.random.default_rng(6))
+    e = energy(poses, data, ROBUST)
+    x = torch.tensor(poses, requires_grad=True)
+    e_t = energy_torch(x, data, ROBUST)
+    e_t.backward()
+    assert e_t.item() == pytest.approx(e, rel=1e-12)
+    g = gradient(poses, data, ROBUST)
+    np.testing.assert_allclose(g, x.grad.numpy(), rtol=1e-10, atol=1e-14)
+    g_fd = _fd(lambda p: np.array(energy(p, data, ROBUST)), poses).reshape(g.shape)
+    np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-9)
+    r, jac = residuals_and_jacobian(poses, data, ROBUST)
+    assert r @ r == pytest.approx(e, rel=1e-12)
+    jac_fd = _fd(lambda p: residuals_and_jacobian(p, data, ROBUST)[0], poses)
+    np.testing.assert_allclose(jac, jac_fd, atol=1e-7 * max(1.0, np.abs(jac).max()))
+    plain = EnergyWeights(ground=0.5, ground_huber_m=0.05)
+    assert e < energy(poses, data, plain)  # the outliers cost less than their squares
+
+
+def test_one_bad_joint_does_not_drag_the_frame():
+    """A 2D detection 60 px off on one wrist in every other frame: with the Huber terms the other
+    joints stay where the clean fusion puts them; with squares the whole pose is pulled."""
+    joints, _, obs = orbit_scene("walk", num_frames=20, seed=2)
+    bones = bone_lengths(joints[0])
+    from service.observation import Observation
+
+    bad = []
+    for i, o in enumerate(obs):
+        kp = np.array(o.keypoints_px)
+        if i % 2 == 0:
+            kp[4] += (60.0, 0.0)
+        bad.append(Observation(timestamp_s=o.timestamp_s, keypoints_px=kp, confidence=o.confidence, lift_m=o.lift_m,
+                               camera=o.camera, intrinsics=o.intrinsics, lift_confidence=o.lift_confidence, frame_id=o.frame_id))
+
+    def errors(weights, observations):
+        fuser = PoseFuser(bones, FuserSettings(weights=weights, ground=GroundSettings(ankle_height_m=0.08)))
+        out = []
+        for i, o in enumerate(observations):
+            r = fuser.update(o)
+            others = np.delete(np.arange(15), 4)
+            out.append(np.mean(np.linalg.norm(r.current_pose_m[others] - joints[i, others], axis=-1)))
+        return np.array(out[5:])
+
+    base = EnergyWeights(ground=0.3, smoothness=0.01)
+    robust = base.replace(projection_huber_px=10.0, lift_huber_m=0.25)
+    clean = errors(robust, obs)
+    assert np.mean(errors(robust, bad)) < np.mean(clean) + 0.01
+    assert np.mean(errors(base, bad)) > np.mean(errors(robust, bad)) + 0.005
+
+
+def test_the_decision_energy_refuses_robust_terms():
+    from service.planning.uncertainty import UncertaintySettings
+
+    with pytest.raises(ValueError, match="robust"):
+        UncertaintySettings(weights=EnergyWeights(projection_huber_px=10.0))

@@ -28,6 +28,9 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
   ``EnergyWeights.ground_huber_m`` (quadratic below it, linear above: a jump or a step up
   pulls with a bounded force). The ray of a foot on a known plane fixes the subject's depth
   along the camera ray, which the other terms leave to the calibrated size (docs/fusion.md).
+* Robust terms: with ``EnergyWeights.projection_huber_px`` / ``lift_huber_m`` > 0 each joint's
+  squared projection / lift residual ``|r|^2`` becomes Huber's loss of its length ``|r|`` (the
+  solver uses its IRLS weights), so a joint the detector got badly wrong pulls with a bounded force.
 * Rates: ``D`` acts on frames, so the smoothness residuals are scaled by
   ``(REFERENCE_FRAME_INTERVAL_S / dt)^(order - 1/2)`` (``dt`` the window's frame interval): the
   squared term is then the discretised integral of the squared velocity (order 1) or acceleration
@@ -79,7 +82,8 @@ class EnergyWeights:
     """Weights of the terms (dimensionless multipliers of pixels^2 / metres^2) and the normalisation.
 
     ``ground`` (default 0: off) weighs the ground-contact term, ``ground_huber_m`` its Huber
-    threshold, metres.
+    threshold, metres. ``projection_huber_px`` / ``lift_huber_m`` (0: quadratic) give each joint's
+    projection / lift residual a Huber loss on its length, so one bad joint does not drag a frame.
     """
 
     projection: float = 1e-4
@@ -90,6 +94,13 @@ class EnergyWeights:
     smoothness_order: int = 2
     ground: float = 0.0
     ground_huber_m: float = 0.1
+    projection_huber_px: float = 0.0
+    lift_huber_m: float = 0.0
+
+    @property
+    def robust(self) -> bool:
+        """Whether the projection or the lift term has a Huber loss (a threshold > 0)."""
+        return self.projection_huber_px > 0 or self.lift_huber_m > 0
 
     def __post_init__(self) -> None:
         for name in ("projection", "lift", "smoothness", "bone", "ground"):
@@ -98,6 +109,10 @@ class EnergyWeights:
                 raise ValueError(f"energy weights: {name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(self.ground_huber_m) or self.ground_huber_m <= 0:
             raise ValueError(f"energy weights: ground_huber_m must be finite and > 0, got {self.ground_huber_m!r}")
+        for name in ("projection_huber_px", "lift_huber_m"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"energy weights: {name} must be finite and >= 0 (0 = quadratic), got {v!r}")
         if self.smoothness_order not in (1, 2):
             raise ValueError(f"energy weights: smoothness_order must be 1 or 2, got {self.smoothness_order!r}")
         if self.normalisation not in NORMALISATIONS:
@@ -115,6 +130,8 @@ class EnergyWeights:
             normalisation=normalisation,
             ground=float(weights.get("ground", 0.0)),
             ground_huber_m=float(weights.get("ground_huber_m", 0.1)),
+            projection_huber_px=float(weights.get("projection_huber_px", 0.0)),
+            lift_huber_m=float(weights.get("lift_huber_m", 0.0)),
         )
 
     def replace(self, **changes) -> "EnergyWeights":
@@ -161,6 +178,15 @@ def ground_contact_residual(poses: np.ndarray, data: WindowData) -> tuple[np.nda
     d = poses[:, ANKLES, 2]
     lower = np.argmax(d, axis=1)
     return lower, d[np.arange(poses.shape[0]), lower] - data.contact_d_m
+
+
+def joint_huber(residual: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber's loss of the length of each joint's residual (..., k) as ``(rho (...), w (...))``
+    (:func:`huber` of the length); a threshold of 0 is the plain squared length with w = 1."""
+    sq = np.einsum("...k,...k->...", residual, residual)
+    if threshold <= 0:
+        return sq, np.ones_like(sq)
+    return huber(np.sqrt(sq), threshold)
 
 
 def huber(residual: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -249,9 +275,9 @@ def energy_terms(poses_m, data: WindowData, weights: EnergyWeights) -> EnergyTer
     poses = check_poses(poses_m, data.num_frames)
     s = term_scales(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
     rp = project(poses, data.camera, data.intrinsics) - data.keypoints_px
-    e_p = s.projection * float(np.sum(data.confidence * np.sum(rp * rp, axis=-1)))
+    e_p = s.projection * float(np.sum(data.confidence * joint_huber(rp, weights.projection_huber_px)[0]))
     rl = (poses - poses[:, PELVIS : PELVIS + 1, :]) - data.lift_world_m
-    e_l = s.lift * float(np.sum(data.lift_confidence * np.sum(rl * rl, axis=-1)))
+    e_l = s.lift * float(np.sum(data.lift_confidence * joint_huber(rl, weights.lift_huber_m)[0]))
     d_x, const = smoothness_operator(data, weights.smoothness_order)
     r_s = d_x @ poses.reshape(data.num_frames, FRAME_VARS) + const
     e_s = s.smoothness * float(np.sum(r_s * r_s))
@@ -273,26 +299,50 @@ ROWS_PER_FRAME = NUM_JOINTS * 2 + NUM_JOINTS * 3 + NUM_BONES
 """Residual rows of one frame's own terms (89): projection (15*2), lift (15*3), bone (14)."""
 
 
-def frame_residuals_and_jacobians(poses: np.ndarray, data: WindowData, scales: TermScales) -> tuple[np.ndarray, np.ndarray]:
+def _robust_rows(residual: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint ``(s (F, 15), m (F, 15, k, k))`` turning residual rows r (F, 15, k) into ``s r`` with
+    ``|s r|^2 = rho(|r|)`` (Huber of the length, :func:`joint_huber`) and Jacobian ``s J + m J``
+    (``m = (ds/d|r|) r r^T / |r|``); s = 1, m = 0 inside the threshold or with threshold 0."""
+    k = residual.shape[-1]
+    if threshold <= 0:
+        return np.ones(residual.shape[:-1]), np.zeros(residual.shape[:-1] + (k, k))
+    norm = np.sqrt(np.einsum("...k,...k->...", residual, residual))
+    outside = norm > threshold
+    n = np.where(outside, norm, 1.0)
+    root = np.sqrt(np.where(outside, 2.0 * threshold * n - threshold * threshold, 1.0))
+    scale = np.where(outside, root / n, 1.0)
+    ds = np.where(outside, (threshold * threshold - threshold * n) / (n * n * root), 0.0)
+    mix = (ds / n)[..., None, None] * residual[..., :, None] * residual[..., None, :]
+    return scale, mix
+
+
+def frame_residuals_and_jacobians(poses: np.ndarray, data: WindowData, scales: TermScales,
+                                  projection_huber_px: float = 0.0, lift_huber_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame residuals (F, 89) and Jacobians (F, 89, 45) of the projection, lift and bone terms.
 
     Row order within a frame: projection (joint, u/v), lift (joint, x/y/z), bone. Each frame's
-    rows depend on that frame's variables only; smoothness is handled separately.
+    rows depend on that frame's variables only; smoothness is handled separately. With a Huber
+    threshold a joint's rows are scaled so that their squared length is the Huber loss (:func:`_robust_rows`).
     """
     n_frames = poses.shape[0]
     joints = np.arange(NUM_JOINTS)
     eye = np.eye(3)
 
     wp = np.sqrt(scales.projection * data.confidence)  # (F, 15)
-    rp = wp[..., None] * (project(poses, data.camera, data.intrinsics) - data.keypoints_px)
-    a = wp[..., None, None] * projection_jacobian(poses, data.camera, data.intrinsics)  # (F, 15, 2, 3)
+    raw_p = project(poses, data.camera, data.intrinsics) - data.keypoints_px
+    scale_p, mix_p = _robust_rows(raw_p, projection_huber_px)
+    rp = (wp * scale_p)[..., None] * raw_p
+    a = projection_jacobian(poses, data.camera, data.intrinsics)  # (F, 15, 2, 3)
+    a = wp[..., None, None] * (scale_p[..., None, None] * a + mix_p @ a)
     jp = np.zeros((n_frames, NUM_JOINTS, 2, NUM_JOINTS, 3))
     jp[:, joints, :, joints, :] = np.swapaxes(a, 0, 1)
 
     wl = np.sqrt(scales.lift * data.lift_confidence)  # (F, 15)
-    rl = wl[..., None] * ((poses - poses[:, PELVIS : PELVIS + 1, :]) - data.lift_world_m)
+    raw_l = (poses - poses[:, PELVIS : PELVIS + 1, :]) - data.lift_world_m
+    scale_l, mix_l = _robust_rows(raw_l, lift_huber_m)
+    rl = (wl * scale_l)[..., None] * raw_l
     jl = np.zeros((n_frames, NUM_JOINTS, 3, NUM_JOINTS, 3))
-    block = wl[..., None, None] * eye  # (F, 15, 3, 3)
+    block = wl[..., None, None] * (scale_l[..., None, None] * eye + mix_l)  # (F, 15, 3, 3)
     jl[:, joints, :, joints, :] += np.swapaxes(block, 0, 1)
     jl[:, :, :, PELVIS, :] -= block
 
@@ -326,7 +376,7 @@ def residuals_and_jacobian(poses_m, data: WindowData, weights: EnergyWeights) ->
     poses = check_poses(poses_m, data.num_frames)
     n = poses.shape[0]
     s = term_scales(weights, n, data.num_anchor_frames, data.frame_interval_s)
-    r_f, j_f = frame_residuals_and_jacobians(poses, data, s)
+    r_f, j_f = frame_residuals_and_jacobians(poses, data, s, weights.projection_huber_px, weights.lift_huber_m)
     jac_f = np.zeros((n, ROWS_PER_FRAME, n, FRAME_VARS))
     jac_f[np.arange(n), :, np.arange(n), :] = j_f
     d_x, const = smoothness_operator(data, weights.smoothness_order)
@@ -469,6 +519,8 @@ class EnergyPoint:
     bone_vectors: np.ndarray  # (F, 14, 3)
     bone_length: np.ndarray  # (F, 14) the eps-regularised length
     ground: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (lower ankle, residual, Huber weight), each (F,); None: term off
+    projection_irls: np.ndarray | None = None  # (F, 15) Huber weights of the projection residuals; None: quadratic
+    lift_irls: np.ndarray | None = None  # (F, 15) Huber weights of the lift residuals; None: quadratic
 
 
 class WindowEnergy:
@@ -488,6 +540,8 @@ class WindowEnergy:
         self.bandwidth = weights.smoothness_order
         self._ground_w = s.ground * data.contact_weight if s.ground > 0 and np.any(data.contact_weight > 0) else None  # (F,)
         self._ground_huber_m = weights.ground_huber_m
+        self._projection_huber_px = weights.projection_huber_px
+        self._lift_huber_m = weights.lift_huber_m
         self._rotation = data.camera.rotation  # (F, 3, 3): p_cam = rel @ R
         self._position = data.camera.position_m[:, None, :]  # (F, 1, 3)
         self._focal = float(data.intrinsics.focal_px)
@@ -517,9 +571,20 @@ class WindowEnergy:
         rs = self._diff @ poses.reshape(self.num_frames, FRAME_VARS) + self._diff_const
         d = poses[:, BONES[:, 0], :] - poses[:, BONES[:, 1], :]
         length = np.sqrt(np.einsum("fbk,fbk->fb", d, d) + BONE_EPS_M2)
+        irls_p = irls_l = None
+        if self._projection_huber_px > 0:
+            rho_p, irls_p = joint_huber(rp, self._projection_huber_px)
+            cost_p = float(np.einsum("fj,fj->", self._proj_w, rho_p))
+        else:
+            cost_p = float(np.einsum("fj,fjk,fjk->", self._proj_w, rp, rp))
+        if self._lift_huber_m > 0:
+            rho_l, irls_l = joint_huber(rl, self._lift_huber_m)
+            cost_l = float(np.einsum("fj,fj->", self._lift_w, rho_l))
+        else:
+            cost_l = float(np.einsum("fj,fjk,fjk->", self._lift_w, rl, rl))
         cost = (
-            float(np.einsum("fj,fjk,fjk->", self._proj_w, rp, rp))
-            + float(np.einsum("fj,fjk,fjk->", self._lift_w, rl, rl))
+            cost_p
+            + cost_l
             + s.smoothness * float(np.einsum("rv,rv->", rs, rs))
             + s.bone * float(np.sum((length - self._bones) ** 2))
         )
@@ -529,7 +594,7 @@ class WindowEnergy:
             rho, w = huber(res, self._ground_huber_m)
             cost += float(np.dot(self._ground_w, rho))
             ground = (lower, res, w)
-        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length, ground)
+        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length, ground, irls_p, irls_l)
 
     def cost(self, poses: np.ndarray) -> float:
         return self.evaluate(poses).cost
@@ -544,11 +609,12 @@ class WindowEnergy:
         ratio = point.camera_points[..., :2] * (point.inv_depth * point.unclamped)[..., None]  # (F, 15, 2)
         cols = np.swapaxes(rot, -1, -2)  # (F, 3, 3): cols[f, k] = R[f][:, k]
         a = fz[..., None, None] * (cols[:, None, :2, :] - ratio[..., None] * cols[:, None, 2:3, :])  # (F, 15, 2, 3)
-        wa = self._proj_w[..., None, None] * a
+        proj_w = self._proj_w if point.projection_irls is None else self._proj_w * point.projection_irls
+        wa = proj_w[..., None, None] * a
         blocks = np.matmul(np.swapaxes(wa, -1, -2), a)  # (F, 15, 3, 3)
         jtr = np.einsum("fjkv,fjk->fjv", wa, point.projection_residual)
-        # Lift: +w I on the joint and the pelvis, -w I between them.
-        wl = self._lift_w_joint
+        # Lift: +w I on the joint and the pelvis, -w I between them (Huber: w times its IRLS weight).
+        wl = self._lift_w_joint if point.lift_irls is None else self._lift_w_joint * point.lift_irls
         lift_g = wl[..., None] * point.lift_residual
         jtr += lift_g
         jtr[:, PELVIS] -= np.sum(lift_g, axis=1)
@@ -576,4 +642,4 @@ class WindowEnergy:
             gw = self._ground_w * w
             jtr[frames, ankles, 2] += gw * res
             blocks[frames, ankles, 2, 2] += gw
-        return SkeletonNormalEquations(point.cost, jtr, blocks, bone, self._lift_w_joint, self.frame_coupling, self.bandwidth)
+        return SkeletonNormalEquations(point.cost, jtr, blocks, bone, wl, self.frame_coupling, self.bandwidth)

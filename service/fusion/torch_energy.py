@@ -48,14 +48,24 @@ def project_torch(points: torch.Tensor, position: torch.Tensor, rotation: torch.
     return torch.stack([u, v], dim=-1)
 
 
+def _joint_loss(residual: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Each joint's squared residual length (..., J), or Huber's loss of the length with a threshold > 0."""
+    sq = (residual * residual).sum(-1)
+    if threshold <= 0:
+        return sq
+    norm = torch.sqrt(sq + 1e-300)
+    m = norm.clamp(max=threshold)
+    return m * (2.0 * norm - m)
+
+
 def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWeights, tensors=None) -> dict[str, torch.Tensor]:
     """The weighted terms (each of shape (...)) at poses (..., F, 15, 3)."""
     d = tensors if tensors is not None else window_tensors(data, poses.dtype)
     s = term_scales(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
     rp = project_torch(poses, d["camera_position_m"], d["camera_rotation"], data.intrinsics) - d["keypoints_px"]
-    e_p = s.projection * (d["confidence"] * (rp * rp).sum(-1)).sum((-1, -2))
+    e_p = s.projection * (d["confidence"] * _joint_loss(rp, weights.projection_huber_px)).sum((-1, -2))
     rl = (poses - poses[..., PELVIS : PELVIS + 1, :]) - d["lift_world_m"]
-    e_l = s.lift * (d["lift_confidence"] * (rl * rl).sum(-1)).sum((-1, -2))
+    e_l = s.lift * (d["lift_confidence"] * _joint_loss(rl, weights.lift_huber_m)).sum((-1, -2))
     anchors = d["anchor_poses_m"].expand(poses.shape[:-3] + d["anchor_poses_m"].shape)
     diff = torch.cat([anchors, poses], dim=-3)
     for _ in range(weights.smoothness_order):

@@ -101,6 +101,8 @@ class UncertaintySettings:
             raise ValueError(f"uncertainty: tikhonov_eps must be finite and > 0, got {self.tikhonov_eps!r}")
         if not np.isfinite(self.visibility_margin_px) or self.visibility_margin_px < 0:
             raise ValueError(f"uncertainty: visibility_margin_px must be >= 0, got {self.visibility_margin_px!r}")
+        if self.weights.robust:
+            raise ValueError("uncertainty: the decision energy has no robust (Huber) projection or lift terms; set their thresholds to 0")
         if self.contact_d_m is not None and not np.isfinite(self.contact_d_m):
             raise ValueError(f"uncertainty: contact_d_m must be finite or None, got {self.contact_d_m!r}")
 
