@@ -8,7 +8,12 @@ to the worker process, fusion + forecast + candidates + scoring + policy (also r
 ``pipeline_ms_in_worker``), and the send of the new setpoint (at once, not at the next tick). Memory: resident set of the daemon process plus
 its planner worker (the loopback child is the simulator, not the daemon, and is excluded).
 
-    python benchmarks/loop.py [--frames N] [--calibration orbit|skip] [--no-recording-flight]
+    python benchmarks/loop.py [--frames N] [--rate-hz R] [--calibration orbit|skip] [--no-recording-flight]
+
+``--rate-hz`` sets the camera rate of the bridge and ``daemon.frame_rate_hz`` (default 5); above
+5 Hz the fusion window is 0.6 s + 0.2 s (k = 3R/5, M = R/5: 9 + 3 at 15 Hz, docs/fusion.md) and
+the daemon fuses every frame and plans once per 0.2 s control step; the latency is over the
+frames that produced a command.
 
 Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
 to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs the daemon's
@@ -136,6 +141,7 @@ class RecorderTimer:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--rate-hz", type=float, default=5.0, help="camera rate of the bridge and the daemon, Hz (default 5)")
     parser.add_argument("--calibration", default="skip", choices=("orbit", "skip"))
     parser.add_argument("--no-recording-flight", action="store_true", help="fly once, without daemon.record_mcap")
     args = parser.parse_args()
@@ -165,6 +171,9 @@ def flight_report(args, record: bool) -> dict:
         "vehicle.connection_url": f"udpin://127.0.0.1:{mav}", "zenoh.connect": [f"tcp/127.0.0.1:{zen}"],
         "daemon.flight_log_dir": logs, "mission.capture_frames": args.frames, "mission.calibration": args.calibration,
         "mission.calibration_duration_s": 5.0, "daemon.record_mcap": record,
+        "daemon.frame_rate_hz": args.rate_hz,
+        **({"fusion.past_frames": round(0.6 * args.rate_hz), "fusion.future_frames": max(1, round(0.2 * args.rate_hz))}
+           if args.rate_hz > 5.0 else {}),
     })
     timer = RecorderTimer() if record else None
     settings = DaemonSettings.from_config(cfg)
@@ -197,7 +206,7 @@ def flight_report(args, record: bool) -> dict:
         finally:
             sampler.cancel()
 
-    with SimProcess(SimSpec(mavlink_port=mav, zenoh_port=zen, still_s=30.0)):
+    with SimProcess(SimSpec(mavlink_port=mav, zenoh_port=zen, still_s=30.0, rate_hz=args.rate_hz)):
         result = asyncio.run(flight())
     daemon = holder["d"]
     lat = daemon.frame_to_setpoint_latencies_s() * 1e3
@@ -225,6 +234,7 @@ def flight_report(args, record: bool) -> dict:
                      "recording_process_cpu_ms_per_frame_mean": 1e3 * peak.get("recorder_cpu_s", 0.0) / max(1, len(result.decisions)),
                      "recording_process_note": "the whole process's CPU (start-up imports included, sampled every 0.5 s) over the captured frames"}
     return {
+        "rate_hz": args.rate_hz,
         "frames_captured": result.frames_captured,
         "outcome": result.outcome,
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
