@@ -21,3 +21,13 @@ def orbit_scene(spec: str = "walk", num_frames: int = 12, seed: int = 0, noise: 
     noise = ObservationNoise() if noise is None else noise
     obs = simulate_observations(clip.joints_m, cams, Intrinsics(), noise, np.random.default_rng(seed), clip.times_s)
     return clip.joints_m, cams, obs
+
+
+def fd_jacobian(fun, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central finite differences of ``fun`` (array -> array) at ``x``: (..., x.size), the last axis over x.reshape(-1)."""
+    cols = []
+    for i in range(x.size):
+        dx = np.zeros(x.size)
+        dx[i] = eps
+        cols.append((fun(x + dx.reshape(x.shape)) - fun(x - dx.reshape(x.shape))) / (2 * eps))
+    return np.stack(cols, axis=-1)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest_fusion import orbit_scene
+from conftest_fusion import fd_jacobian, orbit_scene
 from service.camera import project
 from service.fusion.energy import (
     EnergyWeights,
@@ -51,22 +51,13 @@ def _window(scene, anchors: bool, rng: np.random.Generator):
     return data, poses
 
 
-def _fd_jacobian(fun, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    cols = []
-    for i in range(x.size):
-        dx = np.zeros(x.size)
-        dx[i] = eps
-        cols.append((fun(x + dx.reshape(x.shape)) - fun(x - dx.reshape(x.shape))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
 @pytest.mark.parametrize("weights", WEIGHT_CASES, ids=["default", "order1", "sum"])
 @pytest.mark.parametrize("anchors", [False, True], ids=["no-anchor", "anchor"])
 def test_jacobian_matches_finite_differences(scene, weights, anchors):
     data, poses = _window(scene, anchors, np.random.default_rng(1))
     r, jac = residuals_and_jacobian(poses, data, weights)
     assert r @ r == pytest.approx(energy(poses, data, weights), rel=1e-12)
-    jac_fd = _fd_jacobian(lambda x: residuals_and_jacobian(x, data, weights)[0], poses)
+    jac_fd = fd_jacobian(lambda x: residuals_and_jacobian(x, data, weights)[0], poses)
     np.testing.assert_allclose(jac, jac_fd, atol=1e-7 * max(1.0, np.abs(jac).max()))
 
 
@@ -76,7 +67,7 @@ def test_each_term_gradient_matches_finite_differences(scene, term):
     only = {t: (1.0 if t == term else 0.0) for t in ("projection", "lift", "smoothness", "bone")}
     weights = EnergyWeights(**only)
     g = gradient(poses, data, weights)
-    g_fd = _fd_jacobian(lambda x: np.array(energy(x, data, weights)), poses)
+    g_fd = fd_jacobian(lambda x: np.array(energy(x, data, weights)), poses)
     assert np.abs(g).max() > 0
     np.testing.assert_allclose(g, g_fd.reshape(g.shape), rtol=1e-5, atol=1e-6 * max(1.0, np.abs(g).max()))
 
@@ -113,7 +104,7 @@ def test_projection_jacobian_matches_finite_differences(scene):
     jac = projection_jacobian(points, cam, intr)
     assert jac.shape == (3, 15, 2, 3)
     for i in range(3):
-        fd = _fd_jacobian(lambda p: project(p, cam[i], intr), points[i])  # (15, 2, 15*3)
+        fd = fd_jacobian(lambda p: project(p, cam[i], intr), points[i])  # (15, 2, 15*3)
         fd = fd.reshape(15, 2, 15, 3)[np.arange(15), :, np.arange(15), :]
         np.testing.assert_allclose(jac[i], fd, rtol=1e-6, atol=1e-6)
 

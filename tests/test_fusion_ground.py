@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest_fusion import orbit_scene
+from conftest_fusion import fd_jacobian, orbit_scene
 from service.fusion.energy import (
     ANKLES,
     EnergyWeights,
@@ -44,15 +44,6 @@ def _window(scene, rng: np.random.Generator):
     return data, poses
 
 
-def _fd(fun, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    cols = []
-    for i in range(x.size):
-        dx = np.zeros(x.size)
-        dx[i] = eps
-        cols.append((fun(x + dx.reshape(x.shape)) - fun(x - dx.reshape(x.shape))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
 def test_contact_targets_the_observed_frames_only(scene):
     data, _ = _window(scene, np.random.default_rng(0))
     np.testing.assert_array_equal(data.contact_weight, [1, 1, 1, 1, 0, 0])
@@ -77,7 +68,7 @@ def test_ground_gradient_matches_autograd_and_finite_differences(scene):
     x = torch.tensor(poses, requires_grad=True)
     energy_torch(x, data, only).backward()
     np.testing.assert_allclose(g, x.grad.numpy(), rtol=1e-12, atol=1e-15)
-    g_fd = _fd(lambda p: np.array(energy(p, data, only)), poses).reshape(g.shape)
+    g_fd = fd_jacobian(lambda p: np.array(energy(p, data, only)), poses).reshape(g.shape)
     np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-9)
     assert np.count_nonzero(g) == 4  # one ankle's down coordinate in each observed frame
     assert energy_terms(poses, data, only).ground == pytest.approx(energy(poses, data, only), rel=1e-14)
@@ -91,7 +82,7 @@ def test_full_energy_with_ground_matches_torch_and_its_dense_jacobian(scene):
     assert energy_torch(torch.tensor(poses), data, GROUND).item() == pytest.approx(e, rel=1e-12)
     r, jac = residuals_and_jacobian(poses, data, GROUND)
     assert r @ r == pytest.approx(e, rel=1e-12)
-    jac_fd = _fd(lambda p: residuals_and_jacobian(p, data, GROUND)[0], poses)
+    jac_fd = fd_jacobian(lambda p: residuals_and_jacobian(p, data, GROUND)[0], poses)
     np.testing.assert_allclose(jac, jac_fd, atol=1e-7 * max(1.0, np.abs(jac).max()))
 
 
@@ -196,11 +187,11 @@ def test_robust_terms_match_autograd_finite_differences_and_their_dense_jacobian
     assert e_t.item() == pytest.approx(e, rel=1e-12)
     g = gradient(poses, data, ROBUST)
     np.testing.assert_allclose(g, x.grad.numpy(), rtol=1e-10, atol=1e-14)
-    g_fd = _fd(lambda p: np.array(energy(p, data, ROBUST)), poses).reshape(g.shape)
+    g_fd = fd_jacobian(lambda p: np.array(energy(p, data, ROBUST)), poses).reshape(g.shape)
     np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-9)
     r, jac = residuals_and_jacobian(poses, data, ROBUST)
     assert r @ r == pytest.approx(e, rel=1e-12)
-    jac_fd = _fd(lambda p: residuals_and_jacobian(p, data, ROBUST)[0], poses)
+    jac_fd = fd_jacobian(lambda p: residuals_and_jacobian(p, data, ROBUST)[0], poses)
     np.testing.assert_allclose(jac, jac_fd, atol=1e-7 * max(1.0, np.abs(jac).max()))
     plain = EnergyWeights(ground=0.5, ground_huber_m=0.05)
     assert e < energy(poses, data, plain)  # the outliers cost less than their squares
