@@ -43,7 +43,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=None, help=f"captured frames (default: {DEFAULT_FRAMES}, "
                    "or the whole file if shorter)")
     p.add_argument("--rate-hz", type=float, default=MOTION_RATE_HZ, help=f"camera frame rate of the capture, Hz (default: {MOTION_RATE_HZ:g}); "
-                   "the window keeps fusion.past_frames / future_frames frames")
+                   "the window is fusion.past_window_s + future_window_s seconds")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise and the procedural motion (default: 0)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON to FILE (atomically)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="config file over the built-in defaults")
@@ -125,7 +125,7 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
         cams = camera_looking_at(np.broadcast_to(cams.position_m[0], pelvis.shape), pelvis)
     observations = simulate_observations(joints, cams, intrinsics, noise, rng, times)
 
-    settings = FuserSettings.from_config(cfg)
+    settings = FuserSettings.from_config(cfg, rate_hz)
     fuser = PoseFuser(calibration.bone_lengths_m, settings)
     middle, current = {}, []
     not_converged = 0

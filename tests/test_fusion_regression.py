@@ -22,7 +22,7 @@ def test_walk_at_5_hz_stays_within_20_percent_of_its_measured_error():
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_cmu_walk_at_15_hz_with_correlated_noise_stays_within_20_percent(cmu_dir):
-    cfg = config.load().with_overrides({"fusion.past_frames": 9, "fusion.future_frames": 3, "observation.noise_correlation_s": 0.2})
+    cfg = config.load().with_overrides({"fusion.past_window_s": 0.6, "fusion.future_window_s": 0.2, "observation.noise_correlation_s": 0.2})
     r = run_fuse(cfg, str(cmu_dir / "07_05.amc"), "orbit", 90, 0, rate_hz=15.0)
     assert r["errors_m"]["fused"] <= 1.2 * MEASURED_M["07_05@15"]
     assert r["errors_m"]["fused"] < 0.5 * r["errors_m"]["lift"]

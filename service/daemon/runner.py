@@ -42,7 +42,7 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
     from service.planning.forecast import ForecastSettings
     from service.planning.uncertainty import DECISION_WEIGHTS, UncertaintySettings
 
-    fuser = FuserSettings.from_config(cfg) if _section(cfg, "fusion") else FuserSettings()
+    fuser = FuserSettings.from_config(cfg, settings.loop.frame_rate_hz) if _section(cfg, "fusion") else FuserSettings()
     planning = _section(cfg, "planning")
     weights = DECISION_WEIGHTS
     fusion = _section(cfg, "fusion")

@@ -90,12 +90,14 @@ class FuserSettings:
             raise ValueError(f"fuser settings: lift_noise_std_m must be >= 0, got {self.lift_noise_std_m}")
 
     @classmethod
-    def from_config(cls, cfg) -> "FuserSettings":
-        """From a :class:`config.Config` (``fusion`` and ``fusion.reconstruction_weights``)."""
+    def from_config(cls, cfg, rate_hz: float | None = None) -> "FuserSettings":
+        """From a :class:`config.Config` (``fusion`` and ``fusion.reconstruction_weights``) for frames at
+        ``rate_hz`` (default ``daemon.frame_rate_hz``): the window's seconds become frames here."""
         fusion = cfg.section("fusion")
+        rate = float(cfg.get_key("daemon.frame_rate_hz") if rate_hz is None else rate_hz)
         return cls(
-            past_frames=int(fusion["past_frames"]),
-            future_frames=int(fusion["future_frames"]),
+            past_frames=max(1, int(round(float(fusion["past_window_s"]) * rate))),
+            future_frames=max(0, int(round(float(fusion["future_window_s"]) * rate))),
             weights=EnergyWeights.from_config(fusion["reconstruction_weights"], fusion["normalisation"], fusion["smoothness_order"]),
             solver=SolverOptions.from_config(fusion),
             lift_noise_std_m=float(fusion["lift_noise_std_m"]),

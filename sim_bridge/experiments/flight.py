@@ -255,7 +255,7 @@ def episode_config(cfg, exp: FlightExperimentSettings, policy_name: str, seed: i
     """The config one episode's daemon reads: the user's, with the experiment's settings over it
     (``calibration_file``: a saved calibration the daemon loads instead of orbiting)."""
     overrides = {
-        "fusion.past_frames": int(exp.past_frames), "fusion.future_frames": int(exp.future_frames),
+        "fusion.past_window_s": int(exp.past_frames) / float(exp.rate_hz), "fusion.future_window_s": int(exp.future_frames) / float(exp.rate_hz),
         "candidates.steps": planning_steps(exp), "candidates.radius_m": float(exp.radius_m),
         "flightmodel.top_speed_m_s": float(exp.top_speed_m_s), "mission.top_speed_m_s": float(exp.top_speed_m_s),
         "mission.start_radius_m": float(exp.radius_m), "mission.calibration": "load" if calibration_file else "orbit",
