@@ -3,8 +3,11 @@
 Zenoh's Python API has no asyncio: a subscriber's handler runs on one of Zenoh's own threads.
 :func:`subscribe` hands each sample to the event loop with ``loop.call_soon_threadsafe`` into a
 :class:`NewestMailbox`, which keeps only the latest sample and counts the ones a slow consumer
-never saw. :class:`MessageSubscription` decodes on the consumer's side (a sample that is
-overwritten is never decoded) and counts malformed samples instead of raising.
+never saw. :class:`MessageSubscription` decodes and validates each sample on arrival, on Zenoh's
+thread, so only a well-formed message can replace the newest one: a flood of junk on a key
+cannot starve the consumer of the real messages. Malformed samples are counted (in all and per
+sender, from the sample's source info, which every :class:`Publisher` sets) and dropped with a
+rate-limited warning naming the key.
 
 Sessions never use multicast scouting: every endpoint is explicit (loopback by default).
 Gossip, which runs only over links already established, is on by default so that peers
@@ -17,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Sequence
@@ -96,12 +100,34 @@ def keys_from_config(cfg) -> Keys:
 
 @dataclass(frozen=True)
 class Received:
-    """One raw sample: its key, payload and attachment bytes, and when it arrived (``time.time()``, s)."""
+    """One raw sample: its key, payload and attachment bytes, when it arrived (``time.time()``, s),
+    and who sent it (``source``: the publisher's Zenoh entity id from the sample's source info, or
+    :data:`UNKNOWN_SOURCE` when the sender set none)."""
 
     key: str
     payload: bytes
     attachment: bytes | None
     received_s: float
+    source: str = "unknown"
+
+
+UNKNOWN_SOURCE = "unknown"
+OTHER_SOURCES = "other"
+MAX_SOURCES_COUNTED = 16
+"""Distinct senders counted by name per subscription; further ones share :data:`OTHER_SOURCES` (bounded memory)."""
+WARN_INTERVAL_S = 10.0
+"""A subscription logs at most one malformed-sample warning per this, seconds (with the count since the last)."""
+
+
+def _source_of(sample) -> str:
+    try:
+        info = sample.source_info
+        if info is None or info.source_id is None:
+            return UNKNOWN_SOURCE
+        gid = info.source_id
+        return f"{gid.zid}/{gid.eid}"
+    except Exception:  # noqa: BLE001 - source info is informational; older zenoh builds lack it
+        return UNKNOWN_SOURCE
 
 
 def _to_received(sample) -> Received:
@@ -111,7 +137,52 @@ def _to_received(sample) -> Received:
         payload=sample.payload.to_bytes(),
         attachment=None if attachment is None else attachment.to_bytes(),
         received_s=time.time(),
+        source=_source_of(sample),
     )
+
+
+class IntakeCounts:
+    """What arrived on one key, counted on Zenoh's threads (thread-safe): every sample, the malformed
+    ones in all and per sender, and the latest error; malformed samples log a rate-limited warning
+    naming the key (the first at once, then at most one per :data:`WARN_INTERVAL_S` with the count
+    since the previous one), so a flood can neither fill the log nor go unnoticed."""
+
+    def __init__(self, key: str, warn_interval_s: float = WARN_INTERVAL_S) -> None:
+        self.key = key
+        self.warn_interval_s = float(warn_interval_s)
+        self._lock = threading.Lock()
+        self.received = 0
+        self.malformed = 0
+        self.malformed_by_source: dict[str, int] = {}
+        self.last_error: str | None = None
+        self._last_warning_s = -math.inf
+        self._since_warning = 0
+
+    def arrived(self) -> None:
+        with self._lock:
+            self.received += 1
+
+    def reject(self, source: str, error: str) -> None:
+        with self._lock:
+            self.malformed += 1
+            self.last_error = error
+            if source not in self.malformed_by_source and len(self.malformed_by_source) >= MAX_SOURCES_COUNTED:
+                source = OTHER_SOURCES
+            self.malformed_by_source[source] = self.malformed_by_source.get(source, 0) + 1
+            self._since_warning += 1
+            now = time.monotonic()
+            if now - self._last_warning_s < self.warn_interval_s:
+                return
+            count, self._since_warning, self._last_warning_s = self._since_warning, 0, now
+        log.warning("zenoh %s: dropped %d malformed sample%s (latest from %s): %s", self.key, count,
+                    "" if count == 1 else "s", source, error)
+
+    def counters(self, kind: str) -> dict[str, int]:
+        """``{kind}.malformed`` and ``{kind}.malformed.from.<source>`` (the health message's names)."""
+        with self._lock:
+            out = {f"{kind}.malformed": self.malformed}
+            out.update({f"{kind}.malformed.from.{src}": n for src, n in self.malformed_by_source.items()})
+        return out
 
 
 class MailboxClosed(Exception):
@@ -186,18 +257,34 @@ class NewestMailbox(_IterateUntilClosed[T]):
 
 
 class Subscription:
-    """A Zenoh subscriber delivering raw samples into a :class:`NewestMailbox` on ``loop``."""
+    """A Zenoh subscriber delivering samples into a :class:`NewestMailbox` on ``loop``.
 
-    def __init__(self, session, key: str, loop: asyncio.AbstractEventLoop | None = None) -> None:
+    With ``decode`` (a function of a :class:`Received` that raises ValueError, e.g. MessageError,
+    on a malformed sample) each sample is decoded on arrival, on Zenoh's thread, and only a
+    well-formed result reaches the mailbox: a flood of junk can never replace the newest good
+    message. Malformed samples are counted in ``intake`` (in all and per sender) and dropped.
+    Without ``decode`` the mailbox holds the raw :class:`Received`.
+    """
+
+    def __init__(self, session, key: str, loop: asyncio.AbstractEventLoop | None = None, decode=None) -> None:
         self.key = key
         self.loop = loop or asyncio.get_running_loop()
-        self.mailbox: NewestMailbox[Received] = NewestMailbox()
+        self.mailbox: NewestMailbox = NewestMailbox()
+        self.intake = IntakeCounts(key)
+        self._decode = decode
         self._subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
-        # Runs on a Zenoh thread: copy the bytes here, hand over to the loop, never raise.
+        # Runs on a Zenoh thread: copy the bytes, validate, hand over to the loop, never raise.
         try:
             item = _to_received(sample)
+            self.intake.arrived()
+            if self._decode is not None:
+                try:
+                    item = self._decode(item)
+                except ValueError as exc:  # MessageError and the other decoders' errors
+                    self.intake.reject(item.source, str(exc))
+                    return
             self.loop.call_soon_threadsafe(self.mailbox.put, item)
         except RuntimeError:  # the loop is closed: we are shutting down
             pass
@@ -206,20 +293,36 @@ class Subscription:
 
     @property
     def received(self) -> int:
-        return self.mailbox.received
+        """Samples that arrived, well-formed or not."""
+        return self.intake.received
 
     @property
     def dropped(self) -> int:
+        """Well-formed samples replaced by a newer one before anyone read them."""
         return self.mailbox.dropped
 
-    async def get(self, timeout_s: float | None = None) -> Received:
+    @property
+    def malformed(self) -> int:
+        return self.intake.malformed
+
+    @property
+    def last_error(self) -> str | None:
+        return self.intake.last_error
+
+    async def get(self, timeout_s: float | None = None):
         return await self.mailbox.get(timeout_s)
 
-    def get_nowait(self) -> Received | None:
+    def get_nowait(self):
         return self.mailbox.get_nowait()
 
     def __aiter__(self):
         return self.mailbox.__aiter__()
+
+    def counters(self, kind: str) -> dict[str, int]:
+        """Health counters ``{kind}.received``, ``{kind}.dropped``, ``{kind}.malformed`` and ``{kind}.malformed.from.<sender>``."""
+        out = {f"{kind}.received": self.received, f"{kind}.dropped": self.dropped}
+        out.update(self.intake.counters(kind))
+        return out
 
     def close(self) -> None:
         """Undeclare the subscriber and wake any waiter with MailboxClosed (idempotent)."""
@@ -242,69 +345,25 @@ class Subscription:
         self.close()
 
 
-class MessageSubscription(_IterateUntilClosed[T]):
-    """A :class:`Subscription` that decodes into ``message_type``, counting (not raising on) malformed samples.
+def message_decoder(message_type: type[T]):
+    """The ``decode`` of a :class:`Subscription` into ``message_type`` (MessageError on a malformed sample)."""
 
-    ``get()`` returns the next well-formed message; ``malformed`` counts the rejected samples,
-    ``last_error`` holds the latest :class:`MessageError` text, and the first one of each
-    subscription is logged as a warning (later ones at debug level, so a flood cannot fill the log).
+    def decode(item: Received) -> T:
+        return message_type.from_sample(item.payload, item.attachment)
+
+    return decode
+
+
+class MessageSubscription(Subscription, Generic[T]):
+    """A :class:`Subscription` that decodes into ``message_type`` on arrival, counting (not raising on) malformed samples.
+
+    ``get()`` returns the newest well-formed message; ``malformed`` counts the rejected samples
+    and ``last_error`` holds the latest :class:`MessageError` text.
     """
 
     def __init__(self, session, key: str, message_type: type[T], loop: asyncio.AbstractEventLoop | None = None) -> None:
         self.message_type = message_type
-        self.raw = Subscription(session, key, loop)
-        self.malformed = 0
-        self.last_error: str | None = None
-        self.last_received: Received | None = None
-
-    @property
-    def key(self) -> str:
-        return self.raw.key
-
-    @property
-    def received(self) -> int:
-        return self.raw.received
-
-    @property
-    def dropped(self) -> int:
-        return self.raw.dropped
-
-    def _decode(self, item: Received) -> T | None:
-        try:
-            msg = self.message_type.from_sample(item.payload, item.attachment)
-        except MessageError as exc:
-            self.malformed += 1
-            self.last_error = str(exc)
-            (log.warning if self.malformed == 1 else log.debug)("zenoh %s: dropped a malformed message: %s", self.key, exc)
-            return None
-        self.last_received = item
-        return msg
-
-    async def get(self, timeout_s: float | None = None) -> T:
-        """The next well-formed message (TimeoutError after ``timeout_s`` in all; MailboxClosed once closed)."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            msg = self._decode(await self.raw.get(left))
-            if msg is not None:
-                return msg
-
-    def get_nowait(self) -> T | None:
-        item = self.raw.get_nowait()
-        return None if item is None else self._decode(item)
-
-    def counters(self, kind: str) -> dict[str, int]:
-        """Health counters ``{kind}.received``, ``{kind}.dropped``, ``{kind}.malformed``."""
-        return {f"{kind}.received": self.received, f"{kind}.dropped": self.dropped, f"{kind}.malformed": self.malformed}
-
-    def close(self) -> None:
-        self.raw.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        super().__init__(session, key, loop, decode=message_decoder(message_type))
 
 
 def subscribe(session, key: str, loop: asyncio.AbstractEventLoop | None = None) -> Subscription:
@@ -320,57 +379,68 @@ def subscribe_messages(session, key: str, message_type: type[T], loop: asyncio.A
 class BlockingSubscription(Generic[T]):
     """Newest-only subscription for code without an event loop (threads, tests): ``get(timeout_s)`` blocks.
 
-    With ``message_type`` None it yields :class:`Received`; otherwise decoded messages,
-    counting malformed ones like :class:`MessageSubscription`.
+    With ``message_type`` None it yields :class:`Received`; otherwise messages decoded on arrival,
+    malformed ones counted and dropped like :class:`Subscription` does.
     """
 
     def __init__(self, session, key: str, message_type: type[T] | None = None) -> None:
         self.key = key
         self.message_type = message_type
+        self._decode = None if message_type is None else message_decoder(message_type)
         self._cond = threading.Condition()
-        self._item: Received | None = None
+        self._item = None
+        self._has_item = False
         self._closed = False
-        self.received = 0
+        self.intake = IntakeCounts(key)
         self.dropped = 0
-        self.malformed = 0
-        self.last_error: str | None = None
         self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    @property
+    def received(self) -> int:
+        return self.intake.received
+
+    @property
+    def malformed(self) -> int:
+        return self.intake.malformed
+
+    @property
+    def last_error(self) -> str | None:
+        return self.intake.last_error
 
     def _on_sample(self, sample) -> None:
         try:
             item = _to_received(sample)
+            self.intake.arrived()
+            if self._decode is not None:
+                try:
+                    item = self._decode(item)
+                except ValueError as exc:
+                    self.intake.reject(item.source, str(exc))
+                    return
         except Exception:  # noqa: BLE001
             log.exception("zenoh subscriber %s: handler failed", self.key)
             return
         with self._cond:
             if self._closed:
                 return
-            self.received += 1
-            if self._item is not None:
+            if self._has_item:
                 self.dropped += 1
-            self._item = item
+            self._item, self._has_item = item, True
             self._cond.notify_all()
 
     def get(self, timeout_s: float | None = None):
         """The next item (decoded when ``message_type`` is set); TimeoutError after ``timeout_s``."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            with self._cond:
-                while self._item is None:
-                    if self._closed:
-                        raise MailboxClosed()
-                    left = None if deadline is None else deadline - time.monotonic()
-                    if left is not None and left <= 0:
-                        raise TimeoutError(f"zenoh {self.key}: nothing received within {timeout_s} s")
-                    self._cond.wait(left)
-                item, self._item = self._item, None
-            if self.message_type is None:
-                return item
-            try:
-                return self.message_type.from_sample(item.payload, item.attachment)
-            except MessageError as exc:
-                self.malformed += 1
-                self.last_error = str(exc)
+        with self._cond:
+            while not self._has_item:
+                if self._closed:
+                    raise MailboxClosed()
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise TimeoutError(f"zenoh {self.key}: nothing received within {timeout_s} s")
+                self._cond.wait(left)
+            item, self._item, self._has_item = self._item, None, False
+            return item
 
     def close(self) -> None:
         with self._cond:
@@ -397,6 +467,11 @@ class Publisher:
         self.key = key
         self._publisher = session.declare_publisher(key)
         self.sent = 0
+        # Each sample carries the publisher's entity id as its source info, so receivers can count per sender.
+        import zenoh
+
+        source_info, entity = getattr(zenoh, "SourceInfo", None), getattr(self._publisher, "id", None)
+        self._source_info = None if source_info is None or entity is None else (source_info, entity)
 
     @property
     def has_subscribers(self) -> bool:
@@ -415,10 +490,11 @@ class Publisher:
     def put(self, payload: bytes, attachment: bytes | None = None) -> None:
         if self._publisher is None:
             raise ZenohError(f"zenoh publisher {self.key}: already closed")
-        if attachment is None:
-            self._publisher.put(payload)
-        else:
-            self._publisher.put(payload, attachment=attachment)
+        kwargs = {} if attachment is None else {"attachment": attachment}
+        if self._source_info is not None:
+            make, entity = self._source_info
+            kwargs["source_info"] = make(entity, self.sent)
+        self._publisher.put(payload, **kwargs)
         self.sent += 1
 
     def close(self) -> None:
@@ -449,6 +525,6 @@ def close_quietly(*things: Any) -> None:
 
 __all__ = [
     "DEFAULT_ENDPOINT", "MODES", "ZenohError", "make_config", "open_session", "open_session_from_config",
-    "keys_from_config", "Received", "MailboxClosed", "NewestMailbox", "Subscription", "MessageSubscription",
-    "subscribe", "subscribe_messages", "BlockingSubscription", "Publisher", "close_quietly",
+    "keys_from_config", "Received", "UNKNOWN_SOURCE", "IntakeCounts", "MailboxClosed", "NewestMailbox", "Subscription", "MessageSubscription",
+    "message_decoder", "subscribe", "subscribe_messages", "BlockingSubscription", "Publisher", "close_quietly",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 
 import numpy as np
@@ -205,3 +206,45 @@ def test_blocking_subscription(zenoh_pair):
 
 def test_message_error_is_value_error():
     assert issubclass(MessageError, ValueError)
+
+
+@pytest.mark.network
+def test_junk_never_replaces_the_newest_good_message_and_is_counted_per_sender(zenoh_pair, caplog):
+    """Decoded on arrival: 300 malformed samples after a good one leave the good one in the mailbox;
+    each is counted under its sender's entity id, with one rate-limited warning naming the key."""
+    import logging
+
+    router, peer, endpoint = zenoh_pair
+    keys = Keys("test/drone")
+    attacker = open_session(connect=[endpoint], mode="client")
+
+    async def main():
+        sub = subscribe_messages(peer, keys.observation, ObservationMsg)
+        good, junk = Publisher(router, keys.observation), Publisher(attacker, keys.observation)
+        try:
+            await _until_matched(good)
+            await _until_matched(junk)
+            good.publish(_obs(4))
+            while sub.received < 1:
+                await asyncio.sleep(0.01)
+            near_valid = json.loads(_obs(5).encode())
+            near_valid["lift_m"] = near_valid["lift_m"][:14]  # a wrong shape
+            for i in range(300):
+                junk.put(b"\x00garbage" if i % 2 else json.dumps(near_valid).encode())
+            deadline = time.monotonic() + 10.0
+            while sub.received < 301 and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            assert (sub.received, sub.malformed, sub.dropped) == (301, 300, 0)
+            assert (await sub.get(timeout_s=1.0)).frame_id == 4
+            counters = sub.counters("observation")
+            senders = {k: v for k, v in counters.items() if k.startswith("observation.malformed.from.")}
+            assert list(senders.values()) == [300]
+            assert str(attacker.info.zid()) in next(iter(senders))
+        finally:
+            close_quietly(sub, good, junk)
+
+    with caplog.at_level(logging.WARNING, logger="service.zenoh_io"):
+        asyncio.run(main())
+    warnings = [r.getMessage() for r in caplog.records if "malformed" in r.getMessage()]
+    assert len(warnings) == 1 and keys.observation in warnings[0]
+    close_quietly(attacker)

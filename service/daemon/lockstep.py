@@ -84,11 +84,13 @@ class Episode:
 
 
 def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, seed: int = 0, policy=None,
-                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None) -> Episode:
+                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None, inputs=None) -> Episode:
     """The daemon's loop over a lockstep world: emulator ``Vehicle`` in-process, frames straight into the daemon.
 
     The world's camera keeps the daemon's fixed pitch (``camera.gimbal_pitch_rad``), as with a
-    vehicle without a gimbal. Drive it with :func:`run_episode`.
+    vehicle without a gimbal. ``inputs``: the daemon's input port, whose ``put(msg)`` receives each
+    captured frame (default an in-memory :class:`~service.daemon.io.MemoryInputs`). Drive it with
+    :func:`run_episode`.
     """
     from sim_bridge.emulator.vehicle import Vehicle, VehicleConfig
     from sim_bridge.lockstep import LockstepSim
@@ -110,7 +112,7 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     vehicle = Vehicle(vehicle_config or VehicleConfig())
     sim = LockstepSim(world, vehicle, rate_hz=settings.loop.frame_rate_hz, dt_s=dt_s)
     clock = EventClock(sim)
-    inputs, outputs = MemoryInputs(), MemoryOutputs()
+    inputs, outputs = inputs if inputs is not None else MemoryInputs(), MemoryOutputs()
     episode_truth: dict = {}
 
     def on_capture(capture) -> None:
