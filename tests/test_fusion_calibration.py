@@ -122,3 +122,86 @@ def test_calibration_rejects_unusable_input():
               for o in obs]
     with pytest.raises(InputError, match="head"):
         calibrate(hidden, weights)
+
+
+# --- the checks a calibration must pass (service.fusion.calibration.check_calibration) -------------------
+
+
+def _checks():
+    from service.fusion.calibration import CalibrationChecks
+
+    return CalibrationChecks.from_config(config.load().section("calibration"))
+
+
+def test_a_still_subject_passes_every_check():
+    from service.fusion.calibration import check_calibration
+
+    still, obs, weights = _calibration_frames("stand", 0)
+    fused = still + np.random.default_rng(1).normal(0.0, 0.1, (18, 15, 3))  # per-frame fusion noise of ~0.17 m
+    report = check_calibration(calibrate(obs, weights), obs, _checks(), fused_poses_m=fused)
+    assert report.ok, report.summary()
+    assert report.residual_px < 5.0 and report.asymmetry < 0.05 and report.spread_m < 0.2
+
+
+def test_a_moving_subject_is_refused_by_residual_and_stillness():
+    """The subject walks while the camera circles: the still-pose fit cannot explain the 2D joints and
+    the fused joints spread over metres; both checks say by how much."""
+    from service.fusion.calibration import check_calibration
+    from sim_bridge.motion import load_motion
+
+    walk = load_motion("walk", num_frames=18, rate_hz=5.0, seed=0).joints_m
+    cams = ring_cameras(walk[0, PELVIS], 18, 7.0, 0.5)
+    obs = simulate_observations(walk, cams, Intrinsics(), ObservationNoise(), np.random.default_rng(0), np.arange(18) * 0.2)
+    report = check_calibration(calibrate(obs), obs, _checks(), fused_poses_m=walk)
+    text = report.summary()
+    assert not report.ok
+    assert report.residual_px > 50 and "calibration.max_residual_px" in text
+    assert report.spread_m > 1.0 and "the subject moved" in text and "calibration.max_spread_m" in text
+
+
+def test_a_collapsed_fit_is_refused_naming_each_bone():
+    """The issue's numbers: bones of 1.5e-05, 2.9e-05 m next to 1.17 m."""
+    from service.fusion.calibration import Calibration, check_calibration
+    from service.skeleton import AVERAGE_BONE_LENGTHS_M, BONE_NAMES
+
+    still, obs, _ = _calibration_frames("stand", 0)
+    pose = np.repeat(still[PELVIS][None], 15, axis=0)
+    pose[0] += [0.0, 0.0, -1.17]  # the head 1.17 m above a point-like body
+    collapsed = Calibration(pose, bone_lengths(pose), 0.0, len(obs), True, 1)
+    report = check_calibration(collapsed, obs, _checks())
+    assert not report.ok
+    assert f"bone {BONE_NAMES[1]} is 0 m, below its 0.25 m minimum (calibration.bone_min_m)" in report.failures
+    assert any("head-neck is 1.17 m, above its 0.45 m maximum" in f for f in report.failures)
+    assert any("reprojection residual" in f for f in report.failures)
+    assert check_calibration(Calibration(still, AVERAGE_BONE_LENGTHS_M, 0.0, 18, True, 1), obs, _checks()).asymmetry == 0
+
+
+def test_asymmetric_bones_are_refused_with_the_pair_named():
+    """A left forearm 2.2 times the right one (as a mislabelled or swapped joint gives): even after the
+    fit's symmetry prior pulls the pair together, it stays far outside calibration.max_asymmetry."""
+    from service.fusion.calibration import check_calibration
+    from service.skeleton import JOINT_INDEX
+
+    still = load_motion("stand", num_frames=1, seed=0).joints_m[0]
+    odd = still.copy()
+    elbow, wrist = JOINT_INDEX["left_elbow"], JOINT_INDEX["left_wrist"]
+    odd[wrist] = odd[elbow] + 2.2 * (odd[wrist] - odd[elbow])
+    cams = ring_cameras(still[PELVIS], 18, 2.0, 0.5)
+    obs = simulate_observations(np.broadcast_to(odd, (18, 15, 3)), cams, Intrinsics(), ObservationNoise(),
+                                np.random.default_rng(0), np.arange(18) * 0.2)
+    report = check_calibration(calibrate(obs), obs, _checks())
+    assert report.asymmetry > 0.2
+    assert any(f.startswith("left/right bones differ by") and "left_elbow-left_wrist" in f and "right_elbow-right_wrist" in f
+               and "calibration.max_asymmetry = 20%" in f for f in report.failures), report.failures
+
+
+def test_checks_reject_bad_bounds_naming_the_key():
+    from service.fusion.calibration import CalibrationChecks
+
+    section = config.load().section("calibration")
+    with pytest.raises(ValueError, match="calibration.bone_min_m: expected 14"):
+        CalibrationChecks.from_config(dict(section, bone_min_m=[0.1] * 13))
+    with pytest.raises(ValueError, match="head-neck minimum 0.5 m is not below its maximum"):
+        CalibrationChecks.from_config(dict(section, bone_min_m=[0.5] + section["bone_min_m"][1:]))
+    with pytest.raises(config.ConfigError, match="calibration.max_residual_px"):
+        config.load(overrides={"calibration.max_residual_px": -1.0})

@@ -417,28 +417,50 @@ class Daemon:
         return np.array([horizontal[0], horizontal[1], vertical])
 
     async def _calibrate_orbit(self) -> None:
+        """Orbit and fit the bone lengths; a fit that fails its checks (``[calibration]``) is refused with a
+        warning naming the check and by how much, and the orbit repeats up to ``mission.calibration_attempts``
+        times before the average bone lengths are used."""
         m = self.s.mission
-        await self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s)
-        obs = list(self.calibration_observations)
+        attempts = max(1, m.calibration_attempts)
+        for attempt in range(1, attempts + 1):
+            self.calibration_observations.clear()
+            await self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s)
+            bones, calibration, why = await self._fit_calibration(list(self.calibration_observations))
+            self.counters["calibration.attempts"] += 1
+            if bones is not None:
+                self.bone_lengths_m = bones
+                log.info("calibration: bone lengths from %d frames: %s m", calibration.num_frames,
+                         np.array2string(bones, precision=3))
+                if m.calibration_file:
+                    self._save_calibration(Path(m.calibration_file), calibration)
+                return
+            self.counters["calibration.refused"] += 1
+            if attempt < attempts:
+                log.warning("calibration attempt %d of %d refused: %s; orbiting again", attempt, attempts, why)
+            else:
+                log.warning("calibration attempt %d of %d refused: %s; using the average bone lengths", attempt,
+                            attempts, why)
+        self.bone_lengths_m = AVERAGE_BONE_LENGTHS_M.copy()
+
+    async def _fit_calibration(self, obs: list):
+        """``(bones, calibration, "")`` for a fit that passed its checks, else ``(None, None, why)``."""
+        m = self.s.mission
         if len(obs) < m.calibration_min_frames:
-            log.warning("calibration: %d usable frames (need %d); using the average bone lengths", len(obs),
-                        m.calibration_min_frames)
-            self.bone_lengths_m = AVERAGE_BONE_LENGTHS_M.copy()
-            return
+            return None, None, f"{len(obs)} usable frames, fewer than mission.calibration_min_frames = {m.calibration_min_frames}"
         try:
-            calibration = await self.planner.calibrate(obs)
-            if not getattr(calibration, "converged", True):
-                log.warning("calibration did not converge (%s); using its estimate anyway", calibration.reason)
-            bones = np.asarray(getattr(calibration, "bone_lengths_m", calibration), dtype=float)
-            if bones.shape != AVERAGE_BONE_LENGTHS_M.shape or not np.all(np.isfinite(bones)) or np.any(bones <= 0):
-                raise ValueError(f"calibration returned unusable bone lengths {bones!r}")
+            calibration, report = await self.planner.calibrate(obs, self.s.calibration_checks)
         except Exception as exc:  # noqa: BLE001 - a failed calibration must not crash the flight
-            log.warning("calibration failed (%s); using the average bone lengths", exc)
-            bones, calibration = AVERAGE_BONE_LENGTHS_M.copy(), None
-        self.bone_lengths_m = bones
-        log.info("calibration: bone lengths from %d frames: %s m", len(obs), np.array2string(bones, precision=3))
-        if m.calibration_file and calibration is not None and hasattr(calibration, "bone_lengths_m"):
-            self._save_calibration(Path(m.calibration_file), calibration)
+            return None, None, f"the fit failed ({exc})"
+        bones = np.asarray(calibration.bone_lengths_m, dtype=float)
+        if bones.shape != AVERAGE_BONE_LENGTHS_M.shape or not np.all(np.isfinite(bones)):
+            return None, None, f"the fit returned unusable bone lengths {bones!r}"
+        spread = "n/a" if report.spread_m is None else f"{report.spread_m:.2f} m"
+        log.info("calibration checks over %d frames: reprojection residual %.1f px, left/right asymmetry %.0f%%, "
+                 "stillness spread %s%s", len(obs), report.residual_px, 100 * report.asymmetry, spread,
+                 "" if calibration.converged else f"; the fit did not converge ({calibration.reason})")
+        if not report.ok:
+            return None, None, report.summary()
+        return bones, calibration, ""
 
     def _save_calibration(self, path: Path, calibration) -> None:
         try:

@@ -10,6 +10,7 @@ from config import Config, ConfigError
 from service.camera import Intrinsics
 from service.daemon.envelope import EnvelopeLimits
 from service.daemon.failsafe import FailsafeLimits
+from service.fusion.calibration import CalibrationChecks
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class MissionSettings:
     calibration_duration_s: float = 20.0
     calibration_speed_m_s: float = 1.5
     calibration_min_frames: int = 8
+    calibration_attempts: int = 2
     capture_frames: int = 120
     top_speed_m_s: float = 4.0
     finish_action: str = "land"
@@ -76,6 +78,12 @@ class ZenohSettings:
     gossip: bool = True
 
 
+def _default_calibration_checks() -> CalibrationChecks:
+    from config import defaults
+
+    return CalibrationChecks.from_config(defaults()["calibration"])
+
+
 @dataclass(frozen=True)
 class DaemonSettings:
     """Everything the daemon reads from the config, checked for consistency across sections."""
@@ -90,6 +98,7 @@ class DaemonSettings:
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     gimbal_pitch_rad: float = -0.1
     camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    calibration_checks: CalibrationChecks = field(default_factory=_default_calibration_checks)
     source: str = "<defaults>"
 
     @classmethod
@@ -112,6 +121,7 @@ class DaemonSettings:
                 intrinsics=Intrinsics.from_config(cam),
                 gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
+                calibration_checks=CalibrationChecks.from_config(cfg.section("calibration")),
                 source=cfg.source,
             )
         except (TypeError, ValueError) as exc:

@@ -50,25 +50,34 @@ def _init(policy, flight_params, settings: PipelineSettings, do_warm_up: bool, n
     _STATE.clear()
     _STATE["threads"] = threads
     _STATE.update(policy=policy, flight_params=flight_params, settings=settings, pipeline=None,
-                  calib_fuser=PoseFuser(AVERAGE_BONE_LENGTHS_M, settings.fuser))
+                  calib_fuser=PoseFuser(AVERAGE_BONE_LENGTHS_M, settings.fuser), calib_poses=[])
     if do_warm_up:
         return warm_up(CapturePipeline(AVERAGE_BONE_LENGTHS_M, policy, flight_params, settings))
     return 0.0
 
 
 def _calibration_fuse(obs) -> np.ndarray | None:
+    """Fuse one calibration frame; its fused pose is kept for the stillness check. Returns the pelvis (3,)."""
     fuser = _STATE["calib_fuser"]
     try:
-        return np.array(fuser.update(obs).current_pose_m[PELVIS])
+        pose = np.array(fuser.update(obs).current_pose_m)
     except Exception:
         fuser.reset()
         raise
+    _STATE["calib_poses"].append(pose)
+    return pose[PELVIS]
 
 
-def _calibrate(observations):
-    from service.fusion.calibration import calibrate
+def _calibrate(observations, checks=None):
+    """Fit the calibration frames; with ``checks``, ``(calibration, report)`` judged on the fused poses of
+    the frames since the last call (which starts the next attempt afresh)."""
+    from service.fusion.calibration import calibrate, check_calibration
 
-    return calibrate(observations)
+    fused, _STATE["calib_poses"] = _STATE.get("calib_poses", []), []
+    calibration = calibrate(observations)
+    if checks is None:
+        return calibration
+    return calibration, check_calibration(calibration, observations, checks, fused_poses_m=fused or None)
 
 
 def _start_capture(bone_lengths_m) -> None:
@@ -107,8 +116,8 @@ class InlinePlanner:
     async def calibration_fuse(self, obs):
         return _calibration_fuse(obs)
 
-    async def calibrate(self, observations):
-        return _calibrate(observations)
+    async def calibrate(self, observations, checks=None):
+        return _calibrate(observations, checks)
 
     async def start_capture(self, bone_lengths_m) -> None:
         _start_capture(bone_lengths_m)
@@ -235,8 +244,8 @@ class ProcessPlanner:
     async def calibration_fuse(self, obs):
         return await self._call(_calibration_fuse, obs)
 
-    async def calibrate(self, observations):
-        return await self._call(_calibrate, observations)
+    async def calibrate(self, observations, checks=None):
+        return await self._call(_calibrate, observations, checks)
 
     async def start_capture(self, bone_lengths_m) -> None:
         await self._call(_start_capture, bone_lengths_m)

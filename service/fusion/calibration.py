@@ -11,6 +11,13 @@ The subject's bone lengths are those of P. P is initialised by linear (DLT) tria
 joint over the frames that see it and refined by Gauss-Newton with a line search.
 
 Results are saved as JSON (atomically: temp file + rename) and loaded back with validation.
+
+A fit always returns *some* pose, also when its input was nonsense (a subject who walked during
+the orbit, a starved input giving a handful of frames, a mis-posed camera): :func:`check_calibration`
+refuses it unless every bone lies in a human range, left and right agree, the fit explains the 2D
+joints (its RMS reprojection residual) and the subject stood still (the spread of the per-frame
+fused joints over the calibration frames). :class:`CalibrationChecks` holds the bounds
+(config ``[calibration]``); each failed check says which bound and by how much.
 """
 
 from __future__ import annotations
@@ -230,6 +237,120 @@ def bone_length_std_m(
     jb[np.arange(NUM_BONES), BONES[:, 1]] = -unit
     jb = jb.reshape(NUM_BONES, -1)
     return np.sqrt(np.maximum(np.einsum("bi,ij,bj->b", jb, cov, jb), 0.0))
+
+
+@dataclass(frozen=True)
+class CalibrationChecks:
+    """What a calibration must satisfy to be used (config ``[calibration]``, units per field).
+
+    * ``bone_min_m``, ``bone_max_m`` (14,): the human range of each bone of
+      :data:`service.skeleton.BONE_NAMES`, metres;
+    * ``max_asymmetry``: largest ``|left - right| / mean(left, right)`` of a left/right bone pair, dimensionless;
+    * ``max_residual_px``: largest RMS reprojection residual of the fitted still pose over the confident joints, pixels;
+    * ``max_spread_m``: largest stillness spread (median over joints of each fused joint's RMS distance
+      from its mean over the calibration frames), metres.
+    """
+
+    bone_min_m: np.ndarray
+    bone_max_m: np.ndarray
+    max_asymmetry: float = 0.2
+    max_residual_px: float = 8.0
+    max_spread_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("bone_min_m", "bone_max_m"):
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.shape != (NUM_BONES,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise ValueError(f"calibration.{name}: expected {NUM_BONES} positive lengths (one per bone of "
+                                 f"service.skeleton.BONE_NAMES), got {arr.tolist()!r}")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        bad = np.flatnonzero(self.bone_min_m >= self.bone_max_m)
+        if bad.size:
+            raise ValueError(f"calibration.bone_min_m: {BONE_NAMES[bad[0]]} minimum {self.bone_min_m[bad[0]]} m is not "
+                             f"below its maximum {self.bone_max_m[bad[0]]} m (calibration.bone_max_m)")
+        for name in ("max_asymmetry", "max_residual_px", "max_spread_m"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"calibration.{name}: must be finite and > 0, got {v!r}")
+            object.__setattr__(self, name, v)
+
+    @classmethod
+    def from_config(cls, section: dict) -> "CalibrationChecks":
+        return cls(np.asarray(section["bone_min_m"], dtype=float), np.asarray(section["bone_max_m"], dtype=float),
+                   float(section["max_asymmetry"]), float(section["max_residual_px"]), float(section["max_spread_m"]))
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """The figures a calibration was judged by and the checks it failed (``failures``: one sentence each).
+
+    ``residual_px``: RMS reprojection residual over confident joints, pixels; ``asymmetry``: the largest
+    relative left/right difference; ``spread_m``: the stillness spread (None when no fused poses were given).
+    """
+
+    residual_px: float
+    asymmetry: float
+    spread_m: float | None
+    failures: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    def summary(self) -> str:
+        return "; ".join(self.failures) if self.failures else "all checks passed"
+
+
+def reprojection_residual_px(observations: Sequence[Observation], pose_m) -> float:
+    """RMS distance (pixels) between the projected still pose (15, 3) and the 2D joints, over confident joints."""
+    frames = _frames(observations)
+    poses = np.broadcast_to(np.asarray(pose_m, dtype=float), (frames.keypoints_px.shape[0], NUM_JOINTS, 3))
+    err = np.sum(np.square(project(poses, frames.camera, frames.intrinsics) - frames.keypoints_px), axis=-1)
+    seen = frames.confidence > 0
+    return float(np.sqrt(np.mean(err[seen]))) if np.any(seen) else float("inf")
+
+
+def stillness_spread_m(fused_poses_m) -> float:
+    """Median over joints of each joint's RMS distance (metres) from its mean over frames of ``fused_poses_m`` (T, 15, 3)."""
+    poses = np.asarray(fused_poses_m, dtype=float)
+    if poses.ndim != 3 or poses.shape[1:] != (NUM_JOINTS, 3) or poses.shape[0] < 2:
+        raise InputError(f"fused_poses_m: expected (T >= 2, {NUM_JOINTS}, 3), got {poses.shape}")
+    rms = np.sqrt(np.mean(np.sum(np.square(poses - poses.mean(axis=0)), axis=-1), axis=0))
+    return float(np.median(rms))
+
+
+def check_calibration(calibration: "Calibration", observations: Sequence[Observation], checks: CalibrationChecks,
+                      fused_poses_m=None) -> CalibrationReport:
+    """Judge ``calibration`` (fitted to ``observations``) by ``checks``; ``fused_poses_m`` (T, 15, 3): the
+    per-frame fused poses over the calibration frames, for the stillness check (skipped when None)."""
+    failures: list[str] = []
+    bones = np.asarray(calibration.bone_lengths_m, dtype=float)
+    for b, name in enumerate(BONE_NAMES):
+        lo, hi, v = checks.bone_min_m[b], checks.bone_max_m[b], bones[b]
+        if not np.isfinite(v) or v < lo:
+            failures.append(f"bone {name} is {v:.3g} m, below its {lo:g} m minimum (calibration.bone_min_m)")
+        elif v > hi:
+            failures.append(f"bone {name} is {v:.3g} m, above its {hi:g} m maximum (calibration.bone_max_m)")
+    left, right = bones[SYMMETRIC_BONE_PAIRS[:, 0]], bones[SYMMETRIC_BONE_PAIRS[:, 1]]
+    rel = np.abs(left - right) / np.maximum(0.5 * (left + right), 1e-9)
+    worst = int(np.argmax(rel))
+    asymmetry = float(rel[worst])
+    if not asymmetry <= checks.max_asymmetry:
+        l_name, r_name = BONE_NAMES[SYMMETRIC_BONE_PAIRS[worst, 0]], BONE_NAMES[SYMMETRIC_BONE_PAIRS[worst, 1]]
+        failures.append(f"left/right bones differ by {asymmetry:.0%} ({l_name} {left[worst]:.3g} m, {r_name} "
+                        f"{right[worst]:.3g} m), more than calibration.max_asymmetry = {checks.max_asymmetry:.0%}")
+    residual = reprojection_residual_px(observations, calibration.pose_m)
+    if not residual <= checks.max_residual_px:
+        failures.append(f"the fit's RMS reprojection residual is {residual:.1f} px, above calibration.max_residual_px = "
+                        f"{checks.max_residual_px:g} px")
+    spread = None
+    if fused_poses_m is not None and len(fused_poses_m) >= 2:
+        spread = stillness_spread_m(fused_poses_m)
+        if not spread <= checks.max_spread_m:
+            failures.append(f"the subject moved: the fused joints spread {spread:.2f} m over the calibration frames, "
+                            f"above calibration.max_spread_m = {checks.max_spread_m:g} m")
+    return CalibrationReport(residual, asymmetry, spread, tuple(failures))
 
 
 def _result(x, frames: _Frames, cost: float, iterations: int, converged: bool, reason: str) -> Calibration:
