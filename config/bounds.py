@@ -171,6 +171,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "candidates.mode": ("flight_model", "uniform"),
     "zenoh.mode": ("peer", "client", "router"),
     "sim.zenoh_mode": ("peer", "client", "router"),
+    "sim.still": ("until-capture", "fixed"),
     "sim.gimbal": ("aim", "fixed", "vehicle"),
     "sim.vehicle": ("emulator", "external"),
     "detector.backend": ("mediapipe", "onnx"),

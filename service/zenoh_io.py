@@ -130,7 +130,8 @@ def _source_of(sample) -> str:
         return UNKNOWN_SOURCE
 
 
-def _to_received(sample) -> Received:
+def to_received(sample) -> Received:
+    """Copy a Zenoh sample's key, bytes and sender into a :class:`Received` (call on Zenoh's thread)."""
     attachment = sample.attachment
     return Received(
         key=str(sample.key_expr),
@@ -277,7 +278,7 @@ class Subscription:
     def _on_sample(self, sample) -> None:
         # Runs on a Zenoh thread: copy the bytes, validate, hand over to the loop, never raise.
         try:
-            item = _to_received(sample)
+            item = to_received(sample)
             self.intake.arrived()
             if self._decode is not None:
                 try:
@@ -409,7 +410,7 @@ class BlockingSubscription(Generic[T]):
 
     def _on_sample(self, sample) -> None:
         try:
-            item = _to_received(sample)
+            item = to_received(sample)
             self.intake.arrived()
             if self._decode is not None:
                 try:
@@ -525,6 +526,6 @@ def close_quietly(*things: Any) -> None:
 
 __all__ = [
     "DEFAULT_ENDPOINT", "MODES", "ZenohError", "make_config", "open_session", "open_session_from_config",
-    "keys_from_config", "Received", "UNKNOWN_SOURCE", "IntakeCounts", "MailboxClosed", "NewestMailbox", "Subscription", "MessageSubscription",
+    "keys_from_config", "Received", "to_received", "UNKNOWN_SOURCE", "IntakeCounts", "MailboxClosed", "NewestMailbox", "Subscription", "MessageSubscription",
     "message_decoder", "subscribe", "subscribe_messages", "BlockingSubscription", "Publisher", "close_quietly",
 ]

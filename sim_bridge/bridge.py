@@ -8,6 +8,11 @@ Per frame it publishes, under the drone's :class:`~service.messages.Keys`:
 
 and once a second ``{prefix}/health`` (:class:`~service.messages.HealthMsg`, source "sim_bridge").
 
+With ``follow_mission`` the subject stands still (the clip's first pose) until the daemon's
+``{prefix}/mission`` message says ``capturing``, as a person does when told to, and moves from
+then on: the calibration and the capture then see the same subject whatever the speed of the
+take-off and the orbit. Otherwise the world's own still phase runs from the bridge's start.
+
 The vehicle is any :class:`~sim_bridge.world.PoseSource`: the UDP emulator running in this
 process, or an external PX4 read over MAVLink (:mod:`sim_bridge.external`). A frame is skipped
 (and counted) while the source has no pose or only one older than ``max_pose_age_s``.
@@ -19,10 +24,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import threading
 from dataclasses import dataclass, field, replace
 
-from service.messages import FrameMsg, HealthMsg, Keys, ObservationMsg
-from service.zenoh_io import Publisher, close_quietly
+from service.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
+from service.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received
 from sim_bridge.lockstep import Clock, RealClock
 from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
 
@@ -61,6 +67,48 @@ class BridgeCounters:
         return out
 
 
+CAPTURING_STATE = "capturing"
+"""The daemon's mission state (service.daemon.mission.State.CAPTURING) at which the subject starts moving."""
+
+
+class MissionFollower:
+    """Listens to ``{prefix}/mission`` and remembers whether the daemon's capture has started (thread-safe)."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        self.key = keys.mission
+        self.intake = IntakeCounts(self.key)
+        self._decode = message_decoder(MissionMsg)
+        self._capturing = threading.Event()
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            item = to_received(sample)
+            self.intake.arrived()
+            try:
+                msg = self._decode(item)
+            except ValueError as exc:
+                self.intake.reject(item.source, str(exc))
+                return
+            if msg.state == CAPTURING_STATE and not self._capturing.is_set():
+                log.info("sim bridge: the daemon's mission says %s (%s): the subject starts moving", msg.state, msg.reason)
+                self._capturing.set()
+        except Exception:  # noqa: BLE001 - a Zenoh callback must not raise
+            log.exception("sim bridge: mission handler failed")
+
+    @property
+    def capturing(self) -> bool:
+        return self._capturing.is_set()
+
+    def close(self) -> None:
+        if self._subscriber is not None:
+            try:
+                self._subscriber.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be closed
+                pass
+            self._subscriber = None
+
+
 def extrapolate(pose: VehiclePose, t_s: float) -> VehiclePose:
     """The pose moved along its velocity to ``t_s`` (by at most :data:`MAX_EXTRAPOLATION_S`; never backwards)."""
     dt = min(max(t_s - pose.time_s, 0.0), MAX_EXTRAPOLATION_S)
@@ -82,6 +130,7 @@ class Bridge:
         jpeg_quality: int = 85,
         health_period_s: float = 1.0,
         publish_observations: bool = True,
+        follow_mission: bool = False,
     ) -> None:
         if not 1 <= int(jpeg_quality) <= 100:
             raise WorldError(f"sim.jpeg_quality: must be in [1, 100], got {jpeg_quality}")
@@ -96,6 +145,9 @@ class Bridge:
         self._frame = Publisher(session, keys.frame) if self.render else None
         self._health = Publisher(session, keys.health)
         self._last_health_s = -math.inf
+        self.mission = MissionFollower(session, keys) if follow_mission else None
+        self.motion_started_s: float | None = None
+        """Clock time at which the subject started moving (None: still standing)."""
 
     def has_subscribers(self) -> bool:
         """Whether someone subscribes to the observation, ground-truth (and, rendering, frame) keys (for tests and start-up)."""
@@ -129,6 +181,9 @@ class Bridge:
 
     def publish_health(self, now_s: float, force: bool = False) -> None:
         if force or now_s - self._last_health_s >= self.health_period_s:
+            if self.mission is not None:
+                self.counters.extra.update(self.mission.intake.counters("mission"))
+                self.counters.extra["subject.moving"] = int(self.motion_started_s is not None)
             self._health.publish(HealthMsg(now_s, "sim_bridge", self.counters.as_dict()))
             self._last_health_s = now_s
 
@@ -145,14 +200,16 @@ class Bridge:
         """Capture and publish at ``rate_hz`` until ``stop`` is set or ``max_frames`` frames were published.
 
         Frame ``k`` is due at ``start + k / rate_hz`` on ``clock`` (default :class:`RealClock`); its
-        episode time is the clock time since the start, and its timestamp the clock time. A frame
-        whose slot passed while the bridge was busy is not made up for (counted as late).
+        episode time is the clock time since the start (with ``follow_mission``: 0 until the daemon's
+        capture starts, then the time since), and its timestamp the clock time. A frame whose slot
+        passed while the bridge was busy is not made up for (counted as late).
         """
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
         clock = clock or RealClock()
         period = 1.0 / rate_hz
         start = clock.now_s()
+        self.motion_started_s = start if self.mission is None else None
         slot = 0
         frame_id = 0
         while (stop is None or not stop.is_set()) and (max_frames is None or frame_id < max_frames):
@@ -169,7 +226,10 @@ class Bridge:
                 if self.counters.skipped_stale_pose == 1:
                     log.warning("sim bridge: vehicle pose is %.2f s old; skipping frames until it is fresh", now - pose.time_s)
             else:
-                capture = self.world.capture(frame_id, now - start, extrapolate(pose, now), timestamp_s=now)
+                if self.motion_started_s is None and self.mission.capturing:
+                    self.motion_started_s = now
+                episode_s = 0.0 if self.motion_started_s is None else now - self.motion_started_s
+                capture = self.world.capture(frame_id, episode_s, extrapolate(pose, now), timestamp_s=now)
                 self.publish_capture(capture)
                 frame_id += 1
             self.publish_health(now)
@@ -183,7 +243,7 @@ class Bridge:
         return self.counters
 
     def close(self) -> None:
-        close_quietly(self._observation, self._ground_truth, self._frame, self._health)
+        close_quietly(self.mission, self._observation, self._ground_truth, self._frame, self._health)
 
 
-__all__ = ["Bridge", "BridgeCounters", "extrapolate", "MAX_EXTRAPOLATION_S"]
+__all__ = ["Bridge", "BridgeCounters", "MissionFollower", "CAPTURING_STATE", "extrapolate", "MAX_EXTRAPOLATION_S"]

@@ -33,7 +33,10 @@ def register(subparsers) -> None:
                    help="Zenoh endpoint the bridge listens on, e.g. tcp/127.0.0.1:7447 (repeatable; default sim.zenoh_listen)")
     p.add_argument("--key-prefix", metavar="PREFIX", help="Zenoh key prefix of this drone (default zenoh.key_prefix)")
     p.add_argument("--rate-hz", type=float, metavar="HZ", help="camera frame rate (default sim.rate_hz)")
-    p.add_argument("--still-s", type=float, metavar="S", help="still phase before the motion starts (default sim.still_s)")
+    p.add_argument("--still", choices=("until-capture", "fixed"),
+                   help="until-capture: the subject stands still until the daemon's mission message says capturing; "
+                        "fixed: for --still-s seconds from the start (default sim.still; --still-s alone means fixed)")
+    p.add_argument("--still-s", type=float, metavar="S", help="with --still fixed: still phase before the motion starts (default sim.still_s)")
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
     p.add_argument("--gimbal", choices=("aim", "fixed", "vehicle"),
                    help="aim the camera pitch at the subject, keep it fixed, or give the emulator a gimbal the daemon aims")
@@ -66,8 +69,10 @@ def run_sim(args: argparse.Namespace) -> int:
         publish_observations = bool(cfg.resolve("sim.observations", args.observations))
         mavlink_url = cfg.resolve("sim.mavlink" if vehicle_kind == "emulator" else "sim.external_mavlink", args.mavlink)
         keys = Keys(prefix)
-        world = world_from_config(cfg, motion=args.motion, rate_hz=rate_hz, still_s=args.still_s, seed=args.seed,
-                                  gimbal=args.gimbal)
+        still = cfg.resolve("sim.still", "fixed" if args.still is None and args.still_s is not None else args.still)
+        follow_mission = still == "until-capture"
+        world = world_from_config(cfg, motion=args.motion, rate_hz=rate_hz, still_s=0.0 if follow_mission else args.still_s,
+                                  seed=args.seed, gimbal=args.gimbal)
     except ValueError as exc:  # ConfigError, MotionError, WorldError: all name the key or file
         raise CliError(str(exc)) from None
     if args.frames < 0:
@@ -104,12 +109,13 @@ def run_sim(args: argparse.Namespace) -> int:
             pose_source = external
             print(f"activemocap sim: reading the external vehicle's pose from {mavlink_url}", flush=True)
         bridge = Bridge(session, keys, world, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
-                        publish_observations=publish_observations)
+                        publish_observations=publish_observations, follow_mission=follow_mission)
+        still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
         print(
             f"activemocap sim: Zenoh {cfg.get_key('sim.zenoh_mode')} on {', '.join(listen)}; publishing "
             f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
             f"{', ' + keys.frame if render else ''} and {keys.health} "
-            f"at {rate_hz:g} Hz (motion {world.clip.name!r}, still {world.still_s:g} s)",
+            f"at {rate_hz:g} Hz (motion {world.clip.name!r}, {still_text})",
             flush=True,
         )
 

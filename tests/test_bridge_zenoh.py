@@ -204,3 +204,58 @@ def test_bridge_leaves_the_observation_key_to_a_detector_when_asked(sessions):
     bridge.close()
     assert frame.image[:3] == b"\xff\xd8\xff"
     assert observation is None and bridge.counters.observations == 0 and bridge.counters.frames == 4
+
+
+def test_with_follow_mission_the_subject_stands_until_the_daemon_captures(sessions):
+    """The subject holds the clip's first pose whatever the time, until {prefix}/mission says capturing
+    (a malformed mission sample is counted, not obeyed); from then on the motion runs from its start."""
+    from service.messages import MissionMsg
+    from service.zenoh_io import Publisher
+
+    bridge_session, client = sessions
+    keys = Keys("test/follow")
+    rate_hz = 20.0
+    bridge = Bridge(bridge_session, keys, small_world(still_s=0.0, rate_hz=rate_hz, motion="walk"), follow_mission=True)
+    mission = Publisher(client, keys.mission)
+
+    async def main():
+        gt_sub = subscribe_messages(client, keys.ground_truth, GroundTruthMsg)
+        obs_sub = subscribe_messages(client, keys.observation, ObservationMsg)
+        truths = []
+
+        async def collect():
+            async for msg in gt_sub:
+                truths.append(msg)
+
+        async def direct():
+            while len(truths) < 10:
+                await asyncio.sleep(0.01)
+            mission.publish(MissionMsg(1.0, "calibrating", "to_start", "orbiting"))
+            mission.put(b"{not a mission")
+            await asyncio.sleep(0.3)
+            mission.publish(MissionMsg(2.0, "capturing", "calibrating", "active capture"))
+
+        task = asyncio.create_task(collect())
+        await _until_subscribed(bridge)
+        while not mission.has_subscribers:
+            await asyncio.sleep(0.01)
+        director = asyncio.create_task(direct())
+        await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=rate_hz, max_frames=40)
+        await director
+        await asyncio.sleep(0.3)
+        close_quietly(gt_sub, obs_sub)
+        await task
+        return truths
+
+    try:
+        truths = asyncio.run(main())
+    finally:
+        close_quietly(mission)
+        bridge.close()
+    standing = [t for t in truths if t.motion_time_s == 0.0]
+    moving = [t for t in truths if t.motion_time_s > 0.0]
+    assert len(standing) >= 15 and len(moving) >= 5
+    assert max(t.frame_id for t in standing) < min(t.frame_id for t in moving)
+    assert all(np.array_equal(t.joints_m, standing[0].joints_m) for t in standing)
+    assert np.abs(moving[-1].joints_m - standing[0].joints_m).max() > 0.05
+    assert bridge.motion_started_s is not None and bridge.mission.intake.malformed == 1

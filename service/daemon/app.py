@@ -430,7 +430,7 @@ class Daemon:
             if bones is not None:
                 self.bone_lengths_m = bones
                 log.info("calibration: bone lengths from %d frames: %s m", calibration.num_frames,
-                         np.array2string(bones, precision=3))
+                         np.array2string(bones, precision=3, max_line_width=10**6))
                 if m.calibration_file:
                     self._save_calibration(Path(m.calibration_file), calibration)
                 return

@@ -28,12 +28,15 @@ from dataclasses import asdict, dataclass, field
 class SimSpec:
     """What the child runs: ports, motion, still phase, seed, camera pitch (fixed, as the daemon assumes),
     and whether the emulator carries a pitch gimbal (``gimbal``: the camera then takes its pitch,
-    which the daemon aims through MAVSDK, starting from ``gimbal_pitch_rad``)."""
+    which the daemon aims through MAVSDK, starting from ``gimbal_pitch_rad``). ``still``:
+    "until-capture" (the subject stands until the daemon's mission says capturing, whatever the
+    machine's speed) or "fixed" (``still_s`` from the child's start)."""
 
     mavlink_port: int
     zenoh_port: int
     motion: str = "walk"
     still_s: float = 20.0
+    still: str = "until-capture"
     seed: int = 0
     rate_hz: float = 5.0
     gimbal_pitch_rad: float = -0.1
@@ -94,13 +97,15 @@ def _child(spec: SimSpec) -> None:
             return pose_from_snapshot(s.snapshot(), time_s=time.time(), gimbal_pitch_rad=s.gimbal_pitch_rad())
 
     session = open_session(listen=[f"tcp/127.0.0.1:{spec.zenoh_port}"], mode="router")
-    clip = load_clip(spec.motion, rate_hz=spec.rate_hz, still_s=spec.still_s, seed=spec.seed,
+    follow_mission = spec.still == "until-capture"
+    still_s = 0.0 if follow_mission else spec.still_s
+    clip = load_clip(spec.motion, rate_hz=spec.rate_hz, still_s=still_s, seed=spec.seed,
                      subject_position_m=cfg.get_key("sim.subject_position_m"),
                      subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
-    world = World(clip, still_s=spec.still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
+    world = World(clip, still_s=still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                   noise=ObservationNoise.from_config(cfg.section("observation")),
                   gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
-    bridge = RecordingBridge(session, Keys(spec.key_prefix), world)
+    bridge = RecordingBridge(session, Keys(spec.key_prefix), world, follow_mission=follow_mission)
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
 
     async def main() -> None:

@@ -251,8 +251,9 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
     cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                 mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
-    still_s = settings.mission.calibration_duration_s + 25.0
+    still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
     spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
+                   still=cfg.get_key("sim.still"),
                    seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
                    gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix)
     holder = {}
