@@ -6,12 +6,17 @@ DETECT ?= venv-detect
 
 .PHONY: demo test test-main test-detect setup setup-detect clean
 
+# pip says what it downloads and installs (no --quiet: a fresh set-up takes minutes and must not look hung).
+PIP_INSTALL := $(BIN)/pip install --progress-bar off --disable-pip-version-check
+
 $(BIN)/activemocap: pyproject.toml
+	@echo "== setting up $(VENV): pip, torch 2.13.0, then activemocap and its test dependencies (a few minutes on a fresh clone)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(PIP_INSTALL) --upgrade pip
+	$(PIP_INSTALL) torch==2.13.0
+	$(PIP_INSTALL) -e '.[test]'
 	touch $@
+	@echo "== $(VENV) is ready: run the commands of README.md as $(BIN)/activemocap, or after 'source $(BIN)/activate'"
 
 # The detector's own environment: mediapipe 0.10.21 pins numpy<2 and protobuf<5.
 $(DETECT)/.ready: scripts/setup-detect-env.sh

@@ -97,8 +97,14 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
                 user = tomllib.load(fh)
         except FileNotFoundError:
             raise ConfigError(f"{path}: config file not found") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: is a folder, not a config file") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a config file is UTF-8 TOML") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the config file: {exc.strerror or exc}") from None
         _check_known(user, _defaults(), "", source)
         data = _merge(data, user)
     cfg = Config(data, source)

@@ -156,6 +156,8 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "teleport.past_frames": (1, 50),
     "teleport.future_frames": (1, 20),
     "teleport.seeds": (1, 1000),
+    "sim.seed": (0, 2**63 - 1),
+    "daemon.seed": (0, 2**63 - 1),
     "teleport.snapshot_decision": (0, 100000),
     "teleport.anchor_frames": (0, 100),
 }

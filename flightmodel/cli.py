@@ -37,15 +37,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def _read(args):
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_file
     from flightmodel.logs import FlightLogError, read_logs
 
     if not 0.01 <= args.dt <= 5.0:
         raise CliError(f"--dt must lie in [0.01, 5] s, got {args.dt}")
     for flag in ("out", "json", "plot"):
-        target = getattr(args, flag, None)
-        if target and not Path(target).resolve().parent.is_dir():
-            raise CliError(f"--{flag} {target}: folder does not exist")
+        check_output_file(f"--{flag}", getattr(args, flag, None))
     try:
         return read_logs(args.logs, dt_s=args.dt)
     except FlightLogError as exc:

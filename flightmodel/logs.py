@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import math
 import os
 import tempfile
@@ -19,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("activemocap.flightmodel")
 
 FORMAT_VERSION = 1
 """Version of the daemon's flight-log format (header comment of files written by :class:`FlightLogWriter`)."""
@@ -147,6 +150,8 @@ def read_log(path: str | Path, dt_s: float = 0.2, min_steps: int = 10) -> Contro
     segments of at least two steps.
     """
     path = Path(path)
+    if path.is_dir():
+        raise FlightLogError(f"{path}: is a folder, not a flight log; name the .csv or .ulg files in it (e.g. {path}/*.csv)")
     if not path.is_file():
         raise FlightLogError(f"{path}: flight log not found")
     if path.suffix.lower() == ".ulg":
@@ -172,8 +177,6 @@ def _read_csv(path: Path) -> tuple[_Telemetry, tuple[np.ndarray, np.ndarray, np.
         raise FlightLogError(f"{path}: not a text CSV flight log") from None
     numbered = [(n, line) for n, line in enumerate(text.splitlines(keepends=True), start=1)
                 if line.strip() and not line.startswith("#")]
-    if numbered and not numbered[-1][1].endswith("\n"):
-        numbered = numbered[:-1]  # a row cut off by a crash while writing: not data yet
     if not numbered:
         raise FlightLogError(f"{path}: empty flight log (no header row)")
     line_numbers = [n for n, _ in numbered[1:]]
@@ -186,14 +189,30 @@ def _read_csv(path: Path) -> tuple[_Telemetry, tuple[np.ndarray, np.ndarray, np.
     col = {name: header.index(name) for name in COLUMNS}
     numeric = [c for c in COLUMNS if c != "phase"]
     values, phases = [], []
-    for line_no, row in zip(line_numbers, reader):
-        if len(row) != len(header):
-            raise FlightLogError(f"{path}: line {line_no} has {len(row)} fields, the header has {len(header)}")
+    rows = list(zip(line_numbers, reader))
+    last_line = rows[-1][0] if rows else None
+    cut_off = not numbered[-1][1].endswith("\n")
+    for line_no, row in rows:
         try:
-            values.append([float(row[col[c]]) for c in numeric])
-        except ValueError:
-            bad = next(c for c in numeric if not _is_float(row[col[c]]))
-            raise FlightLogError(f"{path}: line {line_no}, column {bad}: not a number: {row[col[bad]]!r}") from None
+            if len(row) != len(header):
+                raise FlightLogError(f"{path}: line {line_no} has {len(row)} fields, the header has {len(header)}")
+            try:
+                values.append([float(row[col[c]]) for c in numeric])
+            except ValueError:
+                bad = next(c for c in numeric if not _is_float(row[col[c]]))
+                raise FlightLogError(f"{path}: line {line_no}, column {bad}: not a number: {row[col[bad]]!r}") from None
+        except FlightLogError as exc:
+            if line_no != last_line:
+                raise
+            # The last row of a log cut off by a crash or a dead battery: keep the complete rows before it.
+            log.warning("%s: the last row (line %d) is incomplete (%s); it looks cut off by a crash or power loss: "
+                        "kept the %d complete rows, dropped 1", path, line_no, str(exc).split(": ", 1)[-1], len(values))
+            break
+        if line_no == last_line and cut_off:
+            log.warning("%s: the last row (line %d) has no line end; it may be cut off: kept the %d complete rows, dropped 1",
+                        path, line_no, len(values) - 1)
+            values.pop()
+            break
         phases.append(row[col["phase"]].strip())
     if not values:
         raise FlightLogError(f"{path}: no data rows")

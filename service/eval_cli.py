@@ -70,7 +70,7 @@ def _teleport(args) -> int:
     from tqdm import tqdm
 
     import config as config_mod
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_dir
     from service.planning.policy import POLICY_NAMES
     from sim_bridge.experiments.report import write_outputs
     from sim_bridge.experiments.teleport import ExperimentResult, run_episode
@@ -89,6 +89,7 @@ def _teleport(args) -> int:
         raise CliError(f"--policies: unknown {', '.join(unknown) or '(empty)'}; choose from {', '.join(POLICY_NAMES)}")
     if args.jobs < 1:
         raise CliError("--jobs: must be >= 1")
+    check_output_dir("--out", args.out)
     cfg = cfg.with_overrides({"planning.block": block, "planning.score": score})
     settings = teleport_settings(cfg)
     clips = [_load_clip(spec, cfg, frames) for spec in (args.motion or ["walk"])]

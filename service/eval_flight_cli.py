@@ -54,7 +54,7 @@ def handler(args) -> int:
     import logging
 
     import config
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_dir
     from sim_bridge.experiments import flight
 
     motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
@@ -68,6 +68,7 @@ def handler(args) -> int:
         raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
     if args.seeds < 1:
         raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
+    check_output_dir("--out", args.out)
     try:
         cfg = config.load(args.config)
         exp = flight.FlightExperimentSettings.from_config(

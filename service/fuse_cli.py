@@ -50,12 +50,14 @@ def register(subparsers) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     import config
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_file, check_seed
     from service.observation import InputError
     from sim_bridge.motion import MotionError
 
     if args.frames is not None and args.frames < 1:
         raise CliError(f"--frames must be a positive integer, got {args.frames}")
+    check_seed("--seed", args.seed)
+    check_output_file("--json", args.json)
     try:
         cfg = config.load(args.config)
         results = run_fuse(cfg, args.motion, args.views, args.frames, args.seed, progress=True)

@@ -53,12 +53,15 @@ def run_sim(args: argparse.Namespace) -> int:
     import time
 
     import config
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_seed
     from service.messages import Keys
     from service.zenoh_io import ZenohError, close_quietly, open_session
     from sim_bridge.bridge import Bridge
     from sim_bridge.world import world_from_config
 
+    check_seed("--seed", args.seed)
+    if args.frames < 0:
+        raise CliError(f"--frames {args.frames}: must be >= 0")
     try:
         cfg = config.load(args.config)
         vehicle_kind = cfg.resolve("sim.vehicle", args.vehicle)
@@ -75,8 +78,6 @@ def run_sim(args: argparse.Namespace) -> int:
                                   seed=args.seed, gimbal=args.gimbal)
     except ValueError as exc:  # ConfigError, MotionError, WorldError: all name the key or file
         raise CliError(str(exc)) from None
-    if args.frames < 0:
-        raise CliError("--frames must be >= 0")
 
     try:
         session = open_session(listen=listen, mode=cfg.get_key("sim.zenoh_mode"), gossip=cfg.get_key("zenoh.gossip"))

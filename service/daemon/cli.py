@@ -61,6 +61,12 @@ def _load_settings(path, overrides=None):
 
 
 def _run(args) -> int:
+    from activemocap.cli import CliError, check_output_file
+    from service.daemon.settings import connection_url_problem
+
+    if args.vehicle and connection_url_problem(args.vehicle):
+        raise CliError(f"--vehicle {args.vehicle}: {connection_url_problem(args.vehicle)}")
+    check_output_file("--flight-log", args.flight_log)
     _configure_stdout_logging()
     overrides = {}
     if args.vehicle:
@@ -75,9 +81,22 @@ def _run(args) -> int:
 
 
 def _demo(args) -> int:
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_file, check_seed
     from service.daemon.runner import run_demo
 
+    check_seed("--seed", args.seed)
+    check_output_file("--json", args.json)
+    if args.frames is not None and args.frames < 1:
+        raise CliError(f"--frames {args.frames}: must be >= 1")
+    if args.calibration_s is not None and not args.calibration_s >= 0:
+        raise CliError(f"--calibration-s {args.calibration_s}: must be >= 0")
+    if args.motion is not None:
+        from sim_bridge.world import load_clip
+
+        try:
+            load_clip(args.motion, rate_hz=5.0, still_s=0.0, num_frames=2)
+        except ValueError as exc:
+            raise CliError(f"--motion {args.motion}: {exc}") from None
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
                        seed=args.seed)

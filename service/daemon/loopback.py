@@ -214,7 +214,16 @@ class SimProcess:
         except queue.Empty:
             first = None
         if first != "ready":
+            code = self._proc.poll() if first is None else None
+            if code is None and first is None:
+                try:
+                    code = self._proc.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    code = None
             self.stop()
+            if code is not None:
+                raise RuntimeError(f"loopback: the simulation process exited with status {code} before it was ready "
+                                   "(its error is on stderr above)")
             raise RuntimeError(f"loopback: the simulation process did not start within {self.start_timeout_s:.0f} s")
         return self
 

@@ -247,7 +247,14 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     """The loopback demo; returns the result as a JSON-ready dict."""
     from service.daemon.loopback import SimProcess, SimSpec
 
+    from sim_bridge.world import load_clip
+
     mav_port, z_port = _free_port(2), _free_port(1)
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="")
+    # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
+    load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
+              seed=int(cfg.get_key("sim.seed")))
     log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
     cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                 mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)

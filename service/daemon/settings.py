@@ -78,6 +78,26 @@ class ZenohSettings:
     gossip: bool = True
 
 
+_NETWORK_SCHEMES = ("udpin", "udpout", "udp", "tcpin", "tcpout", "tcp")
+_SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
+
+
+def connection_url_problem(url: str) -> str:
+    """What is wrong with a MAVSDK connection URL ("" when nothing): checked at start, before MAVSDK
+    spends its connect timeout on an address it can never use."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in _NETWORK_SCHEMES + _SERIAL_SCHEMES:
+        return (f"expected SCHEME://ADDRESS with SCHEME one of {', '.join(_NETWORK_SCHEMES + _SERIAL_SCHEMES)} "
+                "(e.g. udpin://0.0.0.0:14540, serial:///dev/ttyACM0:921600)")
+    host, colon, port = rest.rpartition(":")
+    if scheme in _SERIAL_SCHEMES:
+        device = host if colon and port.isdigit() else rest
+        return "" if device.startswith("/") else "expected a device path such as serial:///dev/ttyACM0:921600"
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"expected {scheme}://HOST:PORT with PORT in 1-65535 (e.g. {scheme}://127.0.0.1:14540)"
+    return ""
+
+
 def _default_calibration_checks() -> CalibrationChecks:
     from config import defaults
 
@@ -131,6 +151,9 @@ class DaemonSettings:
 
     def _check(self) -> None:
         src, m, s, loop = self.source, self.mission, self.safety, self.loop
+        problem = connection_url_problem(self.vehicle.connection_url)
+        if problem:
+            raise ConfigError(f"{src}: config key 'vehicle.connection_url' = {self.vehicle.connection_url!r}: {problem}")
         if len(m.subject_position_m) != 2:
             raise ConfigError(f"{src}: config key 'mission.subject_position_m' must be [north, east]")
         if len(self.camera_offset_body_m) != 3:
