@@ -1,0 +1,143 @@
+"""Careless input, as a new user types it: each case is one line that names the option, key or file,
+exit status 2, no traceback, checked before any work starts (the work function is replaced by one
+that fails the test if called) and nothing written."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from activemocap.cli import main
+
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored():
+    """``main`` installs a stderr handler on the root logger (pytest's captured stream): take it away again."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if handler not in handlers:
+            root.removeHandler(handler)
+    root.setLevel(level)
+
+
+def _forbid(monkeypatch, target: str) -> None:
+    module, _, name = target.rpartition(".")
+
+    def started(*args, **kwargs):
+        raise AssertionError(f"{target} ran: the argument should have been refused before any work")
+
+    monkeypatch.setattr(f"{module}.{name}", started)
+
+
+def _non_utf8(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("[sim]\nmotion = \"caf\xe9\"\n".encode("latin-1"))
+    return path
+
+
+def _a_file(tmp_path):
+    path = tmp_path / "results"
+    path.write_text("not a folder\n")
+    return path
+
+
+CASES = [
+    # (name, argv(tmp_path), work that must not start, words the line must contain)
+    ("demo-motion-typo", lambda d: ["demo", "--motion", "wlak"], "service.daemon.runner.run_demo", ["--motion wlak"]),
+    ("demo-negative-seed", lambda d: ["demo", "--seed", "-1"], "service.daemon.runner.run_demo", ["--seed -1", ">= 0"]),
+    ("demo-json-missing-dir", lambda d: ["demo", "--json", str(d / "nonexistent" / "x.json")],
+     "service.daemon.runner.run_demo", ["--json", "does not exist"]),
+    ("demo-json-is-a-folder", lambda d: ["demo", "--json", str(d)], "service.daemon.runner.run_demo", ["--json", "is a folder"]),
+    ("fuse-json-missing-dir", lambda d: ["fuse", "--json", str(d / "nonexistent" / "x.json")],
+     "service.fuse_cli.run_fuse", ["--json", "does not exist"]),
+    ("fuse-negative-seed", lambda d: ["fuse", "--seed", "-1"], "service.fuse_cli.run_fuse", ["--seed -1"]),
+    ("fuse-non-utf8-config", lambda d: ["fuse", "--config", str(_non_utf8(d))], "service.fuse_cli.run_fuse",
+     ["latin1.toml", "not UTF-8"]),
+    ("fuse-config-is-a-folder", lambda d: ["fuse", "--config", str(d)], "service.fuse_cli.run_fuse", ["is a folder"]),
+    ("run-config-is-a-folder", lambda d: ["run", "--config", str(d)], "service.daemon.runner.run_daemon", ["is a folder"]),
+    ("run-malformed-url", lambda d: ["run", "--vehicle", "udpin:/0.0.0.0:14540"], "service.daemon.runner.run_daemon",
+     ["--vehicle udpin:/0.0.0.0:14540", "SCHEME://ADDRESS"]),
+    ("run-url-without-port", lambda d: ["run", "--vehicle", "udpin://0.0.0.0"], "service.daemon.runner.run_daemon",
+     ["--vehicle", "HOST:PORT"]),
+    ("sim-negative-seed", lambda d: ["sim", "--seed", "-1"], "service.zenoh_io.open_session", ["--seed -1"]),
+    ("eval-teleport-out-is-a-file", lambda d: ["eval", "teleport", "--frames", "8", "--seeds", "1", "--out", str(_a_file(d))],
+     "sim_bridge.experiments.teleport.run_episode", ["--out", "is not a folder"]),
+    ("eval-flight-out-is-a-file", lambda d: ["eval", "flight", "--motion", "walk", "--out", str(_a_file(d))],
+     "sim_bridge.experiments.flight.run_experiment", ["--out", "is not a folder"]),
+    ("flightmodel-fit-a-folder", lambda d: ["flightmodel", "fit", str(d), "--out", str(d / "p.toml")],
+     "flightmodel.fit.fit_logs", ["is a folder, not a flight log"]),
+]
+
+
+@pytest.mark.parametrize("name,argv,work,words", CASES, ids=[c[0] for c in CASES])
+def test_careless_input_is_one_line_exit_2_before_any_work(name, argv, work, words, tmp_path, monkeypatch, capsys):
+    args = argv(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    _forbid(monkeypatch, work)
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in captured.err and "Traceback" not in captured.out, captured.err
+    assert lines[0].startswith(f"activemocap {args[0]}: error: ")
+    for word in words:
+        assert word in lines[0], lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing half-written
+
+
+def test_a_config_with_a_negative_seed_names_the_key(tmp_path, capsys):
+    path = tmp_path / "seed.toml"
+    path.write_text("[sim]\nseed = -1\n")
+    assert main(["fuse", "--config", str(path), "--frames", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "'sim.seed' = -1 is outside" in err and str(path) in err
+
+
+def test_a_flight_log_cut_off_mid_row_keeps_its_complete_rows(tmp_path, caplog):
+    """A crash or a dead battery cuts the last row, with or without a line end: the complete rows are
+    kept and the reader says how many it dropped; a bad row in the middle is still an error."""
+    from flightmodel.logs import FlightLogError, read_log
+    from tests.test_flightmodel_logs import _good_lines, _write
+
+    lines = _good_lines()
+    whole = read_log(_write(tmp_path / "whole.csv", lines))
+    for name, text in (("cut_newline.csv", "\n".join(lines) + "\n" + lines[-1][:12] + "\n"),
+                       ("cut_no_newline.csv", "\n".join(lines) + "\n" + lines[-1][:12]),
+                       ("cut_number.csv", "\n".join(lines[:-1]) + "\n" + lines[-1].rsplit(",", 1)[0] + ",0.\n")):
+        path = tmp_path / name
+        path.write_text(text)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="activemocap.flightmodel"):
+            steps = read_log(path)
+        assert len(steps) >= len(whole) - 1
+        messages = [r.getMessage() for r in caplog.records]
+        if name != "cut_number.csv":
+            assert len(messages) == 1 and str(path) in messages[0] and "kept the 200 complete rows, dropped 1" in messages[0]
+    middle = lines[:50] + [lines[50][:12]] + lines[51:]
+    with pytest.raises(FlightLogError, match="line 51 has"):
+        read_log(_write(tmp_path / "middle.csv", middle))
+
+
+def test_flightmodel_fit_cli_accepts_a_cut_off_log_and_says_so(tmp_path, caplog):
+    from tests.conftest_flightmodel import write_synthetic_log
+
+    path = write_synthetic_log(tmp_path / "flight.csv", n_steps=120)
+    text = path.read_text()
+    path.write_text(text + text.splitlines()[-1][:20])  # the battery died while this row was written
+    out = tmp_path / "params.toml"
+    with caplog.at_level(logging.WARNING, logger="activemocap.flightmodel"):
+        assert main(["flightmodel", "fit", str(path), "--out", str(out)]) == 0
+    assert out.is_file()
+    assert any("dropped 1" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.slow
+def test_the_loopback_child_failing_at_start_is_reported_at_once():
+    """Before: 'did not start within 60 s', 3.6 s after the child's traceback."""
+    from service.daemon.loopback import SimProcess, SimSpec
+
+    with pytest.raises(RuntimeError, match="exited with status 1 before it was ready"):
+        SimProcess(SimSpec(mavlink_port=1, zenoh_port=1, motion="wlak")).start()
