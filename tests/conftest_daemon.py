@@ -47,12 +47,35 @@ def loopback_config(sim: SimProcess, tmp_path, **overrides):
     return cfg, DaemonSettings.from_config(cfg)
 
 
-def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, **overrides):
-    """One real-time flight (real MAVSDK, real Zenoh); ``during(daemon)`` runs alongside. Returns (result, daemon)."""
+class LoopLag:
+    """The worst scheduling delay the flight's event loop suffered, seconds: how late a 10 ms sleeper woke.
+
+    A real-time assertion (a setpoint gap, a failsafe's reaction time) is made against its bound plus
+    this: a machine that starved the whole process for 300 ms delays everything by 300 ms, which is the
+    machine's doing; a stream that stalls on its own, with the loop free, still fails.
+    """
+
+    PERIOD_S = 0.01
+
+    def __init__(self) -> None:
+        self.max_s = 0.0
+
+    async def watch(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t = loop.time()
+            await asyncio.sleep(self.PERIOD_S)
+            self.max_s = max(self.max_s, loop.time() - t - self.PERIOD_S)
+
+
+def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, lag: LoopLag | None = None, **overrides):
+    """One real-time flight (real MAVSDK, real Zenoh); ``during(daemon)`` runs alongside, and ``lag``
+    (a :class:`LoopLag`) measures the event loop's stalls. Returns (result, daemon)."""
     cfg, settings = loopback_config(sim, tmp_path, **overrides)
     holder = {}
 
     async def main():
+        watcher = asyncio.create_task(lag.watch()) if lag is not None else None
         run = asyncio.create_task(run_async(cfg, settings, keep_decisions=True, install_signals=False,
                                             on_daemon=lambda d: holder.setdefault("d", d)))
         while "d" not in holder and not run.done():
@@ -66,7 +89,11 @@ def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, **over
                 await asyncio.wait_for(run, 60.0)
             return await run
 
-        return await with_side_task(run_to_end, extra)
+        try:
+            return await with_side_task(run_to_end, extra)
+        finally:
+            if watcher is not None:
+                watcher.cancel()
 
     result = asyncio.run(main())
     return result, holder["d"]

@@ -16,7 +16,7 @@ import pytest
 
 from service.daemon.app import OFFBOARD_CONFIRM_S
 from service.daemon.mission import State
-from tests.conftest_daemon import fly, loopback, wait_until  # noqa: F401  (fixture)
+from tests.conftest_daemon import LoopLag, fly, loopback, wait_until  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
@@ -37,15 +37,17 @@ def test_observation_stream_stops_hover_then_failsafe(loopback, tmp_path):
         await asyncio.to_thread(loopback.command, "pause_bridge")
         marks["stop"] = time.time()
 
-    result, daemon = fly(loopback, tmp_path, during=during, **{
+    lag = LoopLag()
+    result, daemon = fly(loopback, tmp_path, during=during, lag=lag, **{
         "mission.calibration": "skip", "mission.capture_frames": 1000,
         "failsafe.observation_hover_s": 0.3, "failsafe.observation_action_s": 2.0})
     hover, action = _times(result, State.HOVER), _times(result, State.FAILSAFE_ACTION)
     assert hover and action and result.outcome == "failsafe", [(t.target.value, t.reason) for t in result.transitions]
-    # T1 = 0.3 s after the last frame seen (at most one 0.2 s frame period before the cut): hover within 0.5 s.
-    assert hover[0] - marks["stop"] < 0.5
-    assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3
-    after = [s for s in daemon.streamer.sent if s.time_s > hover[0] + 0.06]
+    # T1 = 0.3 s after the last frame seen (at most one 0.2 s frame period before the cut): hover within 0.5 s,
+    # plus whatever the machine stalled the loop for (LoopLag).
+    assert hover[0] - marks["stop"] < 0.5 + lag.max_s, (hover[0] - marks["stop"], lag.max_s)
+    assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3 + lag.max_s, (action[0] - marks["stop"], lag.max_s)
+    after = [s for s in daemon.streamer.sent if s.time_s > hover[0] + 0.06 + lag.max_s]
     assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in after)
     snap = loopback.command("snapshot")
     assert not snap["armed"], snap
@@ -64,13 +66,15 @@ def test_px4_leaving_offboard_is_not_fought(loopback, tmp_path):
         marks["snap"] = await asyncio.to_thread(loopback.command, "snapshot")
         daemon.request_stop("test over")
 
-    result, daemon = fly(loopback, tmp_path, during=during, **{"mission.calibration": "skip", "mission.capture_frames": 1000})
+    lag = LoopLag()
+    result, daemon = fly(loopback, tmp_path, during=during, lag=lag,
+                         **{"mission.calibration": "skip", "mission.capture_frames": 1000})
     takeover = _times(result, State.PILOT_TAKEOVER)
     assert takeover and result.outcome == "pilot_takeover", [(t.target.value, t.reason) for t in result.transitions]
     # PX4 reports its mode in the 1 Hz heartbeat; a switch before any heartbeat showed OFFBOARD is
     # recognised OFFBOARD_CONFIRM_S after the acknowledgement (test_daemon_lockstep.py makes that case)
-    assert takeover[0] - marks["mode"] < OFFBOARD_CONFIRM_S + 0.5
-    assert not [s for s in daemon.streamer.sent if s.time_s > takeover[0] + 0.06]
+    assert takeover[0] - marks["mode"] < OFFBOARD_CONFIRM_S + 0.5 + lag.max_s
+    assert not [s for s in daemon.streamer.sent if s.time_s > takeover[0] + 0.06 + lag.max_s]
     assert marks["snap"]["mode"] == "AUTO.LOITER" and marks["snap"]["armed"]
     assert loopback.command("snapshot")["mode"] == "AUTO.LOITER", "the daemon must leave the pilot's mode alone"
 

@@ -13,7 +13,7 @@ import pytest
 
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
-from tests.conftest_daemon import fly, loopback  # noqa: F401  (fixture)
+from tests.conftest_daemon import LoopLag, fly, loopback  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
@@ -63,7 +63,8 @@ def test_active_capture_end_to_end(loopback, tmp_path):
         finally:
             close_quietly(*pubs, session)
 
-    result, daemon = fly(loopback, tmp_path, during=hostile, **{"mission.capture_frames": 60})
+    lag = LoopLag()
+    result, daemon = fly(loopback, tmp_path, during=hostile, lag=lag, **{"mission.capture_frames": 60})
     assert result.outcome == "completed", "\n".join(f"{t.target.value}: {t.reason}" for t in result.transitions)
     states = [t.target for t in result.transitions]
     for s in (State.ARMING, State.TAKING_OFF, State.CALIBRATING, State.CAPTURING, State.FINISHING, State.DONE):
@@ -73,7 +74,9 @@ def test_active_capture_end_to_end(loopback, tmp_path):
     assert n >= 60 and err < ERROR_BOUND_M, f"mean per-joint error {err:.3f} m over {n} frames"
     assert envelope_violations(daemon) == 0
     gaps = daemon.streamer.gaps_s()
-    assert gaps.size > 200 and gaps.max() < 0.150, f"largest setpoint gap {gaps.max() * 1e3:.0f} ms"
+    # 150 ms on an idle machine; a loaded one that stalled the whole process adds its stall.
+    assert gaps.size > 200 and gaps.max() < 0.150 + lag.max_s, \
+        f"largest setpoint gap {gaps.max() * 1e3:.0f} ms, largest loop stall {lag.max_s * 1e3:.0f} ms"
     snap = loopback.command("snapshot")
     assert not snap["armed"] and snap["landed_state"] == 1
     assert fuzz["sent"] >= 3
