@@ -9,7 +9,11 @@ cannot starve the consumer of the real messages. Malformed samples are counted (
 sender, from the sample's source info, which every :class:`Publisher` sets) and dropped with a
 rate-limited warning naming the key.
 
-Sessions never use multicast scouting: every endpoint is explicit (loopback by default).
+Sessions never use multicast scouting: every endpoint is explicit (loopback by default). For
+TLS/mTLS, user-password authentication and access control, ``zenoh.config_file`` names a Zenoh
+JSON5 config that is passed through whole (:func:`load_config_file`); the endpoint keys are then
+not applied (docs/messages.md shows a config that lets only the bridge publish observations and
+only the daemon publish plans).
 Gossip, which runs only over links already established, is on by default so that peers
 connected to the same hub find each other; a router (``mode="router"``) forwards between
 the peers and clients connected to it, which is what ``activemocap sim`` runs.
@@ -67,29 +71,52 @@ def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: s
     return cfg
 
 
-def open_session(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer", *, gossip: bool = True):
-    """Open a Zenoh session listening on / connecting to the given endpoints (e.g. ``"tcp/127.0.0.1:7447"``).
+def load_config_file(path) -> Any:
+    """The ``zenoh.Config`` of a Zenoh JSON5 config file, whole; :class:`ZenohError` naming the file otherwise."""
+    import zenoh
+    from pathlib import Path
 
-    Raises :class:`ZenohError` with the endpoints named when Zenoh refuses (port in use, bad address).
-    A peer's ``connect`` endpoints need not be up yet: Zenoh keeps retrying them in the background.
+    p = Path(path)
+    if not p.is_file():
+        raise ZenohError(f"zenoh.config_file {p}: {'is a folder' if p.is_dir() else 'not found'}")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a JSON5 syntax or schema error
+        text = " ".join(str(exc).split())
+        raise ZenohError(f"zenoh.config_file {p}: not a valid Zenoh config: {text[:300]}") from None
+
+
+def open_session(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer", *, gossip: bool = True,
+                 config_file: str = ""):
+    """Open a Zenoh session listening on / connecting to the given endpoints (e.g. ``"tcp/127.0.0.1:7447"``),
+    or, with ``config_file``, exactly as that Zenoh JSON5 config says (the other arguments are not used).
+
+    Raises :class:`ZenohError` with the endpoints (or the file) named when Zenoh refuses (port in use,
+    bad address, bad certificate). A peer's ``connect`` endpoints need not be up yet: Zenoh keeps
+    retrying them in the background.
     """
     import zenoh
 
-    cfg = make_config(listen, connect, mode, gossip=gossip)
+    cfg = load_config_file(config_file) if config_file else make_config(listen, connect, mode, gossip=gossip)
     try:
         return zenoh.open(cfg)
     except Exception as exc:  # zenoh raises its own ZError, not exported uniformly across versions
-        raise ZenohError(f"zenoh: cannot open a {mode} session (listen={list(listen)}, connect={list(connect)}): {exc}") from None
+        text = " ".join(str(exc).split())
+        if config_file:
+            raise ZenohError(f"zenoh.config_file {config_file}: cannot open the session: {text[:300]}") from None
+        raise ZenohError(f"zenoh: cannot open a {mode} session (listen={list(listen)}, connect={list(connect)}): {text}") from None
 
 
 def open_session_from_config(cfg, *, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                              mode: str | None = None):
-    """A session from the ``[zenoh]`` config table, arguments over it (argument > config > default)."""
+    """A session from the ``[zenoh]`` config table, arguments over it (argument > config > default);
+    with ``zenoh.config_file`` set, that file whole."""
     return open_session(
         listen=cfg.resolve("zenoh.listen", None if listen is None else list(listen)),
         connect=cfg.resolve("zenoh.connect", None if connect is None else list(connect)),
         mode=cfg.resolve("zenoh.mode", mode),
         gossip=cfg.get_key("zenoh.gossip"),
+        config_file=cfg.get_key("zenoh.config_file"),
     )
 
 
@@ -525,7 +552,7 @@ def close_quietly(*things: Any) -> None:
 
 
 __all__ = [
-    "DEFAULT_ENDPOINT", "MODES", "ZenohError", "make_config", "open_session", "open_session_from_config",
+    "DEFAULT_ENDPOINT", "MODES", "ZenohError", "make_config", "load_config_file", "open_session", "open_session_from_config",
     "keys_from_config", "Received", "to_received", "UNKNOWN_SOURCE", "IntakeCounts", "MailboxClosed", "NewestMailbox", "Subscription", "MessageSubscription",
     "message_decoder", "subscribe", "subscribe_messages", "BlockingSubscription", "Publisher", "close_quietly",
 ]

@@ -79,10 +79,12 @@ def run_sim(args: argparse.Namespace) -> int:
     except ValueError as exc:  # ConfigError, MotionError, WorldError: all name the key or file
         raise CliError(str(exc)) from None
 
+    zenoh_file = cfg.get_key("sim.zenoh_config_file")
     try:
-        session = open_session(listen=listen, mode=cfg.get_key("sim.zenoh_mode"), gossip=cfg.get_key("zenoh.gossip"))
+        session = open_session(listen=listen, mode=cfg.get_key("sim.zenoh_mode"), gossip=cfg.get_key("zenoh.gossip"),
+                               config_file=zenoh_file)
     except ZenohError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(str(exc).replace("zenoh.config_file", "sim.zenoh_config_file")) from None
 
     server = external = None
     try:
@@ -113,7 +115,7 @@ def run_sim(args: argparse.Namespace) -> int:
                         publish_observations=publish_observations, follow_mission=follow_mission)
         still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
         print(
-            f"activemocap sim: Zenoh {cfg.get_key('sim.zenoh_mode')} on {', '.join(listen)}; publishing "
+            f"activemocap sim: Zenoh {'config ' + zenoh_file if zenoh_file else cfg.get_key('sim.zenoh_mode') + ' on ' + ', '.join(listen)}; publishing "
             f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
             f"{', ' + keys.frame if render else ''} and {keys.health} "
             f"at {rate_hz:g} Hz (motion {world.clip.name!r}, {still_text})",

@@ -108,7 +108,8 @@ class ZenohPorts:
         from service.zenoh_io import open_session
 
         z = zenoh_settings
-        session = open_session(listen=list(z.listen), connect=list(z.connect), mode=z.mode, gossip=z.gossip)
+        session = open_session(listen=list(z.listen), connect=list(z.connect), mode=z.mode, gossip=z.gossip,
+                               config_file=z.config_file)
         return cls(session, Keys(z.key_prefix), frames_dir)
 
     def start(self) -> None:

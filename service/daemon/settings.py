@@ -76,6 +76,7 @@ class ZenohSettings:
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     listen: tuple[str, ...] = ()
     gossip: bool = True
+    config_file: str = ""
 
 
 _NETWORK_SCHEMES = ("udpin", "udpout", "udp", "tcpin", "tcpout", "tcp")
@@ -137,7 +138,8 @@ class DaemonSettings:
                 failsafe=FailsafeLimits(plan_hover_s=d["plan_hover_s"], plan_action_s=d["plan_action_s"], **f),
                 stop_action=stop_action,
                 zenoh=ZenohSettings(key_prefix=z["key_prefix"], mode=z["mode"], connect=tuple(z["connect"]),
-                                    listen=tuple(z["listen"]), gossip=bool(z["gossip"])),
+                                    listen=tuple(z["listen"]), gossip=bool(z["gossip"]),
+                                    config_file=z["config_file"]),
                 intrinsics=Intrinsics.from_config(cam),
                 gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
@@ -151,6 +153,13 @@ class DaemonSettings:
 
     def _check(self) -> None:
         src, m, s, loop = self.source, self.mission, self.safety, self.loop
+        if self.zenoh.config_file:
+            from service.zenoh_io import ZenohError, load_config_file
+
+            try:
+                load_config_file(self.zenoh.config_file)
+            except ZenohError as exc:
+                raise ConfigError(f"{src}: {exc}") from None
         problem = connection_url_problem(self.vehicle.connection_url)
         if problem:
             raise ConfigError(f"{src}: config key 'vehicle.connection_url' = {self.vehicle.connection_url!r}: {problem}")
