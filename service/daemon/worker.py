@@ -70,10 +70,10 @@ def _calibration_fuse(obs) -> np.ndarray | None:
 
 def _calibrate(observations, checks=None):
     """Fit the calibration frames; with ``checks``, ``(calibration, report)`` judged on the fused poses of
-    the frames since the last call (which starts the next attempt afresh)."""
+    (at most) the latest ``len(observations)`` frames since the last call, which starts the next attempt afresh."""
     from service.fusion.calibration import calibrate, check_calibration
 
-    fused, _STATE["calib_poses"] = _STATE.get("calib_poses", []), []
+    fused, _STATE["calib_poses"] = _STATE.get("calib_poses", [])[-len(observations):], []
     calibration = calibrate(observations)
     if checks is None:
         return calibration
