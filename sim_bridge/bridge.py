@@ -228,6 +228,7 @@ class Bridge:
             else:
                 if self.motion_started_s is None and self.mission.capturing:
                     self.motion_started_s = now
+                    self.world.restart_noise()
                 episode_s = 0.0 if self.motion_started_s is None else now - self.motion_started_s
                 capture = self.world.capture(frame_id, episode_s, extrapolate(pose, now), timestamp_s=now)
                 self.publish_capture(capture)

@@ -131,6 +131,7 @@ class World:
         self.fixed_pitch_rad = float(fixed_pitch_rad)
         self.camera_offset_body_m = offset
         self.source = source
+        self.seed = int(seed)
         self._rng = np.random.default_rng(seed)
 
     @property
@@ -142,6 +143,11 @@ class World:
         """The subject's joints (15, 3) NED metres at episode time ``t_s`` (clamped to the clip)."""
         t = min(max(float(t_s), self.clip.start_time_s), self.clip.end_time_s)
         return np.asarray(self.clip.pose_at(t))
+
+    def restart_noise(self) -> None:
+        """Draw the observation noise from the seed's start again (when the motion starts on a signal, so
+        that the frames from then on get the same noise however many frames came before)."""
+        self._rng = np.random.default_rng(self.seed)
 
     def camera_for(self, vehicle: VehiclePose, joints_m: np.ndarray) -> tuple[CameraPose, float]:
         """The camera pose and gimbal pitch (radians) for the vehicle's pose and the subject's joints (15, 3)."""

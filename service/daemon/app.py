@@ -111,6 +111,8 @@ class Daemon:
         self.planner_failed = False
         self.frames_captured = 0
         self.calibration_observations: list = []
+        self.takeoff_home_m: np.ndarray | None = None
+        """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
         self.bone_lengths_m: np.ndarray | None = None
         self.capture_ready = False
         self.decisions: list[Decision] = []
@@ -290,6 +292,8 @@ class Daemon:
             await self._wait_for(lambda st: st.armable, v.armable_timeout_s, "the vehicle to report armable")
             self._to(State.ARMING, "vehicle armable")
             await self.vehicle.arm()
+            st = self.vehicle.state()
+            self.takeoff_home_m = None if st is None else np.array(st.home_m)  # the link moves home on landing
             self._to(State.TAKING_OFF, f"armed; taking off to {m.takeoff_altitude_m:.1f} m")
             self._took_off = True
             self._mode_change_requested = True

@@ -173,6 +173,11 @@ def run_daemon(cfg: Config, settings: DaemonSettings, flight_log_path=None) -> D
 def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
     """How many recorded setpoints break the envelope: speed limits, or leaving it within one horizon from inside."""
     env, lim = daemon.envelope, daemon.envelope.limits
+    # The home the envelope used in flight: the vehicle link moves its home to where the vehicle
+    # landed once it disarms, which would put a flight that ended far away outside its own geofence.
+    home = daemon.takeoff_home_m
+    if home is None and daemon.vehicle.state() is not None:
+        home = daemon.vehicle.state().home_m
     bad = 0
     for sent in daemon.streamer.sent:
         v = sent.setpoint.velocity_ned_m_s
@@ -180,11 +185,10 @@ def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
                 -lim.max_climb_speed_m_s - tolerance <= v[2] <= lim.max_descent_speed_m_s + tolerance):
             bad += 1
             continue
-        st_home = daemon.vehicle.state().home_m if daemon.vehicle.state() is not None else None
-        if st_home is None:
+        if home is None:
             continue
-        if env.contains(sent.position_m, st_home, sent.subject_m) and not env.contains(
-                sent.position_m + v * lim.horizon_s, st_home, sent.subject_m, tolerance_m=tolerance):
+        if env.contains(sent.position_m, home, sent.subject_m) and not env.contains(
+                sent.position_m + v * lim.horizon_s, home, sent.subject_m, tolerance_m=tolerance):
             bad += 1
     return bad
 
