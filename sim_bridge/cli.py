@@ -60,6 +60,8 @@ def run_sim(args: argparse.Namespace) -> int:
     from sim_bridge.world import world_from_config
 
     check_seed("--seed", args.seed)
+    if args.still == "until-capture" and args.still_s is not None:
+        raise CliError("--still-s: a fixed still time needs --still fixed (until-capture waits for the daemon's capture)")
     if args.frames < 0:
         raise CliError(f"--frames {args.frames}: must be >= 0")
     try:

@@ -64,6 +64,8 @@ CASES = [
     ("run-url-without-port", lambda d: ["run", "--vehicle", "udpin://0.0.0.0"], "service.daemon.runner.run_daemon",
      ["--vehicle", "HOST:PORT"]),
     ("sim-negative-seed", lambda d: ["sim", "--seed", "-1"], "service.zenoh_io.open_session", ["--seed -1"]),
+    ("sim-still-s-with-until-capture", lambda d: ["sim", "--still", "until-capture", "--still-s", "5"],
+     "service.zenoh_io.open_session", ["--still-s", "--still fixed"]),
     ("eval-teleport-out-is-a-file", lambda d: ["eval", "teleport", "--frames", "8", "--seeds", "1", "--out", str(_a_file(d))],
      "sim_bridge.experiments.teleport.run_episode", ["--out", "is not a folder"]),
     ("eval-flight-out-is-a-file", lambda d: ["eval", "flight", "--motion", "walk", "--out", str(_a_file(d))],
