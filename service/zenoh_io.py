@@ -125,6 +125,14 @@ def keys_from_config(cfg) -> Keys:
     return Keys(cfg.get_key("zenoh.key_prefix"))
 
 
+UNKNOWN_SOURCE = "unknown"
+OTHER_SOURCES = "other"
+MAX_SOURCES_COUNTED = 16
+"""Distinct senders counted by name per subscription; further ones share :data:`OTHER_SOURCES` (bounded memory)."""
+WARN_INTERVAL_S = 10.0
+"""A subscription logs at most one malformed-sample warning per this, seconds (with the count since the last)."""
+
+
 @dataclass(frozen=True)
 class Received:
     """One raw sample: its key, payload and attachment bytes, when it arrived (``time.time()``, s),
@@ -135,15 +143,7 @@ class Received:
     payload: bytes
     attachment: bytes | None
     received_s: float
-    source: str = "unknown"
-
-
-UNKNOWN_SOURCE = "unknown"
-OTHER_SOURCES = "other"
-MAX_SOURCES_COUNTED = 16
-"""Distinct senders counted by name per subscription; further ones share :data:`OTHER_SOURCES` (bounded memory)."""
-WARN_INTERVAL_S = 10.0
-"""A subscription logs at most one malformed-sample warning per this, seconds (with the count since the last)."""
+    source: str = UNKNOWN_SOURCE
 
 
 def _source_of(sample) -> str:
