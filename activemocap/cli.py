@@ -52,7 +52,7 @@ def check_output_file(option: str, path) -> None:
         raise CliError(f"{option} {p}: is a folder; name a file to write")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
-        raise CliError(f"{option} {p}: folder {parent} does not exist")
+        raise CliError(f"{option} {p}: folder does not exist: {parent}")
     if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise CliError(f"{option} {p}: not writable")
 
