@@ -58,7 +58,7 @@ def handler(args) -> int:
     from pathlib import Path
 
     import config
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_dir
     from sim_bridge.experiments import flight
 
     motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
@@ -72,6 +72,7 @@ def handler(args) -> int:
         raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
     if args.seeds < 1:
         raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
+    check_output_dir("--out", args.out)
     try:
         cfg = config.load(args.config)
         exp = flight.FlightExperimentSettings.from_config(

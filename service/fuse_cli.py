@@ -52,7 +52,7 @@ def register(subparsers) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     import config
-    from activemocap.cli import CliError
+    from activemocap.cli import CliError, check_output_file, check_seed
     from service.observation import InputError
     from sim_bridge.motion import MotionError
 
@@ -60,6 +60,8 @@ def handler(args: argparse.Namespace) -> int:
         raise CliError(f"--frames must be a positive integer, got {args.frames}")
     if not 0.5 <= args.rate_hz <= 60.0:
         raise CliError(f"--rate-hz must be between 0.5 and 60 Hz, got {args.rate_hz:g}")
+    check_seed("--seed", args.seed)
+    check_output_file("--json", args.json)
     try:
         cfg = config.load(args.config)
         results = run_fuse(cfg, args.motion, args.views, args.frames, args.seed, progress=True, rate_hz=args.rate_hz)

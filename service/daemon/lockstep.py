@@ -84,13 +84,16 @@ class Episode:
 
 
 def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, seed: int = 0, policy=None,
-                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None, record_frames: bool = False) -> Episode:
+                 dt_s: float = 0.01, flight_log_path=None, vehicle_config=None, record_frames: bool = False,
+                 inputs=None) -> Episode:
     """The daemon's loop over a lockstep world: emulator ``Vehicle`` in-process, frames straight into the daemon.
 
     The world's camera keeps the daemon's fixed pitch (``camera.gimbal_pitch_rad``), as with a
-    vehicle without a gimbal. Drive it with :func:`run_episode`. When the daemon records its flight
-    (``daemon.record_mcap``), the simulation's ground truth goes into the recording too, and with
-    ``record_frames`` a rendered JPEG of every frame (as the bridge's ``--render``).
+    vehicle without a gimbal. ``inputs``: the daemon's input port, whose ``put(msg)`` receives each
+    captured frame (default an in-memory :class:`~service.daemon.io.MemoryInputs`). Drive it with
+    :func:`run_episode`. When the daemon records its flight (``daemon.record_mcap``), the
+    simulation's ground truth goes into the recording too, and with ``record_frames`` a rendered
+    JPEG of every frame (as the bridge's ``--render``).
     """
     from sim_bridge.emulator.vehicle import Vehicle, VehicleConfig
     from sim_bridge.lockstep import LockstepSim
@@ -112,7 +115,7 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     vehicle = Vehicle(vehicle_config or VehicleConfig())
     sim = LockstepSim(world, vehicle, rate_hz=settings.loop.frame_rate_hz, dt_s=dt_s)
     clock = EventClock(sim)
-    inputs, outputs = MemoryInputs(), MemoryOutputs()
+    inputs, outputs = inputs if inputs is not None else MemoryInputs(), MemoryOutputs()
     episode_truth: dict = {}
 
     keys = Keys(settings.zenoh.key_prefix)

@@ -177,6 +177,11 @@ def run_daemon(cfg: Config, settings: DaemonSettings, flight_log_path=None) -> D
 def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
     """How many recorded setpoints break the envelope: speed limits, or leaving it within one horizon from inside."""
     env, lim = daemon.envelope, daemon.envelope.limits
+    # The home the envelope used in flight: the vehicle link moves its home to where the vehicle
+    # landed once it disarms, which would put a flight that ended far away outside its own geofence.
+    home = daemon.takeoff_home_m
+    if home is None and daemon.vehicle.state() is not None:
+        home = daemon.vehicle.state().home_m
     bad = 0
     for sent in daemon.streamer.sent:
         v = sent.setpoint.velocity_ned_m_s
@@ -184,11 +189,10 @@ def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
                 -lim.max_climb_speed_m_s - tolerance <= v[2] <= lim.max_descent_speed_m_s + tolerance):
             bad += 1
             continue
-        st_home = daemon.vehicle.state().home_m if daemon.vehicle.state() is not None else None
-        if st_home is None:
+        if home is None:
             continue
-        if env.contains(sent.position_m, st_home, sent.subject_m) and not env.contains(
-                sent.position_m + v * lim.horizon_s, st_home, sent.subject_m, tolerance_m=tolerance):
+        if env.contains(sent.position_m, home, sent.subject_m) and not env.contains(
+                sent.position_m + v * lim.horizon_s, home, sent.subject_m, tolerance_m=tolerance):
             bad += 1
     return bad
 
@@ -256,12 +260,20 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     """
     from service.daemon.loopback import SimProcess, SimSpec
 
+    from sim_bridge.world import load_clip
+
     mav_port, z_port = _free_port(2), _free_port(1)
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="")
+    # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
+    load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
+              seed=int(cfg.get_key("sim.seed")))
     log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
     cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                 mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
-    still_s = settings.mission.calibration_duration_s + 25.0
+    still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
     spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
+                   still=cfg.get_key("sim.still"),
                    seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
                    gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
                    render=record_path is not None)

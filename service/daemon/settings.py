@@ -10,6 +10,7 @@ from config import Config, ConfigError
 from service.camera import Intrinsics
 from service.daemon.envelope import EnvelopeLimits
 from service.daemon.failsafe import FailsafeLimits
+from service.fusion.calibration import CalibrationChecks
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class MissionSettings:
     calibration_duration_s: float = 20.0
     calibration_speed_m_s: float = 1.5
     calibration_min_frames: int = 8
+    calibration_attempts: int = 2
     capture_frames: int = 120
     top_speed_m_s: float = 4.0
     finish_action: str = "land"
@@ -75,6 +77,33 @@ class ZenohSettings:
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     listen: tuple[str, ...] = ()
     gossip: bool = True
+    config_file: str = ""
+
+
+_NETWORK_SCHEMES = ("udpin", "udpout", "udp", "tcpin", "tcpout", "tcp")
+_SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
+
+
+def connection_url_problem(url: str) -> str:
+    """What is wrong with a MAVSDK connection URL ("" when nothing): checked at start, before MAVSDK
+    spends its connect timeout on an address it can never use."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in _NETWORK_SCHEMES + _SERIAL_SCHEMES:
+        return (f"expected SCHEME://ADDRESS with SCHEME one of {', '.join(_NETWORK_SCHEMES + _SERIAL_SCHEMES)} "
+                "(e.g. udpin://0.0.0.0:14540, serial:///dev/ttyACM0:921600)")
+    host, colon, port = rest.rpartition(":")
+    if scheme in _SERIAL_SCHEMES:
+        device = host if colon and port.isdigit() else rest
+        return "" if device.startswith("/") else "expected a device path such as serial:///dev/ttyACM0:921600"
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"expected {scheme}://HOST:PORT with PORT in 1-65535 (e.g. {scheme}://127.0.0.1:14540)"
+    return ""
+
+
+def _default_calibration_checks() -> CalibrationChecks:
+    from config import defaults
+
+    return CalibrationChecks.from_config(defaults()["calibration"])
 
 
 @dataclass(frozen=True)
@@ -91,6 +120,7 @@ class DaemonSettings:
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     gimbal_pitch_rad: float = -0.1
     camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    calibration_checks: CalibrationChecks = field(default_factory=_default_calibration_checks)
     source: str = "<defaults>"
 
     @classmethod
@@ -109,10 +139,12 @@ class DaemonSettings:
                 failsafe=FailsafeLimits(plan_hover_s=d["plan_hover_s"], plan_action_s=d["plan_action_s"], **f),
                 stop_action=stop_action,
                 zenoh=ZenohSettings(key_prefix=z["key_prefix"], mode=z["mode"], connect=tuple(z["connect"]),
-                                    listen=tuple(z["listen"]), gossip=bool(z["gossip"])),
+                                    listen=tuple(z["listen"]), gossip=bool(z["gossip"]),
+                                    config_file=z["config_file"]),
                 intrinsics=Intrinsics.from_config(cam),
                 gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
+                calibration_checks=CalibrationChecks.from_config(cfg.section("calibration")),
                 source=cfg.source,
             )
         except (TypeError, ValueError) as exc:
@@ -122,6 +154,16 @@ class DaemonSettings:
 
     def _check(self) -> None:
         src, m, s, loop = self.source, self.mission, self.safety, self.loop
+        if self.zenoh.config_file:
+            from service.zenoh_io import ZenohError, load_config_file
+
+            try:
+                load_config_file(self.zenoh.config_file)
+            except ZenohError as exc:
+                raise ConfigError(f"{src}: {exc}") from None
+        problem = connection_url_problem(self.vehicle.connection_url)
+        if problem:
+            raise ConfigError(f"{src}: config key 'vehicle.connection_url' = {self.vehicle.connection_url!r}: {problem}")
         if len(m.subject_position_m) != 2:
             raise ConfigError(f"{src}: config key 'mission.subject_position_m' must be [north, east]")
         if len(self.camera_offset_body_m) != 3:
