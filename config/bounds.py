@@ -18,6 +18,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "candidates.radial_step_m": (0.0, 10.0),
     "candidates.min_radius_m": (0.5, 100.0),
     "candidates.max_radius_m": (0.5, 100.0),
+    "candidates.radial_speed_margin_s": (0.0, 10.0),
     "fusion.past_window_s": (1e-3, 60.0),
     "fusion.future_window_s": (0.0, 60.0),
     "fusion.smoothness_order": (1, 2),

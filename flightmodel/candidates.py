@@ -28,7 +28,8 @@ drone closer (a closer camera is more accurate, which would bias the policy comp
 Distance (``radial_step_m`` > 0; 0 = the paper's 9): pixel noise costs depth and joint position
 in proportion to the distance, so the distance is a choice that changes the error. Two more
 candidates, ``closer`` and ``farther``, aim at the sphere ``radial_step_m`` inside or outside the
-current one (within ``[min_radius_m, max_radius_m]``), at the drone's height above the pelvis
+current one (within ``[min_radius_m + radial_speed_margin_s * subject speed, max_radius_m]``: a
+runner gets more room than a walker, since the drone needs time to back off), at the drone's height above the pelvis
 where the new radius allows it; the sphere's radius is an argument (the radius the last choice
 flew to), so a drone that moved in stays in. Their ``radius_m`` says which sphere each aims at.
 
@@ -84,6 +85,7 @@ class CandidateSettings:
     radial_step_m: float = 0.0
     min_radius_m: float = 4.0
     max_radius_m: float = 9.0
+    radial_speed_margin_s: float = 0.5
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -106,6 +108,8 @@ class CandidateSettings:
             raise ValueError(f"candidates: radial_step_m must be >= 0, got {self.radial_step_m}")
         if not 0 < self.min_radius_m <= self.max_radius_m:
             raise ValueError(f"candidates: need 0 < min_radius_m ({self.min_radius_m}) <= max_radius_m ({self.max_radius_m})")
+        if not (np.isfinite(self.radial_speed_margin_s) and self.radial_speed_margin_s >= 0):
+            raise ValueError(f"candidates: radial_speed_margin_s must be >= 0, got {self.radial_speed_margin_s}")
         object.__setattr__(self, "home_ne_m", tuple(float(x) for x in self.home_ne_m))
 
     @classmethod
@@ -156,14 +160,15 @@ _MAX_ELEVATION_RAD = 1.4
 
 
 def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, centre_m=None,
-                      radius_m: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      radius_m: float | None = None, subject_speed_m_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Target points (C, 3), unit directions (C, 3) from the drone to them (zero where they coincide) and
     the radius (C,) of the sphere each aims at.
 
     The steps are taken in the drone's spherical coordinates about ``pelvis_m`` (3,); the sphere
     (radius ``radius_m``, default ``settings.radius_m``) is centred on ``centre_m`` (3,) (default: the
     pelvis), e.g. where the pelvis will be one step on, so the centre candidate keeps the drone's
-    bearing and elevation relative to a moving subject.
+    bearing and elevation relative to a moving subject. ``subject_speed_m_s``: the subject's
+    horizontal speed; the closer candidate keeps ``radial_speed_margin_s`` of it in hand above ``min_radius_m``.
     """
     drone = np.asarray(drone_position_m, dtype=float)
     pelvis = np.asarray(pelvis_m, dtype=float)
@@ -183,7 +188,8 @@ def candidate_targets(drone_position_m, pelvis_m, settings: CandidateSettings, c
     new_azimuth = azimuth + d_azimuth
     radii = np.full(len(CANDIDATE_NAMES), radius)
     if settings.radial_step_m > 0:  # closer and farther: the centre's bearing, the drone's height where the radius allows
-        radial = np.clip(radius + settings.radial_step_m * np.array([-1.0, 1.0]), settings.min_radius_m, settings.max_radius_m)
+        closest = min(settings.min_radius_m + settings.radial_speed_margin_s * float(subject_speed_m_s), settings.max_radius_m)
+        radial = np.clip(radius + settings.radial_step_m * np.array([-1.0, 1.0]), closest, settings.max_radius_m)
         radial_elevation = np.clip(np.arcsin(np.clip(-d[2] / radial, -1.0, 1.0)), -_MAX_ELEVATION_RAD, _MAX_ELEVATION_RAD)
         new_azimuth = np.concatenate([new_azimuth, [azimuth, azimuth]])
         new_elevation = np.concatenate([new_elevation, radial_elevation])
@@ -222,8 +228,9 @@ def flight_candidates(drone_position_m, drone_velocity_m_s, prev_accel_m_s2, pel
     # The sphere moves to where the subject will be when the command has acted, horizontally only:
     # following the pelvis' vertical bob (or the forecast's noise in it) would integrate into the altitude.
     shift = (pelvis_future[0] - np.asarray(pelvis_m, float)) * np.array([1.0, 1.0, 0.0])
-    targets, _, radii = candidate_targets(drone, pelvis_m, settings, centre_m=np.asarray(pelvis_m, float) + shift, radius_m=radius_m)
     subject_velocity = shift / params.dt_s
+    targets, _, radii = candidate_targets(drone, pelvis_m, settings, centre_m=np.asarray(pelvis_m, float) + shift, radius_m=radius_m,
+                                          subject_speed_m_s=float(np.linalg.norm(subject_velocity)))
     # Steer from where the drone coasts to (relative to the subject) in one control step.
     coast = drone + (np.asarray(drone_velocity_m_s, float) - subject_velocity) * params.dt_s
     delta = targets - coast
