@@ -48,7 +48,10 @@ def test_observation_stream_stops_hover_then_failsafe(loopback, tmp_path):
     assert hover[0] - marks["stop"] < 0.5 + lag.max_s, (hover[0] - marks["stop"], lag.max_s)
     assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3 + lag.max_s, (action[0] - marks["stop"], lag.max_s)
     after = [s for s in daemon.streamer.sent if s.time_s > hover[0] + 0.06 + lag.max_s]
-    assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in after)
+    # Hover: no horizontal motion; vertically at most the envelope's return speed, which brings a drone
+    # that overshot the altitude band (an active policy climbing for elevation) back inside.
+    assert after and all(np.all(s.setpoint.velocity_ned_m_s[:2] == 0) for s in after)
+    assert all(abs(s.setpoint.velocity_ned_m_s[2]) <= daemon.s.safety.return_speed_m_s + 1e-9 for s in after)
     snap = loopback.command("snapshot")
     assert not snap["armed"], snap
 
