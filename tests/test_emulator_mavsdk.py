@@ -17,7 +17,7 @@ import pytest
 from conftest import free_udp_port
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 from pymavlink.dialects.v20 import common as mavlink
@@ -99,10 +99,7 @@ async def _mode_is(telemetry, mode) -> bool:
 async def start_offboard(system, telemetry):
     offboard = OffboardAsync(system)
     await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-    with pytest.raises(OffboardError):
-        await offboard.start()  # PX4 wants setpoints for more than a second first
-    await asyncio.sleep(1.2 / TIME_SCALE + 0.3)
-    await offboard.start()
+    await offboard.start()  # as MAVSDK's examples do: PX4 takes one setpoint younger than COM_OF_LOSS_T
     assert await wait_until(lambda: _mode_is(telemetry, FlightMode.OFFBOARD), 2.0)
     return offboard
 

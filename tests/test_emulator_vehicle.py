@@ -44,14 +44,19 @@ def test_arming_refused_until_ready_and_takeoff_needs_arming():
     assert v.arm().accepted and v.armed
 
 
-def test_offboard_needs_a_stream_then_failsafe_returns_without_rc():
+def test_offboard_needs_a_fresh_setpoint_then_failsafe_returns_without_rc():
     v = airborne()
     zero = OffboardSetpoint(velocity_ned_m_s=(0.0, 0.0, 0.0), yaw_rad=0.0)
-    assert v.set_mode(OFFBOARD).result == Result.DENIED
-    stream(v, 0.5, zero)
-    assert v.set_mode(OFFBOARD).result == Result.DENIED  # arriving, but not for a second yet
-    stream(v, 0.7, zero)
-    assert v.set_mode(OFFBOARD).accepted
+    assert v.set_mode(OFFBOARD).result == Result.DENIED  # no setpoint yet
+    v.set_offboard_setpoint(zero)
+    v.step(1.1)
+    assert v.set_mode(OFFBOARD).result == Result.DENIED  # older than COM_OF_LOSS_T (1 s)
+    v.set_offboard_setpoint(zero)
+    v.step(0.9)
+    assert v.set_mode(OFFBOARD).accepted  # PX4: one setpoint younger than COM_OF_LOSS_T is enough
+    v.set_mode(HOLD)
+    v.set_offboard_setpoint(zero)
+    assert v.set_mode(OFFBOARD).accepted  # and at once after it
     stream(v, 3.0, OffboardSetpoint(velocity_ned_m_s=(2.0, 0.0, 0.0), yaw_rad=math.pi / 2))
     s = v.snapshot()
     assert s.position_ned_m[0] > 3.0 and s.yaw_rad == pytest.approx(math.pi / 2, abs=0.05)
@@ -110,6 +115,22 @@ def test_land_disarms_and_disarm_refused_in_air():
         v.step(0.05)
     assert not v.armed and v.snapshot().position_ned_m[2] == 0.0
     assert v.time_s - t0 < 2.0 / 0.7 + 1.5 + 2.0 + 2.0  # descent + land detector + COM_DISARM_LAND + slack
+
+
+@pytest.mark.parametrize("streaming, ground_mode", [(True, OFFBOARD), (False, HOLD)])
+def test_after_landing_the_intended_mode_comes_back(streaming, ground_mode):
+    """PX4 goes back to the user's last armable mode on disarming in Land: OFFBOARD while setpoints arrive."""
+    v = airborne()
+    zero = OffboardSetpoint(velocity_ned_m_s=(0.0, 0.0, 0.0))
+    v.set_offboard_setpoint(zero)
+    assert v.set_mode(OFFBOARD).accepted
+    stream(v, 1.0, zero)
+    assert v.land().accepted
+    while v.armed and v.time_s < 60:
+        stream(v, 0.1, zero) if streaming else v.step(0.1)
+    assert not v.armed and v.mode == ground_mode
+    stream(v, 0.5, zero) if streaming else v.step(0.5)
+    assert v.mode == ground_mode
 
 
 def test_lockstep_is_deterministic():

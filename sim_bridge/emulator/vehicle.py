@@ -11,9 +11,14 @@ PX4 behaviour reproduced (PX4 parameter names in :mod:`sim_bridge.emulator.param
 * Modes as PX4 encodes them (``custom_mode = main_mode << 16 | sub_mode << 24``): POSCTL,
   AUTO.TAKEOFF, AUTO.LOITER (Hold), AUTO.RTL, AUTO.LAND, OFFBOARD. Manual modes need an RC
   link (``rc_link``), which SITL lacks.
-* OFFBOARD is accepted only while setpoints have arrived faster than 2 Hz for more than 1 s.
-  In OFFBOARD, no setpoint for COM_OF_LOSS_T (+ PX4's ~50 ms reaction) is a failsafe: without
-  RC, Return; with RC, COM_OBL_RC_ACT. "Failsafe activated" goes out as a status text.
+* OFFBOARD is accepted while the last setpoint is younger than COM_OF_LOSS_T: one setpoint is
+  enough (PX4's ``offboardCheck``). In OFFBOARD, no setpoint for COM_OF_LOSS_T (+ PX4's ~50 ms
+  reaction) is a failsafe: without RC, Return; with RC, COM_OBL_RC_ACT. "Failsafe activated"
+  goes out as a status text.
+* The user's intended mode: the last mode a client asked for that one can arm in (Hold,
+  Position, OFFBOARD). When the vehicle disarms in a mode one cannot arm in (Land, Return,
+  after a landing), it goes back to that mode, as PX4 does: OFFBOARD on the ground while
+  setpoints still arrive, Hold otherwise.
 * Arming needs the pre-flight checks to pass (``ready_after_s`` after boot), the vehicle on
   the ground and a mode that can arm. Home is set at arming. A landed vehicle disarms after
   COM_DISARM_LAND (after a flight) or COM_DISARM_PRFLT (never took off).
@@ -219,17 +224,15 @@ class VehicleConfig:
     takeoff_delay_s: float = 0.0
     land_detect_s: float = 1.5
     failsafe_reaction_s: float = 0.05
-    offboard_min_rate_hz: float = 2.0
-    offboard_min_stream_s: float = 1.0
     wind: GustParams = field(default_factory=GustParams)
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("physics_dt_s", "offboard_min_rate_hz"):
+        for name in ("physics_dt_s",):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"VehicleConfig.{name} must be finite and > 0, got {value!r}")
-        for name in ("ready_after_s", "takeoff_ramp_s", "takeoff_delay_s", "land_detect_s", "failsafe_reaction_s", "offboard_min_stream_s"):
+        for name in ("ready_after_s", "takeoff_ramp_s", "takeoff_delay_s", "land_detect_s", "failsafe_reaction_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"VehicleConfig.{name} must be finite and >= 0, got {value!r}")
@@ -320,7 +323,7 @@ class Vehicle:
         self._status: deque[StatusText] = deque(maxlen=64)
         self._setpoint: OffboardSetpoint | None = None
         self._last_setpoint_s: float | None = None
-        self._stream_start_s: float | None = None
+        self._intended = HOLD
         self._offboard_yaw_rad = config.start_yaw_rad
         self._target = start.copy()
         self._target_yaw_rad = config.start_yaw_rad
@@ -404,11 +407,10 @@ class Vehicle:
         return self.ready and not self._failsafe
 
     def offboard_signal_ok(self) -> bool:
-        """Setpoints arriving faster than ``offboard_min_rate_hz`` for ``offboard_min_stream_s``."""
-        if self._last_setpoint_s is None or self._stream_start_s is None:
+        """PX4's offboard check: the last setpoint is younger than COM_OF_LOSS_T (one is enough)."""
+        if self._last_setpoint_s is None:
             return False
-        fresh = self._time_s - self._last_setpoint_s <= 1.0 / self.config.offboard_min_rate_hz
-        return fresh and self._time_s - self._stream_start_s >= self.config.offboard_min_stream_s
+        return self._time_s - self._last_setpoint_s <= self._params["COM_OF_LOSS_T"]
 
     def drain_status_texts(self) -> list[StatusText]:
         """Status texts raised since the last call, oldest first."""
@@ -493,20 +495,25 @@ class Vehicle:
     def set_mode(self, mode: FlightMode) -> CommandResult:
         """Switch to a PX4 mode (DO_SET_MODE / user intention)."""
         if mode == self._mode and not self._failsafe:
+            if mode in (HOLD, POSCTL, OFFBOARD):
+                self._intended = mode
             return ACCEPTED
         if mode == OFFBOARD:
             if not self.offboard_signal_ok():
-                return CommandResult(Result.DENIED, "offboard setpoints not arriving (need > 2 Hz for 1 s)")
+                return CommandResult(Result.DENIED, "no offboard setpoint within COM_OF_LOSS_T")
             self._enter(OFFBOARD)
+            self._intended = OFFBOARD
             self._offboard_yaw_rad = float(self._state.yaw_rad)
             return ACCEPTED
         if mode == HOLD:
             self._enter(HOLD)
+            self._intended = HOLD
             return ACCEPTED
         if mode == POSCTL:
             if not self.config.rc_link:
                 return CommandResult(Result.DENIED, "no RC link: Position mode needs manual control")
             self._enter(POSCTL)
+            self._intended = POSCTL
             return ACCEPTED
         if mode == TAKEOFF:
             return self.takeoff()
@@ -559,10 +566,7 @@ class Vehicle:
         """Record a setpoint arriving now (it keeps the offboard signal alive and, in OFFBOARD, flies)."""
         if not isinstance(setpoint, OffboardSetpoint):
             return CommandResult(Result.DENIED, "not an OffboardSetpoint")
-        now = self._time_s
-        if self._last_setpoint_s is None or now - self._last_setpoint_s > 1.0 / self.config.offboard_min_rate_hz:
-            self._stream_start_s = now
-        self._last_setpoint_s = now
+        self._last_setpoint_s = self._time_s
         self._setpoint = setpoint
         return ACCEPTED
 
@@ -754,4 +758,4 @@ class Vehicle:
             if delay >= 0 and since >= delay and self._mode != TAKEOFF:
                 self._disarm("Disarmed by auto preflight disarming" if not self._has_flown else "Disarmed by landing")
                 if self._mode in (LAND, RTL):
-                    self._enter(HOLD)
+                    self._enter(self._intended if self._intended != OFFBOARD or self.offboard_signal_ok() else HOLD)
