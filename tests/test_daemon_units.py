@@ -184,6 +184,9 @@ class _Vehicle:
     async def send_setpoint(self, sp):
         self.sent.append((self.clock.t, sp))
 
+    def stop_setpoints(self):
+        self.stopped = getattr(self, "stopped", 0) + 1
+
 
 async def _run_until(coro, done) -> None:
     """Run ``coro`` as a task until ``done()``, then cancel it and wait for it to end."""

@@ -115,6 +115,9 @@ class InProcessVehicle:
         self._check("offboard velocity setpoint", self._vehicle.set_offboard_setpoint(sp))
         self.sent.append(setpoint)
 
+    def stop_setpoints(self) -> None:
+        """Nothing to stop: setpoints reach the emulator only when the daemon sends them."""
+
     async def start_offboard(self, setpoint: Setpoint) -> None:
         from sim_bridge.emulator.vehicle import OFFBOARD
 

@@ -109,8 +109,11 @@ class SetpointStreamer:
 
     @enabled.setter
     def enabled(self, value: bool) -> None:
+        """Disabling also stops the vehicle link's own re-sending (``VehicleLink.stop_setpoints``)."""
         if value and not self._enabled:
             self.segment += 1
+        if not value and self._enabled:
+            self.vehicle.stop_setpoints()
         self._enabled = bool(value)
 
     def command(self, command: Command) -> None:

@@ -51,6 +51,7 @@ class VehicleLink(Protocol):
     async def start_offboard(self, setpoint: Setpoint) -> None: ...
     async def stop_offboard(self) -> None: ...
     async def send_setpoint(self, setpoint: Setpoint) -> None: ...
+    def stop_setpoints(self) -> None: ...
     async def get_param_float(self, name: str) -> float: ...
     async def has_gimbal(self) -> bool: ...
     async def set_gimbal_pitch(self, pitch_rad: float) -> None: ...
@@ -250,6 +251,22 @@ class MavsdkVehicle:
         v = setpoint.velocity_ned_m_s
         await self._call("offboard velocity setpoint",
                          self.offboard.set_velocity_ned(VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), _yaw_deg(setpoint.yaw_rad))))
+
+    def stop_setpoints(self) -> None:
+        """Stop every offboard setpoint going out, without asking PX4 for any mode.
+
+        MAVSDK's offboard plugin re-sends the last setpoint at 20 Hz until ``offboard.stop()``
+        (which switches PX4 to Hold); ending the plugin ends that stream, so a landing, a pilot's
+        mode or a lost link is not followed by setpoints PX4 would take as an offboard client
+        still present (PX4 then reports OFFBOARD again on the ground after a landing). A new
+        plugin takes the next setpoint.
+        """
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+
+        if self._system is None:
+            return
+        self.offboard.destroy()
+        self.offboard = OffboardAsync(self._system)
 
     async def start_offboard(self, setpoint: Setpoint) -> None:
         await self.send_setpoint(setpoint)
