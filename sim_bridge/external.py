@@ -9,6 +9,9 @@ whose loss could then trigger PX4's data-link failsafe when the bridge stops).
 A thread receives LOCAL_POSITION_NED (position and velocity, NED) and ATTITUDE (yaw) from one
 system and keeps the latest :class:`~sim_bridge.world.VehiclePose`, stamped with this machine's
 ``time.time()`` when the position arrived. Messages with non-finite values are counted and ignored.
+The autopilot's HEARTBEAT (PX4 custom mode, armed) is kept too (:meth:`ExternalVehicle.heartbeat`).
+:meth:`ExternalVehicle.send_command` is the one way it talks: a test acting as the pilot's ground
+station on this link (a mode change from another MAVLink client than the daemon's).
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ class ExternalVehicle:
         self.received = {"LOCAL_POSITION_NED": 0, "ATTITUDE": 0}
         self.rejected = 0
         self.last_boot_ms: int | None = None
+        self._heartbeat: tuple[int, bool, float] | None = None
 
     def start(self) -> "ExternalVehicle":
         from pymavlink import mavutil
@@ -85,7 +89,7 @@ class ExternalVehicle:
         conn = self._connection
         while not self._stop.is_set():
             try:
-                msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=True, timeout=0.1)
+                msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT"], blocking=True, timeout=0.1)
             except Exception:  # noqa: BLE001 - a bad datagram must not end the reader
                 log.debug("external vehicle: receive error", exc_info=True)
                 continue
@@ -101,6 +105,11 @@ class ExternalVehicle:
             return
         kind = msg.get_type()
         now = time.time()
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() == 1:
+                with self._lock:
+                    self._heartbeat = (int(msg.custom_mode), bool(msg.base_mode & 128), now)
+            return
         if kind == "LOCAL_POSITION_NED":
             pos = np.array([msg.x, msg.y, msg.z], dtype=float)
             vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
@@ -125,6 +134,22 @@ class ExternalVehicle:
                 return None
             pos, vel, stamp = self._position
             return VehiclePose(stamp, pos, self._yaw_rad, vel)
+
+    def heartbeat(self) -> tuple[int, bool, float] | None:
+        """The autopilot's latest HEARTBEAT: (PX4 ``custom_mode``, armed, arrival ``time.time()``), or None."""
+        with self._lock:
+            return self._heartbeat
+
+    def send_command(self, command: int, *params: float) -> None:
+        """Send a COMMAND_LONG to the vehicle (component 1) from this link, e.g. a pilot's MAV_CMD_DO_SET_MODE.
+
+        PX4 then sends this link's stream to this reader's socket (it already does: the reader
+        listens where PX4 sends). Raises ExternalVehicleError before the vehicle has been heard.
+        """
+        if self._connection is None or self.system_id is None:
+            raise ExternalVehicleError(f"sim.external_mavlink: no vehicle heard on {self.url} yet")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self._connection.mav.command_long_send(self.system_id, 1, int(command), 0, *p)
 
     def wait_for_pose(self, timeout_s: float) -> VehiclePose | None:
         """Block until a pose is known (or ``timeout_s`` passes); the pose or None."""

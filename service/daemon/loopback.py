@@ -11,6 +11,11 @@ and comes back with the vehicle where it was; ``pause_bridge`` / ``resume_bridge
 observation stream stops and resumes; ``set_mode`` HOLD|LAND|RTL: a mode change as a pilot or
 PX4 would make it; ``snapshot``: the emulated vehicle's state; ``ground_truth``: the true
 joints of every frame published, by frame id).
+
+With ``SimSpec.external_mavlink`` (PX4's ground-station link, e.g. a PX4 SITL's) the child runs no
+emulator: the bridge films from that vehicle's pose (``activemocap sim --vehicle external``),
+``set_mode`` is a pilot's MAV_CMD_DO_SET_MODE sent on that link, and ``snapshot`` reports the
+vehicle's heartbeat (mode, armed; ``landed_state`` is None) and its position.
 """
 
 from __future__ import annotations
@@ -40,11 +45,13 @@ class SimSpec:
     gimbal: bool = False
     key_prefix: str = "activemocap/drone1"
     overrides: dict = field(default_factory=dict)
+    external_mavlink: str | None = None
 
 
 def _child(spec: SimSpec) -> None:
     import asyncio
     import logging
+    import time
 
     import config
     from service.camera import Intrinsics
@@ -53,7 +60,8 @@ def _child(spec: SimSpec) -> None:
     from sim_bridge.bridge import Bridge
     from sim_bridge.emulator.gimbal import GimbalModel
     from sim_bridge.emulator.mavlink_server import MavlinkServer
-    from sim_bridge.emulator.vehicle import HOLD, LAND, POSCTL, RTL, Vehicle
+    from sim_bridge.emulator.vehicle import HOLD, LAND, POSCTL, RTL, FlightMode, Vehicle
+    from sim_bridge.external import ExternalVehicle
     from sim_bridge.lockstep import pose_from_snapshot
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World, load_clip
@@ -81,17 +89,26 @@ def _child(spec: SimSpec) -> None:
     vehicle = Vehicle()
     gimbal = GimbalModel(pitch_rad=spec.gimbal_pitch_rad) if spec.gimbal else None
     address = f"udpout://127.0.0.1:{spec.mavlink_port}"
-    server = MavlinkServer(vehicle, address, gimbal=gimbal).start()
-    holder = {"server": server}
+    external = ExternalVehicle(spec.external_mavlink).start() if spec.external_mavlink else None
+    holder = {"server": None if external else MavlinkServer(vehicle, address, gimbal=gimbal).start()}
 
     class Poses:
         def latest_pose(self):
             import time
 
+            if external is not None:
+                return external.latest_pose()
             s = holder["server"]
             if s is None or not s.running:
                 return None
             return pose_from_snapshot(s.snapshot(), time_s=time.time(), gimbal_pitch_rad=s.gimbal_pitch_rad())
+
+    def external_snapshot() -> dict:
+        beat, pose = external.heartbeat(), external.latest_pose()
+        return {"position_ned_m": None if pose is None else [float(x) for x in pose.position_m],
+                "mode": None if beat is None else FlightMode.from_custom_mode(beat[0]).name,
+                "armed": None if beat is None else beat[1], "landed_state": None,
+                "heartbeat_age_s": None if beat is None else time.time() - beat[2]}
 
     session = open_session(listen=[f"tcp/127.0.0.1:{spec.zenoh_port}"], mode="router")
     clip = load_clip(spec.motion, rate_hz=spec.rate_hz, still_s=spec.still_s, seed=spec.seed,
@@ -144,6 +161,12 @@ def _child(spec: SimSpec) -> None:
                 elif name == "resume_bridge":
                     publishing["on"] = True
                     reply = "bridge resumed"
+                elif name == "set_mode" and external is not None:
+                    mode = modes[item[1]]
+                    external.send_command(176, 1.0, float(mode.main), float(mode.sub))  # MAV_CMD_DO_SET_MODE
+                    reply = "SENT"
+                elif name == "snapshot" and external is not None:
+                    reply = external_snapshot()
                 elif name == "set_mode":
                     s = holder["server"]
                     result = s.call(lambda v: v.set_mode(modes[item[1]]))
@@ -174,6 +197,8 @@ def _child(spec: SimSpec) -> None:
         bridge.close()
         if holder["server"] is not None:
             holder["server"].stop()
+        if external is not None:
+            external.stop()
         close_quietly(session)
 
 
