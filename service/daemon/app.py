@@ -50,7 +50,8 @@ from service.skeleton import AVERAGE_BONE_LENGTHS_M
 log = logging.getLogger("activemocap.daemon")
 
 OFFBOARD_PRESTREAM_S = 1.3
-"""Hover setpoints stream this long before asking for OFFBOARD (PX4 wants > 1 s of them), seconds."""
+"""Hover setpoints stream this long before asking for OFFBOARD, seconds. PX4 needs only one younger
+than COM_OF_LOSS_T; the stream lets the telemetry and the envelope settle on the hover first."""
 OFFBOARD_CONFIRM_S = 2.5
 """After PX4 acknowledged OFFBOARD its telemetry (1 Hz heartbeat) must show OFFBOARD, or some other
 change of mode, within this, seconds; still showing the mode it had at the acknowledgement means
@@ -349,7 +350,7 @@ class Daemon:
     async def _start_offboard(self) -> None:
         st = self.vehicle.state()
         yaw = st.yaw_rad if st is not None else 0.0
-        # PX4 accepts OFFBOARD only after setpoints have streamed for a while: stream hover first.
+        # PX4 accepts OFFBOARD once a setpoint is younger than COM_OF_LOSS_T; stream hover for a while first.
         self._offboard_confirmed = False
         self._mode_change_requested = True
         self._mode_at_offboard_ack = None

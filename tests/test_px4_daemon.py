@@ -1,0 +1,259 @@
+"""The daemon against the real PX4 SITL (../shared/px4_sitl): its full mission and its failsafes.
+
+The daemon flies PX4 through PX4's API link with the real MAVSDK client, as ``activemocap run``
+does; the loopback child films the subject from PX4's pose read on PX4's ground-station link, as
+``activemocap sim --vehicle external`` does, and acts as the pilot's ground station on that link.
+Each test flies PX4 as few times as it can: starting PX4 and taking off is most of a flight.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.daemon.app import OFFBOARD_CONFIRM_S
+from service.daemon.loopback import SimProcess, SimSpec
+from service.daemon.mission import State
+from service.daemon.runner import envelope_violations, mean_joint_error
+from service.skeleton import bone_lengths
+from tests.conftest import free_tcp_port, free_udp_port
+from tests.conftest_daemon import fly, loopback, wait_until  # noqa: F401  (fixture)
+from tests.conftest_px4 import px4_factory  # noqa: F401  (fixture)
+
+pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.px4]
+
+FRAMES = 60
+SEED = 0
+MOTION = "walk"
+
+
+def _px4_sim(sitl, still_s: float = 30.0) -> SimProcess:
+    spec = SimSpec(mavlink_port=free_udp_port(), zenoh_port=free_tcp_port(), motion=MOTION, seed=SEED,
+                   still_s=still_s, external_mavlink=sitl.gcs_url)
+    return SimProcess(spec).start()
+
+
+def _px4_overrides(sitl) -> dict:
+    return {"vehicle.connection_url": sitl.api_url, "vehicle.connect_timeout_s": 30.0,
+            "vehicle.armable_timeout_s": 60.0}
+
+
+def _report(result) -> str:
+    return "\n".join(f"{t.time_s:.2f} {t.target.value}: {t.reason}" for t in result.transitions)
+
+
+def _times(result, target: State) -> list[float]:
+    return [t.time_s for t in result.transitions if t.target is target]
+
+
+def _true_bones(sim: SimProcess) -> np.ndarray:
+    truth = sim.ground_truth()
+    first = min(truth)
+    return bone_lengths(np.asarray(truth[first][1])[None])[0]
+
+
+def _gap_report(daemon, result) -> str:
+    sent = list(daemon.streamer.sent)
+    gaps = [(b.time_s - a.time_s, a.time_s) for a, b in zip(sent, sent[1:]) if a.segment == b.segment]
+    worst = sorted(gaps, reverse=True)[:5]
+    state = lambda t: next((x.target.value for x in reversed(result.transitions) if x.time_s <= t), "?")  # noqa: E731
+    return "largest setpoint gaps: " + ", ".join(f"{g * 1e3:.0f} ms at {t:.2f} ({state(t)})" for g, t in worst)
+
+
+def test_mission_on_px4_matches_the_emulator(loopback, px4_factory, tmp_path):  # noqa: F811
+    """Connect, armable, arm, take-off, start viewpoint, calibration, capture, land, disarm: on PX4 as on the emulator."""
+    overrides = {"mission.capture_frames": FRAMES}
+    emulated, _ = fly(loopback, tmp_path / "emulator", **overrides)
+    assert emulated.outcome == "completed", _report(emulated)
+    emulator_error, _ = mean_joint_error(emulated.decisions, loopback.ground_truth())
+
+    sitl = px4_factory()
+    sim = _px4_sim(sitl)
+    try:
+        result, daemon = fly(sim, tmp_path / "px4", timeout_s=240.0, **overrides, **_px4_overrides(sitl))
+        truth = sim.ground_truth()
+        time.sleep(2.5)  # a heartbeat or two after the disarm: the mode PX4 reports on the ground
+        ground = sim.command("snapshot")
+        bones_true = _true_bones(sim)
+    finally:
+        sim.stop()
+    assert result.outcome == "completed", _report(result) + "\n" + sitl.log_text()[-3000:]
+    states = [t.target for t in result.transitions]
+    for s in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING,
+              State.CAPTURING, State.FINISHING, State.DONE):
+        assert s in states, _report(result)
+    assert result.frames_captured >= FRAMES
+    # Calibrated bones: human-sized, and near the subject's own.
+    bones = np.asarray(daemon.bone_lengths_m)
+    assert np.all(np.isfinite(bones)) and np.all((bones > 0.05) & (bones < 0.7)), bones
+    assert abs(bones.sum() - bones_true.sum()) < 0.2 * bones_true.sum(), (bones, bones_true)
+    assert envelope_violations(daemon) == 0
+    gaps = daemon.streamer.gaps_s()
+    assert gaps.size > 200 and gaps.max() < 0.150, _gap_report(daemon, result)
+    error, n = mean_joint_error(result.decisions, truth)
+    print(f"fused error: PX4 {error:.3f} m over {n} frames, emulator {emulator_error:.3f} m")
+    assert n >= FRAMES and abs(error - emulator_error) <= 0.25 * emulator_error, (error, emulator_error)
+    # Landed and disarmed; setpoints stopped with the landing, so PX4 does not go back to OFFBOARD.
+    assert ground["armed"] is False and ground["mode"] != "OFFBOARD", ground
+    assert "Disarmed by landing" in sitl.log_text() or "disarmed by landing" in sitl.log_text().lower()
+
+
+class _DaemonProcess:
+    """``activemocap run`` against PX4 and the loopback child, its output read line by line."""
+
+    def __init__(self, sitl, sim: SimProcess, tmp_path, **sections):
+        cfg = {
+            "vehicle": {"connection_url": sitl.api_url, "connect_timeout_s": 30.0, "armable_timeout_s": 60.0},
+            "zenoh": {"connect": [sim.zenoh_endpoint], "mode": "peer"},
+            "daemon": {"flight_log_dir": str(tmp_path), "online_refit": False},
+            "mission": {"calibration": "skip", "capture_frames": 1000},
+        }
+        for name, values in sections.items():
+            cfg.setdefault(name, {}).update(values)
+        path = tmp_path / "daemon.toml"
+        path.write_text("".join(f"[{name}]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in values.items())
+                                for name, values in cfg.items()))
+        self.lines: list[tuple[float, str]] = []
+        self.proc = subprocess.Popen([sys.executable, "-m", "activemocap", "run", "--config", str(path)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append((time.time(), line.rstrip()))
+
+    def wait_line(self, text: str, timeout_s: float) -> float:
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            for t, line in list(self.lines):
+                if text in line:
+                    return t
+            if self.proc.poll() is not None and not any(text in line for _, line in self.lines):
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no line with {text!r} from the daemon:\n" + self.output()[-4000:])
+
+    def output(self) -> str:
+        return "\n".join(line for _, line in self.lines)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+
+
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value)
+
+
+def _wait_mode(sim: SimProcess, modes: tuple[str, ...], timeout_s: float) -> tuple[float, dict]:
+    deadline = time.time() + timeout_s
+    while True:
+        snap = sim.command("snapshot")
+        if snap["mode"] in modes:
+            return time.time(), snap
+        if time.time() > deadline:
+            raise AssertionError(f"PX4 never showed {modes} within {timeout_s} s: {snap}")
+        time.sleep(0.05)
+
+
+def test_observation_loss_hovers_then_takes_the_configured_action_on_px4(px4_factory, tmp_path):  # noqa: F811
+    sitl = px4_factory()
+    sim = _px4_sim(sitl)
+    marks = {}
+
+    async def during(daemon):
+        await wait_until(lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= 3, 150.0,
+                         "the capture")
+        await asyncio.to_thread(sim.command, "pause_bridge")
+        marks["stop"] = time.time()
+
+    try:
+        result, daemon = fly(sim, tmp_path, during=during, timeout_s=240.0, **_px4_overrides(sitl), **{
+            "mission.calibration": "skip", "mission.capture_frames": 1000, "failsafe.observation_hover_s": 0.3,
+            "failsafe.observation_action_s": 2.0, "failsafe.action": "hold"})
+        marks["after"] = _wait_mode(sim, ("AUTO.LOITER",), 5.0)
+    finally:
+        sim.stop()
+    hover, action = _times(result, State.HOVER), _times(result, State.FAILSAFE_ACTION)
+    assert hover and action and result.outcome == "failsafe", _report(result)
+    assert hover[0] - marks["stop"] < 0.5
+    assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3
+    after = [s for s in daemon.streamer.sent if hover[0] + 0.06 < s.time_s]
+    assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in after)
+    assert not [s for s in daemon.streamer.sent if s.time_s > action[0] + 0.06]
+    seen_s, snap = marks["after"]
+    assert snap["armed"] and seen_s - action[0] < 2.5, snap  # PX4 in Hold, in the air
+
+
+def test_pilot_takeover_on_px4_is_not_fought(px4_factory, tmp_path):  # noqa: F811
+    """A mode change from another MAVLink client on PX4's GCS link: the daemon stops commanding."""
+    sitl = px4_factory()
+    sim = _px4_sim(sitl)
+    marks = {}
+
+    async def during(daemon):
+        await wait_until(lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= 2, 150.0,
+                         "the capture")
+        assert await asyncio.to_thread(sim.command, "set_mode", "HOLD") == "SENT"
+        marks["mode"] = time.time()
+        await wait_until(lambda: daemon.mission.state is State.PILOT_TAKEOVER, OFFBOARD_CONFIRM_S + 3.0, "the takeover")
+        await asyncio.sleep(3.0)
+        marks["snap"] = await asyncio.to_thread(sim.command, "snapshot")
+        daemon.request_stop("test over")
+
+    try:
+        result, daemon = fly(sim, tmp_path, during=during, timeout_s=240.0, **_px4_overrides(sitl),
+                             **{"mission.calibration": "skip", "mission.capture_frames": 1000})
+        time.sleep(1.5)
+        final = sim.command("snapshot")
+    finally:
+        sim.stop()
+    takeover = _times(result, State.PILOT_TAKEOVER)
+    assert takeover and result.outcome == "pilot_takeover", _report(result)
+    assert takeover[0] - marks["mode"] < OFFBOARD_CONFIRM_S + 1.5  # PX4's 1 Hz heartbeat
+    assert not [s for s in daemon.streamer.sent if s.time_s > takeover[0] + 0.06]
+    assert marks["snap"]["mode"] == "AUTO.LOITER" and marks["snap"]["armed"], marks["snap"]
+    assert final["mode"] == "AUTO.LOITER", "the daemon must leave the pilot's mode alone"
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_daemon_stopped_or_killed_on_px4(how, px4_factory, tmp_path):  # noqa: F811
+    """SIGTERM: offboard stopped into Hold (stop_action hold), exit 0. Killed: PX4's own offboard loss -> Return."""
+    sitl = px4_factory()
+    sim = _px4_sim(sitl)
+    daemon = _DaemonProcess(sitl, sim, tmp_path, failsafe={"stop_action": "hold"})
+    try:
+        daemon.wait_line(" -> to_start", 150.0)
+        _wait_mode(sim, ("OFFBOARD",), 10.0)
+        time.sleep(1.0)
+        t_signal = time.time()
+        daemon.proc.send_signal(signal.SIGTERM if how == "SIGTERM" else signal.SIGKILL)
+        if how == "SIGTERM":
+            seen, snap = _wait_mode(sim, ("AUTO.LOITER",), 10.0)
+            assert daemon.proc.wait(30) == 0, daemon.output()[-3000:]
+            assert "signal SIGTERM" in daemon.output()
+            time.sleep(2.5)
+            snap = sim.command("snapshot")
+            assert snap["mode"] == "AUTO.LOITER" and snap["armed"], snap
+        else:
+            seen, snap = _wait_mode(sim, ("AUTO.RTL",), 10.0)
+            # COM_OF_LOSS_T 1 s after the last setpoint, seen through the 1 Hz heartbeat [1.0-2.7 s]
+            assert 0.9 <= seen - t_signal <= 3.5, seen - t_signal
+            assert snap["armed"]
+    finally:
+        daemon.close()
+        sim.stop()
