@@ -75,14 +75,16 @@ def command_at(t_s: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, 0.0, 0.0
 
 
-def fly_sequence(client, out: dict, takeoff_timeout_s: float = 60.0) -> None:
-    """Arm, take off, OFFBOARD after one setpoint, fly :func:`command_at` on the vehicle's clock, Hold.
+def fly_sequence(client, out: dict, settle_s: float = 0.0, takeoff_timeout_s: float = 60.0) -> None:
+    """Wait until the vehicle's clock reads ``settle_s``, arm, take off, OFFBOARD after one setpoint,
+    fly :func:`command_at` on the vehicle's clock, Hold.
 
     Fills ``out``: ``t0_s`` (vehicle clock at the sequence start), ``samples`` (N, 7) rows of
     (t, n, e, d, vn, ve, vd) relative to the start time, ``takeoff_s``; ``error`` on failure.
     """
     try:
         client.wait(lambda: client.target_system is not None and client.latest_position() is not None, 30.0, "the vehicle")
+        client.wait(lambda: client.latest_position().vehicle_s >= settle_s, settle_s + 60.0, "the estimator to settle")
         deadline = time.time() + 40.0
         while client.command(400, 1.0) != 0:  # arm; PX4 refuses until EKF2 has aligned
             if time.time() > deadline:
@@ -204,6 +206,59 @@ def _free_udp_ports(n: int) -> list[int]:
     return ports
 
 
+class SihTruth:
+    """PX4 SIH's simulated truth: HIL_STATE_QUATERNION at 25 Hz on PX4's SIH display link (to UDP 19410+i).
+
+    Its ``time_usec`` is 0, so each row is stamped on arrival with ``clock()`` (the PX4 client's
+    estimate of PX4's clock). :meth:`samples` gives (N, 7) rows of (PX4 time s, n, e, d, vn, ve,
+    vd), NED metres from the first sample (flat earth), m/s; None where that port could not be
+    opened (another listener) or nothing arrived.
+    """
+
+    def __init__(self, instance: int, clock):
+        from pymavlink import mavutil
+
+        self.clock = clock
+        self.rows: list[tuple] = []
+        self.error: str | None = None
+        self._stop = threading.Event()
+        try:
+            self._conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{19410 + instance}")
+        except OSError as exc:
+            self._conn, self.error = None, f"SIH truth port {19410 + instance}: {exc}"
+            return
+        self._thread = threading.Thread(target=self._run, daemon=True, name="sih-truth")
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self._conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.1)
+            now = self.clock() if msg is not None else None
+            if now is not None:
+                self.rows.append((now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
+                                  msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._conn is not None:
+            self._thread.join(2.0)
+            self._conn.close()
+
+    def samples(self, t0_s: float, duration_s: float) -> np.ndarray | None:
+        rows = np.array([r for r in self.rows if t0_s <= r[0] <= t0_s + duration_s], dtype=float)
+        if len(rows) < 10:
+            return None
+        lat0, lon0, alt0 = rows[0, 1:4]
+        radius = 6_378_137.0
+        out = np.empty_like(rows)
+        out[:, 0] = rows[:, 0] - t0_s
+        out[:, 1] = np.radians(rows[:, 1] - lat0) * radius
+        out[:, 2] = np.radians(rows[:, 2] - lon0) * radius * math.cos(math.radians(lat0))
+        out[:, 3] = -(rows[:, 3] - alt0)
+        out[:, 4:] = rows[:, 4:]
+        return out
+
+
 def live(args) -> dict:
     from sim_bridge.emulator import Vehicle, VehicleConfig
     from sim_bridge.emulator.mavlink_server import MavlinkServer
@@ -213,11 +268,13 @@ def live(args) -> dict:
     ports = _free_udp_ports(3)
     sitl = start_px4(args.px4_sih, args.instance, ports[0], ports[1], run_dir)
     results = {"emulator": {}, "px4": {}}
+    truth = None
     try:
         with MavlinkServer(Vehicle(VehicleConfig(seed=1)), f"udpout://127.0.0.1:{ports[2]}"), \
                 MavlinkClient(ports[2]) as emu, MavlinkClient(sitl.api_port) as px4:
-            threads = [threading.Thread(target=fly_sequence, args=(emu, results["emulator"])),
-                       threading.Thread(target=fly_sequence, args=(px4, results["px4"]))]
+            truth = SihTruth(args.instance, px4.vehicle_now_s)
+            threads = [threading.Thread(target=fly_sequence, args=(emu, results["emulator"], args.settle_s)),
+                       threading.Thread(target=fly_sequence, args=(px4, results["px4"], args.settle_s))]
             started = time.time()
             for t in threads:
                 t.start()
@@ -231,11 +288,17 @@ def live(args) -> dict:
                 px4_rate = (last.vehicle_s - first.vehicle_s) / max(last.wall_s - first.wall_s, 1e-9)
     finally:
         sitl.stop()
+        if truth is not None:
+            truth.close()
     errors = {k: v["error"] for k, v in results.items() if "error" in v}
     if errors:
         return {"mode": "live", "errors": errors}
     emu_s, px4_s = results["emulator"]["samples"], results["px4"]["samples"]
+    truth_s = truth.samples(results["px4"]["t0_s"], SEQUENCE_S)
+    if args.save is not None:
+        np.savez(args.save, emulator=emu_s, px4=px4_s, px4_truth=np.zeros((0, 7)) if truth_s is None else truth_s)
     fe, fp = step_figures(emu_s), step_figures(px4_s)
+    ft = step_figures(truth_s) if truth_s is not None else None
     return {
         "mode": "live",
         "sequence_s": SEQUENCE_S,
@@ -243,8 +306,12 @@ def live(args) -> dict:
         "px4_clock_rate": None if px4_rate is None else round(px4_rate, 3),
         "takeoff_s": {"emulator": round(results["emulator"]["takeoff_s"], 2), "px4": round(results["px4"]["takeoff_s"], 2)},
         "comparison": compare(emu_s, px4_s, args.horizon_s),
-        "step_response": {k: {"emulator": fe[k], "px4": fp[k]} for k in fe},
-        "samples": {"emulator": int(len(emu_s)), "px4": int(len(px4_s))},
+        "comparison_to_sih_truth": None if truth_s is None else compare(emu_s, truth_s, args.horizon_s),
+        "px4_estimate_vs_sih_truth": None if truth_s is None else compare(px4_s, truth_s, args.horizon_s),
+        "step_response": {k: {"emulator": fe[k], "px4": fp[k], **({"px4_sih_truth": ft[k]} if ft else {})} for k in fe},
+        "samples": {"emulator": int(len(emu_s)), "px4": int(len(px4_s)),
+                    "px4_sih_truth": 0 if truth_s is None else int(len(truth_s))},
+        "sih_truth_error": truth.error,
     }
 
 
@@ -270,6 +337,10 @@ def main(argv=None) -> int:
     parser.add_argument("--live", action="store_true", help="fly the emulator and PX4 SITL now instead of replaying logs")
     parser.add_argument("--px4-sih", type=Path, default=DEFAULT_PX4_SIH, help="the px4-sih launcher (live mode)")
     parser.add_argument("--instance", type=int, default=1, help="PX4 SITL instance number 0-9 (live mode)")
+    parser.add_argument("--settle-s", type=float, default=30.0,
+                        help="live mode: arm only once the vehicle's clock reads this, s (PX4's EKF2 aligns its heading "
+                             "during the first tens of seconds; flying earlier, its track wanders off the command)")
+    parser.add_argument("--save", type=Path, help="live mode: also write both trajectories (t, n, e, d, vn, ve, vd) to this .npz")
     args = parser.parse_args(argv)
     if args.live and not args.px4_sih.is_file():
         print(f"--live: px4-sih not found at {args.px4_sih}", file=sys.stderr)

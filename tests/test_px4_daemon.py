@@ -25,9 +25,11 @@ from service.daemon.runner import envelope_violations, mean_joint_error
 from service.skeleton import bone_lengths
 from tests.conftest import free_tcp_port, free_udp_port
 from tests.conftest_daemon import fly, loopback, wait_until  # noqa: F401  (fixture)
-from tests.conftest_px4 import px4_factory  # noqa: F401  (fixture)
+from tests.conftest_px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)
+from tests.test_e2e_loopback import ERROR_BOUND_M
 
-pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.px4]
+pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.px4,
+              pytest.mark.skipif(not PX4_SIH.is_file(), reason=f"PX4 SITL not found at {PX4_SIH}")]
 
 FRAMES = 60
 SEED = 0
@@ -73,6 +75,7 @@ def test_mission_on_px4_matches_the_emulator(loopback, px4_factory, tmp_path):  
     emulated, _ = fly(loopback, tmp_path / "emulator", **overrides)
     assert emulated.outcome == "completed", _report(emulated)
     emulator_error, _ = mean_joint_error(emulated.decisions, loopback.ground_truth())
+    assert emulator_error < ERROR_BOUND_M, f"the emulator's reference flight failed: {emulator_error:.3f} m"
 
     sitl = px4_factory()
     sim = _px4_sim(sitl)
@@ -99,7 +102,10 @@ def test_mission_on_px4_matches_the_emulator(loopback, px4_factory, tmp_path):  
     assert gaps.size > 200 and gaps.max() < 0.150, _gap_report(daemon, result)
     error, n = mean_joint_error(result.decisions, truth)
     print(f"fused error: PX4 {error:.3f} m over {n} frames, emulator {emulator_error:.3f} m")
-    assert n >= FRAMES and abs(error - emulator_error) <= 0.25 * emulator_error, (error, emulator_error)
+    # Not worse than the emulator's by more than 25 %. (Better is fine: over repeated emulator flights
+    # the error itself spreads over 0.11-0.20 m on a loaded machine, so a two-sided band would fail
+    # the emulator against itself.)
+    assert n >= FRAMES and error <= 1.25 * emulator_error, (error, emulator_error)
     # Landed and disarmed; setpoints stopped with the landing, so PX4 does not go back to OFFBOARD.
     assert ground["armed"] is False and ground["mode"] != "OFFBOARD", ground
     assert "Disarmed by landing" in sitl.log_text() or "disarmed by landing" in sitl.log_text().lower()
