@@ -55,6 +55,10 @@ def _times(result, target: State) -> list[float]:
     return [t.time_s for t in result.transitions if t.target is target]
 
 
+def _capturing(daemon, frames: int):
+    return lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= frames
+
+
 def _true_bones(sim: SimProcess) -> np.ndarray:
     truth = sim.ground_truth()
     first = min(truth)
@@ -182,8 +186,7 @@ def test_observation_loss_hovers_then_takes_the_configured_action_on_px4(px4_fac
     marks = {}
 
     async def during(daemon):
-        await wait_until(lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= 3, 150.0,
-                         "the capture")
+        await wait_until(_capturing(daemon, 3), 150.0, "the capture")
         await asyncio.to_thread(sim.command, "pause_bridge")
         marks["stop"] = time.time()
 
@@ -212,8 +215,7 @@ def test_pilot_takeover_on_px4_is_not_fought(px4_factory, tmp_path):  # noqa: F8
     marks = {}
 
     async def during(daemon):
-        await wait_until(lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= 2, 150.0,
-                         "the capture")
+        await wait_until(_capturing(daemon, 2), 150.0, "the capture")
         assert await asyncio.to_thread(sim.command, "set_mode", "HOLD") == "SENT"
         marks["mode"] = time.time()
         await wait_until(lambda: daemon.mission.state is State.PILOT_TAKEOVER, OFFBOARD_CONFIRM_S + 3.0, "the takeover")

@@ -180,7 +180,7 @@ def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
                 -lim.max_climb_speed_m_s - tolerance <= v[2] <= lim.max_descent_speed_m_s + tolerance):
             bad += 1
             continue
-        st_home = daemon.vehicle.state().home_m if daemon.vehicle.state() is not None else None
+        st_home = sent.home_m  # the home the envelope used then: it moves to where the vehicle disarms
         if st_home is None:
             continue
         if env.contains(sent.position_m, st_home, sent.subject_m) and not env.contains(

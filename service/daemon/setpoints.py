@@ -50,6 +50,8 @@ class SentSetpoint:
     """Streaming segment: increments each time the stream is (re-)enabled, so gaps are measured within one."""
     command_id: int = 0
     """Which :class:`Command` this setpoint came from (increments with every new command)."""
+    home_m: np.ndarray | None = None
+    """The home the envelope was applied around (3,) NED m (it moves when the vehicle disarms elsewhere)."""
 
 
 def facing_yaw(position_m, subject_m) -> float | None:
@@ -155,7 +157,7 @@ class SetpointStreamer:
             return
         subject = self._subject()
         self.sent.append(SentSetpoint(now, sp, source, state.position_m, None if subject is None else np.array(subject),
-                                     self.segment, self.command_id))
+                                     self.segment, self.command_id, np.array(state.home_m)))
 
     async def run(self) -> None:
         """Tick at the fixed rate forever (cancel to stop); deadlines are absolute so jitter does not accumulate."""
