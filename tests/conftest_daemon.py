@@ -32,19 +32,18 @@ def loopback():
         sim.stop()
 
 
-def loopback_config(sim: SimProcess, tmp_path, **overrides):
-    base = {
-        "vehicle.connection_url": sim.mavlink_url,
-        "vehicle.connect_timeout_s": 20.0,
-        "zenoh.connect": [sim.zenoh_endpoint],
-        "zenoh.mode": "peer",
-        "daemon.flight_log_dir": str(tmp_path),
-        "mission.calibration_duration_s": 5.0,
-        "daemon.online_refit": False,
-    }
+def loopback_settings(tmp_path, **overrides):
+    """The config and settings of the loopback flights (5 s calibration, no online refit), without the links."""
+    base = {"daemon.flight_log_dir": str(tmp_path), "mission.calibration_duration_s": 5.0, "daemon.online_refit": False}
     base.update(overrides)
     cfg = config.load(overrides=base)
     return cfg, DaemonSettings.from_config(cfg)
+
+
+def loopback_config(sim: SimProcess, tmp_path, **overrides):
+    links = {"vehicle.connection_url": sim.mavlink_url, "vehicle.connect_timeout_s": 20.0,
+             "zenoh.connect": [sim.zenoh_endpoint], "zenoh.mode": "peer"}
+    return loopback_settings(tmp_path, **{**links, **overrides})
 
 
 def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, **overrides):
