@@ -246,3 +246,32 @@ def test_bad_mavlink_is_ignored(emulator):
     assert not snap.armed
     assert snap.velocity_ned_m_s == (0.0, 0.0, 0.0)
     assert server.call(lambda v: v.get_param("MPC_XY_VEL_MAX")) == 12.0
+
+
+def test_daemon_vehicle_link_stops_mavsdks_own_setpoint_stream(emulator):
+    """MAVSDK re-sends the last offboard setpoint at 20 Hz; ``stop_setpoints`` ends that without a mode change."""
+    from service.daemon.envelope import Setpoint
+    from service.daemon.vehicle import MavsdkVehicle
+
+    server, port = emulator
+
+    def silent_s() -> float:
+        return server.call(lambda v: v.time_s - v.last_setpoint_s)
+
+    async def main():
+        link = MavsdkVehicle(f"udpin://127.0.0.1:{port}", time.time)
+        try:
+            await link.connect(10.0)
+            await link.send_setpoint(Setpoint.hover(0.0))
+            await asyncio.sleep(0.5)
+            assert silent_s() < 0.2, "MAVSDK should keep re-sending the setpoint"
+            link.stop_setpoints()
+            await asyncio.sleep(1.0)
+            assert silent_s() > 1.0, "setpoints still arriving after stop_setpoints"  # 2 s of vehicle time
+            await link.send_setpoint(Setpoint.hover(0.0))  # a fresh plugin takes the next one
+            await asyncio.sleep(0.3)
+            assert silent_s() < 0.2
+        finally:
+            await link.close()
+
+    asyncio.run(main())

@@ -117,9 +117,9 @@ def test_land_disarms_and_disarm_refused_in_air():
     assert v.time_s - t0 < 2.0 / 0.7 + 1.5 + 2.0 + 2.0  # descent + land detector + COM_DISARM_LAND + slack
 
 
-@pytest.mark.parametrize("streaming, ground_mode", [(True, OFFBOARD), (False, HOLD)])
-def test_after_landing_the_intended_mode_comes_back(streaming, ground_mode):
-    """PX4 goes back to the user's last armable mode on disarming in Land: OFFBOARD while setpoints arrive."""
+@pytest.mark.parametrize("streaming", [True, False])
+def test_after_landing_the_intended_mode_comes_back(streaming):
+    """PX4 goes back to the user's last armable mode on disarming in Land: OFFBOARD, setpoints or not."""
     v = airborne()
     zero = OffboardSetpoint(velocity_ned_m_s=(0.0, 0.0, 0.0))
     v.set_offboard_setpoint(zero)
@@ -128,9 +128,14 @@ def test_after_landing_the_intended_mode_comes_back(streaming, ground_mode):
     assert v.land().accepted
     while v.armed and v.time_s < 60:
         stream(v, 0.1, zero) if streaming else v.step(0.1)
-    assert not v.armed and v.mode == ground_mode
-    stream(v, 0.5, zero) if streaming else v.step(0.5)
-    assert v.mode == ground_mode
+    assert not v.armed and v.mode == OFFBOARD
+    stream(v, 0.5, zero) if streaming else v.step(3.0)
+    assert v.mode == OFFBOARD
+    v2 = airborne()
+    assert v2.set_mode(HOLD).accepted and v2.land().accepted
+    while v2.armed and v2.time_s < 60:
+        v2.step(0.1)
+    assert v2.mode == HOLD
 
 
 def test_lockstep_is_deterministic():

@@ -126,8 +126,12 @@ def test_mission_on_px4_matches_the_emulator(px4_factory, tmp_path):  # noqa: F8
     # sometimes lose the subject: no 25 % band holds the emulator against itself. PX4 measured
     # 0.150 and 0.169 m (1.4x, 1.6x), inside that spread; the bound is what the emulator itself needs.
     assert n >= FRAMES and error <= REALTIME_SPREAD * emulator_error, (error, emulator_error)
-    # Landed and disarmed; setpoints stopped with the landing, so PX4 does not go back to OFFBOARD.
-    assert ground["armed"] is False and ground["mode"] != "OFFBOARD", ground
+    # Landed and disarmed, and no setpoint after the landing was asked for (MAVSDK's own re-sending
+    # stops with the streamer: test_emulator_mavsdk). PX4 then reports OFFBOARD on the ground (the
+    # user's last mode), setpoints or not: not asserted either way.
+    finishing = _times(result, State.FINISHING)[0]
+    assert not [s for s in daemon.streamer.sent if s.time_s > finishing + 0.06]
+    assert ground["armed"] is False, ground
     assert "Disarmed by landing" in sitl.log_text() or "disarmed by landing" in sitl.log_text().lower()
 
 

@@ -17,8 +17,9 @@ PX4 behaviour reproduced (PX4 parameter names in :mod:`sim_bridge.emulator.param
   goes out as a status text.
 * The user's intended mode: the last mode a client asked for that one can arm in (Hold,
   Position, OFFBOARD). When the vehicle disarms in a mode one cannot arm in (Land, Return,
-  after a landing), it goes back to that mode, as PX4 does: OFFBOARD on the ground while
-  setpoints still arrive, Hold otherwise.
+  after a landing), it goes back to that mode, as PX4 does: after an offboard flight PX4
+  reports OFFBOARD on the ground, setpoints or not (measured on PX4 SITL). Disarmed, no
+  offboard loss is acted on.
 * Arming needs the pre-flight checks to pass (``ready_after_s`` after boot), the vehicle on
   the ground and a mode that can arm. Home is set at arming. A landed vehicle disarms after
   COM_DISARM_LAND (after a flight) or COM_DISARM_PRFLT (never took off).
@@ -228,10 +229,8 @@ class VehicleConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("physics_dt_s",):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"VehicleConfig.{name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.physics_dt_s) and self.physics_dt_s > 0):
+            raise ValueError(f"VehicleConfig.physics_dt_s must be finite and > 0, got {self.physics_dt_s!r}")
         for name in ("ready_after_s", "takeoff_ramp_s", "takeoff_delay_s", "land_detect_s", "failsafe_reaction_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -610,13 +609,10 @@ class Vehicle:
         self._land_detector()
 
     def _check_offboard_loss(self) -> None:
-        if self._mode != OFFBOARD or self._last_setpoint_s is None:
+        if self._mode != OFFBOARD or self._last_setpoint_s is None or not self._armed:
             return
         silent = self._time_s - self._last_setpoint_s
         if silent <= self._params["COM_OF_LOSS_T"] + self.config.failsafe_reaction_s:
-            return
-        if not self._armed:
-            self._enter(HOLD)
             return
         action = int(self._params["COM_OBL_RC_ACT"]) if self.config.rc_link else 3
         names = {0: "Position", 1: "Altitude", 2: "Manual", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
@@ -758,4 +754,4 @@ class Vehicle:
             if delay >= 0 and since >= delay and self._mode != TAKEOFF:
                 self._disarm("Disarmed by auto preflight disarming" if not self._has_flown else "Disarmed by landing")
                 if self._mode in (LAND, RTL):
-                    self._enter(self._intended if self._intended != OFFBOARD or self.offboard_signal_ok() else HOLD)
+                    self._enter(self._intended)
