@@ -164,4 +164,7 @@ def test_conformance_scenario(vehicle):
     assert LOSS_SEEN_WALL_S[0] <= m["loss_seen_wall_s"] <= LOSS_SEEN_WALL_S[1], m
     expected = ["AUTO.LOITER/disarmed", "AUTO.TAKEOFF", "AUTO.LOITER", "OFFBOARD", "AUTO.LOITER", "OFFBOARD",
                 "AUTO.RTL", "AUTO.LAND", "OFFBOARD/disarmed"]
-    assert m["modes"][-len(expected):] == expected, m["modes"]
+    modes = list(m["modes"])
+    if modes[:2] == ["AUTO.LOITER/disarmed", "AUTO.LOITER"]:
+        del modes[1]  # armed in Hold until the take-off command lands: a heartbeat may fall in between
+    assert modes == expected, m["modes"]
