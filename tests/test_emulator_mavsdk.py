@@ -17,7 +17,7 @@ import pytest
 from conftest import free_udp_port
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 from pymavlink.dialects.v20 import common as mavlink
@@ -99,10 +99,7 @@ async def _mode_is(telemetry, mode) -> bool:
 async def start_offboard(system, telemetry):
     offboard = OffboardAsync(system)
     await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-    with pytest.raises(OffboardError):
-        await offboard.start()  # PX4 wants setpoints for more than a second first
-    await asyncio.sleep(1.2 / TIME_SCALE + 0.3)
-    await offboard.start()
+    await offboard.start()  # as MAVSDK's examples do: PX4 takes one setpoint younger than COM_OF_LOSS_T
     assert await wait_until(lambda: _mode_is(telemetry, FlightMode.OFFBOARD), 2.0)
     return offboard
 
@@ -249,3 +246,32 @@ def test_bad_mavlink_is_ignored(emulator):
     assert not snap.armed
     assert snap.velocity_ned_m_s == (0.0, 0.0, 0.0)
     assert server.call(lambda v: v.get_param("MPC_XY_VEL_MAX")) == 12.0
+
+
+def test_daemon_vehicle_link_stops_mavsdks_own_setpoint_stream(emulator):
+    """MAVSDK re-sends the last offboard setpoint at 20 Hz; ``stop_setpoints`` ends that without a mode change."""
+    from service.daemon.envelope import Setpoint
+    from service.daemon.vehicle import MavsdkVehicle
+
+    server, port = emulator
+
+    def silent_s() -> float:
+        return server.call(lambda v: v.time_s - v.last_setpoint_s)
+
+    async def main():
+        link = MavsdkVehicle(f"udpin://127.0.0.1:{port}", time.time)
+        try:
+            await link.connect(10.0)
+            await link.send_setpoint(Setpoint.hover(0.0))
+            await asyncio.sleep(0.5)
+            assert silent_s() < 0.2, "MAVSDK should keep re-sending the setpoint"
+            link.stop_setpoints()
+            await asyncio.sleep(1.0)
+            assert silent_s() > 1.0, "setpoints still arriving after stop_setpoints"  # 2 s of vehicle time
+            await link.send_setpoint(Setpoint.hover(0.0))  # a fresh plugin takes the next one
+            await asyncio.sleep(0.3)
+            assert silent_s() < 0.2
+        finally:
+            await link.close()
+
+    asyncio.run(main())

@@ -189,10 +189,11 @@ def envelope_violations(daemon: Daemon, tolerance: float = 1e-6) -> int:
                 -lim.max_climb_speed_m_s - tolerance <= v[2] <= lim.max_descent_speed_m_s + tolerance):
             bad += 1
             continue
-        if home is None:
+        st_home = sent.home_m if sent.home_m is not None else home  # the home the envelope used for this setpoint
+        if st_home is None:
             continue
-        if env.contains(sent.position_m, home, sent.subject_m) and not env.contains(
-                sent.position_m + v * lim.horizon_s, home, sent.subject_m, tolerance_m=tolerance):
+        if env.contains(sent.position_m, st_home, sent.subject_m) and not env.contains(
+                sent.position_m + v * lim.horizon_s, st_home, sent.subject_m, tolerance_m=tolerance):
             bad += 1
     return bad
 
