@@ -47,3 +47,16 @@ def test_plans_once_per_control_step_on_the_window_taken_at_that_step(rate_hz, s
         last = d
     expected = [i % stride == 0 for i in range(len(obs))]
     assert planned == expected
+
+
+def test_a_frame_clock_that_jumps_back_plans_at_once():
+    """After the fuser starts over (a failed window, a link that came back with another time base),
+    a frame stamped before the last plan is planned, never answered with that stale plan."""
+    clip, cams, obs = _observations(15.0, 12)
+    pipe = CapturePipeline(bone_lengths(clip.joints_m[0]), make_policy("active"), FlightModelParams(),
+                           PipelineSettings(fuser=FuserSettings(past_frames=9, future_frames=3)))
+    kin = lambda i: Kinematics(cams.position_m[i], np.zeros(3), np.zeros(3), 0.0, np.zeros(3))  # noqa: E731
+    for i in range(8, 12):
+        pipe.step(obs[i], kin(i))
+    pipe.fuser.reset()
+    assert pipe.step(obs[2], kin(2)).planned

@@ -162,8 +162,12 @@ class CapturePipeline:
         frame_dt = fused.window.frame_interval_s if fused.current_index > 0 else self.flight_params.dt_s
         stride = max(1, int(round(self.flight_params.dt_s / frame_dt)))
         last = self._last_plan
-        due = last is None or timestamp_s - last.timestamp_s >= self.flight_params.dt_s - 0.5 * frame_dt
-        return due, stride
+        if last is None:
+            return True, stride
+        elapsed = timestamp_s - last.timestamp_s
+        # Plan at every control step; and whenever the clock of the frames jumped back (a vehicle link
+        # that came back with another time base): a plan is never carried over a time it did not see.
+        return not 0.0 <= elapsed < self.flight_params.dt_s - 0.5 * frame_dt, stride
 
     def step(self, observation: Observation, kin: Kinematics) -> Decision:
         s = self.settings

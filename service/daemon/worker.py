@@ -90,7 +90,7 @@ def _step(obs, kin: Kinematics, flight_params) -> Decision:
     try:
         return pipeline.step(obs, kin)
     except Exception:
-        pipeline.fuser.reset()  # a failed window is no warm start for the next frame
+        pipeline.reset()  # a failed window is no warm start for the next frame, its plan no plan for it
         raise
 
 

@@ -109,7 +109,7 @@ class WindowData:
 
     @property
     def frame_interval_s(self) -> float:
-        """The window's frame interval (median of its time steps), seconds; 0.2 s (5 Hz) for one frame."""
+        """The window's frame interval (its smallest time step, :func:`frame_interval`), seconds; 0.2 s (5 Hz) for one frame."""
         return frame_interval(self.times_s)
 
     def with_ground_contact(self, contact_d_m: np.ndarray, contact_weight: np.ndarray) -> "WindowData":
@@ -273,12 +273,15 @@ REFERENCE_FRAME_INTERVAL_S = 0.2
 
 
 def frame_interval(times_s: np.ndarray) -> float:
-    """The median step of ``times_s`` (n,), seconds; :data:`REFERENCE_FRAME_INTERVAL_S` with fewer than two increasing times."""
+    """The camera's frame interval seen in ``times_s`` (n,): its smallest positive step, seconds
+    (:data:`REFERENCE_FRAME_INTERVAL_S` with fewer than two increasing times). The smallest, not a
+    typical one: a window that spans dropped frames or a link loss must not read the gap as a slower
+    camera (which would take the smoothness away just when the window holds few frames)."""
     if len(times_s) < 2:
         return REFERENCE_FRAME_INTERVAL_S
     steps = np.diff(times_s)
-    dt = float(np.median(steps))
-    return dt if dt > 0 else REFERENCE_FRAME_INTERVAL_S
+    steps = steps[steps > 0]
+    return float(np.min(steps)) if steps.size else REFERENCE_FRAME_INTERVAL_S
 
 
 def continued_times(times_s: np.ndarray, count: int) -> np.ndarray:
