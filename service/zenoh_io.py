@@ -213,6 +213,25 @@ class IntakeCounts:
         return out
 
 
+class _IntakeCounted:
+    """``received``, ``malformed`` and ``last_error`` of a subscription, from its ``intake`` (:class:`IntakeCounts`)."""
+
+    intake: IntakeCounts
+
+    @property
+    def received(self) -> int:
+        """Samples that arrived, well-formed or not."""
+        return self.intake.received
+
+    @property
+    def malformed(self) -> int:
+        return self.intake.malformed
+
+    @property
+    def last_error(self) -> str | None:
+        return self.intake.last_error
+
+
 class MailboxClosed(Exception):
     """The mailbox was closed while (or before) waiting on it."""
 
@@ -284,7 +303,7 @@ class NewestMailbox(_IterateUntilClosed[T]):
         return self._closed
 
 
-class Subscription:
+class Subscription(_IntakeCounted):
     """A Zenoh subscriber delivering samples into a :class:`NewestMailbox` on ``loop``.
 
     With ``decode`` (a function of a :class:`Received` that raises ValueError, e.g. MessageError,
@@ -320,22 +339,9 @@ class Subscription:
             log.exception("zenoh subscriber %s: handler failed", self.key)
 
     @property
-    def received(self) -> int:
-        """Samples that arrived, well-formed or not."""
-        return self.intake.received
-
-    @property
     def dropped(self) -> int:
         """Well-formed samples replaced by a newer one before anyone read them."""
         return self.mailbox.dropped
-
-    @property
-    def malformed(self) -> int:
-        return self.intake.malformed
-
-    @property
-    def last_error(self) -> str | None:
-        return self.intake.last_error
 
     async def get(self, timeout_s: float | None = None):
         return await self.mailbox.get(timeout_s)
@@ -404,7 +410,7 @@ def subscribe_messages(session, key: str, message_type: type[T], loop: asyncio.A
     return MessageSubscription(session, key, message_type, loop)
 
 
-class BlockingSubscription(Generic[T]):
+class BlockingSubscription(_IntakeCounted, Generic[T]):
     """Newest-only subscription for code without an event loop (threads, tests): ``get(timeout_s)`` blocks.
 
     With ``message_type`` None it yields :class:`Received`; otherwise messages decoded on arrival,
@@ -422,18 +428,6 @@ class BlockingSubscription(Generic[T]):
         self.intake = IntakeCounts(key)
         self.dropped = 0
         self._subscriber = session.declare_subscriber(key, self._on_sample)
-
-    @property
-    def received(self) -> int:
-        return self.intake.received
-
-    @property
-    def malformed(self) -> int:
-        return self.intake.malformed
-
-    @property
-    def last_error(self) -> str | None:
-        return self.intake.last_error
 
     def _on_sample(self, sample) -> None:
         try:
