@@ -255,7 +255,7 @@ class CalibrationChecks:
     bone_max_m: np.ndarray
     max_asymmetry: float = 0.2
     max_residual_px: float = 8.0
-    max_spread_m: float = 0.5
+    max_spread_m: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("bone_min_m", "bone_max_m"):
