@@ -65,7 +65,7 @@ def test_capture_completes_inside_the_envelope_and_logs_the_flight(tmp_path):
     assert len(steps) >= 10
     fused = [FusedPoseMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["fused_pose"]]
     plans = [PlanMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["plan"]]
-    assert len(fused) == len(plans) == 12 and all(p.uncertainty.shape == (11,) for p in plans)  # 9 directions + closer, farther
+    assert len(fused) == len(plans) == 12 and all(p.uncertainty.shape == (9,) for p in plans)
 
 
 def test_observation_stream_stops_hover_then_failsafe(tmp_path):
