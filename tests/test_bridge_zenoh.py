@@ -85,7 +85,9 @@ def test_bridge_publishes_observation_and_ground_truth_at_the_frame_rate(session
     stamps = np.array([m.timestamp_s for m in observations])
     gaps = np.diff(stamps) / np.diff(ids)
     period = 1.0 / rate_hz
-    assert np.all(gaps > 0.9 * period), gaps  # never faster than the frame clock
+    # Never ahead of the frame clock: a frame may be late (a loaded CPU) and the next one then on time,
+    # so single gaps may be short; over the run no frame comes earlier than its slot (20 ms for the first's lateness).
+    assert np.all(stamps - stamps[0] >= (ids - ids[0]) * period - 0.02), gaps
     assert np.median(gaps) < 1.5 * period, gaps  # and at the frame rate, allowing a loaded CPU
     for k in common:
         obs, truth, frame = (d[k] for d in by_id)
