@@ -213,6 +213,16 @@ class IntakeCounts:
         return out
 
 
+def undeclare_quietly(subscriber) -> None:
+    """Undeclare a Zenoh subscriber (or nothing for None), whether or not its session is still open."""
+    if subscriber is None:
+        return
+    try:
+        subscriber.undeclare()
+    except Exception:  # noqa: BLE001 - the session may already be closed
+        pass
+
+
 class _IntakeCounted:
     """``received``, ``malformed`` and ``last_error`` of a subscription, from its ``intake`` (:class:`IntakeCounts`)."""
 
@@ -360,12 +370,8 @@ class Subscription(_IntakeCounted):
 
     def close(self) -> None:
         """Undeclare the subscriber and wake any waiter with MailboxClosed (idempotent)."""
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
-            self._subscriber = None
+        undeclare_quietly(self._subscriber)
+        self._subscriber = None
         if not self.mailbox.closed:
             try:
                 self.loop.call_soon_threadsafe(self.mailbox.close)
@@ -468,12 +474,8 @@ class BlockingSubscription(_IntakeCounted, Generic[T]):
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
-            self._subscriber = None
+        undeclare_quietly(self._subscriber)
+        self._subscriber = None
 
     def __enter__(self):
         return self

@@ -28,7 +28,7 @@ import threading
 from dataclasses import dataclass, field, replace
 
 from service.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
-from service.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received
+from service.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received, undeclare_quietly
 from sim_bridge.lockstep import Clock, RealClock
 from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
 
@@ -101,12 +101,8 @@ class MissionFollower:
         return self._capturing.is_set()
 
     def close(self) -> None:
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
-            self._subscriber = None
+        undeclare_quietly(self._subscriber)
+        self._subscriber = None
 
 
 def extrapolate(pose: VehiclePose, t_s: float) -> VehiclePose:

@@ -10,6 +10,7 @@ import threading
 from collections import Counter
 
 from service.messages import Keys
+from service.zenoh_io import undeclare_quietly
 
 
 class ZenohRecorder:
@@ -38,10 +39,6 @@ class ZenohRecorder:
 
     def close(self):
         """Stop subscribing, write what is queued, finish the file; returns its path."""
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:  # noqa: BLE001 - the session may be closed already
-                pass
-            self._subscriber = None
+        undeclare_quietly(self._subscriber)
+        self._subscriber = None
         return self.recorder.close()
