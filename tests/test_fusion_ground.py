@@ -22,7 +22,7 @@ from service.fusion.ground import GroundSettings, with_ground_contact
 from service.fusion.torch_energy import energy_terms_torch, energy_torch
 from service.fusion.window import window_from_observations
 from service.observation import InputError
-from service.planning.hessian import energy_hessian
+from service.planning.hessian import assemble_dense, energy_hessian
 from service.skeleton import PELVIS, bone_lengths
 
 GROUND = EnergyWeights(ground=0.5, ground_huber_m=0.05)
@@ -92,11 +92,7 @@ def test_normal_equations_hold_the_irls_ground_blocks(scene):
     poses[1, ANKLES, 2] += 0.2  # all frames inside the threshold
     r, jac = residuals_and_jacobian(poses, data, GROUND)
     ne = normal_equations(poses, data, GROUND)
-    n = data.num_frames
-    dense = np.zeros((n * 45, n * 45))
-    for f in range(n):
-        for g in range(n):
-            dense[f * 45 : (f + 1) * 45, g * 45 : (g + 1) * 45] = ne.jtj_diag[f] if f == g else ne.frame_coupling[f, g] * np.eye(45)
+    dense = assemble_dense(ne.jtj_diag, ne.frame_coupling)
     np.testing.assert_allclose(dense, jac.T @ jac, rtol=1e-9, atol=1e-12 * np.abs(dense).max())
     np.testing.assert_allclose(ne.jtr.reshape(-1), jac.T @ r, rtol=1e-9, atol=1e-12 * np.abs(ne.jtr).max())
 
