@@ -106,12 +106,12 @@ def test_failsafe_limits_are_validated():
 # --- pose history --------------------------------------------------------------------------------
 def test_pose_history_interpolates_position_and_yaw_the_short_way():
     h = PoseHistory(span_s=5.0)
-    h.add(0.0, [0.0, 0.0, -2.0], math.pi - 0.1)
-    h.add(1.0, [2.0, 4.0, -2.0], -math.pi + 0.1)
+    h.add(0.0, [0.0, 0.0, -2.0], math.pi - 0.1, [2.0, 4.0, 0.0])
+    h.add(1.0, [2.0, 4.0, -2.0], -math.pi + 0.1, [2.0, 4.0, 0.0])
     p, yaw, gap = h.at(0.25)
     np.testing.assert_allclose(p, [0.5, 1.0, -2.0])
     assert gap == 0.0 and abs(abs(yaw) - (math.pi - 0.05)) < 1e-9 and yaw > 0
-    p, yaw, gap = h.at(1.05)  # a frame stamped just after the newest sample: extrapolated
+    p, yaw, gap = h.at(1.05)  # a frame stamped just after the newest sample: extrapolated along the reported velocity
     np.testing.assert_allclose(p, [2.1, 4.2, -2.0])
     assert gap == pytest.approx(0.05) and yaw == pytest.approx(-math.pi + 0.11)  # +0.2 rad/s, the short way
     p, yaw, gap = h.at(1.5)  # extrapolation stops after MAX_EXTRAPOLATION_S, then the pose is held
@@ -119,7 +119,26 @@ def test_pose_history_interpolates_position_and_yaw_the_short_way():
     assert gap == pytest.approx(0.5)
     h.add(0.5, [9.0, 9.0, 9.0], 0.0)  # out of order: ignored
     h.add(2.0, [np.nan, 0.0, 0.0], 0.0)  # non-finite: ignored
+    h.add(2.0, [0.0, 0.0, 0.0], 0.0, [np.inf, 0.0, 0.0])
     assert len(h) == 2
+
+
+def test_pose_history_extrapolates_sanely_after_a_burst_of_queued_samples():
+    """Telemetry stamped on arrival: after a stall of the event loop, queued samples 20 ms apart in
+    flight arrive 0.1 ms apart. A frame 30 ms after the burst must stay within centimetres of the
+    drone's path (the finite difference over the burst read as 800 m/s and put it 24 m away)."""
+    h = PoseHistory()
+    speed_m_s, yaw_rate = 4.0, 0.5
+    for k in range(10):  # 50 Hz, evenly stamped: 0 .. 0.18 s
+        h.add(0.02 * k, [speed_m_s * 0.02 * k, 0.0, -5.0], yaw_rate * 0.02 * k, [speed_m_s, 0.0, 0.0])
+    stall_end_s = 0.5
+    for k in range(10, 26):  # the samples of 0.2 .. 0.5 s, delivered in one burst at the stall's end
+        h.add(stall_end_s + 1e-4 * (k - 25), [speed_m_s * 0.02 * k, 0.0, -5.0], yaw_rate * 0.02 * k, [speed_m_s, 0.0, 0.0])
+    p, yaw, gap = h.at(stall_end_s + 0.03)
+    assert gap == pytest.approx(0.03)
+    np.testing.assert_allclose(p, [speed_m_s * 0.53, 0.0, -5.0], atol=1e-9)
+    assert abs(yaw - yaw_rate * 0.5) < 0.05  # the yaw rate over >= 50 ms of stamps: bounded, never the burst's
+    assert abs(h.yaw_rate_rad_s()) < 1.0
 
 
 def test_pose_history_forgets_old_samples_and_needs_data():

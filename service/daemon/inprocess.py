@@ -72,7 +72,7 @@ class InProcessVehicle:
         now = self._clock.now_s()
         position = np.array(snap.position_ned_m, dtype=float)
         if self.link_up:
-            self.history.add(now, position, float(snap.yaw_rad))
+            self.history.add(now, position, float(snap.yaw_rad), snap.velocity_ned_m_s)
         home = np.array(snap.home_ned_m if snap.home_ned_m is not None else (position[0], position[1], self._vehicle.airframe.ground_down_m))
         return VehicleState(
             time_s=now, position_m=position, velocity_m_s=np.array(snap.velocity_ned_m_s, dtype=float),

@@ -175,7 +175,7 @@ class MavsdkVehicle:
         self._pos, self._vel, self._last_s = p, v, now
         if self._home is None or (not self._armed and not self._in_air):
             self._home = p.copy()
-        self.history.add(now, p, self._yaw)
+        self.history.add(now, p, self._yaw, v)
 
     def _on_attitude(self, att) -> None:
         if math.isfinite(att.yaw_deg):
