@@ -191,6 +191,14 @@ def test_link_loss_and_return_resumes_from_a_safe_state(tmp_path):
     i = states.index(State.LINK_LOST)
     assert states[i + 1] is State.HOVER and State.CAPTURING in states[i + 1:]
     assert result.frames_captured >= 8 and result.outcome == "completed"
+    # The capture resumes while offboard is being restarted; from its first planner setpoint on, the
+    # restart's pre-stream of hover commands must not overwrite the planner (it did for 1.3 s, and a
+    # subject walking towards a hovering drone left the image).
+    resumed_s = next(t.time_s for t in result.transitions[i + 1:] if t.target is State.CAPTURING)
+    sent = [s for s in ep.daemon.streamer.sent if s.time_s >= resumed_s]
+    first = next(k for k, s in enumerate(sent) if s.source == "planner")
+    assert first < settings.loop.setpoint_rate_hz  # the planner steers within 1 s of resuming
+    assert not [s for s in sent[first:] if s.source == "hover"]
 
 
 def test_stop_request_mid_capture_lands_and_finishes(tmp_path):

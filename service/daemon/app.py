@@ -380,11 +380,16 @@ class Daemon:
         self._offboard_confirmed = False
         self._mode_change_requested = True
         self._mode_at_offboard_ack = None
-        self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
+        hover = Command(np.zeros(3), None, self.clock.now_s(), "hover")
+        self.streamer.command(hover)
         self.streamer.enabled = True
         t_end = self.clock.now_s() + OFFBOARD_PRESTREAM_S
         while self.clock.now_s() < t_end:
-            self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
+            # Keep our hover fresh, but never overwrite a newer command: after a link loss the
+            # capture resumes during this pre-stream, and its planner must steer from the first frame.
+            if self.streamer.latest_command is hover:
+                hover = Command(np.zeros(3), None, self.clock.now_s(), "hover")
+                self.streamer.command(hover)
             await sleep(self.clock, 0.1)
         await self.vehicle.start_offboard(Setpoint.hover(yaw))
         # PX4 acknowledged OFFBOARD; the telemetry's flight mode follows with the next heartbeat (1 Hz).
