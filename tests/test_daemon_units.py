@@ -110,7 +110,8 @@ def test_pose_history_interpolates_position_and_yaw_the_short_way():
     h.add(1.0, [2.0, 4.0, -2.0], -math.pi + 0.1, [2.0, 4.0, 0.0])
     p, yaw, gap = h.at(0.25)
     np.testing.assert_allclose(p, [0.5, 1.0, -2.0])
-    assert gap == 0.0 and abs(abs(yaw) - (math.pi - 0.05)) < 1e-9 and yaw > 0
+    assert gap == pytest.approx(0.25) and abs(abs(yaw) - (math.pi - 0.05)) < 1e-9 and yaw > 0  # 0.25 s from a sample
+    assert h.at(0.0)[2] == 0.0 and h.at(0.9)[2] == pytest.approx(0.1)
     p, yaw, gap = h.at(1.05)  # a frame stamped just after the newest sample: extrapolated along the reported velocity
     np.testing.assert_allclose(p, [2.1, 4.2, -2.0])
     assert gap == pytest.approx(0.05) and yaw == pytest.approx(-math.pi + 0.11)  # +0.2 rad/s, the short way

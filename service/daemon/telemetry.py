@@ -49,8 +49,9 @@ class PoseHistory:
     stamped before the next telemetry sample arrived) is extrapolated, for at most
     ``MAX_EXTRAPOLATION_S``, along the newest *reported* velocity and a yaw rate taken over at
     least ``MIN_YAW_RATE_BASELINE_S``; beyond that, and before the oldest sample, the pose is held.
-    The returned ``gap_s`` says how far the request lay outside the history, so the caller can
-    reject a frame whose pose is unknown.
+    The returned ``gap_s`` says how far the request lay from the nearest sample (outside the
+    history, or inside a hole in it: a pose interpolated across a second without telemetry is not
+    known), so the caller can reject a frame whose pose is unknown.
 
     Why not the last two samples' finite difference: telemetry is stamped on arrival, and after a
     stall of the event loop queued samples arrive in a burst, microseconds apart. Their difference
@@ -104,7 +105,7 @@ class PoseHistory:
         return 0.0
 
     def at(self, time_s: float) -> tuple[np.ndarray, float, float]:
-        """(position (3,) NED m, yaw rad, gap_s) at ``time_s``; gap_s = 0 inside the history. Raises LookupError when empty."""
+        """(position (3,) NED m, yaw rad, gap_s) at ``time_s``; gap_s: seconds to the nearest sample. Raises LookupError when empty."""
         if not self._t:
             raise LookupError("pose history: no vehicle telemetry yet")
         t = np.fromiter(self._t, float, len(self._t))
@@ -122,7 +123,7 @@ class PoseHistory:
         p = (1 - w) * self._p[i - 1] + w * self._p[i]
         y0, y1 = self._yaw[i - 1], self._yaw[i]
         yaw = _wrapped(y0 + w * _wrapped(y1 - y0))
-        return p, float(yaw), 0.0
+        return p, float(yaw), float(min(time_s - t0, t1 - time_s))
 
 
 def _wrapped(angle_rad: float) -> float:
