@@ -13,8 +13,10 @@ Stages:
    target radius around the pelvis, each rolled out N steps with the flight model.
 4. :func:`service.planning.uncertainty.score_candidates`: Hessian-trace uncertainty of the
    window if the next frames were taken from each candidate's predicted cameras.
-5. The policy picks one valid candidate; its commanded velocity and the yaw towards the
-   predicted pelvis are the decision.
+5. The policy picks one valid candidate (kinematically valid, the forecast subject in view, and
+   for a fixed camera with ``framing_hold_s`` the framing kept if the drone stopped after it:
+   :mod:`service.planning.framing`); its commanded velocity and the yaw towards the predicted
+   pelvis are the decision.
 
 Rates: the fuser takes every frame (a detector runs at up to 30 Hz); stages 2-5 run once per
 control step of the flight model (``FlightModelParams.dt_s``, 0.2 s: 5 Hz), on the fused window
@@ -39,6 +41,7 @@ from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
 from service.fusion.window import WindowData
 from service.observation import Observation
 from service.planning.forecast import ForecastSettings, forecast_poses
+from service.planning.framing import framed_for_s
 from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
 from service.skeleton import PELVIS
 
@@ -157,6 +160,11 @@ class CapturePipeline:
         self._last_plan = None
         self._radius_m = float(self.settings.candidates.radius_m)
 
+    def _forecast_velocity(self, past_poses: np.ndarray, future: np.ndarray) -> np.ndarray:
+        """The pelvis velocity (3,) NED m/s at the end of the forecast (control steps of dt_s)."""
+        track = np.concatenate([past_poses[-1:, PELVIS], future[:, PELVIS]])
+        return (track[-1] - track[-2]) / self.flight_params.dt_s
+
     def _plan_due(self, fused: FusionResult, timestamp_s: float) -> tuple[bool, int]:
         """Whether this frame starts a control step, and the stride that samples the window at that step."""
         frame_dt = fused.window.frame_interval_s if fused.current_index > 0 else self.flight_params.dt_s
@@ -195,6 +203,13 @@ class CapturePipeline:
         window = planning_window(past, past_poses, future)
         scored = score_candidates(window, cameras, s.uncertainty)
         valid = np.asarray(cands.valid, bool) & np.asarray(scored.visible, bool)
+        if s.fixed_pitch_rad is not None and s.uncertainty.framing_hold_s > 0 and valid.any():
+            # Those that keep the subject framed longest if the drone stopped after them: all that
+            # hold framing_hold_s, or where none does, the ones that come closest.
+            framed = framed_for_s(cands.positions_m[:, -1], future[-1], self._forecast_velocity(past_poses, future),
+                                  s.fixed_pitch_rad, window.past.intrinsics, s.uncertainty.visibility_margin_px,
+                                  s.uncertainty.framing_hold_s, s.offset_body_m)
+            valid &= framed >= framed[valid].max()
         if not valid.any():
             valid = np.asarray(cands.valid, bool).copy()
         if not getattr(self.policy, "needs_uncertainty", False):  # the fixed policies fly the paper's fixed sphere

@@ -87,6 +87,10 @@ class UncertaintySettings:
     score: str = "trace"
     tikhonov_eps: float = 1e-9
     visibility_margin_px: float = 0.0
+    framing_hold_s: float = 0.0
+    """A fixed camera's candidate must keep the subject framed this long after its last step if the
+    drone stopped there (:mod:`service.planning.framing`; where none can, those that keep it longest),
+    seconds; 0 = not checked."""
     contact_d_m: float | None = None
     """The down coordinate of an ankle on the ground (``GroundSettings.ankle_d_m``), NED metres: with
     ``weights.ground`` > 0 every frame of the window, observed and forecast, carries the
@@ -101,6 +105,8 @@ class UncertaintySettings:
             raise ValueError(f"uncertainty: tikhonov_eps must be finite and > 0, got {self.tikhonov_eps!r}")
         if not np.isfinite(self.visibility_margin_px) or self.visibility_margin_px < 0:
             raise ValueError(f"uncertainty: visibility_margin_px must be >= 0, got {self.visibility_margin_px!r}")
+        if not np.isfinite(self.framing_hold_s) or self.framing_hold_s < 0:
+            raise ValueError(f"uncertainty: framing_hold_s must be >= 0, got {self.framing_hold_s!r}")
         if self.weights.robust:
             raise ValueError("uncertainty: the decision energy has no robust (Huber) projection or lift terms; set their thresholds to 0")
         if self.contact_d_m is not None and not np.isfinite(self.contact_d_m):
@@ -119,6 +125,7 @@ class UncertaintySettings:
             score=str(planning["score"]),
             tikhonov_eps=float(planning["tikhonov_eps"]),
             visibility_margin_px=float(planning["visibility_margin_px"]),
+            framing_hold_s=float(planning["framing_hold_s"]),
             contact_d_m=contact_d_m,
         )
 

@@ -1,0 +1,57 @@
+"""Framing that survives a stop: would the drone still see the subject if it stopped after a candidate?
+
+The candidates' visibility check covers their own forecast (``candidates.steps`` control steps,
+0.6 s). A drone can be stopped for longer than that: a link loss freezes it for a few seconds, a
+failsafe hovers it. A fixed-pitch camera high above a subject who walks towards it then loses the
+subject under the image's lower edge, and nothing brings it back (docs/planning.md, "A score that
+predicts the error"). :func:`framed_for_s` asks, for each candidate's last predicted position,
+for how long a drone stopped there and turned to face the subject (as the setpoint streamer does while
+hovering) would keep every joint in the image while the subject walks on at its forecast
+horizontal velocity, up to ``hold_s`` seconds. Pure numpy, vectorised over candidates and times.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.camera import Intrinsics, camera_pose_from_drone, visible
+from service.skeleton import PELVIS
+
+
+def framed_for_s(
+    end_positions_m, last_pose_m, velocity_m_s, pitch_rad: float, intrinsics: Intrinsics, margin_px: float,
+    hold_s: float, offset_body_m=(0.0, 0.0, 0.0), step_s: float = 0.25,
+) -> np.ndarray:
+    """(C,) seconds the subject stays framed from each of ``end_positions_m`` (C, 3) NED m: ``hold_s``
+    when it never leaves, else the last checked time before it does (0 when it is out at once).
+
+    ``last_pose_m`` (15, 3): the subject's forecast pose at the candidates' last step;
+    ``velocity_m_s`` (3,): its forecast velocity (only the horizontal part is carried on: the
+    subject stays on the ground); ``pitch_rad``: the fixed camera pitch; ``margin_px``: how far
+    inside the border every joint must stay. Checked every ``step_s`` up to ``hold_s`` seconds
+    (all ``hold_s`` = 0 for ``hold_s`` = 0).
+    """
+    end = np.asarray(end_positions_m, dtype=float)
+    if end.ndim != 2 or end.shape[1] != 3:
+        raise ValueError(f"end_positions_m: expected shape (C, 3), got {end.shape}")
+    if not (math.isfinite(hold_s) and hold_s >= 0) or not (math.isfinite(step_s) and step_s > 0):
+        raise ValueError(f"hold_s must be >= 0 and step_s > 0, got {hold_s!r}, {step_s!r}")
+    if hold_s == 0:
+        return np.zeros(end.shape[0])
+    pose = np.asarray(last_pose_m, dtype=float)
+    v = np.asarray(velocity_m_s, dtype=float) * np.array([1.0, 1.0, 0.0])
+    count = max(1, math.ceil(hold_s / step_s))
+    times_s = hold_s * np.arange(1, count + 1) / count  # (T,)
+    poses = pose[None] + times_s[:, None, None] * v  # (T, 15, 3)
+    towards = poses[None, :, PELVIS] - end[:, None]  # (C, T, 3)
+    yaw = np.arctan2(towards[..., 1], towards[..., 0])
+    cameras = camera_pose_from_drone(np.broadcast_to(end[:, None], towards.shape), yaw, pitch_rad, offset_body_m)
+    joints = np.broadcast_to(poses[None], (end.shape[0],) + poses.shape)
+    framed = np.all(visible(joints, cameras, intrinsics, margin_px), axis=2)  # (C, T)
+    kept = np.cumprod(framed, axis=1).sum(axis=1)  # checks passed before the first failure
+    return np.concatenate([[0.0], times_s])[kept]
+
+
+__all__ = ["framed_for_s"]
