@@ -14,6 +14,7 @@ import logging
 import sys
 
 from activemocap import __version__
+from core.arguments import CliError, check_output_dir, check_output_file, check_seed  # noqa: F401 (re-exported)
 
 COMMAND_MODULES = (
     "service.fuse_cli",
@@ -26,54 +27,6 @@ COMMAND_MODULES = (
     "activemocap.record_cli",
     "activemocap.view_cli",
 )
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-# Checks of the arguments a command writes to or seeds with, run before any work starts: a mistake
-# must not cost a whole mission or experiment and then lose its result.
-
-
-def check_seed(option: str, seed: int | None) -> None:
-    """A random seed must be a non-negative integer (numpy's generators refuse others)."""
-    if seed is not None and seed < 0:
-        raise CliError(f"{option} {seed}: a seed must be >= 0")
-
-
-def check_output_file(option: str, path) -> None:
-    """A file written at the end of the work: its folder exists and is writable, and it is not a folder."""
-    import os
-    from pathlib import Path
-
-    if path is None or str(path) == "-":
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise CliError(f"{option} {p}: is a folder; name a file to write")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise CliError(f"{option} {p}: folder does not exist: {parent}")
-    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
-        raise CliError(f"{option} {p}: not writable")
-
-
-def check_output_dir(option: str, path) -> None:
-    """A folder the work creates or fills: not an existing file, and creatable (its nearest existing ancestor writable)."""
-    import os
-    from pathlib import Path
-
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise CliError(f"{option} {p}: exists and is not a folder")
-    ancestor = p
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise CliError(f"{option} {p}: {ancestor} is not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise CliError(f"{option} {p}: {ancestor} is not writable")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,10 +28,10 @@ def run_record(args: argparse.Namespace) -> int:
 
     import config
     from activemocap.cli import CliError
-    from service.messages import Keys
+    from core.messages import Keys
     from service.recording.mcap_file import BackgroundRecorder, McapRecorder
     from service.recording.zenoh_recorder import ZenohRecorder
-    from service.zenoh_io import ZenohError, close_quietly, open_session
+    from core.zenoh_io import ZenohError, close_quietly, open_session
 
     if args.duration < 0:
         raise CliError("--duration must be >= 0")

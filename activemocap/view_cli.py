@@ -101,8 +101,8 @@ def _live(args, view) -> None:
 
     import config
     from activemocap.cli import CliError
-    from service.messages import Keys, MessageError, decode_any
-    from service.zenoh_io import ZenohError, close_quietly, open_session
+    from core.messages import Keys, MessageError, decode_any
+    from core.zenoh_io import ZenohError, close_quietly, open_session
 
     try:
         cfg = config.load(args.config)

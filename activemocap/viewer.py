@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera import project
+from core.camera import project
 from service.daemon.mission import State
-from service.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, MissionMsg, ObservationMsg, PlanMsg, VehicleMsg,
+from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, MissionMsg, ObservationMsg, PlanMsg, VehicleMsg,
                               WindowMsg)
 from service.recording import style
-from service.skeleton import BONES
+from core.skeleton import BONES
 
 STATE_INDEX = {s.value: i for i, s in enumerate(State)}
 FRAME_TIMELINE = "frame"

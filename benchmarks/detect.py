@@ -134,9 +134,9 @@ def _thread_kind(name: str) -> str:
 
 def feeder(endpoint: str, frames: int, warmup: int) -> int:
     """The hub and the frame source: prints "ready", feeds frames in lockstep, prints the round trips as JSON."""
-    from service.camera import Intrinsics
-    from service.messages import FrameMsg, Keys, ObservationMsg
-    from service.zenoh_io import Publisher, open_session
+    from core.camera import Intrinsics
+    from core.messages import FrameMsg, Keys, ObservationMsg
+    from core.zenoh_io import Publisher, open_session
 
     keys = Keys(KEY_PREFIX)
     jpegs = stream_jpegs()
@@ -214,8 +214,8 @@ def bench_node(name: str, options: dict, frames: int, warmup: int, feeder_cpu: i
     from perception.backend import create_backend
     from perception.detector import Detector
     from perception.node import DetectorNode, ZenohFrameSource
-    from service.messages import Keys
-    from service.zenoh_io import open_session
+    from core.messages import Keys
+    from core.zenoh_io import open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     proc = subprocess.Popen(
@@ -297,8 +297,8 @@ def bench_mediapipe_stages(options: dict, frames: int, warmup: int) -> dict:
     from perception.backend import create_backend
     from perception.detector import Detector, decode_image
     from perception.mediapipe_backend import LANDMARK_INFERENCE_NODE, estimate_from_result, read_profile
-    from service.camera import Intrinsics
-    from service.messages import FrameMsg
+    from core.camera import Intrinsics
+    from core.messages import FrameMsg
 
     intrinsics = Intrinsics(WIDTH_PX, HEIGHT_PX, 500.0)
     jpegs = stream_jpegs()

@@ -35,9 +35,9 @@ def run_case(rate_hz: float, past: int, future: int, updates: int, seed: int, co
     import dataclasses
 
     import config
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.fusion.fuser import FuserSettings, PoseFuser
-    from service.skeleton import PELVIS, bone_lengths
+    from core.skeleton import PELVIS, bone_lengths
     from sim_bridge.motion import load_motion
     from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observations
 

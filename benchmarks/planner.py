@@ -37,11 +37,11 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from service.camera import CameraPose, Intrinsics, camera_looking_at  # noqa: E402
+from core.camera import CameraPose, Intrinsics, camera_looking_at  # noqa: E402
 from service.fusion.energy import EnergyWeights  # noqa: E402
 from service.fusion.fuser import FuserSettings, PoseFuser  # noqa: E402
 from service.planning.planner import PlannerSettings, forecast_window, score_decision  # noqa: E402
-from service.skeleton import PELVIS, bone_lengths  # noqa: E402
+from core.skeleton import PELVIS, bone_lengths  # noqa: E402
 from sim_bridge.experiments.teleport import ring_candidates  # noqa: E402
 from sim_bridge.motion import load_motion  # noqa: E402
 from sim_bridge.observe import ObservationNoise, simulate_observation  # noqa: E402

@@ -41,7 +41,7 @@ like the paper's constant-rotation circles.
 ``mode="flight_model"`` predicts the next N positions of each command with the flight model;
 ``mode="uniform"`` is the paper's ablation: drone + direction * uniform_step_m * (1..N), the
 same directions at a fixed distance per step. The camera at each predicted position faces
-the predicted pelvis (yaw and gimbal pitch, :func:`service.camera.look_at`). Candidates that
+the predicted pelvis (yaw and gimbal pitch, :func:`core.camera.look_at`). Candidates that
 leave the altitude band or the geofence at any of their N positions are invalid; if none is
 valid the least violating one is kept and the set is ``flagged``.
 """
@@ -55,7 +55,7 @@ import numpy as np
 
 from flightmodel.model import predict
 from flightmodel.params import FlightModelParams
-from service.camera import look_at
+from core.camera import look_at
 
 CANDIDATE_NAMES = ("center", "left", "right", "up", "down", "left_up", "left_down", "right_up", "right_down")
 RADIAL_NAMES = ("closer", "farther")

@@ -37,7 +37,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def _read(args):
-    from activemocap.cli import CliError, check_output_file
+    from core.arguments import CliError, check_output_file
     from flightmodel.logs import FlightLogError, read_logs
 
     if not 0.01 <= args.dt <= 5.0:
@@ -51,7 +51,7 @@ def _read(args):
 
 
 def _fit(args) -> int:
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from flightmodel.fit import fit_logs, train_test_horizons
     from flightmodel.logs import FlightLogError
     from flightmodel.params import FlightModelParams, atomic_write_text, save_params
@@ -89,7 +89,7 @@ def _fit(args) -> int:
 
 
 def _eval(args) -> int:
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from flightmodel.fit import Horizons, evaluate_logs, make_horizons
     from flightmodel.logs import FlightLogError
     from flightmodel.params import FlightModelParams, FlightModelParamsError, atomic_write_text, load_fit_metadata, load_params

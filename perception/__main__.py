@@ -10,7 +10,7 @@ import argparse
 import logging
 import sys
 
-from activemocap.cli import CliError
+from core.arguments import CliError
 from perception import cli
 
 

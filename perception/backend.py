@@ -15,8 +15,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from service.observation import checked_array
-from service.skeleton import NUM_JOINTS
+from core.observation import checked_array
+from core.skeleton import NUM_JOINTS
 
 
 class BackendError(RuntimeError):

@@ -41,7 +41,7 @@ def backend_options(cfg, backend: str, model: str | None = None) -> dict:
     if backend == "onnx":
         options["model_path"] = cfg.resolve("detector.onnx.model_path", model)
         if not options["model_path"]:
-            from activemocap.cli import CliError
+            from core.arguments import CliError
 
             raise CliError("backend onnx needs a model file: --model PATH or detector.onnx.model_path (no weights ship with activemocap)")
         options["input_size_wh"] = tuple(options["input_size_wh"])
@@ -51,7 +51,7 @@ def backend_options(cfg, backend: str, model: str | None = None) -> dict:
 def build_detector(cfg, backend_name: str | None = None, model: str | None = None, lift: str | None = None,
                    lift_model: str | None = None):
     """The :class:`perception.detector.Detector` the config and arguments describe (argument > config > default)."""
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from perception.backend import BackendError, create_backend
     from perception.detector import Detector
     from perception.lift import OnnxLifter
@@ -81,12 +81,12 @@ def _handler(args: argparse.Namespace) -> int:
     import signal
 
     import config
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from perception.node import DetectorNode, Ros2FrameSource, ZenohFrameSource
     from perception.ros2 import require_rosbags
-    from service.camera import Intrinsics
-    from service.messages import Keys
-    from service.zenoh_io import ZenohError, open_session_from_config
+    from core.camera import Intrinsics
+    from core.messages import Keys
+    from core.zenoh_io import ZenohError, open_session_from_config
 
     try:
         cfg = config.load(args.config)

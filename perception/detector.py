@@ -1,7 +1,7 @@
 """One frame in, one observation out: image decoding, the backend, the lift, the message.
 
 This is the node's synchronous core, with no I/O: :class:`Detector` turns a
-:class:`service.messages.FrameMsg` into the :class:`service.messages.ObservationMsg` the daemon
+:class:`core.messages.FrameMsg` into the :class:`core.messages.ObservationMsg` the daemon
 consumes, with the frame's id, timestamp, intrinsics and camera pose. A frame whose image does
 not decode, has another size than its metadata says, or in which the backend finds no person
 still gets an observation, with zero confidences, and is counted; a backend that raises on a
@@ -18,9 +18,9 @@ import numpy as np
 
 from perception.backend import PoseBackend, PoseEstimate
 from perception.lift import Lifter, observation_lift
-from service.camera import in_image
-from service.messages import FrameMsg, MessageError, ObservationMsg
-from service.skeleton import NUM_JOINTS
+from core.camera import in_image
+from core.messages import FrameMsg, MessageError, ObservationMsg
+from core.skeleton import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 

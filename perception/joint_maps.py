@@ -1,6 +1,6 @@
 """One table per backend from its own joint set to the project's 15 joints.
 
-Each of the 15 joints (``service.skeleton.JOINT_NAMES``) is the mean of one or two of the
+Each of the 15 joints (``core.skeleton.JOINT_NAMES``) is the mean of one or two of the
 backend's joints: the pelvis is the midpoint of the hips and the neck the midpoint of the
 shoulders where the backend has no such joint, and the head is the midpoint of the ears (the
 centre of the skull, which both the frontal and the profile views see; the nose is off-centre).
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.skeleton import JOINT_NAMES
+from core.skeleton import JOINT_NAMES
 
 
 @dataclass(frozen=True)

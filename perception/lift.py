@@ -19,8 +19,8 @@ import numpy as np
 
 from perception.backend import BackendError, PoseEstimate, open_onnx_session
 from perception.joint_maps import BLAZEPOSE_33
-from service.camera import Intrinsics
-from service.skeleton import NUM_JOINTS, PELVIS, relative_to_pelvis
+from core.camera import Intrinsics
+from core.skeleton import NUM_JOINTS, PELVIS, relative_to_pelvis
 
 CAMERA_FROM_MEDIAPIPE_WORLD = np.eye(3)
 """Rotation taking MediaPipe world-landmark axes to the camera frame.

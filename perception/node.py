@@ -1,6 +1,6 @@
 """The detector node: frames from Zenoh, the backend on a worker thread, observations back to Zenoh.
 
-Frames arrive in a newest-only mailbox (:mod:`service.zenoh_io`): while the backend works on
+Frames arrive in a newest-only mailbox (:mod:`core.zenoh_io`): while the backend works on
 one frame, later frames replace each other and only the newest is processed next; the ones
 replaced are counted as ``frame.dropped``. Observations go out on ``{prefix}/observation``, the
 key the simulation bridge uses, so the daemon cannot tell detector from simulator; the health
@@ -22,9 +22,9 @@ from typing import Protocol
 
 from perception.detector import Detector
 from perception.ros2 import RosMessageError, frame_from_cdr, require_rosbags
-from service.camera import Intrinsics
-from service.messages import FrameMsg, HealthMsg, Keys
-from service.zenoh_io import MailboxClosed, Publisher, close_quietly, subscribe, subscribe_messages
+from core.camera import Intrinsics
+from core.messages import FrameMsg, HealthMsg, Keys
+from core.zenoh_io import MailboxClosed, Publisher, close_quietly, subscribe, subscribe_messages
 
 log = logging.getLogger(__name__)
 

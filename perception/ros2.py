@@ -20,8 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-from service.camera import Intrinsics
-from service.messages import FrameMsg, MessageError
+from core.camera import Intrinsics
+from core.messages import FrameMsg, MessageError
 
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 

@@ -72,7 +72,7 @@ def _teleport(args) -> int:
     from tqdm import tqdm
 
     import config as config_mod
-    from activemocap.cli import CliError, check_output_dir
+    from core.arguments import CliError, check_output_dir
     from service.planning.policy import POLICY_NAMES
     from sim_bridge.experiments.report import write_outputs
     from sim_bridge.experiments.teleport import ExperimentResult, run_episode
@@ -138,7 +138,7 @@ def _teleport(args) -> int:
 
 def teleport_settings(cfg):
     """TeleportSettings from a :class:`config.Config` (``[teleport]``, ``[planning]``, ``[fusion]``, ``[observation]``, ``[camera]``)."""
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.fusion.energy import EnergyWeights
     from service.fusion.ground import GroundSettings
     from service.fusion.solver import SolverOptions
@@ -165,7 +165,7 @@ def teleport_settings(cfg):
 
 
 def _load_clip(spec: str, cfg, frames: int):
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from sim_bridge.motion import MotionError, load_motion
 
     try:

@@ -58,7 +58,7 @@ def handler(args) -> int:
     from pathlib import Path
 
     import config
-    from activemocap.cli import CliError, check_output_dir
+    from core.arguments import CliError, check_output_dir
     from sim_bridge.experiments import flight
 
     motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]

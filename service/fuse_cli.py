@@ -52,8 +52,8 @@ def register(subparsers) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     import config
-    from activemocap.cli import CliError, check_output_file, check_seed
-    from service.observation import InputError
+    from core.arguments import CliError, check_output_file, check_seed
+    from core.observation import InputError
     from sim_bridge.motion import MotionError
 
     if args.frames is not None and args.frames < 1:
@@ -85,11 +85,11 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
     import numpy as np
     from tqdm import tqdm
 
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.fusion.calibration import CalibrationWeights, calibrate
     from service.fusion.fuser import FuserSettings, PoseFuser
     from service.fusion.initialise import backproject_pose, lift_pose
-    from service.skeleton import PELVIS, bone_lengths
+    from core.skeleton import PELVIS, bone_lengths
     from sim_bridge.motion import MotionError, load_motion
     from sim_bridge.observe import ObservationNoise, orbit_cameras, ring_cameras, simulate_observations
 
@@ -122,7 +122,7 @@ def run_fuse(cfg, motion: str, views: str, frames: int | None, seed: int, progre
     pelvis = joints[:, PELVIS]
     cams = orbit_cameras(pelvis, times, float(fusion["demo_orbit_radius_m"]), float(fusion["demo_camera_height_m"]), rate)
     if views == "fixed":
-        from service.camera import camera_looking_at
+        from core.camera import camera_looking_at
 
         cams = camera_looking_at(np.broadcast_to(cams.position_m[0], pelvis.shape), pelvis)
     observations = simulate_observations(joints, cams, intrinsics, noise, rng, times)

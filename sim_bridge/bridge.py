@@ -1,12 +1,12 @@
 """The simulation bridge: films the world from the vehicle's pose at the frame rate and publishes over Zenoh.
 
-Per frame it publishes, under the drone's :class:`~service.messages.Keys`:
+Per frame it publishes, under the drone's :class:`~core.messages.Keys`:
 
-* ``{prefix}/observation``: the :class:`~service.messages.ObservationMsg` (noisy ground truth);
-* ``{prefix}/ground_truth``: the :class:`~service.messages.GroundTruthMsg` (evaluation only);
-* ``{prefix}/frame``: with ``render``, a JPEG :class:`~service.messages.FrameMsg` of the scene;
+* ``{prefix}/observation``: the :class:`~core.messages.ObservationMsg` (noisy ground truth);
+* ``{prefix}/ground_truth``: the :class:`~core.messages.GroundTruthMsg` (evaluation only);
+* ``{prefix}/frame``: with ``render``, a JPEG :class:`~core.messages.FrameMsg` of the scene;
 
-and once a second ``{prefix}/health`` (:class:`~service.messages.HealthMsg`, source "sim_bridge").
+and once a second ``{prefix}/health`` (:class:`~core.messages.HealthMsg`, source "sim_bridge").
 
 With ``follow_mission`` the subject stands still (the clip's first pose) until the daemon's
 ``{prefix}/mission`` message says ``capturing``, as a person does when told to, and moves from
@@ -27,8 +27,8 @@ import math
 import threading
 from dataclasses import dataclass, field, replace
 
-from service.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
-from service.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received, undeclare_quietly
+from core.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
+from core.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received, undeclare_quietly
 from sim_bridge.lockstep import Clock, RealClock
 from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
 

@@ -53,9 +53,9 @@ def run_sim(args: argparse.Namespace) -> int:
     import time
 
     import config
-    from activemocap.cli import CliError, check_seed
-    from service.messages import Keys
-    from service.zenoh_io import ZenohError, close_quietly, open_session
+    from core.arguments import CliError, check_seed
+    from core.messages import Keys
+    from core.zenoh_io import ZenohError, close_quietly, open_session
     from sim_bridge.bridge import Bridge
     from sim_bridge.world import world_from_config
 

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, in_front, in_image, project, world_to_camera
-from service.observation import InputError, Observation, checked_array
-from service.skeleton import NUM_JOINTS, PELVIS
+from core.camera import CameraPose, Intrinsics, in_front, in_image, project, world_to_camera
+from core.observation import InputError, Observation, checked_array
+from core.skeleton import NUM_JOINTS, PELVIS
 
 
 def _per_joint(name: str, value) -> np.ndarray:
@@ -182,7 +182,7 @@ def orbit_cameras(
     The bearing from the target is ``phase_rad + rate_rad_s * (t - t0)`` (NED yaw convention);
     ``rate_rad_s = 0`` keeps a constant bearing (a camera that follows without circling).
     """
-    from service.camera import camera_looking_at
+    from core.camera import camera_looking_at
 
     targets = checked_array("targets_m", targets_m, (None, 3))
     times = checked_array("times_s", times_s, (targets.shape[0],))
@@ -193,7 +193,7 @@ def orbit_cameras(
 
 def ring_cameras(target_m, num_views: int, radius_m: float, height_m: float, phase_rad: float = 0.0) -> CameraPose:
     """``num_views`` cameras (batch (V,)) evenly spaced on a circle around a static target (3,), looking at it."""
-    from service.camera import camera_looking_at
+    from core.camera import camera_looking_at
 
     target = checked_array("target_m", target_m, (3,))
     bearing = phase_rad + 2.0 * np.pi * np.arange(num_views) / num_views

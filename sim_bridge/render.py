@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, project, world_to_camera
-from service.skeleton import BONES, HEAD, NUM_JOINTS
+from core.camera import CameraPose, Intrinsics, project, world_to_camera
+from core.skeleton import BONES, HEAD, NUM_JOINTS
 
 _SKY_TOP = np.array([235, 206, 170], dtype=float)  # BGR
 _SKY_HORIZON = np.array([250, 240, 225], dtype=float)

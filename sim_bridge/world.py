@@ -18,10 +18,10 @@ from typing import Protocol
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, camera_pose_from_drone
-from service.messages import GroundTruthMsg
-from service.observation import Observation
-from service.skeleton import PELVIS
+from core.camera import CameraPose, Intrinsics, camera_pose_from_drone
+from core.messages import GroundTruthMsg
+from core.observation import Observation
+from core.skeleton import PELVIS
 from sim_bridge.observe import NoiseProcess, ObservationNoise, simulate_observation
 
 GIMBAL_MODES = ("aim", "fixed", "vehicle")

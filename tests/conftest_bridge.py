@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from service.camera import Intrinsics
+from core.camera import Intrinsics
 from sim_bridge.observe import ObservationNoise
 from sim_bridge.world import World, load_clip
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera import Intrinsics
-from service.skeleton import PELVIS
+from core.camera import Intrinsics
+from core.skeleton import PELVIS
 from sim_bridge.motion import load_motion
 from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observations
 

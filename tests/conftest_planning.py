@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, camera_looking_at, project
+from core.camera import CameraPose, Intrinsics, camera_looking_at, project
 from service.fusion.window import WindowData
 from service.planning.forecast import forecast_poses
 from service.planning.uncertainty import PlanningWindow, planning_window
-from service.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
+from core.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
 
 _T_POSE = np.array([
     [0.0, 0.0, -1.70], [0.0, 0.0, -1.45], [0.0, 0.18, -1.45], [0.0, 0.45, -1.40], [0.05, 0.70, -1.35],

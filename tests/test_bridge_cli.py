@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from conftest import free_tcp_port, free_udp_port
-from service.messages import GroundTruthMsg, Keys, ObservationMsg
-from service.zenoh_io import BlockingSubscription, close_quietly, open_session
+from core.messages import GroundTruthMsg, Keys, ObservationMsg
+from core.zenoh_io import BlockingSubscription, close_quietly, open_session
 
 pytestmark = pytest.mark.network
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest_bridge import small_world
-from service.camera import project, world_to_camera
-from service.skeleton import PELVIS
+from core.camera import project, world_to_camera
+from core.skeleton import PELVIS
 from sim_bridge.bridge import MAX_EXTRAPOLATION_S, extrapolate
 from sim_bridge.world import VehiclePose, World, WorldError, load_clip
 

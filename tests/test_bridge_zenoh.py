@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from conftest_bridge import small_world
-from service.camera import project
-from service.messages import FrameMsg, GroundTruthMsg, HealthMsg, Keys, ObservationMsg
-from service.zenoh_io import close_quietly, open_session, subscribe_messages
+from core.camera import project
+from core.messages import FrameMsg, GroundTruthMsg, HealthMsg, Keys, ObservationMsg
+from core.zenoh_io import close_quietly, open_session, subscribe_messages
 from sim_bridge.bridge import Bridge
 from sim_bridge.lockstep import HoverVehicle
 
@@ -211,8 +211,8 @@ def test_bridge_leaves_the_observation_key_to_a_detector_when_asked(sessions):
 def test_with_follow_mission_the_subject_stands_until_the_daemon_captures(sessions):
     """The subject holds the clip's first pose whatever the time, until {prefix}/mission says capturing
     (a malformed mission sample is counted, not obeyed); from then on the motion runs from its start."""
-    from service.messages import MissionMsg
-    from service.zenoh_io import Publisher
+    from core.messages import MissionMsg
+    from core.zenoh_io import Publisher
 
     bridge_session, client = sessions
     keys = Keys("test/follow")

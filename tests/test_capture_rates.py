@@ -10,11 +10,11 @@ from flightmodel.params import FlightModelParams
 from service.daemon.capture import CapturePipeline, Kinematics, PipelineSettings, observed_window
 from service.fusion.fuser import FuserSettings
 from service.planning.policy import make_policy
-from service.skeleton import bone_lengths
+from core.skeleton import bone_lengths
 from sim_bridge.motion import load_motion
 from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observations
-from service.camera import Intrinsics
-from service.skeleton import PELVIS
+from core.camera import Intrinsics
+from core.skeleton import PELVIS
 
 
 def _observations(rate_hz: float, frames: int):

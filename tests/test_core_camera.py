@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from service.camera import (
+from core.camera import (
     CameraPose,
     Intrinsics,
     backproject,

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 import config
-from service.camera import Intrinsics, camera_looking_at
-from service.observation import InputError, Observation
-from service.skeleton import (
+from core.camera import Intrinsics, camera_looking_at
+from core.observation import InputError, Observation
+from core.skeleton import (
     BONES,
     JOINT_NAMES,
     NUM_BONES,

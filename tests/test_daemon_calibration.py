@@ -18,7 +18,7 @@ import pytest
 import config
 from service.daemon.lockstep import make_episode, run_episode
 from service.daemon.settings import DaemonSettings
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
 
 pytestmark = pytest.mark.slow
 

@@ -25,9 +25,9 @@ from service.daemon.lockstep import make_episode, run_episode
 from service.daemon.mission import State
 from service.daemon.runner import mean_joint_error
 from service.daemon.settings import DaemonSettings
-from service.messages import Keys
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
-from service.zenoh_io import Publisher, close_quietly, open_session
+from core.messages import Keys
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
+from core.zenoh_io import Publisher, close_quietly, open_session
 from tests.conftest import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]

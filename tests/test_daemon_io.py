@@ -10,7 +10,7 @@ import pytest
 
 from service.daemon.io import MemoryInputs, ZenohPorts
 from service.daemon.settings import ZenohSettings
-from service.messages import MAX_JSON_BYTES, Keys, ObservationMsg
+from core.messages import MAX_JSON_BYTES, Keys, ObservationMsg
 
 pytestmark = pytest.mark.network
 
@@ -21,7 +21,7 @@ def _good_msg(frame_id: int) -> ObservationMsg:
 
 
 def test_malformed_and_oversized_samples_are_counted_and_dropped(tcp_port):
-    from service.zenoh_io import Publisher, close_quietly, open_session
+    from core.zenoh_io import Publisher, close_quietly, open_session
 
     rng = np.random.default_rng(1)
     garbage = [b"", b"not json", b"[" + b"1," * (MAX_JSON_BYTES // 2) + b"1]",

@@ -43,7 +43,7 @@ def _times(result, target: State) -> list[float]:
 
 def test_capture_completes_inside_the_envelope_and_logs_the_flight(tmp_path):
     from flightmodel.logs import read_log
-    from service.messages import FusedPoseMsg, PlanMsg
+    from core.messages import FusedPoseMsg, PlanMsg
 
     ep, settings = _episode(tmp_path, frames=12, calibration="orbit")
     result = asyncio.run(run_episode(ep, max_time_s=200.0))

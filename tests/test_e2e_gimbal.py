@@ -17,12 +17,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.camera import look_at
+from core.camera import look_at
 from service.daemon.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from tests.conftest_daemon import fly, free_ports
-from service.skeleton import PELVIS
+from core.skeleton import PELVIS
 from tests.test_e2e_loopback import ERROR_BOUND_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]

@@ -27,7 +27,7 @@ ERROR_BOUND_M = 0.6
 
 
 def _fuzz_payloads(rng: np.random.Generator) -> list[bytes]:
-    from service.messages import MAX_JSON_BYTES
+    from core.messages import MAX_JSON_BYTES
 
     good = {"schema": "activemocap.observation", "version": 1, "frame_id": 1, "timestamp_s": 1.0}
     return [
@@ -44,7 +44,7 @@ def _fuzz_payloads(rng: np.random.Generator) -> list[bytes]:
 
 def test_active_capture_end_to_end(loopback, tmp_path):
     from flightmodel.logs import read_log
-    from service.zenoh_io import Publisher, close_quietly, open_session
+    from core.zenoh_io import Publisher, close_quietly, open_session
 
     rng = np.random.default_rng(0)
     payloads = _fuzz_payloads(rng)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import config
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
 from tests.conftest import free_tcp_port, free_udp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]

@@ -7,7 +7,7 @@ import pytest
 
 from flightmodel.candidates import CANDIDATE_NAMES, CandidateSettings, candidate_targets, flight_candidates
 from flightmodel.params import FlightModelParams
-from service.camera import camera_looking_at, rotation_world_from_camera
+from core.camera import camera_looking_at, rotation_world_from_camera
 
 PELVIS = np.array([1.0, -2.0, -1.0])
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import config
-from service.camera import Intrinsics
+from core.camera import Intrinsics
 from service.fusion.calibration import (
     CalibrationFileError,
     CalibrationWeights,
@@ -17,8 +17,8 @@ from service.fusion.calibration import (
     load_calibration,
     save_calibration,
 )
-from service.observation import InputError
-from service.skeleton import PELVIS, bone_lengths
+from core.observation import InputError
+from core.skeleton import PELVIS, bone_lengths
 from sim_bridge.motion import load_motion
 from sim_bridge.observe import ObservationNoise, ring_cameras, simulate_observations
 
@@ -162,7 +162,7 @@ def test_a_moving_subject_is_refused_by_residual_and_stillness():
 def test_a_collapsed_fit_is_refused_naming_each_bone():
     """The issue's numbers: bones of 1.5e-05, 2.9e-05 m next to 1.17 m."""
     from service.fusion.calibration import Calibration, check_calibration
-    from service.skeleton import AVERAGE_BONE_LENGTHS_M, BONE_NAMES
+    from core.skeleton import AVERAGE_BONE_LENGTHS_M, BONE_NAMES
 
     still, obs, _ = _calibration_frames("stand", 0)
     pose = np.repeat(still[PELVIS][None], 15, axis=0)
@@ -180,7 +180,7 @@ def test_asymmetric_bones_are_refused_with_the_pair_named():
     """A left forearm 2.2 times the right one (as a mislabelled or swapped joint gives): even after the
     fit's symmetry prior pulls the pair together, it stays far outside calibration.max_asymmetry."""
     from service.fusion.calibration import check_calibration
-    from service.skeleton import JOINT_INDEX
+    from core.skeleton import JOINT_INDEX
 
     still = load_motion("stand", num_frames=1, seed=0).joints_m[0]
     odd = still.copy()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from conftest_fusion import fd_jacobian, orbit_scene
-from service.camera import project
+from core.camera import project
 from service.fusion.energy import (
     EnergyWeights,
     energy,
@@ -20,8 +20,8 @@ from service.fusion.energy import (
 from service.fusion.solver import solve_block_banded
 from service.fusion.torch_energy import energy_terms_torch, energy_torch
 from service.fusion.window import lift_scale, window_from_observations, with_virtual_observations
-from service.observation import InputError
-from service.skeleton import bone_lengths
+from core.observation import InputError
+from core.skeleton import bone_lengths
 
 WEIGHT_CASES = [
     EnergyWeights(),
@@ -98,7 +98,7 @@ def test_projection_jacobian_matches_finite_differences(scene):
     joints, cams, _ = scene
     points = joints[:3] + np.random.default_rng(5).normal(0, 0.2, joints[:3].shape)
     cam = cams[:3]
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
 
     intr = Intrinsics()
     jac = projection_jacobian(points, cam, intr)

@@ -12,8 +12,8 @@ from conftest_fusion import orbit_scene
 from service.fusion.fuser import FuserSettings, PoseFuser
 from service.fusion.initialise import lift_pose
 from service.fusion.solver import SolverOptions
-from service.observation import InputError, Observation
-from service.skeleton import bone_lengths
+from core.observation import InputError, Observation
+from core.skeleton import bone_lengths
 
 
 def _fuse(joints, obs, bones, settings):

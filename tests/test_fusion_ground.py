@@ -21,9 +21,9 @@ from service.fusion.fuser import FuserSettings, PoseFuser
 from service.fusion.ground import GroundSettings, with_ground_contact
 from service.fusion.torch_energy import energy_terms_torch, energy_torch
 from service.fusion.window import window_from_observations
-from service.observation import InputError
+from core.observation import InputError
 from service.planning.hessian import assemble_dense, energy_hessian
-from service.skeleton import PELVIS, bone_lengths
+from core.skeleton import PELVIS, bone_lengths
 
 GROUND = EnergyWeights(ground=0.5, ground_huber_m=0.05)
 
@@ -108,7 +108,7 @@ def test_exact_hessian_with_ground_matches_autograd(scene):
 def test_smoothness_is_the_same_prior_at_any_frame_rate():
     """The squared second differences, rescaled by the rate, approximate the integral of the
     squared acceleration: the same motion costs the same at 5, 15 and 30 Hz."""
-    from service.camera import CameraPose
+    from core.camera import CameraPose
     from service.fusion.window import WindowData
 
     def smooth_energy(rate_hz: float) -> float:
@@ -131,7 +131,7 @@ def test_smoothness_is_the_same_prior_at_any_frame_rate():
 
 
 def _intrinsics():
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
 
     return Intrinsics()
 
@@ -198,7 +198,7 @@ def test_one_bad_joint_does_not_drag_the_frame():
     joints stay where the clean fusion puts them; with squares the whole pose is pulled."""
     joints, _, obs = orbit_scene("walk", num_frames=20, seed=2)
     bones = bone_lengths(joints[0])
-    from service.observation import Observation
+    from core.observation import Observation
 
     bad = []
     for i, o in enumerate(obs):

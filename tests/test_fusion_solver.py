@@ -9,7 +9,7 @@ from conftest_fusion import orbit_scene
 from service.fusion.energy import EnergyWeights, WindowEnergy, energy
 from service.fusion.solver import solve_map, solve_skeleton_system
 from service.fusion.window import window_from_observations
-from service.skeleton import bone_lengths
+from core.skeleton import bone_lengths
 
 
 @pytest.fixture(scope="module")

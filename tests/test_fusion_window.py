@@ -7,9 +7,9 @@ import pytest
 
 from conftest_fusion import orbit_scene
 from service.fusion.window import prepare_frame, window_from_frames, window_from_observations
-from service.observation import InputError
+from core.observation import InputError
 from service.planning.planner import last_frames
-from service.skeleton import bone_lengths
+from core.skeleton import bone_lengths
 
 _FIELDS = ("keypoints_px", "confidence", "lift_world_m", "lift_confidence", "observed", "times_s", "anchor_poses_m")
 

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.messages import JSON_MESSAGES, FrameMsg, MessageError, ObservationMsg, decode_any
+from core.messages import JSON_MESSAGES, FrameMsg, MessageError, ObservationMsg, decode_any
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8),

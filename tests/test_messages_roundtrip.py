@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from service.camera import Intrinsics, camera_looking_at
-from service.messages import (
+from core.camera import Intrinsics, camera_looking_at
+from core.messages import (
     MAX_IMAGE_BYTES,
     MAX_JSON_BYTES,
     MESSAGE_TYPES,
@@ -25,7 +25,7 @@ from service.messages import (
     WindowMsg,
     decode_any,
 )
-from service.observation import Observation
+from core.observation import Observation
 
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 4
 PNG = b"\x89PNG\r\n\x1a\n" + b"\x00" * 100

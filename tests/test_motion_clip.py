@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
 from sim_bridge.motion import MotionClip, MotionError, load_motion
 
 
@@ -134,7 +134,7 @@ def _max_joint_acceleration(clip) -> np.ndarray:
 def test_a_looped_clip_keeps_moving_forwards_without_reversals(cmu_dir, name):
     """Looping continues the root trajectory (the walker keeps walking) and its seams are far
     smoother than the mirror's reversals; bones keep their lengths."""
-    from service.skeleton import bone_lengths
+    from core.skeleton import bone_lengths
     from sim_bridge.motion import load_motion
 
     native = load_motion(cmu_dir / name, rate_hz=5.0)

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import CMU_DIR
 from conftest_motion import ASF_UNIT_M, BVH_CHANNELS, bvh_row, bvh_text, write_asf_amc
-from service.skeleton import (
+from core.skeleton import (
     HEAD, L_ANKLE, L_HIP, L_KNEE, L_SHOULDER, NECK, PELVIS, R_ANKLE, R_HIP, R_KNEE, bone_lengths,
 )
 from sim_bridge.motion import MotionError, load_motion

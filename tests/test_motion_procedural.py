@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.skeleton import AVERAGE_BONE_LENGTHS_M, HEAD, L_ANKLE, PELVIS, R_ANKLE, bone_lengths
+from core.skeleton import AVERAGE_BONE_LENGTHS_M, HEAD, L_ANKLE, PELVIS, R_ANKLE, bone_lengths
 from sim_bridge.motion import DEFAULT_DURATION_S, PROCEDURAL_MOTIONS, MotionError, load_motion
 from sim_bridge.motion.kinematics import facing_yaw_rad
 from sim_bridge.motion.procedural import ANKLE_HEIGHT_M

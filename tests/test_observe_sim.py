@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest_fusion import orbit_scene
-from service.camera import CameraPose, Intrinsics, camera_looking_at, project, world_to_camera
-from service.observation import InputError
+from core.camera import CameraPose, Intrinsics, camera_looking_at, project, world_to_camera
+from core.observation import InputError
 from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observation, simulate_observations
 
 NO_NOISE = ObservationNoise(std_2d_px=0.0, std_3d_m=0.0)

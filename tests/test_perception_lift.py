@@ -9,8 +9,8 @@ from conftest_perception import encode
 from perception.backend import BackendError, PoseEstimate
 from perception.joint_maps import BLAZEPOSE_33
 from perception.lift import lift_from_mediapipe_world, normalise_keypoints, observation_lift
-from service.camera import Intrinsics
-from service.skeleton import JOINT_INDEX, NUM_JOINTS, PELVIS
+from core.camera import Intrinsics
+from core.skeleton import JOINT_INDEX, NUM_JOINTS, PELVIS
 
 
 def test_mediapipe_world_landmarks_become_a_pelvis_relative_camera_frame_lift():
@@ -60,7 +60,7 @@ def test_onnx_lifter_back_projects_through_the_detector(tmp_path):
     from conftest_perception import export_ray_lifter
     from perception.detector import Detector
     from perception.lift import OnnxLifter
-    from service.messages import FrameMsg
+    from core.messages import FrameMsg
 
     lifter = OnnxLifter(export_ray_lifter(tmp_path / "lifter.onnx", depth_m=3.0))
     rng = np.random.default_rng(1)
@@ -92,7 +92,7 @@ def test_a_failing_lifter_is_counted_not_raised():
         def close(self):
             pass
 
-    from service.messages import FrameMsg
+    from core.messages import FrameMsg
 
     png = encode(np.zeros((48, 64, 3), np.uint8), "png")
     frame = FrameMsg(frame_id=2, timestamp_s=0.0, encoding="png", width_px=64, height_px=48, image=png)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perception.joint_maps import BLAZEPOSE_33, COCO_17, HALPE_26, JOINT_MAPS, JointMap
-from service.skeleton import JOINT_INDEX, JOINT_NAMES
+from core.skeleton import JOINT_INDEX, JOINT_NAMES
 
 
 def _named(joint_map: JointMap, rng) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:

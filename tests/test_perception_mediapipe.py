@@ -24,7 +24,7 @@ skimage_data = pytest.importorskip("skimage.data", reason="scikit-image (the ast
 
 from perception.backend import BackendError, create_backend  # noqa: E402
 from perception.detector import Detector  # noqa: E402
-from service.skeleton import HEAD, L_SHOULDER, NECK, PELVIS, R_SHOULDER  # noqa: E402
+from core.skeleton import HEAD, L_SHOULDER, NECK, PELVIS, R_SHOULDER  # noqa: E402
 
 pytestmark = pytest.mark.optional
 
@@ -86,7 +86,7 @@ def test_tracking_mode_follows_the_same_image(astronaut_bgr):
 def test_detector_turns_a_jpeg_frame_into_an_observation(backend, astronaut_bgr):
     import cv2
 
-    from service.messages import FrameMsg
+    from core.messages import FrameMsg
 
     ok, jpeg = cv2.imencode(".jpg", astronaut_bgr)
     frame = FrameMsg(frame_id=7, timestamp_s=1.25, encoding="jpeg", width_px=512, height_px=512, image=jpeg.tobytes())
@@ -173,8 +173,8 @@ def test_node_over_zenoh_loopback_with_mediapipe(tcp_port, astronaut_bgr):
 
     from conftest_perception import Collector
     from perception.node import DetectorNode, ZenohFrameSource
-    from service.messages import FrameMsg, Keys, ObservationMsg
-    from service.zenoh_io import Publisher, open_session
+    from core.messages import FrameMsg, Keys, ObservationMsg
+    from core.zenoh_io import Publisher, open_session
 
     keys = Keys("activemocap/test_mediapipe")
     endpoint = f"tcp/127.0.0.1:{tcp_port}"

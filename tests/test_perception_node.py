@@ -33,9 +33,9 @@ from perception.backend import PoseEstimate, create_backend  # noqa: E402
 from perception.detector import Detector  # noqa: E402
 from perception.joint_maps import COCO_17  # noqa: E402
 from perception.node import DetectorNode, Ros2FrameSource, ZenohFrameSource  # noqa: E402
-from service.camera import CameraPose, Intrinsics  # noqa: E402
-from service.messages import FrameMsg, HealthMsg, Keys, ObservationMsg  # noqa: E402
-from service.zenoh_io import Publisher, open_session  # noqa: E402
+from core.camera import CameraPose, Intrinsics  # noqa: E402
+from core.messages import FrameMsg, HealthMsg, Keys, ObservationMsg  # noqa: E402
+from core.zenoh_io import Publisher, open_session  # noqa: E402
 
 pytestmark = pytest.mark.network
 

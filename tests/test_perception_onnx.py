@@ -10,8 +10,8 @@ from perception.backend import BackendError, PoseEstimate, create_backend
 from perception.detector import Detector
 from perception.joint_maps import COCO_17, HALPE_26
 from perception.onnx_backend import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB
-from service.camera import CameraPose, Intrinsics
-from service.messages import FrameMsg, MessageError
+from core.camera import CameraPose, Intrinsics
+from core.messages import FrameMsg, MessageError
 
 pytest.importorskip("onnxruntime", reason="the onnx extra (onnxruntime) is not installed")
 pytest.importorskip("torch", reason="the test model is exported from torch, which is not installed here")

@@ -15,7 +15,7 @@ from perception.ros2 import (  # noqa: E402
     frame_from_cdr,
     image_encoding,
 )
-from service.camera import Intrinsics  # noqa: E402
+from core.camera import Intrinsics  # noqa: E402
 
 JPEG = encode(marker_image(64, 48, {"red": (20.0, 20.0)}), "jpeg")
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.observation import InputError
+from core.observation import InputError
 from service.planning.forecast import forecast_poses
-from service.skeleton import bone_lengths
+from core.skeleton import bone_lengths
 from tests.conftest_planning import _T_POSE
 
 
@@ -51,7 +51,7 @@ def test_bad_inputs_name_the_field():
 def _forecast_energy(future_flat, past, lengths, m, wa=1.0, wb=1.0):
     z = np.concatenate([past[-2:], future_flat.reshape(m, 15, 3)])
     acc = z[2:] - 2.0 * z[1:-1] + z[:-2]
-    from service.skeleton import BONES
+    from core.skeleton import BONES
 
     v = z[2:, BONES[:, 0]] - z[2:, BONES[:, 1]]
     d = np.sqrt(np.sum(v * v, axis=-1) + 1e-12)

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.camera import Intrinsics, camera_looking_at, project
+from core.camera import Intrinsics, camera_looking_at, project
 from service.fusion.energy import EnergyWeights
 from service.fusion.torch_energy import energy_torch
 from service.fusion.window import WindowData
 from service.planning.hessian import energy_hessian, frame_hessian_blocks, smoothness_coupling
-from service.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
+from core.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
 
 
 def _window(seed: int, frames: int) -> tuple[WindowData, np.ndarray]:

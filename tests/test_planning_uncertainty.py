@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.camera import CameraPose
+from core.camera import CameraPose
 from service.fusion.energy import EnergyWeights
 from service.planning.uncertainty import (
     BLOCKS,
@@ -72,7 +72,7 @@ def test_fast_equals_reference_several_future_frames(k, m, order):
 @pytest.mark.parametrize(("k", "m", "order"), [(2, 1, 1), (3, 3, 1), (2, 2, 2)])
 def test_fast_equals_reference_with_the_ground_term(k, m, order):
     """The ground contact on every frame (observed and forecast): both paths agree, and it lowers every score."""
-    from service.skeleton import L_ANKLE, R_ANKLE
+    from core.skeleton import L_ANKLE, R_ANKLE
 
     window, cams = random_state(30 + k + m + order, k=k, m=m, num_candidates=3)
     target = float(np.max(window.poses_m[:, [R_ANKLE, L_ANKLE], 2], axis=1).mean())  # near every frame's lower ankle
@@ -87,7 +87,7 @@ def test_fast_equals_reference_with_the_ground_term(k, m, order):
 
 def test_candidate_blocks_equal_the_hessian_modules():
     """The fused per-candidate projection blocks equal projection_gauss_newton_blocks with the virtual visibility."""
-    from service.camera import in_front, in_image, project
+    from core.camera import in_front, in_image, project
     from service.fusion.energy import term_scales
     from service.planning.hessian import projection_gauss_newton_blocks
     from service.planning.uncertainty import candidate_projection_blocks
@@ -119,7 +119,7 @@ def test_opposite_view_is_more_informative_than_same_view():
     pelvis = window.poses_m[window.num_past, 14]
     d = last.position_m - pelvis
     orth = pelvis + np.array([-d[1], d[0], d[2]])
-    from service.camera import camera_looking_at
+    from core.camera import camera_looking_at
 
     cams = camera_looking_at(np.stack([pelvis + d, orth]), np.stack([pelvis, pelvis]))
     scores = score_candidates(window, CameraPose(cams.position_m, cams.rotation)).scores
@@ -175,7 +175,7 @@ def test_settings_validation():
 
 def test_the_whole_window_is_built_on_demand_and_round_trips():
     """The fast scorer reads the observed frames; ``data`` (k + M frames) is what the reference and tests see."""
-    from service.observation import InputError
+    from core.observation import InputError
     from service.planning.uncertainty import PlanningWindow
 
     window, _ = random_state(9, k=2, m=2, num_candidates=1)

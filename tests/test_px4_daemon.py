@@ -23,7 +23,7 @@ from service.daemon.lockstep import make_episode, run_episode
 from service.daemon.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
-from service.skeleton import bone_lengths
+from core.skeleton import bone_lengths
 from tests.conftest import free_tcp_port, free_udp_port
 from tests.conftest_daemon import fly, wait_until
 from tests.conftest_px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)

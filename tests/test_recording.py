@@ -12,7 +12,7 @@ import pytest
 import config
 from service.daemon.lockstep import make_episode, run_episode
 from service.daemon.settings import DaemonSettings
-from service.messages import MESSAGE_TYPES, Keys
+from core.messages import MESSAGE_TYPES, Keys
 from service.recording.schema import message_schema
 
 jsonschema = pytest.importorskip("jsonschema")
@@ -140,7 +140,7 @@ def bridge_to_command(tcp_port: int, keys: Keys, frames: int, argv: list[str]):
     import time
 
     from conftest_bridge import small_world
-    from service.zenoh_io import close_quietly, open_session
+    from core.zenoh_io import close_quietly, open_session
     from sim_bridge.bridge import Bridge
     from sim_bridge.lockstep import HoverVehicle
 
@@ -285,7 +285,7 @@ def test_generated_schemas_accept_every_message_and_reject_what_the_decoder_reje
     """The JSON schema of each message class, generated from its fields, agrees with its decoder on samples."""
     from test_messages_roundtrip import _all_messages
 
-    from service.messages import FrameMsg
+    from core.messages import FrameMsg
 
     seen = set()
     for msg in _all_messages(np.random.default_rng(3)):
@@ -305,7 +305,7 @@ def test_process_recorder_counts_what_it_cannot_record_and_never_raises(tmp_path
     """Malformed samples are counted by the recording process; a dead one is counted by the sender, not raised."""
     import time
 
-    from service.messages import MissionMsg
+    from core.messages import MissionMsg
     from service.recording.process import ProcessRecorder
 
     keys = Keys("test/proc")

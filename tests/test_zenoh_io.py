@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from service.messages import FrameMsg, HealthMsg, Keys, MessageError, ObservationMsg
-from service.zenoh_io import (
+from core.messages import FrameMsg, HealthMsg, Keys, MessageError, ObservationMsg
+from core.zenoh_io import (
     BlockingSubscription,
     MailboxClosed,
     NewestMailbox,
@@ -243,7 +243,7 @@ def test_junk_never_replaces_the_newest_good_message_and_is_counted_per_sender(z
         finally:
             close_quietly(sub, good, junk)
 
-    with caplog.at_level(logging.WARNING, logger="service.zenoh_io"):
+    with caplog.at_level(logging.WARNING, logger="core.zenoh_io"):
         asyncio.run(main())
     warnings = [r.getMessage() for r in caplog.records if "malformed" in r.getMessage()]
     assert len(warnings) == 1 and keys.observation in warnings[0]

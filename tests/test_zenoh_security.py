@@ -11,7 +11,7 @@ import pytest
 
 import config
 from activemocap.cli import main
-from service.zenoh_io import BlockingSubscription, Publisher, ZenohError, close_quietly, open_session, open_session_from_config
+from core.zenoh_io import BlockingSubscription, Publisher, ZenohError, close_quietly, open_session, open_session_from_config
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "messages.md"
 

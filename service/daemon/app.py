@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.camera import camera_pose_from_drone
+from core.camera import camera_pose_from_drone
 from service.daemon.capture import Decision, Kinematics
 from service.daemon.clock import Clock, sleep
 from service.daemon.envelope import SafetyEnvelope, Setpoint
@@ -45,7 +45,7 @@ from service.daemon.mission import IllegalTransition, Mission, State
 from service.daemon.settings import DaemonSettings
 from service.daemon.setpoints import Command, SetpointStreamer
 from service.daemon.vehicle import VehicleError
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
 
 log = logging.getLogger("activemocap.daemon")
 
@@ -165,7 +165,7 @@ class Daemon:
         self._publish_mission(step.source.value, step.target.value, reason)
 
     def _publish_mission(self, previous: str, state: str, reason: str) -> None:
-        from service.messages import MissionMsg
+        from core.messages import MissionMsg
 
         self.outputs.publish("mission", MissionMsg(timestamp_s=self.clock.now_s(), state=state, previous_state=previous,
                                                    reason=reason[:250]))
@@ -296,7 +296,7 @@ class Daemon:
 
     def _open_recorder(self, flight_log_path: Path) -> None:
         from service.daemon.recording import RecordingInputs, RecordingOutputs, open_flight_recorder
-        from service.messages import Keys
+        from core.messages import Keys
 
         keys = Keys(self.s.zenoh.key_prefix)
         try:
@@ -578,7 +578,7 @@ class Daemon:
     # --- observations and the capture loop -----------------------------------------------
     async def _observations(self) -> None:
         """Receive: pose each frame from telemetry, note that the subject was seen, hand the newest to the planner."""
-        from service.zenoh_io import NewestMailbox
+        from core.zenoh_io import NewestMailbox
 
         self._planner_box: NewestMailbox = NewestMailbox()
         planner = asyncio.create_task(self._planner(), name="planner")
@@ -716,7 +716,7 @@ class Daemon:
             pass
 
     def _publish_fused(self, d: Decision) -> None:
-        from service.messages import FusedPoseMsg
+        from core.messages import FusedPoseMsg
 
         try:
             self.outputs.publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
@@ -724,7 +724,7 @@ class Daemon:
             self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
 
     def _publish_decision(self, d: Decision) -> None:
-        from service.messages import PlanMsg, WindowMsg
+        from core.messages import PlanMsg, WindowMsg
 
         self._publish_fused(d)
         try:
@@ -950,7 +950,7 @@ class Daemon:
             self._done.set()
 
     def _publish_vehicle(self, st) -> None:
-        from service.messages import VehicleMsg
+        from core.messages import VehicleMsg
 
         try:
             self.outputs.publish("vehicle", VehicleMsg(timestamp_s=st.time_s, position_m=st.position_m, velocity_m_s=st.velocity_m_s,
@@ -999,7 +999,7 @@ class Daemon:
         return {k: int(v) for k, v in out.items()}
 
     def _publish_health(self, now: float) -> None:
-        from service.messages import HealthMsg
+        from core.messages import HealthMsg
 
         try:
             self.outputs.publish("health", HealthMsg(timestamp_s=now, source="daemon", counters=self.health_counters()))

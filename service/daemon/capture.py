@@ -34,13 +34,13 @@ import numpy as np
 
 from flightmodel.candidates import CANDIDATE_NAMES, CandidateSettings, flight_candidates
 from flightmodel.params import FlightModelParams
-from service.camera import camera_pose_from_drone
+from core.camera import camera_pose_from_drone
 from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
 from service.fusion.window import WindowData
-from service.observation import Observation
+from core.observation import Observation
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
-from service.skeleton import PELVIS
+from core.skeleton import PELVIS
 
 # A standing subject (15, 3) relative to the pelvis, NED, facing north-west-ish: only to exercise the code once.
 _STANDING_M = np.array([
@@ -227,8 +227,8 @@ class CapturePipeline:
 def warm_up(pipeline: "CapturePipeline", frames: int = 4) -> float:
     """Run ``frames`` synthetic frames through ``pipeline`` (then reset it) so lazy imports and caches
     are paid before the flight, not while the event loop must stream setpoints. Returns the seconds it took."""
-    from service.camera import Intrinsics, camera_pose_from_drone, project, world_to_camera
-    from service.observation import Observation
+    from core.camera import Intrinsics, camera_pose_from_drone, project, world_to_camera
+    from core.observation import Observation
 
     start = time.perf_counter()
     intrinsics = Intrinsics()

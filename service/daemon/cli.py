@@ -51,7 +51,7 @@ def _configure_stdout_logging() -> None:
 
 
 def _load_settings(path, overrides=None):
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     import config
     from service.daemon.settings import DaemonSettings
 
@@ -63,7 +63,7 @@ def _load_settings(path, overrides=None):
 
 
 def _run(args) -> int:
-    from activemocap.cli import CliError, check_output_file
+    from core.arguments import CliError, check_output_file
     from service.daemon.settings import connection_url_problem
 
     if args.vehicle and connection_url_problem(args.vehicle):
@@ -83,7 +83,7 @@ def _run(args) -> int:
 
 
 def _demo(args) -> int:
-    from activemocap.cli import CliError, check_output_file, check_seed
+    from core.arguments import CliError, check_output_file, check_seed
     from service.daemon.runner import run_demo
 
     check_seed("--seed", args.seed)

@@ -1,8 +1,8 @@
 """The daemon's inputs and outputs: one port protocol each, over Zenoh here, in memory for lockstep and tests.
 
-Inputs: :class:`~service.messages.ObservationMsg` (newest only when the planner is slow) and raw
-:class:`~service.messages.FrameMsg` (with no detector configured: counted and, if a directory is
-set, saved). Malformed samples are counted and dropped by :mod:`service.zenoh_io` (the first of
+Inputs: :class:`~core.messages.ObservationMsg` (newest only when the planner is slow) and raw
+:class:`~core.messages.FrameMsg` (with no detector configured: counted and, if a directory is
+set, saved). Malformed samples are counted and dropped by :mod:`core.zenoh_io` (the first of
 each kind logged); the port never raises into the loop.
 
 Outputs: fused pose, plan, window, vehicle, mission and health messages. A failed publish is counted
@@ -17,7 +17,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Protocol
 
-from service.messages import FrameMsg, Keys, ObservationMsg
+from core.messages import FrameMsg, Keys, ObservationMsg
 
 log = logging.getLogger("activemocap.io")
 
@@ -38,7 +38,7 @@ class MemoryInputs:
     """In-process newest-only observation input (lockstep, tests): ``put(msg)`` from the producer."""
 
     def __init__(self) -> None:
-        from service.zenoh_io import NewestMailbox
+        from core.zenoh_io import NewestMailbox
 
         self.box: NewestMailbox[ObservationMsg] = NewestMailbox()
 
@@ -46,7 +46,7 @@ class MemoryInputs:
         self.box.put(msg)
 
     async def next_observation(self, timeout_s: float) -> ObservationMsg | None:
-        from service.zenoh_io import MailboxClosed
+        from core.zenoh_io import MailboxClosed
 
         try:
             return await self.box.get(timeout_s)
@@ -89,7 +89,7 @@ class ZenohPorts:
     KINDS = ("fused_pose", "plan", "window", "vehicle", "mission", "health")
 
     def __init__(self, session, keys: Keys, frames_dir: str = "") -> None:
-        from service.zenoh_io import Publisher, subscribe_messages
+        from core.zenoh_io import Publisher, subscribe_messages
 
         self.session = session
         self.keys = keys
@@ -105,7 +105,7 @@ class ZenohPorts:
 
     @classmethod
     def open(cls, zenoh_settings, frames_dir: str = "") -> "ZenohPorts":
-        from service.zenoh_io import open_session
+        from core.zenoh_io import open_session
 
         z = zenoh_settings
         session = open_session(listen=list(z.listen), connect=list(z.connect), mode=z.mode, gossip=z.gossip,
@@ -117,7 +117,7 @@ class ZenohPorts:
         self._frame_task = asyncio.create_task(self._record_frames(), name="frames")
 
     async def _record_frames(self) -> None:
-        from service.zenoh_io import MailboxClosed
+        from core.zenoh_io import MailboxClosed
 
         while True:
             try:
@@ -137,7 +137,7 @@ class ZenohPorts:
                         log.warning("cannot save raw frame to %s: %s", path, exc)
 
     async def next_observation(self, timeout_s: float) -> ObservationMsg | None:
-        from service.zenoh_io import MailboxClosed
+        from core.zenoh_io import MailboxClosed
 
         try:
             return await self.observations.get(timeout_s)
@@ -162,7 +162,7 @@ class ZenohPorts:
         return out
 
     def close(self) -> None:
-        from service.zenoh_io import close_quietly
+        from core.zenoh_io import close_quietly
 
         if self._frame_task is not None:
             self._frame_task.cancel()

@@ -100,11 +100,11 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World, load_clip
 
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.daemon.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs, MemoryOutputs
     from service.daemon.runner import build_daemon
-    from service.messages import Keys, ObservationMsg
+    from core.messages import Keys, ObservationMsg
 
     clip = load_clip(motion, rate_hz=settings.loop.frame_rate_hz, still_s=still_s, seed=seed,
                      subject_position_m=cfg.get_key("sim.subject_position_m"),
@@ -139,7 +139,7 @@ def record_capture(recorder, keys, capture, world, *, render: bool = False) -> N
     """Record a simulated capture's ground truth (and with ``render`` its rendered JPEG) into a flight recording."""
     recorder.write(keys.ground_truth, capture.ground_truth)
     if render:
-        from service.messages import FrameMsg
+        from core.messages import FrameMsg
         from sim_bridge.render import encode_jpeg, render_frame
 
         k = world.intrinsics

@@ -59,9 +59,9 @@ def _child(spec: SimSpec) -> None:
     import time
 
     import config
-    from service.camera import Intrinsics
-    from service.messages import Keys
-    from service.zenoh_io import close_quietly, open_session
+    from core.camera import Intrinsics
+    from core.messages import Keys
+    from core.zenoh_io import close_quietly, open_session
     from sim_bridge.bridge import Bridge
     from sim_bridge.emulator.gimbal import GimbalModel
     from sim_bridge.emulator.mavlink_server import MavlinkServer

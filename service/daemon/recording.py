@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.messages import Keys
+from core.messages import Keys
 
 
 def open_flight_recorder(flight_log_path: Path, keys: Keys):

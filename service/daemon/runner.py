@@ -124,7 +124,7 @@ async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=No
     """Run one flight in real time over MAVSDK and Zenoh until DONE (or a signal); StartupError on a failed start."""
     from service.daemon.io import ZenohPorts
     from service.daemon.vehicle import MavsdkVehicle
-    from service.zenoh_io import ZenohError
+    from core.zenoh_io import ZenohError
 
     clock = RealClock()
     v = settings.vehicle
@@ -313,10 +313,10 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
 
 def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
     """A Zenoh session on the loopback router and a recorder of ``{prefix}/**`` into ``path``."""
-    from service.messages import Keys
+    from core.messages import Keys
     from service.recording.process import ProcessRecorder
     from service.recording.zenoh_recorder import ZenohRecorder
-    from service.zenoh_io import open_session
+    from core.zenoh_io import open_session
 
     # A client: the router forwards the daemon's samples to it (a second peer behind the router would not get them).
     session = open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"], mode="client")
@@ -327,7 +327,7 @@ def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
 def _stop_recording(recording) -> str | None:
     if recording is None:
         return None
-    from service.zenoh_io import close_quietly
+    from core.zenoh_io import close_quietly
 
     session, recorder = recording
     try:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from config import Config, ConfigError
-from service.camera import Intrinsics
+from core.camera import Intrinsics
 from service.daemon.envelope import EnvelopeLimits
 from service.daemon.failsafe import FailsafeLimits
 from service.fusion.calibration import CalibrationChecks
@@ -155,7 +155,7 @@ class DaemonSettings:
     def _check(self) -> None:
         src, m, s, loop = self.source, self.mission, self.safety, self.loop
         if self.zenoh.config_file:
-            from service.zenoh_io import ZenohError, load_config_file
+            from core.zenoh_io import ZenohError, load_config_file
 
             try:
                 load_config_file(self.zenoh.config_file)

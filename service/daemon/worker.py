@@ -27,7 +27,7 @@ import multiprocessing as mp
 import numpy as np
 
 from service.daemon.capture import CapturePipeline, Decision, Kinematics, PipelineSettings, warm_up
-from service.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
+from core.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
 from service.threads import limit_numeric_threads
 
 _STATE: dict = {}

@@ -4,7 +4,7 @@ One static pose P (15, 3) NED minimises, over all T calibration frames::
 
     E_calib = a_p * sum_t sum_j c_tj || Pi(P_j; camera_t, K) - u_tj ||^2  +  a_sym * sum_(l,r) (|bone_l| - |bone_r|)^2
 
-with (l, r) the left/right bone pairs of :data:`service.skeleton.SYMMETRIC_BONE_PAIRS`, and
+with (l, r) the left/right bone pairs of :data:`core.skeleton.SYMMETRIC_BONE_PAIRS`, and
 ``a_p = w_p / (T*15)``, ``a_sym = w_sym / 6`` under the "mean" normalisation
 (``w_p / (T*15*2)`` under "coordinate", w / 1 under "sum").
 The subject's bone lengths are those of P. P is initialised by linear (DLT) triangulation of each
@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from service.camera import CameraPose, project
+from core.camera import CameraPose, project
 from service.fusion.energy import BONE_EPS_M2, NORMALISATIONS, projection_jacobian
-from service.observation import InputError, Observation
-from service.skeleton import BONE_NAMES, BONES, JOINT_NAMES, NUM_BONES, NUM_JOINTS, SYMMETRIC_BONE_PAIRS, bone_lengths
+from core.observation import InputError, Observation
+from core.skeleton import BONE_NAMES, BONES, JOINT_NAMES, NUM_BONES, NUM_JOINTS, SYMMETRIC_BONE_PAIRS, bone_lengths
 
 FORMAT = "activemocap-calibration"
 VERSION = 1
@@ -244,7 +244,7 @@ class CalibrationChecks:
     """What a calibration must satisfy to be used (config ``[calibration]``, units per field).
 
     * ``bone_min_m``, ``bone_max_m`` (14,): the human range of each bone of
-      :data:`service.skeleton.BONE_NAMES`, metres;
+      :data:`core.skeleton.BONE_NAMES`, metres;
     * ``max_asymmetry``: largest ``|left - right| / mean(left, right)`` of a left/right bone pair, dimensionless;
     * ``max_residual_px``: largest RMS reprojection residual of the fitted still pose over the confident joints, pixels;
     * ``max_spread_m``: largest stillness spread (median over joints of each fused joint's RMS distance
@@ -262,7 +262,7 @@ class CalibrationChecks:
             arr = np.array(getattr(self, name), dtype=float)
             if arr.shape != (NUM_BONES,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
                 raise ValueError(f"calibration.{name}: expected {NUM_BONES} positive lengths (one per bone of "
-                                 f"service.skeleton.BONE_NAMES), got {arr.tolist()!r}")
+                                 f"core.skeleton.BONE_NAMES), got {arr.tolist()!r}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         bad = np.flatnonzero(self.bone_min_m >= self.bone_max_m)

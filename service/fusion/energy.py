@@ -8,8 +8,8 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
     E_smooth = a_s * sum_f sum_j || (D X)_fj ||^2                                      (metres^2)
     E_bone   = a_b * sum_f sum_b ( |X_f,b1 - X_f,b2|_eps - L_b )^2                     (metres^2)
 
-* ``Pi`` is :func:`service.camera.project`: the camera depth is clamped at
-  :data:`service.camera.MIN_DEPTH_M` (zero derivative below it), as in the torch version.
+* ``Pi`` is :func:`core.camera.project`: the camera depth is clamped at
+  :data:`core.camera.MIN_DEPTH_M` (zero derivative below it), as in the torch version.
 * ``D`` is the finite-difference operator over frames of order ``EnergyWeights.smoothness_order``
   (config ``fusion.smoothness_order``): 1 = first differences ``X_f - X_{f-1}`` (the paper's
   formula, f = 1..F-1), 2 = second differences ``X_{f+1} - 2 X_f + X_{f-1}`` (a constant-velocity
@@ -61,10 +61,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, project, world_to_camera
+from core.camera import MIN_DEPTH_M, CameraPose, Intrinsics, project, world_to_camera
 from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
-from service.observation import InputError
-from service.skeleton import BONE_INCIDENCE, BONES, L_ANKLE, NUM_BONES, NUM_JOINTS, PELVIS, R_ANKLE
+from core.observation import InputError
+from core.skeleton import BONE_INCIDENCE, BONES, L_ANKLE, NUM_BONES, NUM_JOINTS, PELVIS, R_ANKLE
 
 BONE_EPS_M2 = 1e-12
 """Added under the square root of a bone length so the bone term stays differentiable at zero length (m^2)."""
@@ -245,7 +245,7 @@ def check_poses(poses_m, num_frames: int, name: str = "poses_m") -> np.ndarray:
 
 
 def projection_jacobian(points_m, camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
-    """d Pi / d X (..., J, 2, 3) of :func:`service.camera.project` at NED points (..., J, 3), pixels per metre.
+    """d Pi / d X (..., J, 2, 3) of :func:`core.camera.project` at NED points (..., J, 3), pixels per metre.
 
     The camera's batch shape broadcasts with the points' leading dimensions. Where the depth is
     clamped at MIN_DEPTH_M its derivative is zero (as in torch's clamp).

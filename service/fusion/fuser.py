@@ -28,8 +28,8 @@ from service.fusion.ground import GroundSettings, with_ground_contact
 from service.fusion.initialise import anchored_lift_pose
 from service.fusion.solver import SolveResult, SolverOptions, solve_map
 from service.fusion.window import PreparedFrame, WindowData, prepare_frame, window_from_frames
-from service.observation import InputError, Observation, checked_array
-from service.skeleton import NUM_BONES, PELVIS
+from core.observation import InputError, Observation, checked_array
+from core.skeleton import NUM_BONES, PELVIS
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera import backproject
+from core.camera import backproject
 from service.fusion.window import scaled_world_lift
-from service.observation import InputError, Observation
-from service.skeleton import AVERAGE_BONE_LENGTHS_M, BONES, PELVIS
+from core.observation import InputError, Observation
+from core.skeleton import AVERAGE_BONE_LENGTHS_M, BONES, PELVIS
 
 
 def backprojection_depth(observation: Observation, bone_lengths_m=AVERAGE_BONE_LENGTHS_M) -> float:
@@ -66,7 +66,7 @@ def anchored_lift_pose(
     ``sum_j c_j |u_j - Pi(t + lift_j)|^2``: a well-conditioned 3-parameter problem that puts the
     subject at the depth its calibrated size implies, before the full energy refines the pose.
     """
-    from service.camera import project
+    from core.camera import project
     from service.fusion.energy import projection_jacobian
 
     lift, _ = scaled_world_lift(

@@ -26,7 +26,7 @@ import torch
 
 from service.fusion.energy import EnergyWeights, SkeletonNormalEquations, WindowEnergy, check_poses
 from service.fusion.window import WindowData
-from service.skeleton import BONES, NUM_JOINTS, PELVIS
+from core.skeleton import BONES, NUM_JOINTS, PELVIS
 
 
 @dataclass(frozen=True)
@@ -153,7 +153,7 @@ class _SkeletonLayout:
 
 def _chains_of_skeleton() -> tuple[np.ndarray, tuple[int, int]]:
     """The chains left when the pelvis and the neck are taken out of the bone tree, each ordered from its hub outward."""
-    from service.skeleton import NECK
+    from core.skeleton import NECK
 
     hubs = (NECK, PELVIS)
     neighbours: dict[int, set[int]] = {j: set() for j in range(NUM_JOINTS)}

@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from service.camera import MIN_DEPTH_M
+from core.camera import MIN_DEPTH_M
 from service.fusion.energy import ANKLES, BONE_EPS_M2, EnergyWeights, term_scales
 from service.fusion.window import WindowData
-from service.skeleton import BONES, PELVIS
+from core.skeleton import BONES, PELVIS
 
 _B1 = torch.as_tensor(BONES[:, 0])
 _B2 = torch.as_tensor(BONES[:, 1])

@@ -34,9 +34,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, in_front, in_image, project
-from service.observation import InputError, Observation, checked_array
-from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from core.camera import CameraPose, Intrinsics, in_front, in_image, project
+from core.observation import InputError, Observation, checked_array
+from core.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 
 _NO_ANCHORS = np.zeros((0, NUM_JOINTS, 3))

@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.fusion.energy import BONE_EPS_M2, FRAME_VARS
-from service.observation import InputError, checked_array
+from core.observation import InputError, checked_array
 from service.planning.hessian import bone_hessian_blocks_from_vectors
-from service.skeleton import BONE_INCIDENCE as INCIDENCE
-from service.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from core.skeleton import BONE_INCIDENCE as INCIDENCE
+from core.skeleton import BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 _INCIDENCE_T = INCIDENCE.T  # (15, 14): joint j's share of bone b's gradient
 _NON_PELVIS = np.flatnonzero(np.arange(NUM_JOINTS) != PELVIS)

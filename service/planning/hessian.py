@@ -30,7 +30,7 @@ import functools
 
 import numpy as np
 
-from service.camera import MIN_DEPTH_M, CameraPose, Intrinsics, world_to_camera
+from core.camera import MIN_DEPTH_M, CameraPose, Intrinsics, world_to_camera
 from service.fusion.energy import (
     BONE_EPS_M2,
     FRAME_VARS,
@@ -42,7 +42,7 @@ from service.fusion.energy import (
     term_scales,
 )
 from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
-from service.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
+from core.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 __all__ = [
     "projection_gauss_newton_blocks",

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.camera import CameraPose
+from core.camera import CameraPose
 from service.fusion.energy import EnergyWeights
 from service.fusion.window import WindowData
-from service.observation import InputError
+from core.observation import InputError
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.uncertainty import (
     CandidateScores,

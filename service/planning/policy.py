@@ -5,7 +5,7 @@ Contract
 A decision offers C candidates as a :class:`Candidates`:
 
 * ``positions_m`` (C, 3): NED metres, where the camera would be at the first future frame;
-* ``cameras``: :class:`~service.camera.CameraPose` batch (C, M), the camera of each future frame;
+* ``cameras``: :class:`~core.camera.CameraPose` batch (C, M), the camera of each future frame;
 * ``valid`` (C,) bool: the candidate may be chosen (in the image, inside the safety envelope, ...);
 * ``bearing_rad`` (C,): the candidate's bearing around the subject, ``atan2(east, north)`` of
   ``positions_m - subject_m``, radians, clockwise seen from above (like PX4 yaw).
@@ -31,8 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
-from service.camera import CameraPose
-from service.observation import InputError, checked_array
+from core.camera import CameraPose
+from core.observation import InputError, checked_array
 
 POLICY_NAMES = ("active", "random", "rotation", "angle", "oracle", "oracle-expected")
 

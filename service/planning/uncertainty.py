@@ -56,13 +56,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
+from core.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
 from service.fusion.window import WindowData, continued_times, frame_interval, with_virtual_observations
-from service.observation import InputError, checked_array
+from core.observation import InputError, checked_array
 from service.planning import blocktri
 from service.planning import hessian as hz
-from service.skeleton import NUM_JOINTS
+from core.skeleton import NUM_JOINTS
 
 BLOCKS = ("window", "first_future", "middle")
 SCORES = ("trace", "max_eigenvalue", "logdet")
@@ -645,4 +645,4 @@ def _diag(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _EYE_FRAME = np.eye(FRAME_VARS)
-_IN_FRONT_M = 0.1  # service.camera.in_front's default: what with_virtual_observations counts as in front
+_IN_FRONT_M = 0.1  # core.camera.in_front's default: what with_virtual_observations counts as in front

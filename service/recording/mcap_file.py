@@ -25,7 +25,7 @@ from typing import BinaryIO
 
 from mcap.writer import CompressionType, Writer
 
-from service.messages import FrameMsg, MessageError, decode_any
+from core.messages import FrameMsg, MessageError, decode_any
 from service.recording import wellknown
 from service.recording.schema import message_schema_bytes
 
@@ -42,7 +42,7 @@ def _ns(time_s: float) -> int:
 class McapRecorder:
     """Writes messages of one drone (key prefix ``prefix``) to an MCAP stream or file; :meth:`close` finishes it.
 
-    ``write(key, msg)`` records ``msg`` (any :mod:`service.messages` message) received on ``key``;
+    ``write(key, msg)`` records ``msg`` (any :mod:`core.messages` message) received on ``key``;
     ``write_sample(key, payload, attachment)`` decodes a raw Zenoh sample first (MessageError if
     malformed). ``counts``: messages written per topic. Not thread-safe: one writer.
     """
@@ -126,7 +126,7 @@ class McapRecorder:
                 self._add_foxglove(topic, t, derived)
 
     def write_sample(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
-        """Decode a raw sample (:func:`service.messages.decode_any`) and record it; MessageError if malformed."""
+        """Decode a raw sample (:func:`core.messages.decode_any`) and record it; MessageError if malformed."""
         self.write(key, decode_any(payload, attachment))
 
     def close(self) -> Path | None:

@@ -2,7 +2,7 @@
 
 :class:`ProcessRecorder`: ``write(key, msg)`` / ``write_sample(key, payload, attachment)`` only
 enqueue (a microsecond or so); a sender thread turns each message into its Zenoh sample (the
-published messages are already encoded: :meth:`service.messages._JsonMessage.encode` keeps its
+published messages are already encoded: :meth:`core.messages._JsonMessage.encode` keeps its
 bytes) and pipes it to a child process, which decodes it as a subscriber would and writes the MCAP
 (:class:`~service.recording.mcap_file.McapRecorder`, with the Foxglove channels). Measured in
 benchmarks/loop.py (docs/viewer.md): the thread in the daemon's process did 1.5 ms of work per
@@ -49,7 +49,7 @@ def unpack_sample(data: bytes) -> tuple[str, bytes, bytes | None]:
 def _child(conn, path: str, prefix: str, metadata: dict | None, done) -> None:
     import signal
 
-    from service.messages import MessageError
+    from core.messages import MessageError
     from service.recording.mcap_file import McapRecorder
 
     for sig in (signal.SIGINT, signal.SIGTERM):

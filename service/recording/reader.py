@@ -13,7 +13,7 @@ from pathlib import Path
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from service.messages import MESSAGE_TYPES, FrameMsg, MessageError
+from core.messages import MESSAGE_TYPES, FrameMsg, MessageError
 
 COMPRESSED_IMAGE = "foxglove.CompressedImage"
 

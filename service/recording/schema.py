@@ -1,4 +1,4 @@
-"""JSON schemas of the messages, generated once from the message classes of :mod:`service.messages`.
+"""JSON schemas of the messages, generated once from the message classes of :mod:`core.messages`.
 
 Each message is a frozen dataclass; its fields' type hints and array shapes (the ``shape`` metadata
 of array fields) say everything a JSON schema needs: ``int`` -> integer, ``float`` -> number,
@@ -18,8 +18,8 @@ import typing
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics
-from service.messages import MESSAGE_TYPES, FrameMsg
+from core.camera import CameraPose, Intrinsics
+from core.messages import MESSAGE_TYPES, FrameMsg
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -75,7 +75,7 @@ def _field_schema(name: str, hint, metadata) -> dict:
         return _INTRINSICS
     if hint is np.ndarray:
         if "shape" not in metadata:
-            raise TypeError(f"{name}: an array field needs its shape (service.messages._shaped)")
+            raise TypeError(f"{name}: an array field needs its shape (core.messages._shaped)")
         return _array(tuple(metadata["shape"]), {"type": metadata.get("items", "number")})
     if origin is tuple:
         (item, _ellipsis) = typing.get_args(hint)

@@ -21,11 +21,11 @@ import math
 import numpy as np
 from foxglove import messages as fm
 
-from service.camera import CameraPose
-from service.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, ObservationMsg, PlanMsg, VehicleMsg,
+from core.camera import CameraPose
+from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, ObservationMsg, PlanMsg, VehicleMsg,
                               WindowMsg)
 from service.recording import style
-from service.skeleton import BONES
+from core.skeleton import BONES
 
 WORLD_FRAME = "ned"
 """The world frame's id: NED metres, the project's world (docs/conventions.md)."""

@@ -9,8 +9,8 @@ from __future__ import annotations
 import threading
 from collections import Counter
 
-from service.messages import Keys
-from service.zenoh_io import undeclare_quietly
+from core.messages import Keys
+from core.zenoh_io import undeclare_quietly
 
 
 class ZenohRecorder:

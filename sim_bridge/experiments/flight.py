@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.skeleton import PELVIS
+from core.skeleton import PELVIS
 
 log = logging.getLogger("activemocap.eval.flight")
 
@@ -294,13 +294,13 @@ def run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentS
 
 async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, user_cfg,
                        record_dir: str | Path | None = None) -> EpisodeResult:
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.daemon.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs
     from service.daemon.lockstep import EventClock, record_capture
     from service.daemon.runner import build_daemon
     from service.daemon.settings import DaemonSettings
-    from service.messages import Keys, ObservationMsg
+    from core.messages import Keys, ObservationMsg
     from sim_bridge.lockstep import LockstepSim, lockstep_vehicle
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World

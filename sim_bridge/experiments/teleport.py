@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics, camera_looking_at
+from core.camera import CameraPose, Intrinsics, camera_looking_at
 from service.fusion.energy import EnergyWeights
 from service.fusion.fuser import FuserSettings, PoseFuser
 from service.fusion.ground import GroundSettings
@@ -47,7 +47,7 @@ from service.fusion.solver import SolverOptions
 from service.planning.planner import PlannerSettings, forecast_window, score_decision
 from service.planning.policy import Candidates, DecisionContext, NoValidCandidate, make_policy
 from service.planning.uncertainty import visible_candidates
-from service.skeleton import PELVIS, bone_lengths
+from core.skeleton import PELVIS, bone_lengths
 from sim_bridge.motion import MotionClip
 from sim_bridge.observe import ObservationNoise, simulate_observation
 
@@ -168,7 +168,7 @@ class EpisodeRecording:
     viewpoint to ring viewpoint is the "vehicle"; each decision's ring is the plan (one step per candidate)."""
 
     def __init__(self, path, policy_name: str) -> None:
-        from service.messages import Keys
+        from core.messages import Keys
         from service.recording.mcap_file import McapRecorder
 
         self.keys = Keys()
@@ -176,7 +176,7 @@ class EpisodeRecording:
         self.recorder = McapRecorder(path, self.keys.prefix, metadata={"experiment": "teleport", "policy": policy_name})
 
     def frame(self, observation, truth_m: np.ndarray) -> None:
-        from service.messages import GroundTruthMsg, ObservationMsg, VehicleMsg
+        from core.messages import GroundTruthMsg, ObservationMsg, VehicleMsg
 
         cam, t = observation.camera, float(observation.timestamp_s)
         axis = cam.rotation[:, 2]  # the optical axis in NED
@@ -188,12 +188,12 @@ class EpisodeRecording:
         self.recorder.write(k.vehicle, VehicleMsg(t, cam.position_m, np.zeros(3), yaw, "TELEPORT", True))
 
     def fused(self, frame: int, result) -> None:
-        from service.messages import FusedPoseMsg
+        from core.messages import FusedPoseMsg
 
         self.recorder.write(self.keys.fused_pose, FusedPoseMsg(frame, float(result.times_s[-1]), result.poses_m[-1]))
 
     def decision(self, frame: int, time_s: float, ring: Candidates, uncertainty, index: int, window) -> None:
-        from service.messages import PlanMsg, WindowMsg
+        from core.messages import PlanMsg, WindowMsg
 
         valid = np.asarray(ring.valid, dtype=bool)
         scores = np.zeros(valid.size) if uncertainty is None else np.clip(np.nan_to_num(uncertainty, posinf=1e300), -1e300, 1e300)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.skeleton import JOINT_INDEX, NUM_JOINTS
+from core.skeleton import JOINT_INDEX, NUM_JOINTS
 
 from .errors import MotionError
 from .kinematics import Y_UP_TO_NED, ArticulatedMotion, KinematicTree

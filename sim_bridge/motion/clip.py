@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.skeleton import NUM_JOINTS, PELVIS, bone_lengths
+from core.skeleton import NUM_JOINTS, PELVIS, bone_lengths
 
 from .errors import MotionError
 
@@ -17,7 +17,7 @@ class MotionClip:
 
     name: what the clip came from (procedural name or file name).
     times_s: (T,) strictly increasing sample times in seconds.
-    joints_m: (T, 15, 3) joint positions in NED world metres, joint order of ``service.skeleton``.
+    joints_m: (T, 15, 3) joint positions in NED world metres, joint order of ``core.skeleton``.
     Both arrays are read-only copies.
     """
 
@@ -85,7 +85,7 @@ class MotionClip:
     def ankle_contact_height_m(self) -> float:
         """The lower ankle's median height above the ground (d = 0), metres: how high the ankle of the
         foot on the ground is over the clip, the subject parameter of the fusion's ground term."""
-        from service.skeleton import L_ANKLE, R_ANKLE
+        from core.skeleton import L_ANKLE, R_ANKLE
 
         return float(np.median(-np.max(self.joints_m[:, [R_ANKLE, L_ANKLE], 2], axis=1)))
 

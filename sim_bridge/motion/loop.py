@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.skeleton import L_HIP, L_SHOULDER, PELVIS, R_HIP, R_SHOULDER
+from core.skeleton import L_HIP, L_SHOULDER, PELVIS, R_HIP, R_SHOULDER
 
 from .clip import MotionClip
 from .errors import MotionError

@@ -1,7 +1,7 @@
 """Procedural motions that need no data file: walk, run around a circle, dance with twirls, stand.
 
 Each motion is a set of joint-angle trajectories on one fixed skeleton with the average adult
-bone lengths of ``service.skeleton.AVERAGE_BONE_LENGTHS_M`` (about 1.75 m tall, pelvis about
+bone lengths of ``core.skeleton.AVERAGE_BONE_LENGTHS_M`` (about 1.75 m tall, pelvis about
 0.95 m above the ground); poses come from forward kinematics, so every bone keeps its length
 exactly. Body frame = NED at heading 0: x forward (north), y right (east), z down. Each frame
 is lifted so the lower ankle is :data:`ANKLE_HEIGHT_M` above the ground (d = 0), apart from the
@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from service.skeleton import (
+from core.skeleton import (
     AVERAGE_BONE_LENGTHS_M, BONE_NAMES, HEAD, JOINT_NAMES, L_ANKLE, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, L_WRIST, NECK,
     NUM_JOINTS, PELVIS, R_ANKLE, R_ELBOW, R_HIP, R_KNEE, R_SHOULDER, R_WRIST,
 )

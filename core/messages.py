@@ -22,9 +22,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics
-from service.observation import Observation
-from service.skeleton import NUM_JOINTS
+from core.camera import CameraPose, Intrinsics
+from core.observation import Observation
+from core.skeleton import NUM_JOINTS
 
 MAX_JSON_BYTES = 1 << 20
 """Largest JSON message (and frame attachment) accepted, bytes (1 MiB)."""

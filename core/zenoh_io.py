@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
-from service.messages import Keys, Message, MessageError
+from core.messages import Keys, Message, MessageError
 
 log = logging.getLogger(__name__)
 
@@ -485,7 +485,7 @@ class BlockingSubscription(_IntakeCounted, Generic[T]):
 
 
 class Publisher:
-    """A declared Zenoh publisher for one key; ``publish(msg)`` sends any message of :mod:`service.messages`."""
+    """A declared Zenoh publisher for one key; ``publish(msg)`` sends any message of :mod:`core.messages`."""
 
     def __init__(self, session, key: str) -> None:
         self.key = key

@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.camera import CameraPose, Intrinsics
-from service.skeleton import NUM_JOINTS
+from core.camera import CameraPose, Intrinsics
+from core.skeleton import NUM_JOINTS
 
 
 class InputError(ValueError):
