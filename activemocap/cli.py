@@ -17,12 +17,13 @@ from activemocap import __version__
 from core.arguments import CliError, check_output_dir, check_output_file, check_seed  # noqa: F401 (re-exported)
 
 COMMAND_MODULES = (
-    "service.fuse_cli",
-    "service.eval_cli",
-    "service.eval_flight_cli",
+    "activemocap.fuse_cli",
+    "activemocap.eval_cli",
+    "activemocap.eval_flight_cli",
     "flightmodel.cli",
     "sim_bridge.cli",
     "service.daemon.cli",
+    "activemocap.demo",
     "perception.cli",
     "activemocap.record_cli",
     "activemocap.view_cli",

@@ -160,7 +160,7 @@ def flight_report(args, record: bool) -> dict:
     import numpy as np
 
     import config
-    from service.daemon.loopback import SimProcess, SimSpec
+    from activemocap.loopback import SimProcess, SimSpec
     from service.daemon.runner import run_async
     from service.daemon.settings import DaemonSettings
 
@@ -191,7 +191,7 @@ def flight_report(args, record: bool) -> dict:
         async def sample_memory():
             while True:
                 pids = [os.getpid()] + [c for c in _children(os.getpid())
-                                        if "service.daemon.loopback" not in Path(f"/proc/{c}/cmdline").read_text(errors="ignore")]
+                                        if "activemocap.loopback" not in Path(f"/proc/{c}/cmdline").read_text(errors="ignore")]
                 peak["rss"] = max(peak["rss"], sum(_rss_bytes(p) for p in pids))
                 rec = getattr(holder.get("d"), "recorder", None)
                 if rec is not None and rec.pid is not None:

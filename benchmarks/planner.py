@@ -42,7 +42,7 @@ from service.fusion.energy import EnergyWeights  # noqa: E402
 from service.fusion.fuser import FuserSettings, PoseFuser  # noqa: E402
 from service.planning.planner import PlannerSettings, forecast_window, score_decision  # noqa: E402
 from core.skeleton import PELVIS, bone_lengths  # noqa: E402
-from sim_bridge.experiments.teleport import ring_candidates  # noqa: E402
+from activemocap.experiments.teleport import ring_candidates  # noqa: E402
 from sim_bridge.motion import load_motion  # noqa: E402
 from sim_bridge.observe import ObservationNoise, simulate_observation  # noqa: E402
 

@@ -9,8 +9,8 @@ import pytest
 
 import config
 import sim_bridge.emulator.mavlink_server  # noqa: F401  (sets MAVLINK20 on import)
-from service.daemon.lockstep import with_side_task
-from service.daemon.loopback import SimProcess, SimSpec
+from activemocap.lockstep import with_side_task
+from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.runner import run_async
 from service.daemon.settings import DaemonSettings
 

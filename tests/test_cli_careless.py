@@ -47,17 +47,17 @@ def _a_file(tmp_path):
 
 CASES = [
     # (name, argv(tmp_path), work that must not start, words the line must contain)
-    ("demo-motion-typo", lambda d: ["demo", "--motion", "wlak"], "service.daemon.runner.run_demo", ["--motion wlak"]),
-    ("demo-negative-seed", lambda d: ["demo", "--seed", "-1"], "service.daemon.runner.run_demo", ["--seed -1", ">= 0"]),
+    ("demo-motion-typo", lambda d: ["demo", "--motion", "wlak"], "activemocap.demo.run_demo", ["--motion wlak"]),
+    ("demo-negative-seed", lambda d: ["demo", "--seed", "-1"], "activemocap.demo.run_demo", ["--seed -1", ">= 0"]),
     ("demo-json-missing-dir", lambda d: ["demo", "--json", str(d / "nonexistent" / "x.json")],
-     "service.daemon.runner.run_demo", ["--json", "does not exist"]),
-    ("demo-json-is-a-folder", lambda d: ["demo", "--json", str(d)], "service.daemon.runner.run_demo", ["--json", "is a folder"]),
+     "activemocap.demo.run_demo", ["--json", "does not exist"]),
+    ("demo-json-is-a-folder", lambda d: ["demo", "--json", str(d)], "activemocap.demo.run_demo", ["--json", "is a folder"]),
     ("fuse-json-missing-dir", lambda d: ["fuse", "--json", str(d / "nonexistent" / "x.json")],
-     "service.fuse_cli.run_fuse", ["--json", "does not exist"]),
-    ("fuse-negative-seed", lambda d: ["fuse", "--seed", "-1"], "service.fuse_cli.run_fuse", ["--seed -1"]),
-    ("fuse-non-utf8-config", lambda d: ["fuse", "--config", str(_non_utf8(d))], "service.fuse_cli.run_fuse",
+     "activemocap.fuse_cli.run_fuse", ["--json", "does not exist"]),
+    ("fuse-negative-seed", lambda d: ["fuse", "--seed", "-1"], "activemocap.fuse_cli.run_fuse", ["--seed -1"]),
+    ("fuse-non-utf8-config", lambda d: ["fuse", "--config", str(_non_utf8(d))], "activemocap.fuse_cli.run_fuse",
      ["latin1.toml", "not UTF-8"]),
-    ("fuse-config-is-a-folder", lambda d: ["fuse", "--config", str(d)], "service.fuse_cli.run_fuse", ["is a folder"]),
+    ("fuse-config-is-a-folder", lambda d: ["fuse", "--config", str(d)], "activemocap.fuse_cli.run_fuse", ["is a folder"]),
     ("run-config-is-a-folder", lambda d: ["run", "--config", str(d)], "service.daemon.runner.run_daemon", ["is a folder"]),
     ("run-malformed-url", lambda d: ["run", "--vehicle", "udpin:/0.0.0.0:47911"], "service.daemon.runner.run_daemon",
      ["--vehicle udpin:/0.0.0.0:47911", "SCHEME://ADDRESS"]),
@@ -67,9 +67,9 @@ CASES = [
     ("sim-still-s-with-until-capture", lambda d: ["sim", "--still", "until-capture", "--still-s", "5"],
      "core.zenoh_io.open_session", ["--still-s", "--still fixed"]),
     ("eval-teleport-out-is-a-file", lambda d: ["eval", "teleport", "--frames", "8", "--seeds", "1", "--out", str(_a_file(d))],
-     "sim_bridge.experiments.teleport.run_episode", ["--out", "is not a folder"]),
+     "activemocap.experiments.teleport.run_episode", ["--out", "is not a folder"]),
     ("eval-flight-out-is-a-file", lambda d: ["eval", "flight", "--motion", "walk", "--out", str(_a_file(d))],
-     "sim_bridge.experiments.flight.run_experiment", ["--out", "is not a folder"]),
+     "activemocap.experiments.flight.run_experiment", ["--out", "is not a folder"]),
     ("flightmodel-fit-a-folder", lambda d: ["flightmodel", "fit", str(d), "--out", str(d / "p.toml")],
      "flightmodel.fit.fit_logs", ["is a folder, not a flight log"]),
 ]
@@ -139,7 +139,7 @@ def test_flightmodel_fit_cli_accepts_a_cut_off_log_and_says_so(tmp_path, caplog)
 @pytest.mark.slow
 def test_the_loopback_child_failing_at_start_is_reported_at_once():
     """Before: 'did not start within 60 s', 3.6 s after the child's traceback."""
-    from service.daemon.loopback import SimProcess, SimSpec
+    from activemocap.loopback import SimProcess, SimSpec
 
     with pytest.raises(RuntimeError, match="exited with status 1 before it was ready"):
         SimProcess(SimSpec(mavlink_port=1, zenoh_port=1, motion="wlak")).start()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import config
-from service.daemon.lockstep import make_episode, run_episode
+from activemocap.lockstep import make_episode, run_episode
 from service.daemon.settings import DaemonSettings
 from core.skeleton import AVERAGE_BONE_LENGTHS_M
 

@@ -21,7 +21,7 @@ import pytest
 
 import config
 from service.daemon.io import ZenohPorts
-from service.daemon.lockstep import make_episode, run_episode
+from activemocap.lockstep import make_episode, run_episode
 from service.daemon.mission import State
 from service.daemon.runner import mean_joint_error
 from service.daemon.settings import DaemonSettings

@@ -13,7 +13,7 @@ import pytest
 
 import config
 from service.daemon.clock import sleep
-from service.daemon.lockstep import make_episode, run_episode
+from activemocap.lockstep import make_episode, run_episode
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from service.daemon.settings import DaemonSettings

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from core.camera import look_at
-from service.daemon.loopback import SimProcess, SimSpec
+from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from tests.conftest_daemon import fly, free_ports

@@ -10,7 +10,7 @@ import pytest
 
 import config
 from activemocap.cli import main
-from sim_bridge.experiments import flight
+from activemocap.experiments import flight
 
 
 def _result(motion, policy, seed, error):

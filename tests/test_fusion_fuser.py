@@ -60,7 +60,7 @@ def test_cmu_walk_from_an_orbiting_camera_beats_the_lift(cmu_dir):
 
 @pytest.mark.shared_data
 def test_cmu_walk_with_calibrated_bones_beats_the_lift(cmu_dir):
-    from service.fuse_cli import run_fuse
+    from activemocap.fuse_cli import run_fuse
 
     results = run_fuse(config.load(), str(cmu_dir / "07_05.amc"), "orbit", 22, 0)
     e = results["errors_m"]

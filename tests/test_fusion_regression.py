@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 import config
-from service.fuse_cli import run_fuse
+from activemocap.fuse_cli import run_fuse
 
 MEASURED_M = {"walk@5": 0.0852, "07_05@15": 0.1045}
 PROFILE = config.DEFAULT_PATH.with_name("flight_accuracy.toml")

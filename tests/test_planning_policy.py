@@ -13,7 +13,7 @@ from service.planning.policy import (
     bearing_around,
     make_policy,
 )
-from sim_bridge.experiments.teleport import ring_candidates
+from activemocap.experiments.teleport import ring_candidates
 
 
 def _ring(valid=None) -> Candidates:

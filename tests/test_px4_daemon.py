@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from service.daemon.app import OFFBOARD_CONFIRM_S
-from service.daemon.lockstep import make_episode, run_episode
-from service.daemon.loopback import SimProcess, SimSpec
+from activemocap.lockstep import make_episode, run_episode
+from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from core.skeleton import bone_lengths

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import config
-from service.daemon.lockstep import make_episode, run_episode
+from activemocap.lockstep import make_episode, run_episode
 from service.daemon.settings import DaemonSettings
 from core.messages import MESSAGE_TYPES, Keys
 from service.recording.schema import message_schema

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from service.eval_cli import add_eval_command, eval_group, register
-from sim_bridge.experiments.teleport import run_episode, spearman
+from activemocap.eval_cli import add_eval_command, eval_group, register
+from activemocap.experiments.teleport import run_episode, spearman
 from sim_bridge.motion import load_motion
 
 

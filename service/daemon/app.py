@@ -20,7 +20,7 @@ responsive):
 Everything that touches time goes through a :class:`~service.daemon.clock.Clock`, the vehicle
 through :class:`~service.daemon.vehicle.VehicleLink` and the numerics through a worker backend,
 so a lockstep clock, an in-process vehicle and an inline planner drive this very code
-(:mod:`service.daemon.lockstep`).
+(:mod:`activemocap.lockstep`).
 """
 
 from __future__ import annotations

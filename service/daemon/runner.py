@@ -1,11 +1,11 @@
-"""Assemble and run the daemon: from a config to a :class:`~service.daemon.app.Daemon` (real time or loopback demo).
+"""Assemble and run the daemon: from a config to a :class:`~service.daemon.app.Daemon` in real time.
 
 * :func:`pipeline_settings` / :func:`make_policy` / :func:`flight_params`: the capture pipeline's
   pieces from the config (``[fusion]``, ``[planning]``, ``[candidates]``, ``[daemon]``), each
   section's own defaults where it is absent.
 * :func:`run_daemon`: ``activemocap run``: MAVSDK + Zenoh, SIGINT/SIGTERM -> stop into Hold or land.
-* :func:`run_demo`: ``activemocap demo``: the loopback (:class:`~service.daemon.loopback.SimProcess`)
-  plus the daemon in this process; the error against the bridge's ground truth.
+* :func:`envelope_violations` / :func:`mean_joint_error`: how a finished flight did (the demo, the
+  experiments and the tests score with them). The loopback demo is :mod:`activemocap.demo`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import asyncio
 import dataclasses
 import logging
 import signal
-import tempfile
 
 import numpy as np
 
@@ -216,130 +215,3 @@ def mean_joint_error(decisions, truth: dict, frame: str = "middle") -> tuple[flo
         if joints is not None:
             errors.append(float(np.mean(np.linalg.norm(fused.poses_m[index] - joints, axis=-1))))
     return (float(np.mean(errors)) if errors else None), len(errors)
-
-
-def _free_port(kind: int) -> int:
-    import socket
-
-    while True:
-        with socket.socket(socket.AF_INET, kind) as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port not in (14540, 14550, 7447):
-            return port
-
-
-def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None,
-                mavlink_port: int, zenoh_port: int, flight_log_dir: str) -> tuple[Config, DaemonSettings]:
-    """The demo's config: the user's file (if any) with the loopback's ports and the demo's choices over it."""
-    import config
-
-    overrides = {
-        "vehicle.connection_url": f"udpin://127.0.0.1:{mavlink_port}",
-        "zenoh.connect": [f"tcp/127.0.0.1:{zenoh_port}"],
-        "zenoh.mode": "peer",
-        "daemon.flight_log_dir": flight_log_dir,
-    }
-    if frames is not None:
-        overrides["mission.capture_frames"] = int(frames)
-    if calibration_s is not None:
-        overrides["mission.calibration_duration_s"] = float(calibration_s)
-    if motion is not None:
-        overrides["sim.motion"] = motion
-    if seed is not None:
-        overrides["sim.seed"] = int(seed)
-    cfg = config.load(config_path, overrides=overrides)
-    return cfg, DaemonSettings.from_config(cfg)
-
-
-def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None) -> dict:
-    """The loopback demo; returns the result as a JSON-ready dict.
-
-    ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
-    then renders frames too), as ``activemocap record`` would.
-    """
-    from service.daemon.loopback import SimProcess, SimSpec
-
-    from sim_bridge.world import load_clip
-
-    mav_port, z_port = _free_port(2), _free_port(1)
-    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="")
-    # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
-    load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
-              seed=int(cfg.get_key("sim.seed")))
-    log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
-    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
-    still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
-    spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
-                   still=cfg.get_key("sim.still"),
-                   seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
-                   gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
-                   render=record_path is not None)
-    holder = {}
-    with SimProcess(spec) as sim:
-        recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
-        try:
-            result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
-                                           on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
-        finally:
-            recorded = _stop_recording(recording)
-        truth = sim.ground_truth()
-    daemon = holder["d"]
-    err, n = mean_joint_error(result.decisions, truth)
-    err_now, _ = mean_joint_error(result.decisions, truth, frame="current")
-    gaps = daemon.streamer.gaps_s()
-    return {
-        "outcome": result.outcome,
-        "frames_captured": result.frames_captured,
-        "frames_evaluated": n,
-        "mean_joint_error_m": err,
-        "mean_joint_error_current_frame_m": err_now,
-        "setpoints_sent": len(daemon.streamer.sent),
-        "max_setpoint_gap_s": float(gaps.max()) if gaps.size else 0.0,
-        "setpoints_outside_envelope": envelope_violations(daemon),
-        "planner_ms_median": _median_ms(result.decisions),
-        "transitions": [{"time_s": t.time_s, "from": t.source.value, "to": t.target.value, "reason": t.reason}
-                        for t in result.transitions],
-        "counters": result.counters,
-        "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
-        "motion": spec.motion,
-        "seed": spec.seed,
-        "recording": recorded,
-    }
-
-
-def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
-    """A Zenoh session on the loopback router and a recorder of ``{prefix}/**`` into ``path``."""
-    from core.messages import Keys
-    from service.recording.process import ProcessRecorder
-    from service.recording.zenoh_recorder import ZenohRecorder
-    from core.zenoh_io import open_session
-
-    # A client: the router forwards the daemon's samples to it (a second peer behind the router would not get them).
-    session = open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"], mode="client")
-    keys = Keys(settings.zenoh.key_prefix)
-    return session, ZenohRecorder(session, keys, ProcessRecorder(path, keys.prefix))  # frames decode off the daemon's process
-
-
-def _stop_recording(recording) -> str | None:
-    if recording is None:
-        return None
-    from core.zenoh_io import close_quietly
-
-    session, recorder = recording
-    try:
-        path = recorder.close()
-    finally:
-        close_quietly(session)
-    return None if path is None else str(path)
-
-
-def _median_ms(decisions) -> dict[str, float]:
-    """Median milliseconds per pipeline stage over the decisions."""
-    if not decisions:
-        return {}
-    keys = decisions[0].timings_ms.keys()
-    return {k: float(np.median([d.timings_ms[k] for d in decisions])) for k in keys}

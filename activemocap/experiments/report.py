@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bridge.experiments.teleport import ExperimentResult
+from activemocap.experiments.teleport import ExperimentResult
 
 POLICY_LABELS = {
     "oracle": "Oracle",

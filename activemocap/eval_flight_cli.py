@@ -59,7 +59,7 @@ def handler(args) -> int:
 
     import config
     from core.arguments import CliError, check_output_dir
-    from sim_bridge.experiments import flight
+    from activemocap.experiments import flight
 
     motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]

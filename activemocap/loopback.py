@@ -211,7 +211,7 @@ def _child(spec: SimSpec) -> None:
 
 
 class SimProcess:
-    """The loopback's child process (``python -m service.daemon.loopback SPEC_JSON``) and its control pipe.
+    """The loopback's child process (``python -m activemocap.loopback SPEC_JSON``) and its control pipe.
 
     ``with SimProcess(spec) as sim: ...`` starts it (waiting for "ready") and stops it.
     """
@@ -234,7 +234,7 @@ class SimProcess:
 
     def start(self) -> "SimProcess":
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        self._proc = subprocess.Popen([sys.executable, "-m", "service.daemon.loopback", json.dumps(asdict(self.spec))],
+        self._proc = subprocess.Popen([sys.executable, "-m", "activemocap.loopback", json.dumps(asdict(self.spec))],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         threading.Thread(target=self._read, daemon=True, name="sim-replies").start()
         try:

@@ -15,7 +15,7 @@ import numpy as np
 
 
 def _atomic_savefig(fig, path: Path) -> None:
-    from sim_bridge.experiments.report import atomic_write_bytes
+    from activemocap.experiments.report import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -2,9 +2,9 @@
 
 Each episode flies the daemon's own loop in lockstep: :func:`service.daemon.runner.build_daemon`
 with ``lockstep=True`` (the real :class:`~service.daemon.app.Daemon`, its inline planner and its
-own policy from ``daemon.policy``) on the discrete-event clock :class:`service.daemon.lockstep.EventClock`
+own policy from ``daemon.policy``) on the discrete-event clock :class:`activemocap.lockstep.EventClock`
 over :class:`sim_bridge.lockstep.LockstepSim`, commanding the in-process PX4 emulator through
-:class:`service.daemon.inprocess.InProcessVehicle`. The mission is the real one: arm, take off,
+:class:`activemocap.inprocess.InProcessVehicle`. The mission is the real one: arm, take off,
 fly to the start viewpoint, calibrate (or load the calibration), capture
 ``frames`` frames with the policy under test, hold. Nothing of the daemon is re-implemented here;
 this module only builds the world, feeds its frames to the daemon's in-memory input, watches the
@@ -295,9 +295,9 @@ def run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentS
 async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExperimentSettings, user_cfg,
                        record_dir: str | Path | None = None) -> EpisodeResult:
     from core.camera import Intrinsics
-    from service.daemon.inprocess import InProcessVehicle
+    from activemocap.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs
-    from service.daemon.lockstep import EventClock, record_capture
+    from activemocap.lockstep import EventClock, record_capture
     from service.daemon.runner import build_daemon
     from service.daemon.settings import DaemonSettings
     from core.messages import Keys, ObservationMsg
@@ -605,7 +605,7 @@ def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: d
     atomic_write_text(paths["results"], json.dumps(doc, indent=1) + "\n")
     atomic_write_text(paths["tables"], tables_markdown(results, settings))
     if plots and results:
-        from sim_bridge.experiments.flight_plots import plot_trajectories
+        from activemocap.experiments.flight_plots import plot_trajectories
 
         for i, p in enumerate(plot_trajectories(results, out)):
             paths[f"plot{i}"] = p

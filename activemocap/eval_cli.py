@@ -2,7 +2,7 @@
 
 Other modules add their own experiment to the same group from their ``register(subparsers)``::
 
-    from service.eval_cli import add_eval_command
+    from activemocap.eval_cli import add_eval_command
     parser = add_eval_command(subparsers, "flight", help="...")
     parser.add_argument(...)
     parser.set_defaults(func=handler)
@@ -74,8 +74,8 @@ def _teleport(args) -> int:
     import config as config_mod
     from core.arguments import CliError, check_output_dir
     from service.planning.policy import POLICY_NAMES
-    from sim_bridge.experiments.report import write_outputs
-    from sim_bridge.experiments.teleport import ExperimentResult, run_episode
+    from activemocap.experiments.report import write_outputs
+    from activemocap.experiments.teleport import ExperimentResult, run_episode
 
     try:
         cfg = config_mod.load(args.config)
@@ -125,7 +125,7 @@ def _teleport(args) -> int:
         "reconstruction_weights": settings.reconstruction_weights.__dict__,
     }
     written = write_outputs(result, Path(args.out), described)
-    from sim_bridge.experiments.report import markdown_table
+    from activemocap.experiments.report import markdown_table
 
     print(markdown_table(result))
     for path in written:
@@ -143,7 +143,7 @@ def teleport_settings(cfg):
     from service.fusion.ground import GroundSettings
     from service.fusion.solver import SolverOptions
     from service.planning.planner import PlannerSettings
-    from sim_bridge.experiments.teleport import TeleportSettings
+    from activemocap.experiments.teleport import TeleportSettings
     from sim_bridge.observe import ObservationNoise
 
     tp = cfg.section("teleport")

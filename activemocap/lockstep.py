@@ -101,7 +101,7 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     from sim_bridge.world import World, load_clip
 
     from core.camera import Intrinsics
-    from service.daemon.inprocess import InProcessVehicle
+    from activemocap.inprocess import InProcessVehicle
     from service.daemon.io import MemoryInputs, MemoryOutputs
     from service.daemon.runner import build_daemon
     from core.messages import Keys, ObservationMsg

@@ -1,0 +1,207 @@
+"""``activemocap demo``: the loopback, a whole active capture in one command.
+
+The vehicle emulator and the simulation bridge run in a child process on loopback ports
+(:class:`~activemocap.loopback.SimProcess`); the real daemon (:func:`service.daemon.runner.run_async`)
+flies against them in this process over real MAVSDK and real Zenoh; the fused poses are scored against
+the bridge's ground truth.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import tempfile
+
+import numpy as np
+
+from config import Config
+from service.daemon.runner import envelope_violations, mean_joint_error, run_async
+from service.daemon.settings import DaemonSettings
+
+
+def register(subparsers) -> None:
+    demo = subparsers.add_parser(
+        "demo", help="fly a 120-frame active capture in the SITL loopback (emulator + bridge + daemon)",
+        description="Start the vehicle emulator and the simulation bridge on loopback ports, run the daemon "
+                    "against them (real MAVSDK, real Zenoh), capture frames of the default procedural motion "
+                    "actively, land, and print the mean per-joint error against the bridge's ground truth, "
+                    "the frames captured and the mission outcome.")
+    demo.add_argument("--config", metavar="FILE", help="TOML config file over the built-in defaults")
+    demo.add_argument("--motion", default=None, help="procedural motion or .amc/.bvh file (default sim.motion)")
+    demo.add_argument("--frames", type=int, default=None, help="frames to capture (default mission.capture_frames)")
+    demo.add_argument("--calibration-s", type=float, default=None, help="calibration orbit, seconds (default mission.calibration_duration_s)")
+    demo.add_argument("--seed", type=int, default=None, help="seed of the motion and the noise (default sim.seed)")
+    demo.add_argument("--json", metavar="FILE", help="also write the result as JSON ('-' for stdout)")
+    demo.add_argument("--record", metavar="FILE.mcap",
+                      help="also record the flight (every Zenoh key, rendered frames) as MCAP for Foxglove or `activemocap view`")
+    demo.set_defaults(func=_demo)
+
+
+def _demo(args) -> int:
+    from core.arguments import CliError, check_output_file, check_seed
+
+    check_seed("--seed", args.seed)
+    check_output_file("--json", args.json)
+    if args.frames is not None and args.frames < 1:
+        raise CliError(f"--frames {args.frames}: must be >= 1")
+    if args.calibration_s is not None and not args.calibration_s >= 0:
+        raise CliError(f"--calibration-s {args.calibration_s}: must be >= 0")
+    if args.motion is not None:
+        from sim_bridge.world import load_clip
+
+        try:
+            load_clip(args.motion, rate_hz=5.0, still_s=0.0, num_frames=2)
+        except ValueError as exc:
+            raise CliError(f"--motion {args.motion}: {exc}") from None
+    try:
+        out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
+                       seed=args.seed, record_path=args.record)
+    except (ValueError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"mission outcome: {out['outcome']}")
+    print(f"frames captured: {out['frames_captured']}")
+    err = out["mean_joint_error_m"]
+    now = out["mean_joint_error_current_frame_m"]
+    print(f"mean per-joint error: {'n/a' if err is None else f'{err:.3f} m'} at the window's middle frame, "
+          f"{'n/a' if now is None else f'{now:.3f} m'} at the newest frame, over {out['frames_evaluated']} frames")
+    print(f"setpoints: {out['setpoints_sent']} sent, largest gap {out['max_setpoint_gap_s'] * 1e3:.0f} ms, "
+          f"{out['setpoints_outside_envelope']} outside the envelope")
+    if args.json:
+        text = json.dumps(out, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            from flightmodel.params import atomic_write_text
+
+            atomic_write_text(args.json, text + "\n")
+            print(f"wrote {args.json}")
+    if out.get("recording"):
+        print(f"wrote {out['recording']}")
+    return 0 if out["outcome"] == "completed" else 1
+
+
+def _free_port(kind: int) -> int:
+    import socket
+
+    while True:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in (14540, 14550, 7447):
+            return port
+
+
+def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None,
+                mavlink_port: int, zenoh_port: int, flight_log_dir: str) -> tuple[Config, DaemonSettings]:
+    """The demo's config: the user's file (if any) with the loopback's ports and the demo's choices over it."""
+    import config
+
+    overrides = {
+        "vehicle.connection_url": f"udpin://127.0.0.1:{mavlink_port}",
+        "zenoh.connect": [f"tcp/127.0.0.1:{zenoh_port}"],
+        "zenoh.mode": "peer",
+        "daemon.flight_log_dir": flight_log_dir,
+    }
+    if frames is not None:
+        overrides["mission.capture_frames"] = int(frames)
+    if calibration_s is not None:
+        overrides["mission.calibration_duration_s"] = float(calibration_s)
+    if motion is not None:
+        overrides["sim.motion"] = motion
+    if seed is not None:
+        overrides["sim.seed"] = int(seed)
+    cfg = config.load(config_path, overrides=overrides)
+    return cfg, DaemonSettings.from_config(cfg)
+
+
+def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
+             record_path=None) -> dict:
+    """The loopback demo; returns the result as a JSON-ready dict.
+
+    ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
+    then renders frames too), as ``activemocap record`` would.
+    """
+    from activemocap.loopback import SimProcess, SimSpec
+
+    from sim_bridge.world import load_clip
+
+    mav_port, z_port = _free_port(2), _free_port(1)
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="")
+    # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
+    load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
+              seed=int(cfg.get_key("sim.seed")))
+    log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
+    still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
+    spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
+                   still=cfg.get_key("sim.still"),
+                   seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
+                   gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
+                   render=record_path is not None)
+    holder = {}
+    with SimProcess(spec) as sim:
+        recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
+        try:
+            result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
+                                           on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
+        finally:
+            recorded = _stop_recording(recording)
+        truth = sim.ground_truth()
+    daemon = holder["d"]
+    err, n = mean_joint_error(result.decisions, truth)
+    err_now, _ = mean_joint_error(result.decisions, truth, frame="current")
+    gaps = daemon.streamer.gaps_s()
+    return {
+        "outcome": result.outcome,
+        "frames_captured": result.frames_captured,
+        "frames_evaluated": n,
+        "mean_joint_error_m": err,
+        "mean_joint_error_current_frame_m": err_now,
+        "setpoints_sent": len(daemon.streamer.sent),
+        "max_setpoint_gap_s": float(gaps.max()) if gaps.size else 0.0,
+        "setpoints_outside_envelope": envelope_violations(daemon),
+        "planner_ms_median": _median_ms(result.decisions),
+        "transitions": [{"time_s": t.time_s, "from": t.source.value, "to": t.target.value, "reason": t.reason}
+                        for t in result.transitions],
+        "counters": result.counters,
+        "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
+        "motion": spec.motion,
+        "seed": spec.seed,
+        "recording": recorded,
+    }
+
+
+def _start_recording(path, zenoh_port: int, settings: DaemonSettings):
+    """A Zenoh session on the loopback router and a recorder of ``{prefix}/**`` into ``path``."""
+    from core.messages import Keys
+    from service.recording.process import ProcessRecorder
+    from service.recording.zenoh_recorder import ZenohRecorder
+    from core.zenoh_io import open_session
+
+    # A client: the router forwards the daemon's samples to it (a second peer behind the router would not get them).
+    session = open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"], mode="client")
+    keys = Keys(settings.zenoh.key_prefix)
+    return session, ZenohRecorder(session, keys, ProcessRecorder(path, keys.prefix))  # frames decode off the daemon's process
+
+
+def _stop_recording(recording) -> str | None:
+    if recording is None:
+        return None
+    from core.zenoh_io import close_quietly
+
+    session, recorder = recording
+    try:
+        path = recorder.close()
+    finally:
+        close_quietly(session)
+    return None if path is None else str(path)
+
+
+def _median_ms(decisions) -> dict[str, float]:
+    """Median milliseconds per pipeline stage over the decisions."""
+    if not decisions:
+        return {}
+    keys = decisions[0].timings_ms.keys()
+    return {k: float(np.median([d.timings_ms[k] for d in decisions])) for k in keys}
