@@ -1,10 +1,11 @@
-"""Shared test fixtures: paths to ../shared, free loopback ports, and a guard on global state."""
+"""The suite's fixtures and hooks: ../shared, free loopback ports, and a guard on global state.
+
+The helpers the tests import live in :mod:`tests.support`."""
 
 from __future__ import annotations
 
 import importlib
 import os
-import socket
 import threading
 from pathlib import Path
 
@@ -23,11 +24,7 @@ from service.threads import limit_numeric_threads  # noqa: E402
 
 limit_numeric_threads(1)  # as every entry point does (service/threads.py); also before the snapshots
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DIR = (REPO_ROOT / ".." / "shared").resolve()
-SHARED_DATA = SHARED_DIR / "data"
-CMU_DIR = SHARED_DATA / "cmu"
-PX4_SIH_DIR = SHARED_DATA / "px4_sih"
+from tests.support.env import SHARED_DATA, free_tcp_port, free_udp_port  # noqa: E402
 
 
 def pytest_collection_modifyitems(config, items):
@@ -55,23 +52,6 @@ def cmu_dir(shared_data_dir) -> Path:
 @pytest.fixture(scope="session")
 def px4_sih_dir(shared_data_dir) -> Path:
     return shared_data_dir / "px4_sih"
-
-
-def free_udp_port() -> int:
-    """A currently free UDP port on 127.0.0.1 (never PX4's default offboard port)."""
-    while True:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port not in (14540, 14550):
-            return port
-
-
-def free_tcp_port() -> int:
-    """A currently free TCP port on 127.0.0.1."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -101,7 +101,7 @@ def layer_violations(paths, root: Path = REPO_ROOT) -> list[str]:
 
 
 def test_every_package_is_in_a_layer():
-    on_disk = {p.name for p in REPO_ROOT.iterdir() if (p / "__init__.py").is_file()}
+    on_disk = {p.name for p in REPO_ROOT.iterdir() if (p / "__init__.py").is_file()} - {"tests"}
     assert on_disk <= PACKAGES, f"packages in no layer of docs/architecture.md: {sorted(on_disk - PACKAGES)}"
 
 

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import free_tcp_port, free_udp_port
+from tests.support.env import free_tcp_port, free_udp_port
 from core.messages import GroundTruthMsg, Keys, ObservationMsg
 from core.zenoh_io import BlockingSubscription, close_quietly, open_session
 

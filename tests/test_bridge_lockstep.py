@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest_bridge import small_world
+from tests.support.bridge import small_world
 from core.camera import project
 from sim_bridge.lockstep import HoverVehicle, LockstepClock, LockstepSim, RealClock, lockstep_from_config, lockstep_vehicle
 from sim_bridge.world import WorldError

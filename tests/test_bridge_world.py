@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest_bridge import small_world
+from tests.support.bridge import small_world
 from core.camera import project, world_to_camera
 from core.skeleton import PELVIS
 from sim_bridge.bridge import MAX_EXTRAPOLATION_S, extrapolate

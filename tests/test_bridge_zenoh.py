@@ -7,7 +7,7 @@ import asyncio
 import numpy as np
 import pytest
 
-from conftest_bridge import small_world
+from tests.support.bridge import small_world
 from core.camera import project
 from core.messages import FrameMsg, GroundTruthMsg, HealthMsg, Keys, ObservationMsg
 from core.zenoh_io import close_quietly, open_session, subscribe_messages

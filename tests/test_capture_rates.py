@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from flightmodel.params import FlightModelParams
 from service.daemon.capture import CapturePipeline, Kinematics, PipelineSettings, observed_window
 from service.fusion.fuser import FuserSettings

@@ -124,7 +124,7 @@ def test_a_flight_log_cut_off_mid_row_keeps_its_complete_rows(tmp_path, caplog):
 
 
 def test_flightmodel_fit_cli_accepts_a_cut_off_log_and_says_so(tmp_path, caplog):
-    from tests.conftest_flightmodel import write_synthetic_log
+    from tests.support.flightmodel import write_synthetic_log
 
     path = write_synthetic_log(tmp_path / "flight.csv", n_steps=120)
     text = path.read_text()

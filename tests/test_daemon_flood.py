@@ -28,7 +28,7 @@ from service.daemon.settings import DaemonSettings
 from core.messages import Keys
 from core.skeleton import AVERAGE_BONE_LENGTHS_M
 from core.zenoh_io import Publisher, close_quietly, open_session
-from tests.conftest import free_tcp_port
+from tests.support.env import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

@@ -16,7 +16,7 @@ import pytest
 
 from service.daemon.app import OFFBOARD_CONFIRM_S
 from service.daemon.mission import State
-from tests.conftest_daemon import LoopLag, fly, loopback, wait_until  # noqa: F401  (fixture)
+from tests.support.daemon import LoopLag, fly, loopback, wait_until  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

@@ -21,7 +21,7 @@ from core.camera import look_at
 from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
-from tests.conftest_daemon import fly, free_ports
+from tests.support.daemon import fly, free_ports
 from core.skeleton import PELVIS
 from tests.test_e2e_loopback import ERROR_BOUND_M
 

@@ -13,7 +13,7 @@ import pytest
 
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
-from tests.conftest_daemon import LoopLag, fly, loopback  # noqa: F401  (fixture)
+from tests.support.daemon import LoopLag, fly, loopback  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

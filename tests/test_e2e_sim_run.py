@@ -18,7 +18,7 @@ import pytest
 
 import config
 from core.skeleton import AVERAGE_BONE_LENGTHS_M
-from tests.conftest import free_tcp_port, free_udp_port
+from tests.support.env import free_tcp_port, free_udp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

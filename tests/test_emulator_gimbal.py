@@ -7,7 +7,7 @@ import math
 import time
 
 import pytest
-from conftest import free_udp_port
+from tests.support.env import free_udp_port
 
 from service.daemon.vehicle import MavsdkVehicle
 from sim_bridge.emulator.gimbal import GimbalLimits, GimbalModel

@@ -14,7 +14,7 @@ import threading
 import time
 
 import pytest
-from conftest import free_udp_port
+from tests.support.env import free_udp_port
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import PX4_SIH_DIR
-from conftest_flightmodel import TRUE_PARAMS, synthetic_rows, write_synthetic_log
+from tests.support.env import PX4_SIH_DIR
+from tests.support.flightmodel import TRUE_PARAMS, synthetic_rows, write_synthetic_log
 from flightmodel.logs import COLUMNS, FlightLogError, FlightLogWriter, read_log
 
 HEADER = ",".join(COLUMNS)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_flightmodel import TRUE_PARAMS, write_synthetic_log
+from tests.support.flightmodel import TRUE_PARAMS, write_synthetic_log
 from flightmodel.fit import evaluate, fit_joint, fit_two_stage, make_horizons, mean_squared_error
 from flightmodel.logs import read_log
 from flightmodel.model import constant_velocity, predict, rollout

@@ -8,8 +8,8 @@ import tomllib
 import pytest
 
 from activemocap.cli import main
-from conftest import PX4_SIH_DIR
-from conftest_flightmodel import write_synthetic_log
+from tests.support.env import PX4_SIH_DIR
+from tests.support.flightmodel import write_synthetic_log
 from flightmodel.fit import evaluate, fit_logs, train_test_horizons
 from flightmodel.logs import read_log
 from flightmodel.params import load_params

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import config
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from service.fusion.fuser import FuserSettings, PoseFuser
 from service.fusion.initialise import lift_pose
 from service.fusion.solver import SolverOptions

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest_fusion import fd_jacobian, orbit_scene
+from tests.support.fusion import fd_jacobian, orbit_scene
 from service.fusion.energy import (
     ANKLES,
     EnergyWeights,

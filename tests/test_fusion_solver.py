@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from service.fusion.energy import EnergyWeights, WindowEnergy, energy
 from service.fusion.solver import solve_map, solve_skeleton_system
 from service.fusion.window import window_from_observations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from service.fusion.window import prepare_frame, window_from_frames, window_from_observations
 from core.observation import InputError
 from service.planning.planner import last_frames

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import CMU_DIR
-from conftest_motion import ASF_UNIT_M, BVH_CHANNELS, bvh_row, bvh_text, write_asf_amc
+from tests.support.env import CMU_DIR
+from tests.support.motion import ASF_UNIT_M, BVH_CHANNELS, bvh_row, bvh_text, write_asf_amc
 from core.skeleton import (
     HEAD, L_ANKLE, L_HIP, L_KNEE, L_SHOULDER, NECK, PELVIS, R_ANKLE, R_HIP, R_KNEE, bone_lengths,
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from core.camera import CameraPose, Intrinsics, camera_looking_at, project, world_to_camera
 from core.observation import InputError
 from sim_bridge.observe import ObservationNoise, orbit_cameras, simulate_observation, simulate_observations

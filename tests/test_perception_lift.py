@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_perception import encode
+from tests.support.perception import encode
 from perception.backend import BackendError, PoseEstimate
 from perception.joint_maps import BLAZEPOSE_33
 from perception.lift import lift_from_mediapipe_world, normalise_keypoints, observation_lift
@@ -57,7 +57,7 @@ class _FixedBackend:
 def test_onnx_lifter_back_projects_through_the_detector(tmp_path):
     pytest.importorskip("onnxruntime", reason="the onnx extra (onnxruntime) is not installed")
     pytest.importorskip("torch", reason="the test model is exported from torch, which is not installed here")
-    from conftest_perception import export_ray_lifter
+    from tests.support.perception import export_ray_lifter
     from perception.detector import Detector
     from perception.lift import OnnxLifter
     from core.messages import FrameMsg

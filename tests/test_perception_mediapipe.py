@@ -171,7 +171,7 @@ def test_node_over_zenoh_loopback_with_mediapipe(tcp_port, astronaut_bgr):
 
     import cv2
 
-    from conftest_perception import Collector
+    from tests.support.perception import Collector
     from perception.node import DetectorNode, ZenohFrameSource
     from core.messages import FrameMsg, Keys, ObservationMsg
     from core.zenoh_io import Publisher, open_session

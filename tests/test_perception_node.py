@@ -2,7 +2,7 @@
 
 Each test opens a hub session (a router listening on a free loopback port, multicast scouting
 off), runs the node in its own session connected to the hub, and talks to it through the hub.
-The backend is the ONNX backend with the marker model exported from torch (conftest_perception).
+The backend is the ONNX backend with the marker model exported from torch (tests/support/perception.py).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("onnxruntime", reason="the onnx extra (onnxruntime) is not installed")
 pytest.importorskip("torch", reason="the test model is exported from torch, which is not installed here")
 
-from conftest_perception import (  # noqa: E402
+from tests.support.perception import (  # noqa: E402
     Collector,
     encode,
     expected_marker_joints,

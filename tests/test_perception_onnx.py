@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest_perception import encode, expected_marker_joints, export_marker_model, marker_image, sigmoid
+from tests.support.perception import encode, expected_marker_joints, export_marker_model, marker_image, sigmoid
 from perception.backend import BackendError, PoseEstimate, create_backend
 from perception.detector import Detector
 from perception.joint_maps import COCO_17, HALPE_26

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros2 extra (rosbags) is not installed")
 
-from conftest_perception import encode, marker_image  # noqa: E402
+from tests.support.perception import encode, marker_image  # noqa: E402
 from perception.ros2 import (  # noqa: E402
     CompressedImage,
     RosMessageError,

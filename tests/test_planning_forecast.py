@@ -8,7 +8,7 @@ import pytest
 from core.observation import InputError
 from service.planning.forecast import forecast_poses
 from core.skeleton import bone_lengths
-from tests.conftest_planning import _T_POSE
+from tests.support.planning import _T_POSE
 
 
 def test_rigid_translation_continues_exactly():

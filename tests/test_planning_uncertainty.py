@@ -17,7 +17,7 @@ from service.planning.uncertainty import (
     scores_from_hessians,
     visible_candidates,
 )
-from tests.conftest_planning import random_state
+from tests.support.planning import random_state
 
 
 def _rel(a, b) -> float:

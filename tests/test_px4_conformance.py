@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from sim_bridge.px4_sitl import MavlinkClient
-from tests.conftest import free_udp_port
-from tests.conftest_px4 import px4_factory  # noqa: F401  (fixture)
+from tests.support.env import free_udp_port
+from tests.support.px4 import px4_factory  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

@@ -24,9 +24,9 @@ from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from core.skeleton import bone_lengths
-from tests.conftest import free_tcp_port, free_udp_port
-from tests.conftest_daemon import fly, wait_until
-from tests.conftest_px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)
+from tests.support.env import free_tcp_port, free_udp_port
+from tests.support.daemon import fly, wait_until
+from tests.support.px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)
 from tests.test_e2e_loopback import ERROR_BOUND_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.px4,
@@ -79,7 +79,7 @@ def _gap_report(daemon, result) -> str:
 
 def _emulator_reference(tmp_path, overrides: dict) -> float:
     """The same mission on the emulator, same motion and seed, in lockstep (deterministic): its fused error, m."""
-    from tests.conftest_daemon import loopback_settings
+    from tests.support.daemon import loopback_settings
 
     cfg, settings = loopback_settings(tmp_path, **overrides)
     episode = make_episode(cfg, settings, motion=MOTION, still_s=STILL_S, seed=SEED, flight_log_path=tmp_path / "emu.csv")

@@ -139,7 +139,7 @@ def bridge_to_command(tcp_port: int, keys: Keys, frames: int, argv: list[str]):
     import sys
     import time
 
-    from conftest_bridge import small_world
+    from tests.support.bridge import small_world
     from core.zenoh_io import close_quietly, open_session
     from sim_bridge.bridge import Bridge
     from sim_bridge.lockstep import HoverVehicle

@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from sim_bridge.px4_sitl import Px4Sitl, Px4SitlError, start_px4
-from tests.conftest import SHARED_DIR, free_udp_port
+from tests.support.env import SHARED_DIR, free_udp_port
 
 PX4_SITL_DIR = SHARED_DIR / "px4_sitl"
 PX4_SIH = PX4_SITL_DIR / "px4-sih"

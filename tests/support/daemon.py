@@ -16,7 +16,7 @@ from service.daemon.settings import DaemonSettings
 
 
 def free_ports() -> tuple[int, int]:
-    from tests.conftest import free_tcp_port, free_udp_port
+    from tests.support.env import free_tcp_port, free_udp_port
 
     return free_udp_port(), free_tcp_port()
 

@@ -1,4 +1,4 @@
-"""Random but realistic planning states for the planning tests (imported, not a conftest)."""
+"""Random but realistic planning states for the planning tests."""
 
 from __future__ import annotations
 
