@@ -283,7 +283,7 @@ def test_view_watches_a_live_drone_over_zenoh(tmp_path, tcp_port):
 
 def test_generated_schemas_accept_every_message_and_reject_what_the_decoder_rejects():
     """The JSON schema of each message class, generated from its fields, agrees with its decoder on samples."""
-    from test_messages_roundtrip import _all_messages
+    from tests.test_messages_roundtrip import _all_messages
 
     from core.messages import FrameMsg
 
