@@ -329,9 +329,9 @@ def test_refit_is_adopted_only_when_it_predicts_the_held_out_steps_better(caplog
         d = Daemon(settings, _Vehicle(clock), clock, MemoryInputs(), MemoryOutputs(), planner=Planner(),
                    flight_params=FlightModelParams())
         d.capture_ready = True
-        d._step_buffer = StepBuffer(capacity=30)
+        d.flight_log.steps = StepBuffer(capacity=30)
         for k in range(25):
-            d._step_buffer.append(0.2 * k, [0.1 * k, 0, -2], [0.5, 0, 0], 0.0, [1.0, 0, 0], 0.0)
+            d.flight_log.steps.append(0.2 * k, [0.1 * k, 0, -2], [0.5, 0, 0], 0.0, [1.0, 0, 0], 0.0)
         await _run_until(d._refit(), lambda: Planner.calls >= 3)
         return d
 

@@ -111,7 +111,7 @@ def test_a_gimbal_makes_the_planner_score_candidates_with_their_aimed_pitch(tmp_
     daemon = Daemon(settings, Vehicle(), RealClock(), MemoryInputs(), MemoryOutputs(), planner=Planner(),
                     flight_params=FlightModelParams(), flight_log_path=tmp_path / "flight.csv")
     asyncio.run(daemon._connect())
-    daemon._log_writer.close()
+    daemon.flight_log.close()
     assert Planner.aimed
 
     planner = ProcessPlanner(None, None, PipelineSettings(fixed_pitch_rad=-0.1), warm_up=False)

@@ -1,21 +1,22 @@
 """The daemon: the asyncio wiring of the mission, the setpoint stream, the observation loop and the failsafes.
 
-Tasks (all on one event loop; the numerical work runs in one worker thread so the loop stays
+Tasks (all on one event loop; the numerical work runs in a worker backend so the loop stays
 responsive):
 
 * ``setpoints``: :class:`~service.daemon.setpoints.SetpointStreamer`, 20 Hz velocity + yaw
   through the safety envelope while the mission is in an offboard state.
-* ``observations``: each observation -> camera pose from the vehicle's telemetry at the frame's
-  timestamp -> "subject seen" -> the newest one to ``planner``.
-* ``planner``: calibration frames, or the capture pipeline
-  (:class:`~service.daemon.capture.CapturePipeline`, run by a :mod:`service.daemon.worker`
+* ``observations``: :class:`~service.daemon.intake.ObservationIntake`: each observation -> camera
+  pose from the vehicle's telemetry at the frame's timestamp -> "subject seen" -> the newest one to ``planner``.
+* ``planner``: :class:`~service.daemon.handoff.PlannerHandoff`: calibration frames, or the capture
+  pipeline (:class:`~service.daemon.capture.CapturePipeline`, run by a :mod:`service.daemon.worker`
   backend) -> a command for the streamer; publishes the fused pose and the plan.
 * ``supervisor``: 20 Hz; the failsafe verdict (:mod:`service.daemon.failsafe`) -> mission
-  transitions; publishes vehicle / mission / health; writes the flight log.
+  transitions; publishes vehicle / mission / health; a row of the flight log
+  (:class:`~service.daemon.flightlog.FlightLog`) per telemetry sample.
 * ``sequence``: the mission's normal path (connect ... capture, finish), one awaited step after
   another; the supervisor cancels it when a failsafe takes over.
-* ``refit``: the online flight-model refit, adopting parameters only when they predict the
-  held-out latest steps better.
+* ``refit``: :class:`~service.daemon.refit.OnlineRefit`, the online flight-model refit, adopting
+  parameters only when they predict the held-out latest steps better.
 
 Everything that touches time goes through a :class:`~service.daemon.clock.Clock`, the vehicle
 through :class:`~service.daemon.vehicle.VehicleLink` and the numerics through a worker backend,
@@ -29,19 +30,20 @@ import asyncio
 import gc
 import logging
 import math
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from core.camera import camera_pose_from_drone
-from service.daemon.capture import Decision, Kinematics
 from service.daemon.clock import Clock, sleep
 from service.daemon.envelope import SafetyEnvelope, Setpoint
 from service.daemon.failsafe import FailsafeMonitor, Inputs, Verdict
+from service.daemon.flightlog import FlightLog
+from service.daemon.handoff import PlannerHandoff
+from service.daemon.intake import ObservationIntake
 from service.daemon.mission import IllegalTransition, Mission, State
+from service.daemon.refit import OnlineRefit
 from service.daemon.settings import DaemonSettings
 from service.daemon.setpoints import Command, SetpointStreamer
 from service.daemon.vehicle import VehicleError
@@ -96,7 +98,6 @@ class Daemon:
         self.outputs = outputs
         self.planner = planner
         self.flight_params = flight_params
-        self.flight_log_path = None if flight_log_path is None else Path(flight_log_path)
         self.keep_decisions = keep_decisions
 
         self.envelope = SafetyEnvelope(settings.safety)
@@ -106,48 +107,53 @@ class Daemon:
                                          settings.loop.plan_hover_s, self.subject_estimate)
         self.counters: Counter[str] = Counter()
         self._warned: set[str] = set()
-        self._subject_m: np.ndarray | None = None
-        self.last_seen_s: float | None = None
-        self.last_plan_s: float | None = None
-        self.planner_failed = False
-        self.frames_captured = 0
-        self.calibration_observations: list = []
+        # The units of the flight, each with its own state (docs/daemon.md "The units of Daemon").
+        self.flight_log = FlightLog(settings.loop, flight_log_path, self._warn_once)
+        self.intake = ObservationIntake(settings, vehicle, clock, self.counters, self._warn_once)
+        self.handoff = PlannerHandoff(self.mission, planner, vehicle, clock, self.streamer,
+                                      params=lambda: self.flight_params,
+                                      publish=lambda key, msg: self.outputs.publish(key, msg),
+                                      intake=self.intake, flight_log=self.flight_log, counters=self.counters,
+                                      warn=self._warn_once, keep_decisions=keep_decisions)
+        self.refitter = OnlineRefit(settings.loop, planner, self._warn_once)
         self.takeoff_home_m: np.ndarray | None = None
         """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
         self.bone_lengths_m: np.ndarray | None = None
-        self.capture_ready = False
-        self.decisions: list[Decision] = []
-        self.frame_received_s: dict[int, float] = {}
-        self.command_frames: dict[int, int] = {}
-        self.frame_planner_s: dict[int, tuple[float, float, float]] = {}
-        """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
         self._mode_change_requested = False
         self._offboard_confirmed = False
         self._offboard_ack_s: float | None = None
         self._mode_at_offboard_ack: str | None = None
         self._took_off = False
-        self._gimbal = False
-        self._gimbal_pitch_rad = settings.gimbal_pitch_rad
-        self._prev_velocity: tuple[float, np.ndarray] | None = None
         self._stop = asyncio.Event()
         self._stop_reason = ""
         self._done = asyncio.Event()
         self._sequence: asyncio.Task | None = None
         self._action_task: asyncio.Task | None = None
-        self._log_writer = None
-        self._logged_command_id = -1
-        self._logged_command = None
-        self._step_buffer = None
-        self._refits_adopted = 0
         self.error = ""
         self.recorder = None
         """With ``daemon.record_mcap``: the flight's MCAP recorder (service.daemon.recording), from the flight log's opening."""
 
+    # --- what the units hold, as the callers (tests, experiments, benchmarks) read it ------
+    flight_log_path = property(lambda self: self.flight_log.path)
+    frames_captured = property(lambda self: self.handoff.frames_captured)
+    decisions = property(lambda self: self.handoff.decisions)
+    capture_ready = property(lambda self: self.handoff.capture_ready,
+                             lambda self, value: setattr(self.handoff, "capture_ready", value))
+    calibration_observations = property(lambda self: self.handoff.calibration_observations)
+    command_frames = property(lambda self: self.handoff.command_frames)
+    frame_planner_s = property(lambda self: self.handoff.frame_planner_s)
+    frame_received_s = property(lambda self: self.intake.frame_received_s)
+    planner_failed = property(lambda self: self.handoff.planner_failed)
+    last_plan_s = property(lambda self: self.handoff.last_plan_s,
+                           lambda self, value: setattr(self.handoff, "last_plan_s", value))
+    last_seen_s = property(lambda self: self.intake.last_seen_s,
+                           lambda self, value: setattr(self.intake, "last_seen_s", value))
+
     # --- small helpers -------------------------------------------------------------------
     def subject_estimate(self) -> np.ndarray | None:
         """The pelvis estimate (3,) NED m: fused when available, else the configured prior."""
-        if self._subject_m is not None:
-            return self._subject_m
+        if self.handoff.subject_m is not None:
+            return self.handoff.subject_m
         state = self.vehicle.state()
         if state is None:
             return None
@@ -185,7 +191,7 @@ class Daemon:
             await self._connect()
             tasks = [
                 asyncio.create_task(self.streamer.run(), name="setpoints"),
-                asyncio.create_task(self._observations(), name="observations"),
+                asyncio.create_task(self.intake.run(self.inputs, self.handoff.handle), name="observations"),
                 asyncio.create_task(self._supervisor(), name="supervisor"),
             ]
             if self.s.loop.online_refit:
@@ -214,8 +220,7 @@ class Daemon:
                     except (asyncio.CancelledError, Exception) as exc:  # noqa: BLE001
                         if not isinstance(exc, asyncio.CancelledError):
                             log.error("task %s ended with %s", task.get_name(), exc)
-            if self._log_writer is not None:
-                self._log_writer.close()
+            self.flight_log.close()
             if self.recorder is not None:
                 path = self.recorder.close()
                 if path is not None:
@@ -244,11 +249,11 @@ class Daemon:
                                f"(daemon.setpoint_rate_hz, daemon.offboard_loss_fraction)")
         if self.s.vehicle.gimbal == "auto":
             try:
-                self._gimbal = await self.vehicle.has_gimbal()
+                self.handoff.gimbal = await self.vehicle.has_gimbal()
             except Exception:  # noqa: BLE001
-                self._gimbal = False
-        log.info("camera: %s", "gimbal aimed at the pelvis" if self._gimbal else f"fixed pitch {self.s.gimbal_pitch_rad:.3f} rad")
-        if self._gimbal and hasattr(self.planner, "aim_pitch_at_subject"):
+                self.handoff.gimbal = False
+        log.info("camera: %s", "gimbal aimed at the pelvis" if self.handoff.gimbal else f"fixed pitch {self.s.gimbal_pitch_rad:.3f} rad")
+        if self.handoff.gimbal and hasattr(self.planner, "aim_pitch_at_subject"):
             self.planner.aim_pitch_at_subject()  # the candidates' cameras get the pitch the gimbal will have
         if self.s.loop.detector == "none":
             log.info("no detector configured: raw frames are recorded and counted, not detected; "
@@ -276,21 +281,7 @@ class Daemon:
         return loss_s
 
     def _open_flight_log(self) -> None:
-        from flightmodel.logs import FlightLogWriter
-        from flightmodel.online import StepBuffer
-
-        self._step_buffer = StepBuffer(capacity=self.s.loop.refit_window_steps + 5, dt_s=1.0 / self.s.loop.frame_rate_hz)
-        path = self.flight_log_path
-        if path is None:
-            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-            path = Path(self.s.loop.flight_log_dir) / f"flight_{stamp}.csv"
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._log_writer = FlightLogWriter(path)
-            self.flight_log_path = path
-            log.info("flight log: %s", path)
-        except (OSError, FileExistsError) as exc:
-            log.warning("cannot write the flight log %s: %s", path, exc)
+        path = self.flight_log.open()
         if self.s.loop.record_mcap and self.recorder is None:
             self._open_recorder(path)
 
@@ -510,8 +501,7 @@ class Daemon:
         return AVERAGE_BONE_LENGTHS_M.copy()
 
     async def _build_pipeline(self) -> None:
-        await self.planner.start_capture(self.bone_lengths_m)
-        self.capture_ready = True
+        await self.handoff.start_capture(self.bone_lengths_m)
 
     async def _wait_capture_done(self) -> None:
         target = self.s.mission.capture_frames
@@ -575,168 +565,6 @@ class Daemon:
         if not self.mission.finished:
             self._to(State.DONE, f"{reason}: {'landed' if self.s.stop_action == 'land' and airborne else 'holding'}")
 
-    # --- observations and the capture loop -----------------------------------------------
-    async def _observations(self) -> None:
-        """Receive: pose each frame from telemetry, note that the subject was seen, hand the newest to the planner."""
-        from core.zenoh_io import NewestMailbox
-
-        self._planner_box: NewestMailbox = NewestMailbox()
-        planner = asyncio.create_task(self._planner(), name="planner")
-        try:
-            while True:
-                msg = await self.inputs.next_observation(0.25)
-                if msg is None:
-                    continue
-                try:
-                    obs = self._posed_observation(msg)
-                except Exception as exc:  # noqa: BLE001 - the loop never dies on one frame
-                    self._warn_once("observation.failed", "observation %s failed: %s", getattr(msg, "frame_id", "?"), exc)
-                    continue
-                if obs is not None:
-                    self._planner_box.put(obs)
-        finally:
-            planner.cancel()
-            try:
-                await planner
-            except (asyncio.CancelledError, Exception):  # noqa: BLE001
-                pass
-
-    async def _planner(self) -> None:
-        while True:
-            obs = await self._planner_box.get()
-            try:
-                await self._handle_observation(obs)
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:  # noqa: BLE001 - the loop never dies on one frame
-                self._warn_once("observation.failed", "observation %s failed: %s", obs.frame_id, exc)
-
-    def _posed_observation(self, msg):
-        """The observation with the camera pose from telemetry at its timestamp, or None (counted) if unusable."""
-        try:
-            camera = self._camera_for(msg.timestamp_s)
-        except LookupError:
-            camera = None
-        if camera is None:
-            self._warn_once("observation.no_pose", "frame %d at %.3f s has no vehicle pose near it", msg.frame_id, msg.timestamp_s)
-            return None
-        obs = msg.to_observation(camera)
-        if int(np.sum(obs.confidence > 0)) < self.s.mission.min_confident_joints:
-            self.counters["observation.subject_not_seen"] += 1
-            return None
-        self.last_seen_s = self.clock.now_s()
-        self.frame_received_s[obs.frame_id] = self.last_seen_s
-        if len(self.frame_received_s) > 10000:
-            self.frame_received_s.pop(next(iter(self.frame_received_s)))
-        return obs
-
-    def _camera_for(self, timestamp_s: float):
-        position, yaw, gap = self.vehicle.history.at(timestamp_s)
-        if gap > self.s.vehicle.max_pose_gap_s:
-            return None
-        return camera_pose_from_drone(position, yaw, self._gimbal_pitch_rad, self.s.camera_offset_body_m)
-
-    async def _handle_observation(self, obs) -> None:
-        state = self.mission.state
-        resume = self.mission.resume_state
-        if state is State.CALIBRATING or (state is State.HOVER and resume is State.CALIBRATING):
-            self.calibration_observations.append(obs)
-            try:
-                self._subject_m = await self.planner.calibration_fuse(obs)
-            except Exception as exc:  # noqa: BLE001
-                self._warn_once("calibration.fuse_failed", "calibration-phase fusion failed: %s", exc)
-            return
-        if not self.capture_ready or not (state is State.CAPTURING or (state is State.HOVER and resume is State.CAPTURING)):
-            return
-        kin = self._kinematics(obs.timestamp_s)
-        if kin is None:
-            return
-        handed_s = self.clock.now_s()
-        try:
-            decision = await self.planner.step(obs, kin, self.flight_params)
-        except Exception as exc:  # noqa: BLE001 - planner exception: hover and keep running
-            self.planner_failed = True
-            self._warn_once("planner.failed", "planner failed on frame %d: %s; hovering", obs.frame_id, exc)
-            self.streamer.hover_now()
-            return
-        self.planner_failed = False
-        if not decision.planned:  # a frame between two control steps: fused only, the command stands
-            self.frames_captured += 1
-            self._subject_m = np.array(decision.pelvis_m)
-            if self.keep_decisions:
-                self.decisions.append(decision)
-            self._publish_fused(decision)
-            return
-        self.last_plan_s = self.clock.now_s()
-        self.frame_planner_s[obs.frame_id] = (handed_s, self.last_plan_s, float(decision.timings_ms.get("total", 0.0)) / 1e3)
-        if len(self.frame_planner_s) > 10000:
-            self.frame_planner_s.pop(next(iter(self.frame_planner_s)))
-        self.frames_captured += 1
-        self._subject_m = np.array(decision.pelvis_m)
-        if self.keep_decisions:
-            self.decisions.append(decision)
-        if self.mission.state is State.CAPTURING:
-            self.streamer.command(Command(decision.velocity_m_s, None, self.last_plan_s, "planner"))
-            self.command_frames[self.streamer.command_id] = decision.frame_id
-            await self.streamer.tick()  # send the new command now, not at the next 50 ms tick
-            await self._aim_gimbal(decision.gimbal_pitch_rad)
-        self._record_step(decision)
-        self._publish_decision(decision)
-
-    def _kinematics(self, timestamp_s: float) -> Kinematics | None:
-        st = self.vehicle.state()
-        if st is None:
-            return None
-        prev = self._prev_velocity
-        accel = np.zeros(3)
-        if prev is not None and 0.05 < st.time_s - prev[0] < 1.0:
-            accel = (st.velocity_m_s - prev[1]) / (st.time_s - prev[0])
-        self._prev_velocity = (st.time_s, st.velocity_m_s.copy())
-        return Kinematics(st.position_m, st.velocity_m_s, accel, st.yaw_rad, st.home_m)
-
-    async def _aim_gimbal(self, pitch_rad: float) -> None:
-        if not self._gimbal:
-            return
-        try:
-            await self.vehicle.set_gimbal_pitch(pitch_rad)
-            self._gimbal_pitch_rad = pitch_rad
-        except Exception as exc:  # noqa: BLE001
-            self._warn_once("gimbal.failed", "gimbal command failed: %s", exc)
-
-    def _record_step(self, decision: Decision) -> None:
-        st = self.vehicle.state()
-        if st is None or self._step_buffer is None:
-            return
-        sp, _ = self.streamer.next_setpoint() or (None, None)
-        if sp is None:
-            return
-        try:
-            self._step_buffer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, sp.velocity_ned_m_s, sp.yaw_rad)
-        except ValueError:
-            pass
-
-    def _publish_fused(self, d: Decision) -> None:
-        from core.messages import FusedPoseMsg
-
-        try:
-            self.outputs.publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
-        except Exception as exc:  # noqa: BLE001
-            self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
-
-    def _publish_decision(self, d: Decision) -> None:
-        from core.messages import PlanMsg, WindowMsg
-
-        self._publish_fused(d)
-        try:
-            self.outputs.publish("plan", PlanMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, candidate_names=d.candidate_names,
-                                                 positions_m=d.positions_m, uncertainty=np.clip(d.uncertainty, -1e300, 1e300),
-                                                 valid=d.valid, chosen_index=d.chosen_index, policy=d.policy))
-            self.outputs.publish("window", WindowMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, times_s=d.fused.times_s,
-                                                     joints_m=d.fused.poses_m, current_index=d.fused.current_index,
-                                                     velocity_m_s=d.velocity_m_s, yaw_rad=d.yaw_rad))
-        except Exception as exc:  # noqa: BLE001
-            self._warn_once("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
-
     # --- supervisor: failsafes, outputs, flight log --------------------------------------
     async def _supervisor(self) -> None:
         period = 0.05
@@ -757,8 +585,9 @@ class Daemon:
                     self._offboard_confirmed = True
                     self._mode_change_requested = False
                     self._mode_at_offboard_ack = None
-                if self._log_writer is not None and st.time_s > last_log_t:
-                    self._write_log_row(st)
+                if self.flight_log.writer is not None and st.time_s > last_log_t:
+                    sent = self.streamer.sent[-1] if self.streamer.sent and self.streamer.enabled else None
+                    self.flight_log.write_row(st, sent, self.mission.state.value, self._offboard_confirmed)
                     last_log_t = st.time_s
                 if now >= next_health:
                     self._publish_vehicle(st)
@@ -766,25 +595,6 @@ class Daemon:
                 self._publish_health(now)
                 next_health = now + self.s.loop.health_interval_s
             await sleep(self.clock, period)
-
-    def _write_log_row(self, st) -> None:
-        """One telemetry row with the command in force: the first setpoint sent for the newest command, held
-        until the next command, so the log's command changes at the control steps (flightmodel's format)."""
-        sent = self.streamer.sent[-1] if self.streamer.sent and self.streamer.enabled else None
-        if sent is not None and sent.command_id != self._logged_command_id:
-            self._logged_command_id = sent.command_id
-            self._logged_command = (sent.setpoint.velocity_ned_m_s, sent.setpoint.yaw_rad)
-        phase = self.mission.state.value
-        if sent is not None and not self._offboard_confirmed:
-            phase = "offboard_start"
-        try:
-            if sent is None or self._logged_command is None:
-                self._log_writer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, None, None, phase)
-            else:
-                v, yaw = self._logged_command
-                self._log_writer.append(st.time_s, st.position_m, st.velocity_m_s, st.yaw_rad, v, yaw, phase)
-        except (ValueError, OSError) as exc:
-            self._warn_once("flight_log.failed", "flight log row failed: %s", exc)
 
     def _assess(self, now: float) -> None:
         state = self.mission.state
@@ -989,13 +799,14 @@ class Daemon:
         out.update(self.inputs.counters())
         out.update(self.outputs.counters())
         out["frames.captured"] = self.frames_captured
-        box = getattr(self, "_planner_box", None)
-        if box is not None:
-            out["observation.skipped_by_planner"] = box.dropped
+        if self.intake.skipped() is not None:
+            out["observation.skipped_by_planner"] = self.intake.skipped()
         out["setpoints.sent"] = len(self.streamer.sent)
         out["setpoints.send_errors"] = self.streamer.send_errors
         out["setpoints.limited"] = sum(1 for s in self.streamer.sent if s.setpoint.limited_by)
-        out["flightmodel.refits_adopted"] = self._refits_adopted
+        if self.refitter.attempts:
+            out["flightmodel.refits"] = self.refitter.attempts
+        out["flightmodel.refits_adopted"] = self.refitter.adopted
         return {k: int(v) for k, v in out.items()}
 
     def _publish_health(self, now: float) -> None:
@@ -1008,24 +819,5 @@ class Daemon:
 
     # --- online flight-model refit ---------------------------------------------------------
     async def _refit(self) -> None:
-        loop_s = self.s.loop
-        while True:
-            await sleep(self.clock, loop_s.refit_interval_s)
-            if not self.capture_ready or self._step_buffer is None or len(self._step_buffer) < loop_s.refit_window_steps:
-                continue
-            steps = self._step_buffer.steps()
-            current = self.flight_params
-            try:
-                new, stats = await self.planner.refit(current, steps, loop_s.refit_window_steps, loop_s.refit_holdout_steps)
-            except Exception as exc:  # noqa: BLE001
-                self._warn_once("flightmodel.refit_failed", "online refit failed: %s", exc)
-                continue
-            self.counters["flightmodel.refits"] += 1
-            if stats.success and stats.improved:
-                self.flight_params = new
-                self._refits_adopted += 1
-                log.info("flight model refit adopted: held-out RMSE %.3f -> %.3f m (alpha_xy %.3f, alpha_z %.3f, "
-                         "input_xy %.3f, input_z %.3f)", stats.rmse_current_m, stats.rmse_new_m, new.alpha_xy, new.alpha_z,
-                         new.input_xy, new.input_z)
-            else:
-                log.debug("flight model refit not adopted (%s)", stats.reason or "no better on the held-out steps")
+        await self.refitter.run(self.clock, lambda: self.capture_ready, lambda: self.flight_log.steps,
+                                lambda: self.flight_params, lambda p: setattr(self, "flight_params", p))

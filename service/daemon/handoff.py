@@ -1,0 +1,160 @@
+"""The planner hand-off: what the daemon does with each posed observation.
+
+While calibrating, the observation joins the calibration frames and the calibration-phase fusion
+updates the subject estimate. While capturing, it goes to the capture pipeline with the vehicle's
+kinematics; a planned decision becomes the streamer's command at once (and the gimbal's pitch),
+its control step goes to the refit's step buffer, and the fused pose, the plan and the window are
+published. A frame between two control steps is fused and published only: the command stands.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.daemon.capture import Decision, Kinematics
+from service.daemon.mission import State
+from service.daemon.setpoints import Command
+
+FRAMES_REMEMBERED = 10000
+"""Planner timings kept for the latency figures, frames (the oldest are forgotten first)."""
+
+
+class PlannerHandoff:
+    """``planner``: the worker backend; ``params()``: the flight-model parameters to plan with now;
+    ``publish(key, msg)``: the daemon's output port; ``intake``: the :class:`~service.daemon.intake.ObservationIntake`
+    (its camera pitch follows the gimbal); ``flight_log``: the :class:`~service.daemon.flightlog.FlightLog`
+    (its step buffer gets each control step)."""
+
+    def __init__(self, mission, planner, vehicle, clock, streamer, *, params, publish, intake, flight_log, counters, warn,
+                 keep_decisions: bool = False):
+        self.mission = mission
+        self.planner = planner
+        self.vehicle = vehicle
+        self.clock = clock
+        self.streamer = streamer
+        self._params = params
+        self._publish = publish
+        self.intake = intake
+        self.flight_log = flight_log
+        self.counters = counters
+        self._warn = warn
+        self.keep_decisions = keep_decisions
+        self.gimbal = False
+        """Whether a gimbal aims the camera (each decision's pitch is commanded to it)."""
+        self.capture_ready = False
+        self.calibration_observations: list = []
+        self.subject_m: np.ndarray | None = None
+        """The newest fused pelvis (3,) NED m, or None before the first fusion."""
+        self.frames_captured = 0
+        self.decisions: list[Decision] = []
+        self.last_plan_s: float | None = None
+        self.planner_failed = False
+        self.command_frames: dict[int, int] = {}
+        """Per streamer command id: the frame whose decision it is."""
+        self.frame_planner_s: dict[int, tuple[float, float, float]] = {}
+        """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
+        self._prev_velocity: tuple[float, np.ndarray] | None = None
+
+    async def start_capture(self, bone_lengths_m) -> None:
+        """Build the capture pipeline on the calibrated bones; observations go to it from now on."""
+        await self.planner.start_capture(bone_lengths_m)
+        self.capture_ready = True
+
+    def _in_phase(self, phase: State) -> bool:
+        state = self.mission.state
+        return state is phase or (state is State.HOVER and self.mission.resume_state is phase)
+
+    async def handle(self, obs) -> None:
+        if self._in_phase(State.CALIBRATING):
+            self.calibration_observations.append(obs)
+            try:
+                self.subject_m = await self.planner.calibration_fuse(obs)
+            except Exception as exc:  # noqa: BLE001
+                self._warn("calibration.fuse_failed", "calibration-phase fusion failed: %s", exc)
+            return
+        if not self.capture_ready or not self._in_phase(State.CAPTURING):
+            return
+        kin = self.kinematics(obs.timestamp_s)
+        if kin is None:
+            return
+        handed_s = self.clock.now_s()
+        try:
+            decision = await self.planner.step(obs, kin, self._params())
+        except Exception as exc:  # noqa: BLE001 - planner exception: hover and keep running
+            self.planner_failed = True
+            self._warn("planner.failed", "planner failed on frame %d: %s; hovering", obs.frame_id, exc)
+            self.streamer.hover_now()
+            return
+        self.planner_failed = False
+        if not decision.planned:  # a frame between two control steps: fused only, the command stands
+            self._captured(decision)
+            self.publish_fused(decision)
+            return
+        self.last_plan_s = self.clock.now_s()
+        self.frame_planner_s[obs.frame_id] = (handed_s, self.last_plan_s, float(decision.timings_ms.get("total", 0.0)) / 1e3)
+        if len(self.frame_planner_s) > FRAMES_REMEMBERED:
+            self.frame_planner_s.pop(next(iter(self.frame_planner_s)))
+        self._captured(decision)
+        if self.mission.state is State.CAPTURING:
+            self.streamer.command(Command(decision.velocity_m_s, None, self.last_plan_s, "planner"))
+            self.command_frames[self.streamer.command_id] = decision.frame_id
+            await self.streamer.tick()  # send the new command now, not at the next 50 ms tick
+            await self.aim_gimbal(decision.gimbal_pitch_rad)
+        self.record_step()
+        self.publish_decision(decision)
+
+    def _captured(self, decision: Decision) -> None:
+        self.frames_captured += 1
+        self.subject_m = np.array(decision.pelvis_m)
+        if self.keep_decisions:
+            self.decisions.append(decision)
+
+    def kinematics(self, timestamp_s: float) -> Kinematics | None:
+        """The vehicle's position, velocity, acceleration (from the previous sample), yaw and home, or None."""
+        st = self.vehicle.state()
+        if st is None:
+            return None
+        prev = self._prev_velocity
+        accel = np.zeros(3)
+        if prev is not None and 0.05 < st.time_s - prev[0] < 1.0:
+            accel = (st.velocity_m_s - prev[1]) / (st.time_s - prev[0])
+        self._prev_velocity = (st.time_s, st.velocity_m_s.copy())
+        return Kinematics(st.position_m, st.velocity_m_s, accel, st.yaw_rad, st.home_m)
+
+    async def aim_gimbal(self, pitch_rad: float) -> None:
+        if not self.gimbal:
+            return
+        try:
+            await self.vehicle.set_gimbal_pitch(pitch_rad)
+            self.intake.gimbal_pitch_rad = pitch_rad
+        except Exception as exc:  # noqa: BLE001
+            self._warn("gimbal.failed", "gimbal command failed: %s", exc)
+
+    def record_step(self) -> None:
+        st = self.vehicle.state()
+        if st is None or self.flight_log.steps is None:
+            return
+        sp, _ = self.streamer.next_setpoint() or (None, None)
+        self.flight_log.record_step(st, sp)
+
+    def publish_fused(self, d: Decision) -> None:
+        from core.messages import FusedPoseMsg
+
+        try:
+            self._publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
+        except Exception as exc:  # noqa: BLE001
+            self._warn("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
+
+    def publish_decision(self, d: Decision) -> None:
+        from core.messages import PlanMsg, WindowMsg
+
+        self.publish_fused(d)
+        try:
+            self._publish("plan", PlanMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, candidate_names=d.candidate_names,
+                                          positions_m=d.positions_m, uncertainty=np.clip(d.uncertainty, -1e300, 1e300),
+                                          valid=d.valid, chosen_index=d.chosen_index, policy=d.policy))
+            self._publish("window", WindowMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, times_s=d.fused.times_s,
+                                              joints_m=d.fused.poses_m, current_index=d.fused.current_index,
+                                              velocity_m_s=d.velocity_m_s, yaw_rad=d.yaw_rad))
+        except Exception as exc:  # noqa: BLE001
+            self._warn("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)

@@ -1,0 +1,295 @@
+"""The units of :class:`~service.daemon.app.Daemon`, each alone: the flight log, the online refit, the
+observation intake and the planner hand-off (docs/daemon.md "The units of Daemon")."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import config
+from core.messages import ObservationMsg
+from flightmodel.online import RefitStats
+from flightmodel.params import FlightModelParams
+from service.daemon.flightlog import FlightLog
+from service.daemon.handoff import PlannerHandoff
+from service.daemon.intake import ObservationIntake
+from service.daemon.mission import Mission, State
+from service.daemon.refit import OnlineRefit
+from service.daemon.settings import DaemonSettings
+from service.daemon.telemetry import PoseHistory, VehicleState
+
+
+def _settings(**overrides) -> DaemonSettings:
+    return DaemonSettings.from_config(config.load(overrides=overrides or None))
+
+
+class _Warnings:
+    def __init__(self):
+        self.kinds = Counter()
+
+    def __call__(self, kind, message, *args):
+        self.kinds[kind] += 1
+
+
+def _state(t=0.0, position=(0.0, 0.0, -2.0), velocity=(0.0, 0.0, 0.0)):
+    return VehicleState(t, np.array(position, float), np.array(velocity, float), 0.0, np.zeros(3), "OFFBOARD", True, True)
+
+
+def _sent(command_id, velocity, yaw=0.0):
+    return SimpleNamespace(command_id=command_id, setpoint=SimpleNamespace(velocity_ned_m_s=np.array(velocity, float), yaw_rad=yaw))
+
+
+# --- the flight log --------------------------------------------------------------------------------
+def test_flight_log_holds_each_command_from_its_first_setpoint(tmp_path):
+    log = FlightLog(_settings().loop, tmp_path / "flight.csv")
+    assert log.open() == tmp_path / "flight.csv" and log.steps is not None
+    log.write_row(_state(0.0), None, "to_start", offboard_confirmed=False)
+    log.write_row(_state(0.1), _sent(1, [1.0, 0, 0]), "to_start", offboard_confirmed=False)
+    log.write_row(_state(0.2), _sent(1, [9.0, 0, 0]), "capturing", offboard_confirmed=True)  # same command: held
+    log.write_row(_state(0.3), _sent(2, [0.0, 2.0, 0]), "capturing", offboard_confirmed=True)
+    log.close()
+    rows = list(csv.DictReader(line for line in (tmp_path / "flight.csv").read_text().splitlines() if not line.startswith("#")))
+    assert [r["phase"] for r in rows] == ["to_start", "offboard_start", "capturing", "capturing"]
+    assert rows[0]["cmd_vn"] in ("", "nan", "NaN")
+    assert [float(r["cmd_vn"]) for r in rows[1:]] == [1.0, 1.0, 0.0] and float(rows[3]["cmd_ve"]) == 2.0
+
+
+def test_flight_log_picks_a_stamped_name_and_survives_an_unwritable_folder(tmp_path):
+    log = FlightLog(_settings(**{"daemon.flight_log_dir": str(tmp_path)}).loop)
+    path = log.open()
+    assert path.parent == tmp_path and path.name.startswith("flight_") and path.suffix == ".csv" and log.writer is not None
+    log.close()
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    log = FlightLog(_settings().loop, blocked / "flight.csv")
+    log.open()  # logged, not raised: a flight never fails for its log
+    assert log.writer is None
+    log.write_row(_state(), None, "capturing", True)  # a no-op without a writer
+
+
+def test_flight_log_records_control_steps_for_the_refit(tmp_path):
+    log = FlightLog(_settings().loop, tmp_path / "flight.csv")
+    log.record_step(_state(0.0), SimpleNamespace(velocity_ned_m_s=np.zeros(3), yaw_rad=0.0))  # before open: ignored
+    log.open()
+    for k in range(5):
+        log.record_step(_state(0.2 * k, (0.1 * k, 0, -2)), SimpleNamespace(velocity_ned_m_s=np.array([0.5, 0, 0]), yaw_rad=0.0))
+    log.record_step(_state(1.0), None)  # no setpoint: nothing to learn from
+    log.close()
+    assert len(log.steps) == 5
+
+
+# --- the online refit ------------------------------------------------------------------------------
+class _Steps:
+    def __init__(self, n):
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+    def steps(self):
+        return ["steps"]
+
+
+def test_refit_adopts_only_parameters_that_predict_the_held_out_steps_better():
+    better, worse = FlightModelParams(alpha_xy=0.4), FlightModelParams(alpha_xy=0.9)
+    answers = [(better, RefitStats(True, True, 0.01, 5, 40, 10, 0.20, 0.10)),
+               (worse, RefitStats(True, False, 0.01, 5, 40, 10, 0.10, 0.30))]
+
+    class Planner:
+        async def refit(self, params, steps, window, holdout):
+            assert steps == ["steps"] and (window, holdout) == (20, 6)
+            return answers.pop(0)
+
+    refit = OnlineRefit(_settings(**{"daemon.refit_window_steps": 20, "daemon.refit_holdout_steps": 6}).loop, Planner(), _Warnings())
+    assert not refit.due(None) and not refit.due(_Steps(19)) and refit.due(_Steps(20))
+    current = FlightModelParams()
+    assert asyncio.run(refit.attempt(current, _Steps(20))) == better
+    assert asyncio.run(refit.attempt(better, _Steps(20))) is better
+    assert (refit.attempts, refit.adopted) == (2, 1)
+
+
+def test_a_failed_refit_is_warned_and_keeps_the_parameters():
+    class Planner:
+        async def refit(self, *args):
+            raise RuntimeError("ipopt")
+
+    warn = _Warnings()
+    refit = OnlineRefit(_settings().loop, Planner(), warn)
+    current = FlightModelParams()
+    assert asyncio.run(refit.attempt(current, _Steps(100))) is current
+    assert warn.kinds["flightmodel.refit_failed"] == 1 and refit.attempts == 0
+
+
+# --- the observation intake ------------------------------------------------------------------------
+class _Clock:
+    def __init__(self, t=10.0):
+        self.t = t
+
+    def now_s(self):
+        return self.t
+
+
+class _Vehicle:
+    def __init__(self, until_s=10.0):
+        self.history = PoseHistory(span_s=30.0)
+        for k in range(int(until_s * 10) + 1):
+            self.history.add(0.1 * k, [0.1 * k, 0.0, -2.0], 0.0)
+
+    def state(self):
+        return _state(10.0, (1.0, 0, -2))
+
+
+def _msg(frame_id, t, confident=15):
+    conf = np.zeros(15)
+    conf[:confident] = 0.9
+    return ObservationMsg(frame_id=frame_id, timestamp_s=t, keypoints_px=np.full((15, 2), 100.0), confidence=conf,
+                          lift_m=np.zeros((15, 3)), lift_confidence=conf)
+
+
+def test_intake_poses_each_frame_from_telemetry_at_its_timestamp():
+    s = _settings()
+    counters, warn = Counter(), _Warnings()
+    intake = ObservationIntake(s, _Vehicle(), _Clock(10.0), counters, warn)
+    obs = intake.pose(_msg(7, 5.0))
+    assert obs is not None and obs.frame_id == 7
+    np.testing.assert_allclose(obs.camera.position_m[:2], [5.0, 0.0], atol=0.5)  # the drone at t = 5 s (north 5 m), plus the camera offset
+    assert intake.last_seen_s == 10.0 and intake.frame_received_s == {7: 10.0}
+    assert intake.pose(_msg(8, 5.0, confident=s.mission.min_confident_joints - 1)) is None
+    assert counters["observation.subject_not_seen"] == 1
+    assert intake.pose(_msg(9, 25.0)) is None  # far beyond the telemetry: no pose
+    assert warn.kinds["observation.no_pose"] == 1 and 9 not in intake.frame_received_s
+
+
+def test_intake_hands_on_only_the_newest_observation_to_a_busy_planner():
+    intake = ObservationIntake(_settings(), _Vehicle(), _Clock(10.0), Counter(), _Warnings())
+    handled = []
+
+    class Inputs:
+        def __init__(self):
+            self.queue = [_msg(k, 1.0 + 0.1 * k) for k in range(5)]
+
+        async def next_observation(self, timeout_s):
+            await asyncio.sleep(0)
+            return self.queue.pop(0) if self.queue else None
+
+    async def handle(obs):
+        handled.append(obs.frame_id)
+        await asyncio.sleep(0.05)  # a planner slower than the frames
+
+    async def main():
+        task = asyncio.create_task(intake.run(Inputs(), handle))
+        await asyncio.sleep(0.2)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    assert intake.skipped() is None
+    asyncio.run(main())
+    assert handled[0] == 0 and handled[-1] == 4 and len(handled) < 5
+    assert intake.skipped() == 5 - len(handled)
+
+
+# --- the planner hand-off --------------------------------------------------------------------------
+class _Streamer:
+    def __init__(self):
+        self.commands, self.hovered, self.ticks, self.command_id = [], 0, 0, 0
+
+    def command(self, c):
+        self.commands.append(c)
+        self.command_id += 1
+
+    async def tick(self):
+        self.ticks += 1
+
+    def hover_now(self):
+        self.hovered += 1
+
+    def next_setpoint(self):
+        return SimpleNamespace(velocity_ned_m_s=np.zeros(3), yaw_rad=0.0), "fresh"
+
+
+def _decision(frame_id, planned=True):
+    return SimpleNamespace(frame_id=frame_id, planned=planned, pelvis_m=np.array([3.0, 0.0, -1.0]), velocity_m_s=np.array([1.0, 0, 0]),
+                           gimbal_pitch_rad=-0.3, timings_ms={"total": 4.0})
+
+
+def _handoff(state: State, planner, tmp_path, gimbal=False):
+    mission = Mission(0.0)
+    for s in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING, State.CAPTURING):
+        mission.to(s, "", 0.0)
+        if s is state:
+            break
+    vehicle = _Vehicle()
+    aimed = []
+
+    async def set_gimbal_pitch(p):
+        aimed.append(p)
+
+    vehicle.set_gimbal_pitch = set_gimbal_pitch
+    flight_log = FlightLog(_settings().loop, tmp_path / "flight.csv")
+    flight_log.open()
+    intake = ObservationIntake(_settings(), vehicle, _Clock(), Counter(), _Warnings())
+    published = []
+    h = PlannerHandoff(mission, planner, vehicle, _Clock(), _Streamer(), params=FlightModelParams,
+                       publish=lambda key, msg: published.append(key), intake=intake, flight_log=flight_log,
+                       counters=Counter(), warn=_Warnings(), keep_decisions=True)
+    h.gimbal = gimbal
+    h.publish_fused = lambda d: published.append(("fused", d.frame_id))
+    h.publish_decision = lambda d: published.append(("decision", d.frame_id))
+    return h, published, aimed, flight_log
+
+
+def test_handoff_collects_calibration_frames_and_the_subject_while_calibrating(tmp_path):
+    class Planner:
+        async def calibration_fuse(self, obs):
+            return np.array([4.0, 0.0, -1.0])
+
+    h, published, _, log = _handoff(State.CALIBRATING, Planner(), tmp_path)
+    asyncio.run(h.handle(SimpleNamespace(frame_id=1, timestamp_s=1.0)))
+    log.close()
+    assert len(h.calibration_observations) == 1 and h.subject_m[0] == 4.0 and not published and h.frames_captured == 0
+
+
+def test_handoff_commands_a_planned_decision_at_once_and_only_fuses_the_frames_between(tmp_path):
+    class Planner:
+        async def start_capture(self, bones):
+            self.bones = bones
+
+        async def step(self, obs, kin, params):
+            assert kin.position_m.shape == (3,)
+            return _decision(obs.frame_id, planned=obs.frame_id % 2 == 0)
+
+    h, published, aimed, log = _handoff(State.CAPTURING, Planner(), tmp_path, gimbal=True)
+    asyncio.run(h.handle(SimpleNamespace(frame_id=0, timestamp_s=1.0)))
+    assert h.frames_captured == 0, "no pipeline yet: the frame is dropped"
+    asyncio.run(h.start_capture(np.ones(14)))
+    for k in range(3):
+        asyncio.run(h.handle(SimpleNamespace(frame_id=k, timestamp_s=1.0 + k)))
+    log.close()
+    assert h.frames_captured == 3 and len(h.decisions) == 3
+    assert published == [("decision", 0), ("fused", 1), ("decision", 2)]
+    assert len(h.streamer.commands) == 2 and h.streamer.ticks == 2 and h.command_frames == {1: 0, 2: 2}
+    assert aimed == [-0.3, -0.3] and h.intake.gimbal_pitch_rad == -0.3
+    assert set(h.frame_planner_s) == {0, 2} and len(log.steps) == 2
+    np.testing.assert_array_equal(h.subject_m, [3.0, 0.0, -1.0])
+
+
+def test_handoff_hovers_when_the_planner_fails(tmp_path):
+    class Planner:
+        async def start_capture(self, bones):
+            pass
+
+        async def step(self, obs, kin, params):
+            raise ValueError("singular")
+
+    h, published, _, log = _handoff(State.CAPTURING, Planner(), tmp_path)
+    asyncio.run(h.start_capture(np.ones(14)))
+    asyncio.run(h.handle(SimpleNamespace(frame_id=3, timestamp_s=1.0)))
+    log.close()
+    assert h.planner_failed and h.streamer.hovered == 1 and not published and h.frames_captured == 0
+
