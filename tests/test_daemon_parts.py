@@ -1,10 +1,12 @@
 """The units of :class:`~service.daemon.app.Daemon`, each alone: the flight log, the online refit, the
-observation intake and the planner hand-off (docs/daemon.md "The units of Daemon")."""
+observation intake, the planner hand-off, the offboard hand-shake and the supervisor's decision
+(docs/daemon.md "The units of Daemon")."""
 
 from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 from collections import Counter
 from types import SimpleNamespace
 
@@ -292,4 +294,119 @@ def test_handoff_hovers_when_the_planner_fails(tmp_path):
     asyncio.run(h.handle(SimpleNamespace(frame_id=3, timestamp_s=1.0)))
     log.close()
     assert h.planner_failed and h.streamer.hovered == 1 and not published and h.frames_captured == 0
+
+
+# --- the offboard hand-shake -----------------------------------------------------------------------
+def test_offboard_is_confirmed_when_the_telemetry_shows_it_or_leaves_the_acknowledged_mode():
+    from service.daemon.offboard import OffboardHandshake
+
+    h = OffboardHandshake()
+    h.begin()
+    assert h.mode_change_requested and not h.confirmed
+    h.acknowledged("HOLD", 10.0)
+    h.observe("HOLD", streaming=True)
+    assert not h.confirmed, "still the acknowledged mode: the heartbeat has not come"
+    h.observe("OFFBOARD", streaming=False)
+    assert not h.confirmed, "not streaming: nothing to confirm"
+    h.observe("OFFBOARD", streaming=True)
+    assert h.confirmed and not h.mode_change_requested and h.mode_at_ack is None
+    h.begin()
+    h.acknowledged("HOLD", 20.0)
+    h.observe("POSCTL", streaming=True)  # PX4 went elsewhere before a heartbeat showed OFFBOARD
+    assert h.confirmed
+    h.requested()
+    assert h.mode_change_requested
+
+
+def test_offboard_never_shown_only_after_the_confirmation_time_in_the_acknowledged_mode():
+    from service.daemon.offboard import OFFBOARD_CONFIRM_S, OffboardHandshake
+
+    h = OffboardHandshake()
+    assert not h.never_shown(100.0, "HOLD", streaming=True), "never acknowledged"
+    h.begin()
+    h.acknowledged("HOLD", 10.0)
+    late = 10.0 + OFFBOARD_CONFIRM_S + 0.1
+    assert not h.never_shown(10.0 + OFFBOARD_CONFIRM_S - 0.1, "HOLD", streaming=True)
+    assert h.never_shown(late, "HOLD", streaming=True)
+    assert not h.never_shown(late, "HOLD", streaming=False)
+    assert not h.never_shown(late, None, streaming=True)
+    h.observe("OFFBOARD", streaming=True)
+    assert not h.never_shown(late, "HOLD", streaming=True)
+
+
+# --- the supervisor's decision ---------------------------------------------------------------------
+_PATH = (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING, State.CAPTURING,
+         State.FINISHING)
+
+
+def _mission_in(state: State, then=None) -> Mission:
+    m = Mission(0.0)
+    if state is not State.CONNECTING:
+        for s in _PATH:
+            m.to(s, "", 0.0)
+            if s is state:
+                break
+    if then is not None:
+        m.to(then, "", 0.0)
+    return m
+
+
+def _x(now=100.0, telemetry=99.9, seen=99.9, plan=99.9, mode="OFFBOARD", streaming=True, requested=False, **kw):
+    from service.daemon.failsafe import Inputs
+
+    return Inputs(now_s=now, last_telemetry_s=telemetry, flight_mode=mode, streaming_offboard=streaming,
+                  mode_change_requested=requested, last_observation_s=seen, last_plan_s=plan, **kw)
+
+
+@pytest.mark.parametrize("state, then, x, action", [
+    (State.CAPTURING, None, _x(), "none"),
+    (State.CAPTURING, None, _x(seen=98.0), "hover"),
+    (State.CAPTURING, None, _x(seen=90.0), "failsafe_action"),
+    (State.CAPTURING, None, _x(telemetry=90.0), "link_lost"),
+    (State.CAPTURING, None, _x(mode="POSCTL"), "pilot_takeover"),
+    (State.CAPTURING, State.HOVER, _x(seen=98.0), "none"),
+    (State.CAPTURING, State.HOVER, _x(), "resume"),
+    (State.ARMING, None, _x(seen=None, plan=None), "none"),
+    (State.ARMING, None, _x(telemetry=None), "link_lost"),
+    (State.CONNECTING, None, _x(telemetry=None), "none"),
+    (State.FINISHING, None, _x(telemetry=90.0), "link_lost"),
+    (State.FINISHING, None, _x(seen=None, plan=None), "none"),
+    (State.CAPTURING, State.LINK_LOST, _x(), "link_lost_wait"),
+])
+def test_supervisor_decides_by_state_and_verdict(state, then, x, action):
+    from service.daemon.failsafe import FailsafeLimits, FailsafeMonitor
+    from service.daemon.offboard import OffboardHandshake
+    from service.daemon.supervisor import decide, watched
+
+    mission = _mission_in(state, then)
+    watching, capturing = watched(mission)
+    x = dataclasses.replace(x, watch_observations=watching, watch_planner=capturing)
+    step = decide(mission, _state(x.now_s), x, OffboardHandshake(), FailsafeMonitor(FailsafeLimits()), True)
+    assert step.action.value == action, step
+
+
+def test_supervisor_sees_a_pilot_in_a_manual_mode_while_finishing_and_an_offboard_never_shown():
+    from service.daemon.failsafe import FailsafeLimits, FailsafeMonitor
+    from service.daemon.offboard import OFFBOARD_CONFIRM_S, OffboardHandshake
+    from service.daemon.supervisor import Action, decide
+
+    monitor = FailsafeMonitor(FailsafeLimits())
+    confirmed = OffboardHandshake()
+    confirmed.begin()
+    confirmed.observe("OFFBOARD", streaming=True)
+    posctl = VehicleState(100.0, np.zeros(3), np.zeros(3), 0.0, np.zeros(3), "POSCTL", True, True)
+    step = decide(_mission_in(State.FINISHING), posctl, _x(mode="POSCTL"), confirmed, monitor, streaming=False)
+    assert step.action is Action.PILOT_TAKEOVER and "POSCTL" in step.reason
+    confirmed.requested()  # the daemon's own land or hold: not a pilot
+    assert decide(_mission_in(State.FINISHING), posctl, _x(mode="POSCTL"), confirmed, monitor, False).action is Action.NONE
+
+    stuck = OffboardHandshake()
+    stuck.begin()
+    stuck.acknowledged("HOLD", 100.0 - OFFBOARD_CONFIRM_S - 0.5)
+    hold = VehicleState(100.0, np.zeros(3), np.zeros(3), 0.0, np.zeros(3), "HOLD", True, True)
+    step = decide(_mission_in(State.TO_START), hold, _x(mode="HOLD", streaming=False, requested=True), stuck, monitor, True)
+    assert step.action is Action.PILOT_TAKEOVER and "still shows HOLD" in step.reason
+    assert decide(_mission_in(State.TO_START), hold, _x(), stuck, monitor, streaming=False).action is Action.NONE
+    finished = _mission_in(State.FINISHING, State.DONE)
+    assert decide(finished, hold, _x(telemetry=None), stuck, monitor, True).action is Action.NONE
 

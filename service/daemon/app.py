@@ -38,14 +38,16 @@ import numpy as np
 
 from service.daemon.clock import Clock, sleep
 from service.daemon.envelope import SafetyEnvelope, Setpoint
-from service.daemon.failsafe import FailsafeMonitor, Inputs, Verdict
+from service.daemon.failsafe import FailsafeMonitor, Inputs
 from service.daemon.flightlog import FlightLog
 from service.daemon.handoff import PlannerHandoff
 from service.daemon.intake import ObservationIntake
 from service.daemon.mission import IllegalTransition, Mission, State
+from service.daemon.offboard import OFFBOARD_CONFIRM_S, OffboardHandshake  # noqa: F401 (OFFBOARD_CONFIRM_S: re-exported)
 from service.daemon.refit import OnlineRefit
 from service.daemon.settings import DaemonSettings
 from service.daemon.setpoints import Command, SetpointStreamer
+from service.daemon.supervisor import Action, decide, watched
 from service.daemon.vehicle import VehicleError
 from core.skeleton import AVERAGE_BONE_LENGTHS_M
 
@@ -54,10 +56,6 @@ log = logging.getLogger("activemocap.daemon")
 OFFBOARD_PRESTREAM_S = 1.3
 """Hover setpoints stream this long before asking for OFFBOARD, seconds. PX4 needs only one younger
 than COM_OF_LOSS_T; the stream lets the telemetry and the envelope settle on the hover first."""
-OFFBOARD_CONFIRM_S = 2.5
-"""After PX4 acknowledged OFFBOARD its telemetry (1 Hz heartbeat) must show OFFBOARD, or some other
-change of mode, within this, seconds; still showing the mode it had at the acknowledgement means
-it left offboard again before a heartbeat could say so (a pilot, or PX4's own failsafe)."""
 PELVIS_HEIGHT_M = 0.95
 """Prior pelvis height above the ground before the subject has been fused, metres."""
 
@@ -119,10 +117,7 @@ class Daemon:
         self.takeoff_home_m: np.ndarray | None = None
         """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
         self.bone_lengths_m: np.ndarray | None = None
-        self._mode_change_requested = False
-        self._offboard_confirmed = False
-        self._offboard_ack_s: float | None = None
-        self._mode_at_offboard_ack: str | None = None
+        self.offboard = OffboardHandshake()
         self._took_off = False
         self._stop = asyncio.Event()
         self._stop_reason = ""
@@ -310,7 +305,7 @@ class Daemon:
             self.takeoff_home_m = None if st is None else np.array(st.home_m)  # the link moves home on landing
             self._to(State.TAKING_OFF, f"armed; taking off to {m.takeoff_altitude_m:.1f} m")
             self._took_off = True
-            self._mode_change_requested = True
+            self.offboard.requested()
             await self.vehicle.takeoff(m.takeoff_altitude_m)
             await self._wait_for(lambda st: st.altitude_m >= 0.9 * m.takeoff_altitude_m, m.takeoff_timeout_s,
                                  f"the take-off to reach {0.9 * m.takeoff_altitude_m:.1f} m")
@@ -368,9 +363,7 @@ class Daemon:
         st = self.vehicle.state()
         yaw = st.yaw_rad if st is not None else 0.0
         # PX4 accepts OFFBOARD once a setpoint is younger than COM_OF_LOSS_T; stream hover for a while first.
-        self._offboard_confirmed = False
-        self._mode_change_requested = True
-        self._mode_at_offboard_ack = None
+        self.offboard.begin()
         self.streamer.command(Command(np.zeros(3), None, self.clock.now_s(), "hover"))
         self.streamer.enabled = True
         t_end = self.clock.now_s() + OFFBOARD_PRESTREAM_S
@@ -382,8 +375,7 @@ class Daemon:
         # Remember the mode it still shows, so that a change to anything but OFFBOARD counts as PX4
         # leaving offboard even when it happens before the telemetry ever showed OFFBOARD.
         st = self.vehicle.state()
-        self._mode_at_offboard_ack = st.flight_mode if st is not None else None
-        self._offboard_ack_s = self.clock.now_s()
+        self.offboard.acknowledged(st.flight_mode if st is not None else None, self.clock.now_s())
 
     def _in(self, *states: State) -> bool:
         return self.mission.state in states
@@ -511,7 +503,7 @@ class Daemon:
     async def _hand_to_px4(self, action: str, why: str) -> None:
         """Stop streaming setpoints and ask PX4 for ``action`` (hold: offboard stop into Hold, land, return)."""
         self.streamer.enabled = False
-        self._mode_change_requested = True
+        self.offboard.requested()
         if action == "hold":
             await self._safe_call(self.vehicle.stop_offboard(), f"{why}: offboard stop (Hold)")
         elif action == "land":
@@ -553,7 +545,7 @@ class Daemon:
         airborne = st is not None and st.in_air
         commanding = self.streamer.enabled
         self.streamer.enabled = False
-        self._mode_change_requested = True
+        self.offboard.requested()
         if self.mission.state is State.PILOT_TAKEOVER:
             log.info("stopping without commanding: the pilot has control")
         elif airborne:
@@ -578,16 +570,10 @@ class Daemon:
                 self._warn_once("supervisor.failed", "failsafe assessment failed: %s", exc)
             st = self.vehicle.state()
             if st is not None:
-                if self.streamer.enabled and (
-                    st.flight_mode == "OFFBOARD"
-                    or (self._mode_at_offboard_ack is not None and st.flight_mode != self._mode_at_offboard_ack)
-                ):
-                    self._offboard_confirmed = True
-                    self._mode_change_requested = False
-                    self._mode_at_offboard_ack = None
+                self.offboard.observe(st.flight_mode, self.streamer.enabled)
                 if self.flight_log.writer is not None and st.time_s > last_log_t:
                     sent = self.streamer.sent[-1] if self.streamer.sent and self.streamer.enabled else None
-                    self.flight_log.write_row(st, sent, self.mission.state.value, self._offboard_confirmed)
+                    self.flight_log.write_row(st, sent, self.mission.state.value, self.offboard.confirmed)
                     last_log_t = st.time_s
                 if now >= next_health:
                     self._publish_vehicle(st)
@@ -597,61 +583,38 @@ class Daemon:
             await sleep(self.clock, period)
 
     def _assess(self, now: float) -> None:
-        state = self.mission.state
+        """The failsafe inputs now -> :func:`service.daemon.supervisor.decide` -> carry out its step."""
         if self.mission.finished:
             return
-        resume = self.mission.resume_state
-        capturing = state is State.CAPTURING or (state is State.HOVER and resume is State.CAPTURING)
-        watching_subject = state in (State.CALIBRATING, State.CAPTURING) or (
-            state is State.HOVER and resume in (State.CALIBRATING, State.CAPTURING))
+        watching_subject, capturing = watched(self.mission)
         st = self.vehicle.state()
-        if self._offboard_never_shown(now, st) and state not in (
-                State.CONNECTING, State.FINISHING, State.FAILSAFE_ACTION, State.PILOT_TAKEOVER, State.LINK_LOST):
-            self._pilot_takeover(f"PX4 acknowledged OFFBOARD {now - self._offboard_ack_s:.1f} s ago and still shows "
-                                 f"{st.flight_mode}: it left offboard before a heartbeat showed it")
-            return
         x = Inputs(
             now_s=now, last_telemetry_s=self.vehicle.last_telemetry_s(),
             flight_mode=st.flight_mode if st is not None else "UNKNOWN",
-            streaming_offboard=self.streamer.enabled and self._offboard_confirmed,
-            mode_change_requested=self._mode_change_requested,
+            streaming_offboard=self.streamer.enabled and self.offboard.confirmed,
+            mode_change_requested=self.offboard.mode_change_requested,
             last_observation_s=self.last_seen_s if self.last_seen_s is not None else self._phase_start(),
             last_plan_s=self.last_plan_s, planner_failed=self.planner_failed,
             watch_observations=watching_subject, watch_planner=capturing,
         )
-        if state is State.LINK_LOST:
+        step = decide(self.mission, st, x, self.offboard, self.monitor, self.streamer.enabled)
+        if step.action is Action.PILOT_TAKEOVER:
+            self._pilot_takeover(step.reason)
+        elif step.action is Action.LINK_LOST:
+            self._enter_link_lost(step.reason)
+        elif step.action is Action.LINK_LOST_WAIT:
             self._handle_link_lost(now, x)
-            return
-        if state in (State.CONNECTING, State.FINISHING, State.FAILSAFE_ACTION, State.PILOT_TAKEOVER):
-            if x.last_telemetry_s is None or now - x.last_telemetry_s > self.s.failsafe.link_timeout_s:
-                if self.mission.can(State.LINK_LOST) and state is not State.CONNECTING:
-                    self._enter_link_lost("no vehicle telemetry")
-            elif state in (State.FINISHING, State.FAILSAFE_ACTION) and st is not None and self._offboard_confirmed \
-                    and not self._mode_change_requested and st.flight_mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO"):
-                self._pilot_takeover(f"pilot switched to {st.flight_mode}")
-            return
-        verdict = self.monitor.assess(x)
-        if state in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF):
-            if verdict.verdict is Verdict.LINK_LOST and self.mission.can(State.LINK_LOST):
-                self._enter_link_lost(verdict.reason)
-            return
-        v = verdict.verdict
-        if v is Verdict.LINK_LOST:
-            self._enter_link_lost(verdict.reason)
-        elif v is Verdict.PILOT_TAKEOVER:
-            self._pilot_takeover(verdict.reason)
-        elif v is Verdict.ACTION:
-            self._start_failsafe_action(verdict.reason)
-        elif v is Verdict.HOVER:
-            if state is not State.HOVER:
-                self.streamer.hover_now()
-                self.counters["failsafe.hover"] += 1
-                self._to(State.HOVER, verdict.reason)
-        elif state is State.HOVER:
-            if resume is State.CAPTURING:
+        elif step.action is Action.FAILSAFE_ACTION:
+            self._start_failsafe_action(step.reason)
+        elif step.action is Action.HOVER:
+            self.streamer.hover_now()
+            self.counters["failsafe.hover"] += 1
+            self._to(State.HOVER, step.reason)
+        elif step.action is Action.RESUME:
+            if self.mission.resume_state is State.CAPTURING:
                 self.last_plan_s = now
-            self.mission.resume("inputs fresh again", now)
-            self._publish_mission("hover", self.mission.state.value, "inputs fresh again")
+            self.mission.resume(step.reason, now)
+            self._publish_mission("hover", self.mission.state.value, step.reason)
 
     def _phase_start(self) -> float:
         """When the current watched phase began (the observation age counts from there until the first frame)."""
@@ -725,12 +688,6 @@ class Daemon:
                 await self._finish(self.s.mission.finish_action)
         except VehicleError as exc:
             log.error("mission step failed after reconnecting: %s", exc)
-
-    def _offboard_never_shown(self, now: float, st) -> bool:
-        """Streaming, OFFBOARD acknowledged more than OFFBOARD_CONFIRM_S ago, and the telemetry never left the mode it had then."""
-        return (self.streamer.enabled and not self._offboard_confirmed and self._mode_at_offboard_ack is not None
-                and self._offboard_ack_s is not None and now - self._offboard_ack_s > OFFBOARD_CONFIRM_S
-                and st is not None and st.flight_mode == self._mode_at_offboard_ack)
 
     def _pilot_takeover(self, reason: str) -> None:
         if self._sequence is not None:
