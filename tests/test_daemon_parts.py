@@ -1,6 +1,6 @@
 """The units of :class:`~service.daemon.app.Daemon`, each alone: the flight log, the online refit, the
-observation intake, the planner hand-off, the offboard hand-shake and the supervisor's decision
-(docs/daemon.md "The units of Daemon")."""
+observation intake, the planner hand-off, the offboard hand-shake, the supervisor's decision and the
+bone calibration (docs/daemon.md "The units of Daemon")."""
 
 from __future__ import annotations
 
@@ -410,3 +410,69 @@ def test_supervisor_sees_a_pilot_in_a_manual_mode_while_finishing_and_an_offboar
     finished = _mission_in(State.FINISHING, State.DONE)
     assert decide(finished, hold, _x(telemetry=None), stuck, monitor, True).action is Action.NONE
 
+
+# --- the bone calibration --------------------------------------------------------------------------
+def _report(ok=True):
+    return SimpleNamespace(ok=ok, spread_m=0.1, residual_px=3.0, asymmetry=0.02, summary=lambda: "left/right asymmetry 40%")
+
+
+def _calibration(bones):
+    return SimpleNamespace(bone_lengths_m=bones, num_frames=10, converged=True, reason="", pose_m=np.zeros((15, 3)))
+
+
+def test_calibration_orbits_again_after_a_refused_fit_then_takes_the_passed_one(tmp_path, caplog):
+    from core.skeleton import AVERAGE_BONE_LENGTHS_M
+    from service.daemon.calibrate import BoneCalibration
+
+    fitted = AVERAGE_BONE_LENGTHS_M * 1.1
+    answers = [(_calibration(fitted), _report(ok=False)), (_calibration(fitted), _report(ok=True))]
+
+    class Planner:
+        async def calibrate(self, obs, checks):
+            assert len(obs) == 10 and checks == "checks"
+            return answers.pop(0)
+
+    frames, orbits = [], []
+
+    async def orbit():
+        orbits.append(1)
+        frames.extend(range(10))
+
+    counters = Counter()
+    mission = _settings(**{"mission.calibration_attempts": 3}).mission
+    cal = BoneCalibration(mission, "checks", Planner(), counters)
+    saved = []
+    cal.save = lambda path, c: saved.append(c)
+    with caplog.at_level("WARNING", logger="activemocap.daemon"):
+        bones = asyncio.run(cal.by_orbit(orbit, frames))
+    np.testing.assert_allclose(bones, fitted)
+    assert len(orbits) == 2 and counters == {"calibration.attempts": 2, "calibration.refused": 1}
+    assert any("attempt 1 of 3 refused: left/right asymmetry 40%; orbiting again" in r.getMessage() for r in caplog.records)
+    assert not saved, "no mission.calibration_file: nothing saved"
+
+
+def test_calibration_falls_back_to_the_average_bones_and_never_raises(tmp_path):
+    from core.skeleton import AVERAGE_BONE_LENGTHS_M
+    from service.daemon.calibrate import BoneCalibration
+
+    class Planner:
+        calls = 0
+
+        async def calibrate(self, obs, checks):
+            Planner.calls += 1
+            if Planner.calls == 1:
+                raise RuntimeError("singular")
+            return _calibration(np.full(3, np.nan)), _report()
+
+    frames = []
+
+    async def orbit():
+        frames.extend(range(10))
+
+    mission = _settings(**{"mission.calibration_attempts": 2}).mission
+    cal = BoneCalibration(mission, None, Planner(), Counter())
+    assert asyncio.run(cal.fit([1, 2])) == (None, None, f"2 usable frames, fewer than mission.calibration_min_frames = "
+                                                        f"{mission.calibration_min_frames}")
+    np.testing.assert_array_equal(asyncio.run(cal.by_orbit(orbit, frames)), AVERAGE_BONE_LENGTHS_M)
+    assert Planner.calls == 2 and cal.counters["calibration.refused"] == 2
+    np.testing.assert_array_equal(cal.without_orbit(), AVERAGE_BONE_LENGTHS_M)  # mission.calibration = "orbit": average

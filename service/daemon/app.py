@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service.daemon.calibrate import BoneCalibration
 from service.daemon.clock import Clock, sleep
 from service.daemon.envelope import SafetyEnvelope, Setpoint
 from service.daemon.failsafe import FailsafeMonitor, Inputs
@@ -114,6 +115,7 @@ class Daemon:
                                       intake=self.intake, flight_log=self.flight_log, counters=self.counters,
                                       warn=self._warn_once, keep_decisions=keep_decisions)
         self.refitter = OnlineRefit(settings.loop, planner, self._warn_once)
+        self.calibration = BoneCalibration(settings.mission, settings.calibration_checks, planner, self.counters)
         self.takeoff_home_m: np.ndarray | None = None
         """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
         self.bone_lengths_m: np.ndarray | None = None
@@ -316,7 +318,7 @@ class Daemon:
                 self._to(State.CALIBRATING, f"orbiting {m.calibration_duration_s:.0f} s while the subject stands still")
                 await self._calibrate_orbit()
             else:
-                self.bone_lengths_m = self._load_or_default_bones()
+                self.bone_lengths_m = self.calibration.without_orbit()
             await self._build_pipeline()
             self._to(State.CAPTURING, "active capture")
             self.last_plan_s = self.clock.now_s()
@@ -427,70 +429,11 @@ class Daemon:
         return np.array([horizontal[0], horizontal[1], vertical])
 
     async def _calibrate_orbit(self) -> None:
-        """Orbit and fit the bone lengths; a fit that fails its checks (``[calibration]``) is refused with a
-        warning naming the check and by how much, and the orbit repeats up to ``mission.calibration_attempts``
-        times before the average bone lengths are used."""
+        """Orbit the subject and fit the bone lengths (:class:`~service.daemon.calibrate.BoneCalibration`)."""
         m = self.s.mission
-        attempts = max(1, m.calibration_attempts)
-        for attempt in range(1, attempts + 1):
-            self.calibration_observations.clear()
-            await self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s)
-            bones, calibration, why = await self._fit_calibration(list(self.calibration_observations))
-            self.counters["calibration.attempts"] += 1
-            if bones is not None:
-                self.bone_lengths_m = bones
-                log.info("calibration: bone lengths from %d frames: %s m", calibration.num_frames,
-                         np.array2string(bones, precision=3, max_line_width=10**6))
-                if m.calibration_file:
-                    self._save_calibration(Path(m.calibration_file), calibration)
-                return
-            self.counters["calibration.refused"] += 1
-            if attempt < attempts:
-                log.warning("calibration attempt %d of %d refused: %s; orbiting again", attempt, attempts, why)
-            else:
-                log.warning("calibration attempt %d of %d refused: %s; using the average bone lengths", attempt,
-                            attempts, why)
-        self.bone_lengths_m = AVERAGE_BONE_LENGTHS_M.copy()
-
-    async def _fit_calibration(self, obs: list):
-        """``(bones, calibration, "")`` for a fit that passed its checks, else ``(None, None, why)``."""
-        m = self.s.mission
-        if len(obs) < m.calibration_min_frames:
-            return None, None, f"{len(obs)} usable frames, fewer than mission.calibration_min_frames = {m.calibration_min_frames}"
-        try:
-            calibration, report = await self.planner.calibrate(obs, self.s.calibration_checks)
-        except Exception as exc:  # noqa: BLE001 - a failed calibration must not crash the flight
-            return None, None, f"the fit failed ({exc})"
-        bones = np.asarray(calibration.bone_lengths_m, dtype=float)
-        if bones.shape != AVERAGE_BONE_LENGTHS_M.shape or not np.all(np.isfinite(bones)):
-            return None, None, f"the fit returned unusable bone lengths {bones!r}"
-        spread = "n/a" if report.spread_m is None else f"{report.spread_m:.2f} m"
-        log.info("calibration checks over %d frames: reprojection residual %.1f px, left/right asymmetry %.0f%%, "
-                 "stillness spread %s%s", len(obs), report.residual_px, 100 * report.asymmetry, spread,
-                 "" if calibration.converged else f"; the fit did not converge ({calibration.reason})")
-        if not report.ok:
-            return None, None, report.summary()
-        return bones, calibration, ""
-
-    def _save_calibration(self, path: Path, calibration) -> None:
-        try:
-            from service.fusion.calibration import save_calibration
-
-            save_calibration(path, calibration)
-            log.info("calibration saved to %s", path)
-        except Exception as exc:  # noqa: BLE001
-            log.warning("cannot save the calibration to %s: %s", path, exc)
-
-    def _load_or_default_bones(self) -> np.ndarray:
-        m = self.s.mission
-        if m.calibration == "load":
-            from service.fusion.calibration import load_calibration
-
-            bones = np.asarray(load_calibration(Path(m.calibration_file)).bone_lengths_m, dtype=float)
-            log.info("calibration loaded from %s", m.calibration_file)
-            return bones
-        log.info("calibration skipped: average bone lengths")
-        return AVERAGE_BONE_LENGTHS_M.copy()
+        self.bone_lengths_m = await self.calibration.by_orbit(
+            lambda: self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s),
+            self.calibration_observations)
 
     async def _build_pipeline(self) -> None:
         await self.handoff.start_capture(self.bone_lengths_m)
