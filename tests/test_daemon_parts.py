@@ -1,6 +1,6 @@
 """The units of :class:`~service.daemon.app.Daemon`, each alone: the flight log, the online refit, the
-observation intake, the planner hand-off, the offboard hand-shake, the supervisor's decision and the
-bone calibration (docs/daemon.md "The units of Daemon")."""
+observation intake, the planner hand-off, the offboard hand-shake, the supervisor's decision, the
+bone calibration and the guidance (docs/daemon.md "The units of Daemon")."""
 
 from __future__ import annotations
 
@@ -476,3 +476,23 @@ def test_calibration_falls_back_to_the_average_bones_and_never_raises(tmp_path):
     np.testing.assert_array_equal(asyncio.run(cal.by_orbit(orbit, frames)), AVERAGE_BONE_LENGTHS_M)
     assert Planner.calls == 2 and cal.counters["calibration.refused"] == 2
     np.testing.assert_array_equal(cal.without_orbit(), AVERAGE_BONE_LENGTHS_M)  # mission.calibration = "orbit": average
+
+
+# --- the guidance to the start and around the orbit ------------------------------------------------
+def test_guidance_flies_to_the_start_viewpoint_and_holds_the_orbit():
+    from service.daemon import guidance
+
+    m = _settings().mission
+    subject, home = np.array([5.0, 0.0, -1.0]), np.zeros(3)
+    target = guidance.start_point(subject, home, m)
+    assert np.hypot(*(target[:2] - subject[:2])) == pytest.approx(m.start_radius_m) and target[2] == -m.start_altitude_m
+    far = guidance.approach_velocity(target, target + [30.0, 0, 0], m)
+    np.testing.assert_allclose(far, [-m.approach_speed_m_s, 0, 0])
+    near = guidance.approach_velocity(target, target + [0.1, 0, 0], m)
+    np.testing.assert_allclose(near, [-0.08, 0, 0])  # slows down proportionally: 0.8/s * 0.1 m
+    on_orbit = _state(position=(subject[0] + m.start_radius_m, 0.0, -m.start_altitude_m))
+    v = guidance.orbit_velocity(on_orbit, subject, m)
+    np.testing.assert_allclose(v, [0.0, m.calibration_speed_m_s, 0.0], atol=1e-12)  # tangent only, on radius and altitude
+    outside = _state(position=(subject[0] + m.start_radius_m + 1.0, 0.0, -m.start_altitude_m - 1.0))
+    v = guidance.orbit_velocity(outside, subject, m)
+    assert v[0] == pytest.approx(-0.8) and v[2] == pytest.approx(0.8)  # back towards the radius and down to the altitude

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service.daemon import guidance
 from service.daemon.calibrate import BoneCalibration
 from service.daemon.clock import Clock, sleep
 from service.daemon.envelope import SafetyEnvelope, Setpoint
@@ -396,43 +397,20 @@ class Daemon:
             await sleep(self.clock, dt)
         return False
 
-    def _start_point(self) -> np.ndarray:
-        m = self.s.mission
-        subject = self.subject_estimate()
-        home = self.vehicle.state().home_m
-        return np.array([subject[0] + m.start_radius_m * math.cos(m.start_bearing_rad),
-                         subject[1] + m.start_radius_m * math.sin(m.start_bearing_rad), home[2] - m.start_altitude_m])
-
     async def _fly_to_start(self) -> None:
         m = self.s.mission
-        target = self._start_point()
-
-        def velocity(st):
-            d = target - st.position_m
-            dist = float(np.linalg.norm(d))
-            return d / max(dist, 1e-9) * min(m.approach_speed_m_s, 0.8 * dist)
-
-        reached = await self._guide(State.TO_START, velocity, lambda st: np.linalg.norm(target - st.position_m) < m.start_tolerance_m,
-                                    m.start_timeout_s)
+        target = guidance.start_point(self.subject_estimate(), self.vehicle.state().home_m, m)
+        reached = await self._guide(State.TO_START, lambda st: guidance.approach_velocity(target, st.position_m, m),
+                                    lambda st: np.linalg.norm(target - st.position_m) < m.start_tolerance_m, m.start_timeout_s)
         if not reached:
             log.warning("start viewpoint not reached within %.0f s; going on from here", m.start_timeout_s)
-
-    def _orbit_velocity(self, st) -> np.ndarray:
-        m = self.s.mission
-        subject = self.subject_estimate()
-        rel = st.position_m[:2] - subject[:2]
-        r = float(np.hypot(*rel))
-        radial = rel / max(r, 1e-9)
-        tangent = np.array([-radial[1], radial[0]])
-        horizontal = tangent * m.calibration_speed_m_s + radial * 0.8 * (m.start_radius_m - r)
-        vertical = 0.8 * ((st.home_m[2] - m.start_altitude_m) - st.position_m[2])
-        return np.array([horizontal[0], horizontal[1], vertical])
 
     async def _calibrate_orbit(self) -> None:
         """Orbit the subject and fit the bone lengths (:class:`~service.daemon.calibrate.BoneCalibration`)."""
         m = self.s.mission
         self.bone_lengths_m = await self.calibration.by_orbit(
-            lambda: self._guide(State.CALIBRATING, self._orbit_velocity, lambda st: False, m.calibration_duration_s),
+            lambda: self._guide(State.CALIBRATING, lambda st: guidance.orbit_velocity(st, self.subject_estimate(), m),
+                                lambda st: False, m.calibration_duration_s),
             self.calibration_observations)
 
     async def _build_pipeline(self) -> None:
