@@ -39,8 +39,8 @@ def main() -> int:
     parser.add_argument("--method", choices=["gauss_newton", "ipopt", "both"], default="both")
     args = parser.parse_args()
     if args.log is None:
-        sys.path.insert(0, str(REPO / "tests"))
-        from conftest_flightmodel import write_synthetic_log
+        sys.path.insert(0, str(REPO))
+        from tests.support.flightmodel import write_synthetic_log
 
         path = Path(tempfile.mkdtemp()) / "synthetic.csv"
         steps = read_log(write_synthetic_log(path, n_steps=600))
