@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from conftest_bridge import small_world
-from service.camera import project
+from tests.support.bridge import small_world
+from core.camera import project
 from sim_bridge.lockstep import HoverVehicle, LockstepClock, LockstepSim, RealClock, lockstep_from_config, lockstep_vehicle
 from sim_bridge.world import WorldError
 

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import config
-from service.skeleton import AVERAGE_BONE_LENGTHS_M
-from tests.conftest import free_tcp_port, free_udp_port
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
+from tests.support.env import free_tcp_port, free_udp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

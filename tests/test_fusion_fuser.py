@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import config
-from conftest_fusion import orbit_scene
+from tests.support.fusion import orbit_scene
 from service.fusion.fuser import FuserSettings, PoseFuser
 from service.fusion.initialise import lift_pose
 from service.fusion.solver import SolverOptions
-from service.observation import InputError, Observation
-from service.skeleton import bone_lengths
+from core.observation import InputError, Observation
+from core.skeleton import bone_lengths
 
 
 def _fuse(joints, obs, bones, settings):
@@ -60,7 +60,7 @@ def test_cmu_walk_from_an_orbiting_camera_beats_the_lift(cmu_dir):
 
 @pytest.mark.shared_data
 def test_cmu_walk_with_calibrated_bones_beats_the_lift(cmu_dir):
-    from service.fuse_cli import run_fuse
+    from activemocap.fuse_cli import run_fuse
 
     results = run_fuse(config.load(), str(cmu_dir / "07_05.amc"), "orbit", 22, 0)
     e = results["errors_m"]

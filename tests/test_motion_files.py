@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import CMU_DIR
-from conftest_motion import ASF_UNIT_M, BVH_CHANNELS, bvh_row, bvh_text, write_asf_amc
-from service.skeleton import (
+from tests.support.env import CMU_DIR
+from tests.support.motion import ASF_UNIT_M, BVH_CHANNELS, bvh_row, bvh_text, write_asf_amc
+from core.skeleton import (
     HEAD, L_ANKLE, L_HIP, L_KNEE, L_SHOULDER, NECK, PELVIS, R_ANKLE, R_HIP, R_KNEE, bone_lengths,
 )
 from sim_bridge.motion import MotionError, load_motion

@@ -2,7 +2,7 @@
 
 Each test opens a hub session (a router listening on a free loopback port, multicast scouting
 off), runs the node in its own session connected to the hub, and talks to it through the hub.
-The backend is the ONNX backend with the marker model exported from torch (conftest_perception).
+The backend is the ONNX backend with the marker model exported from torch (tests/support/perception.py).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("onnxruntime", reason="the onnx extra (onnxruntime) is not installed")
 pytest.importorskip("torch", reason="the test model is exported from torch, which is not installed here")
 
-from conftest_perception import (  # noqa: E402
+from tests.support.perception import (  # noqa: E402
     Collector,
     encode,
     expected_marker_joints,
@@ -33,9 +33,9 @@ from perception.backend import PoseEstimate, create_backend  # noqa: E402
 from perception.detector import Detector  # noqa: E402
 from perception.joint_maps import COCO_17  # noqa: E402
 from perception.node import DetectorNode, Ros2FrameSource, ZenohFrameSource  # noqa: E402
-from service.camera import CameraPose, Intrinsics  # noqa: E402
-from service.messages import FrameMsg, HealthMsg, Keys, ObservationMsg  # noqa: E402
-from service.zenoh_io import Publisher, open_session  # noqa: E402
+from core.camera import CameraPose, Intrinsics  # noqa: E402
+from core.messages import FrameMsg, HealthMsg, Keys, ObservationMsg  # noqa: E402
+from core.zenoh_io import Publisher, open_session  # noqa: E402
 
 pytestmark = pytest.mark.network
 

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros2 extra (rosbags) is not installed")
 
-from conftest_perception import encode, marker_image  # noqa: E402
+from tests.support.perception import encode, marker_image  # noqa: E402
 from perception.ros2 import (  # noqa: E402
     CompressedImage,
     RosMessageError,
@@ -15,7 +15,7 @@ from perception.ros2 import (  # noqa: E402
     frame_from_cdr,
     image_encoding,
 )
-from service.camera import Intrinsics  # noqa: E402
+from core.camera import Intrinsics  # noqa: E402
 
 JPEG = encode(marker_image(64, 48, {"red": (20.0, 20.0)}), "jpeg")
 

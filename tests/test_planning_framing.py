@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
+from core.camera import Intrinsics, camera_pose_from_drone, project, world_to_camera
+from core.observation import Observation
+from core.skeleton import PELVIS, bone_lengths
 from flightmodel.params import FlightModelParams
-from service.camera import Intrinsics, camera_pose_from_drone, project, world_to_camera
 from service.daemon.capture import _STANDING_M, CapturePipeline, Kinematics, PipelineSettings
 from service.fusion.fuser import FuserSettings
-from service.observation import Observation
 from service.planning.framing import framed_for_s
 from service.planning.policy import make_policy
 from service.planning.uncertainty import UncertaintySettings
-from service.skeleton import PELVIS, bone_lengths
 
 PITCH_RAD = -0.1
 MARGIN_PX = 50.0

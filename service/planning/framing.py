@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
-from service.camera import Intrinsics, camera_pose_from_drone, visible
-from service.skeleton import PELVIS
+from core.camera import Intrinsics, camera_pose_from_drone, visible
+from core.skeleton import PELVIS
 
 
 def framed_for_s(

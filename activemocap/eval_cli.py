@@ -2,7 +2,7 @@
 
 Other modules add their own experiment to the same group from their ``register(subparsers)``::
 
-    from service.eval_cli import add_eval_command
+    from activemocap.eval_cli import add_eval_command
     parser = add_eval_command(subparsers, "flight", help="...")
     parser.add_argument(...)
     parser.set_defaults(func=handler)
@@ -72,10 +72,10 @@ def _teleport(args) -> int:
     from tqdm import tqdm
 
     import config as config_mod
-    from activemocap.cli import CliError, check_output_dir
+    from core.arguments import CliError, check_output_dir
     from service.planning.policy import POLICY_NAMES
-    from sim_bridge.experiments.report import write_outputs
-    from sim_bridge.experiments.teleport import ExperimentResult, run_episode
+    from activemocap.experiments.report import write_outputs
+    from activemocap.experiments.teleport import ExperimentResult, run_episode
 
     try:
         cfg = config_mod.load(args.config)
@@ -125,7 +125,7 @@ def _teleport(args) -> int:
         "reconstruction_weights": settings.reconstruction_weights.__dict__,
     }
     written = write_outputs(result, Path(args.out), described)
-    from sim_bridge.experiments.report import markdown_table
+    from activemocap.experiments.report import markdown_table
 
     print(markdown_table(result))
     for path in written:
@@ -138,12 +138,12 @@ def _teleport(args) -> int:
 
 def teleport_settings(cfg):
     """TeleportSettings from a :class:`config.Config` (``[teleport]``, ``[planning]``, ``[fusion]``, ``[observation]``, ``[camera]``)."""
-    from service.camera import Intrinsics
+    from core.camera import Intrinsics
     from service.fusion.energy import EnergyWeights
     from service.fusion.ground import GroundSettings
     from service.fusion.solver import SolverOptions
     from service.planning.planner import PlannerSettings
-    from sim_bridge.experiments.teleport import TeleportSettings
+    from activemocap.experiments.teleport import TeleportSettings
     from sim_bridge.observe import ObservationNoise
 
     tp = cfg.section("teleport")
@@ -165,7 +165,7 @@ def teleport_settings(cfg):
 
 
 def _load_clip(spec: str, cfg, frames: int):
-    from activemocap.cli import CliError
+    from core.arguments import CliError
     from sim_bridge.motion import MotionError, load_motion
 
     try:
