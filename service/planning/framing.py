@@ -31,7 +31,7 @@ def framed_for_s(
     ``velocity_m_s`` (3,): its forecast velocity (only the horizontal part is carried on: the
     subject stays on the ground); ``pitch_rad``: the fixed camera pitch; ``margin_px``: how far
     inside the border every joint must stay. Checked every ``step_s`` up to ``hold_s`` seconds
-    (all ``hold_s`` = 0 for ``hold_s`` = 0).
+    (all 0 when ``hold_s`` is 0).
     """
     end = np.asarray(end_positions_m, dtype=float)
     if end.ndim != 2 or end.shape[1] != 3:
