@@ -118,7 +118,7 @@ def test_pilot_takeover_before_a_heartbeat_showed_offboard(tmp_path):
     """PX4 is in Hold when the take-off ends; the pilot switches back to Hold the moment OFFBOARD is
     acknowledged, before a 1 Hz heartbeat could show OFFBOARD: the reported mode never changes, yet
     it is a takeover."""
-    from service.daemon.app import OFFBOARD_CONFIRM_S
+    from service.daemon.offboard import OFFBOARD_CONFIRM_S
     from sim_bridge.emulator.vehicle import HOLD
 
     ep, settings = _episode(tmp_path, frames=1000)

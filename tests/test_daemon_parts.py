@@ -15,6 +15,7 @@ import pytest
 
 import config
 from core.messages import ObservationMsg
+from core.skeleton import AVERAGE_BONE_LENGTHS_M
 from flightmodel.online import RefitStats
 from flightmodel.params import FlightModelParams
 from service.daemon.flightlog import FlightLog
@@ -496,3 +497,188 @@ def test_guidance_flies_to_the_start_viewpoint_and_holds_the_orbit():
     outside = _state(position=(subject[0] + m.start_radius_m + 1.0, 0.0, -m.start_altitude_m - 1.0))
     v = guidance.orbit_velocity(outside, subject, m)
     assert v[0] == pytest.approx(-0.8) and v[2] == pytest.approx(0.8)  # back towards the radius and down to the altitude
+
+
+# --- the mission sequence and the failsafe responses -----------------------------------------------
+class _VirtualClock:
+    """Time jumps to the end of every sleep: a phase's seconds pass at once."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def now_s(self):
+        return self.t
+
+    async def sleep_until(self, t_s):
+        self.t = max(self.t, t_s)
+        await asyncio.sleep(0)
+
+
+class _Craft:
+    """A vehicle that does what it is told at once and records the commands."""
+
+    def __init__(self, clock, refuse_takeoff=False):
+        self.clock, self.refuse_takeoff, self.calls = clock, refuse_takeoff, []
+        self.position_m, self.mode, self.armed, self.in_air, self.telemetry_s = np.zeros(3), "HOLD", False, False, 0.0
+
+    def state(self):
+        return VehicleState(self.clock.now_s(), self.position_m.copy(), np.zeros(3), 0.0, np.zeros(3), self.mode,
+                            self.armed, self.in_air, armable=True)
+
+    def last_telemetry_s(self):
+        return self.telemetry_s
+
+    async def arm(self):
+        self.calls.append("arm")
+        self.armed = True
+
+    async def takeoff(self, altitude_m):
+        from service.daemon.vehicle import VehicleError
+
+        self.calls.append("takeoff")
+        if self.refuse_takeoff:
+            raise VehicleError("takeoff: COMMAND_DENIED")
+        self.position_m, self.in_air, self.mode = np.array([0.0, 0.0, -altitude_m]), True, "TAKEOFF"
+
+    async def start_offboard(self, setpoint):
+        self.calls.append("start_offboard")
+        self.mode = "OFFBOARD"
+
+    def stop_setpoints(self):
+        pass
+
+    async def land(self):
+        self.calls.append("land")
+        self.position_m, self.in_air, self.armed, self.mode = np.zeros(3), False, False, "LAND"
+
+
+class _Capture:
+    """The hand-off's face to the sequence: a pipeline that captures a frame per 0.2 s once started."""
+
+    def __init__(self, clock):
+        self.clock, self.capture_ready, self.bones, self.started_s = clock, False, None, None
+        self.last_plan_s, self.planner_failed, self.calibration_observations = None, False, []
+
+    async def start_capture(self, bones):
+        self.capture_ready, self.bones, self.started_s = True, bones, self.clock.now_s()
+
+    @property
+    def frames_captured(self):
+        return 0 if self.started_s is None else int((self.clock.now_s() - self.started_s) / 0.2)
+
+
+def _flight(refuse_takeoff=False, **overrides):
+    from service.daemon.calibrate import BoneCalibration
+    from service.daemon.commands import VehicleCommands
+    from service.daemon.envelope import SafetyEnvelope
+    from service.daemon.offboard import OffboardHandshake
+    from service.daemon.responses import Responses
+    from service.daemon.sequence import MissionSequence
+    from service.daemon.setpoints import SetpointStreamer
+
+    settings = _settings(**{"mission.calibration": "skip", "mission.capture_frames": 10, "mission.finish_action": "land",
+                            "mission.subject_position_m": [6.0, 0.0], **overrides})
+    clock = _VirtualClock()
+    craft, capture, mission, done, counters = _Craft(clock, refuse_takeoff), _Capture(clock), Mission(0.0), asyncio.Event(), Counter()
+    mission.to(State.WAITING_ARMABLE, "connected", 0.0)
+    streamer = SetpointStreamer(craft, clock, SafetyEnvelope(settings.safety), 20.0, 1.0, lambda: None)
+    commands = VehicleCommands(craft, clock, streamer, OffboardHandshake(), mission)
+    to = lambda state, reason: mission.to(state, reason, clock.now_s())  # noqa: E731
+    sequence = MissionSequence(settings, mission, craft, clock, commands, BoneCalibration(settings.mission, None, None, counters),
+                               capture, lambda: np.array([6.0, 0.0, -0.95]), to, done)
+    intake = SimpleNamespace(last_seen_s=None)
+    responses = Responses(settings, mission, craft, clock, commands, sequence, capture, intake, counters, to,
+                          lambda *a: None, done)
+    return SimpleNamespace(clock=clock, craft=craft, capture=capture, mission=mission, done=done, streamer=streamer,
+                           sequence=sequence, responses=responses, counters=counters)
+
+
+def _targets(mission):
+    return [t.target for t in mission.history]
+
+
+def test_sequence_flies_the_phases_in_mission_order():
+    f = _flight()
+    asyncio.run(f.sequence.run())
+    assert _targets(f.mission)[-6:] == [State.ARMING, State.TAKING_OFF, State.TO_START, State.CAPTURING, State.FINISHING, State.DONE]
+    assert f.craft.calls == ["arm", "takeoff", "start_offboard", "land"] and f.done.is_set()
+    assert f.capture.frames_captured >= 10 and np.array_equal(f.capture.bones, AVERAGE_BONE_LENGTHS_M)
+    assert f.sequence.took_off and f.sequence.takeoff_home_m is not None and not f.streamer.enabled
+
+
+def test_sequence_resumes_at_the_interrupted_phase_without_arming_again():
+    f = _flight()
+    for state in (State.ARMING, State.TAKING_OFF, State.TO_START, State.CAPTURING, State.LINK_LOST, State.HOVER):
+        f.mission.to(state, "", 0.0)
+    f.mission.resume_state = State.CAPTURING  # what LINK_LOST -> HOVER keeps when the link comes back mid-capture
+    f.craft.in_air, f.craft.armed = True, True
+
+    async def main():
+        run = asyncio.create_task(f.sequence.run(resume=True))
+        await f.clock.sleep_until(2.0)
+        assert not f.capture.capture_ready, "nothing runs while hovering"
+        f.mission.resume("inputs fresh again", f.clock.now_s())
+        await run
+
+    asyncio.run(main())
+    assert f.craft.calls == ["land"], "no second arm, take-off or start"
+    assert _targets(f.mission)[-3:] == [State.CAPTURING, State.FINISHING, State.DONE] and f.done.is_set()
+    assert f.capture.capture_ready and f.capture.started_s >= 2.0
+
+
+def test_a_refused_take_off_lands_and_aborts():
+    f = _flight(refuse_takeoff=True)
+    asyncio.run(f.sequence.run())
+    assert f.mission.state is State.ABORTED and f.done.is_set() and "COMMAND_DENIED" in f.sequence.error
+    assert f.craft.calls == ["arm", "takeoff", "land"]
+
+
+@pytest.mark.parametrize("took_off, in_air, mode, then", [
+    (False, False, "HOLD", State.WAITING_ARMABLE),   # lost on the ground before take-off: start over
+    (True, False, "LAND", State.DONE),                # on the ground after flying: not again
+    (True, True, "HOLD", State.HOVER),                # in the air, PX4 holding: hover, then resume
+    (True, True, "POSCTL", State.PILOT_TAKEOVER),     # in the air in a pilot's mode: hands off
+])
+def test_link_back_goes_on_as_the_vehicle_state_allows(took_off, in_air, mode, then):
+    f = _flight()
+
+    async def main():
+        f.sequence.took_off = took_off
+        f.craft.in_air, f.craft.mode = in_air, mode
+        f.mission.to(State.LINK_LOST if not took_off else State.ARMING, "", 0.0)
+        if took_off:
+            for state in (State.TAKING_OFF, State.TO_START, State.CAPTURING):
+                f.mission.to(state, "", 0.0)
+            f.responses.link_lost("no vehicle telemetry")
+        f.clock.t = 10.0
+        f.responses.assess(10.0)  # telemetry 10 s old: still lost
+        assert f.mission.state is State.LINK_LOST
+        f.craft.telemetry_s = 10.0
+        f.responses.assess(10.1)
+        assert f.mission.state is then
+        if f.responses.task is not None:
+            await f.responses.task  # the offboard restart, then the sequence waits out the hover
+        if f.sequence.task is not None:
+            f.sequence.task.cancel()
+            await asyncio.gather(f.sequence.task, return_exceptions=True)
+
+    asyncio.run(main())
+    if then is State.HOVER:
+        assert f.craft.calls == ["start_offboard"] and f.sequence.task is not None, "offboard restarted, then the sequence resumed"
+    if then is State.WAITING_ARMABLE:
+        assert f.sequence.task is not None, "the sequence started over"
+
+
+def test_pilot_takeover_cancels_the_sequence_and_stops_commanding():
+    f = _flight()
+
+    async def main():
+        f.sequence.start()
+        while f.mission.state is not State.CAPTURING:
+            await asyncio.sleep(0)
+        f.responses.pilot_takeover("pilot switched to POSCTL")
+        await asyncio.gather(f.sequence.task, return_exceptions=True)
+
+    asyncio.run(main())
+    assert f.mission.state is State.PILOT_TAKEOVER and not f.streamer.enabled and f.sequence.task.cancelled()
+    assert f.craft.calls == ["arm", "takeoff", "start_offboard"] and f.counters["failsafe.pilot_takeover"] == 1

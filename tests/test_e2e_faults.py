@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from service.daemon.app import OFFBOARD_CONFIRM_S
+from service.daemon.offboard import OFFBOARD_CONFIRM_S
 from service.daemon.mission import State
 from tests.support.daemon import LoopLag, fly, loopback, wait_until  # noqa: F401  (fixture)
 

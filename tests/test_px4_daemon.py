@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from service.daemon.app import OFFBOARD_CONFIRM_S
+from service.daemon.offboard import OFFBOARD_CONFIRM_S
 from activemocap.lockstep import make_episode, run_episode
 from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State

@@ -10,11 +10,13 @@ responsive):
 * ``planner``: :class:`~service.daemon.handoff.PlannerHandoff`: calibration frames, or the capture
   pipeline (:class:`~service.daemon.capture.CapturePipeline`, run by a :mod:`service.daemon.worker`
   backend) -> a command for the streamer; publishes the fused pose and the plan.
-* ``supervisor``: 20 Hz; the failsafe verdict (:mod:`service.daemon.failsafe`) -> mission
-  transitions; publishes vehicle / mission / health; a row of the flight log
-  (:class:`~service.daemon.flightlog.FlightLog`) per telemetry sample.
-* ``sequence``: the mission's normal path (connect ... capture, finish), one awaited step after
-  another; the supervisor cancels it when a failsafe takes over.
+* ``supervisor``: 20 Hz; the failsafe verdict and its response (:class:`~service.daemon.responses.Responses`:
+  hover, the failsafe action, a pilot takeover, the link lost and back); publishes vehicle /
+  mission / health; a row of the flight log (:class:`~service.daemon.flightlog.FlightLog`) per
+  telemetry sample.
+* ``sequence``: :class:`~service.daemon.sequence.MissionSequence`, the mission's normal path
+  (armable ... capture, finish) as a table of phases; the responses cancel it when a failsafe takes
+  over and start it again at the interrupted phase when the link comes back.
 * ``refit``: :class:`~service.daemon.refit.OnlineRefit`, the online flight-model refit, adopting
   parameters only when they predict the held-out latest steps better.
 
@@ -36,28 +38,25 @@ from pathlib import Path
 
 import numpy as np
 
-from service.daemon import guidance
+from service.daemon import latency
 from service.daemon.calibrate import BoneCalibration
 from service.daemon.clock import Clock, sleep
-from service.daemon.envelope import SafetyEnvelope, Setpoint
-from service.daemon.failsafe import FailsafeMonitor, Inputs
+from service.daemon.commands import VehicleCommands
+from service.daemon.envelope import SafetyEnvelope
 from service.daemon.flightlog import FlightLog
 from service.daemon.handoff import PlannerHandoff
 from service.daemon.intake import ObservationIntake
-from service.daemon.mission import IllegalTransition, Mission, State
-from service.daemon.offboard import OFFBOARD_CONFIRM_S, OffboardHandshake  # noqa: F401 (OFFBOARD_CONFIRM_S: re-exported)
+from service.daemon.mission import Mission, State
+from service.daemon.offboard import OffboardHandshake
 from service.daemon.refit import OnlineRefit
+from service.daemon.responses import Responses
+from service.daemon.sequence import MissionSequence
 from service.daemon.settings import DaemonSettings
-from service.daemon.setpoints import Command, SetpointStreamer
-from service.daemon.supervisor import Action, decide, watched
+from service.daemon.setpoints import SetpointStreamer
 from service.daemon.vehicle import VehicleError
-from core.skeleton import AVERAGE_BONE_LENGTHS_M
 
 log = logging.getLogger("activemocap.daemon")
 
-OFFBOARD_PRESTREAM_S = 1.3
-"""Hover setpoints stream this long before asking for OFFBOARD, seconds. PX4 needs only one younger
-than COM_OF_LOSS_T; the stream lets the telemetry and the envelope settle on the hover first."""
 PELVIS_HEIGHT_M = 0.95
 """Prior pelvis height above the ground before the subject has been fused, metres."""
 
@@ -101,7 +100,6 @@ class Daemon:
         self.keep_decisions = keep_decisions
 
         self.envelope = SafetyEnvelope(settings.safety)
-        self.monitor = FailsafeMonitor(settings.failsafe)
         self.mission = Mission(clock.now_s())
         self.streamer = SetpointStreamer(vehicle, clock, self.envelope, settings.loop.setpoint_rate_hz,
                                          settings.loop.plan_hover_s, self.subject_estimate)
@@ -117,17 +115,16 @@ class Daemon:
                                       warn=self._warn_once, keep_decisions=keep_decisions)
         self.refitter = OnlineRefit(settings.loop, planner, self._warn_once)
         self.calibration = BoneCalibration(settings.mission, settings.calibration_checks, planner, self.counters)
-        self.takeoff_home_m: np.ndarray | None = None
-        """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
-        self.bone_lengths_m: np.ndarray | None = None
         self.offboard = OffboardHandshake()
-        self._took_off = False
         self._stop = asyncio.Event()
         self._stop_reason = ""
         self._done = asyncio.Event()
-        self._sequence: asyncio.Task | None = None
-        self._action_task: asyncio.Task | None = None
-        self.error = ""
+        commands = VehicleCommands(vehicle, clock, self.streamer, self.offboard, self.mission)
+        self.sequence = MissionSequence(settings, self.mission, vehicle, clock, commands, self.calibration, self.handoff,
+                                        self.subject_estimate, self._to, self._done)
+        self.responses = Responses(settings, self.mission, vehicle, clock, commands, self.sequence, self.handoff,
+                                   self.intake, self.counters, self._to, self._publish_mission, self._done)
+        self._startup_error = ""
         self.recorder = None
         """With ``daemon.record_mcap``: the flight's MCAP recorder (service.daemon.recording), from the flight log's opening."""
 
@@ -146,6 +143,10 @@ class Daemon:
                            lambda self, value: setattr(self.handoff, "last_plan_s", value))
     last_seen_s = property(lambda self: self.intake.last_seen_s,
                            lambda self, value: setattr(self.intake, "last_seen_s", value))
+    bone_lengths_m = property(lambda self: self.sequence.bone_lengths_m)
+    takeoff_home_m = property(lambda self: self.sequence.takeoff_home_m)
+    """Home (3,) NED m when the vehicle armed: the envelope's reference for the whole flight."""
+    error = property(lambda self: self._startup_error or self.sequence.error)
 
     # --- small helpers -------------------------------------------------------------------
     def subject_estimate(self) -> np.ndarray | None:
@@ -194,24 +195,25 @@ class Daemon:
             ]
             if self.s.loop.online_refit:
                 tasks.append(asyncio.create_task(self._refit(), name="refit"))
-            self._sequence = asyncio.create_task(self._mission_sequence(), name="sequence")
+            self.sequence.start()
             stop_wait = asyncio.create_task(self._stop.wait(), name="stop-wait")
             done_wait = asyncio.create_task(self._done.wait(), name="done-wait")
             await asyncio.wait({stop_wait, done_wait}, return_when=asyncio.FIRST_COMPLETED)
             stop_wait.cancel()
             done_wait.cancel()
             if self._stop.is_set() and not self.mission.finished:
-                await self._shutdown_flight(self._stop_reason)
+                await self.responses.shut_down(self._stop_reason)
         except StartupError as exc:
-            self.error = str(exc)
+            self._startup_error = str(exc)
             if not self.mission.finished:
                 self._to(State.ABORTED, str(exc))
             raise
         finally:
-            for task in [self._sequence, self._action_task, *tasks]:
+            every = [self.sequence.task, self.responses.task, *tasks]
+            for task in every:
                 if task is not None and not task.done():
                     task.cancel()
-            for task in [self._sequence, self._action_task, *tasks]:
+            for task in every:
                 if task is not None:
                     try:
                         await task
@@ -297,192 +299,6 @@ class Daemon:
         self.outputs = RecordingOutputs(self.outputs, self.recorder, keys)
         log.info("flight recording (MCAP): %s", self.recorder.path)
 
-    # --- the mission's normal path -------------------------------------------------------------
-    async def _mission_sequence(self) -> None:
-        m, v = self.s.mission, self.s.vehicle
-        try:
-            await self._wait_for(lambda st: st.armable, v.armable_timeout_s, "the vehicle to report armable")
-            self._to(State.ARMING, "vehicle armable")
-            await self.vehicle.arm()
-            st = self.vehicle.state()
-            self.takeoff_home_m = None if st is None else np.array(st.home_m)  # the link moves home on landing
-            self._to(State.TAKING_OFF, f"armed; taking off to {m.takeoff_altitude_m:.1f} m")
-            self._took_off = True
-            self.offboard.requested()
-            await self.vehicle.takeoff(m.takeoff_altitude_m)
-            await self._wait_for(lambda st: st.altitude_m >= 0.9 * m.takeoff_altitude_m, m.takeoff_timeout_s,
-                                 f"the take-off to reach {0.9 * m.takeoff_altitude_m:.1f} m")
-            await self._start_offboard()
-            self._to(State.TO_START, "take-off done; offboard started")
-            await self._fly_to_start()
-            if m.calibration == "orbit":
-                self._to(State.CALIBRATING, f"orbiting {m.calibration_duration_s:.0f} s while the subject stands still")
-                await self._calibrate_orbit()
-            else:
-                self.bone_lengths_m = self.calibration.without_orbit()
-            await self._build_pipeline()
-            self._to(State.CAPTURING, "active capture")
-            self.last_plan_s = self.clock.now_s()
-            await self._wait_capture_done()
-            self._to(State.FINISHING, f"captured {self.frames_captured} frames; {m.finish_action}")
-            await self._finish(m.finish_action)
-        except VehicleError as exc:
-            if self.mission.state in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF) and self.mission.can(State.ABORTED):
-                self.error = str(exc)
-                log.error("mission aborted: %s", exc)
-                if self.mission.state is State.TAKING_OFF:
-                    await self._safe_call(self.vehicle.land(), "land after a failed take-off")
-                self._to(State.ABORTED, str(exc))
-                self._done.set()
-            else:
-                log.error("mission step failed: %s; hovering", exc)
-                self.streamer.hover_now()
-        except IllegalTransition as exc:
-            # A failsafe moved the mission on while this step ran; the supervisor owns it now.
-            log.info("mission sequence superseded: %s", exc)
-        except TimeoutError as exc:
-            self.error = str(exc)
-            log.error("mission aborted: %s", exc)
-            if self.mission.state is State.TAKING_OFF:
-                await self._safe_call(self.vehicle.land(), "land after a failed take-off")
-            if self.mission.can(State.ABORTED):
-                self._to(State.ABORTED, str(exc))
-            self._done.set()
-        except Exception:  # noqa: BLE001 - a bug in a step must not leave the drone flying the last command
-            log.exception("mission step failed unexpectedly; hovering (the failsafes stay armed)")
-            self.streamer.hover_now()
-
-    async def _wait_for(self, predicate, timeout_s: float, what: str) -> None:
-        deadline = self.clock.now_s() + timeout_s
-        while True:
-            st = self.vehicle.state()
-            if st is not None and predicate(st):
-                return
-            if self.clock.now_s() > deadline:
-                raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
-            await sleep(self.clock, 0.05)
-
-    async def _start_offboard(self) -> None:
-        st = self.vehicle.state()
-        yaw = st.yaw_rad if st is not None else 0.0
-        # PX4 accepts OFFBOARD once a setpoint is younger than COM_OF_LOSS_T; stream hover for a while first.
-        self.offboard.begin()
-        hover = Command(np.zeros(3), None, self.clock.now_s(), "hover")
-        self.streamer.command(hover)
-        self.streamer.enabled = True
-        t_end = self.clock.now_s() + OFFBOARD_PRESTREAM_S
-        while self.clock.now_s() < t_end:
-            # Keep our hover fresh, but never overwrite a newer command: after a link loss the
-            # capture resumes during this pre-stream, and its planner must steer from the first frame.
-            if self.streamer.latest_command is hover:
-                hover = Command(np.zeros(3), None, self.clock.now_s(), "hover")
-                self.streamer.command(hover)
-            await sleep(self.clock, 0.1)
-        await self.vehicle.start_offboard(Setpoint.hover(yaw))
-        # PX4 acknowledged OFFBOARD; the telemetry's flight mode follows with the next heartbeat (1 Hz).
-        # Remember the mode it still shows, so that a change to anything but OFFBOARD counts as PX4
-        # leaving offboard even when it happens before the telemetry ever showed OFFBOARD.
-        st = self.vehicle.state()
-        self.offboard.acknowledged(st.flight_mode if st is not None else None, self.clock.now_s())
-
-    def _in(self, *states: State) -> bool:
-        return self.mission.state in states
-
-    async def _guide(self, state: State, velocity_fn, done_fn, timeout_s: float, rate_hz: float = 10.0) -> bool:
-        """Command ``velocity_fn(vehicle_state)`` at ``rate_hz`` while in ``state`` (time in HOVER not counted)."""
-        spent, dt = 0.0, 1.0 / rate_hz
-        while spent < timeout_s:
-            if self.mission.state is state:
-                st = self.vehicle.state()
-                if st is not None:
-                    if done_fn(st):
-                        return True
-                    self.streamer.command(Command(velocity_fn(st), None, self.clock.now_s(), state.value))
-                spent += dt
-            await sleep(self.clock, dt)
-        return False
-
-    async def _fly_to_start(self) -> None:
-        m = self.s.mission
-        target = guidance.start_point(self.subject_estimate(), self.vehicle.state().home_m, m)
-        reached = await self._guide(State.TO_START, lambda st: guidance.approach_velocity(target, st.position_m, m),
-                                    lambda st: np.linalg.norm(target - st.position_m) < m.start_tolerance_m, m.start_timeout_s)
-        if not reached:
-            log.warning("start viewpoint not reached within %.0f s; going on from here", m.start_timeout_s)
-
-    async def _calibrate_orbit(self) -> None:
-        """Orbit the subject and fit the bone lengths (:class:`~service.daemon.calibrate.BoneCalibration`)."""
-        m = self.s.mission
-        self.bone_lengths_m = await self.calibration.by_orbit(
-            lambda: self._guide(State.CALIBRATING, lambda st: guidance.orbit_velocity(st, self.subject_estimate(), m),
-                                lambda st: False, m.calibration_duration_s),
-            self.calibration_observations)
-
-    async def _build_pipeline(self) -> None:
-        await self.handoff.start_capture(self.bone_lengths_m)
-
-    async def _wait_capture_done(self) -> None:
-        target = self.s.mission.capture_frames
-        while target == 0 or self.frames_captured < target:
-            await sleep(self.clock, 0.05)
-
-    async def _hand_to_px4(self, action: str, why: str) -> None:
-        """Stop streaming setpoints and ask PX4 for ``action`` (hold: offboard stop into Hold, land, return)."""
-        self.streamer.enabled = False
-        self.offboard.requested()
-        if action == "hold":
-            await self._safe_call(self.vehicle.stop_offboard(), f"{why}: offboard stop (Hold)")
-        elif action == "land":
-            await self._safe_call(self.vehicle.land(), f"{why}: land")
-        else:
-            await self._safe_call(self.vehicle.return_to_launch(), f"{why}: return to launch")
-
-    async def _finish(self, action: str) -> None:
-        await self._hand_to_px4(action, "finish")
-        if action in ("land", "return"):
-            await self._wait_landed(120.0)
-        if not self.mission.finished:
-            self._to(State.DONE, f"finished: {action}")
-        self._done.set()
-
-    async def _wait_landed(self, timeout_s: float) -> bool:
-        try:
-            await self._wait_for(lambda st: not st.in_air and not st.armed, timeout_s, "touchdown and disarm")
-            return True
-        except TimeoutError as exc:
-            log.warning("%s", exc)
-            return False
-
-    async def _safe_call(self, coro, what: str) -> bool:
-        try:
-            await coro
-            return True
-        except Exception as exc:  # noqa: BLE001
-            log.error("%s failed: %s", what, exc)
-            return False
-
-    async def _shutdown_flight(self, reason: str) -> None:
-        """SIGINT/SIGTERM: stop offboard into Hold (and land if configured), then DONE."""
-        if self._sequence is not None:
-            self._sequence.cancel()
-        if self._action_task is not None:
-            self._action_task.cancel()
-        st = self.vehicle.state()
-        airborne = st is not None and st.in_air
-        commanding = self.streamer.enabled
-        self.streamer.enabled = False
-        self.offboard.requested()
-        if self.mission.state is State.PILOT_TAKEOVER:
-            log.info("stopping without commanding: the pilot has control")
-        elif airborne:
-            if commanding:
-                await self._safe_call(self.vehicle.stop_offboard(), "offboard stop (Hold)")
-            if self.s.stop_action == "land":
-                await self._safe_call(self.vehicle.land(), "land")
-                await self._wait_landed(60.0)
-        if not self.mission.finished:
-            self._to(State.DONE, f"{reason}: {'landed' if self.s.stop_action == 'land' and airborne else 'holding'}")
-
     # --- supervisor: failsafes, outputs, flight log --------------------------------------
     async def _supervisor(self) -> None:
         period = 0.05
@@ -491,7 +307,7 @@ class Daemon:
         while True:
             now = self.clock.now_s()
             try:
-                self._assess(now)
+                self.responses.assess(now)
             except Exception as exc:  # noqa: BLE001
                 self._warn_once("supervisor.failed", "failsafe assessment failed: %s", exc)
             st = self.vehicle.state()
@@ -508,140 +324,6 @@ class Daemon:
                 next_health = now + self.s.loop.health_interval_s
             await sleep(self.clock, period)
 
-    def _assess(self, now: float) -> None:
-        """The failsafe inputs now -> :func:`service.daemon.supervisor.decide` -> carry out its step."""
-        if self.mission.finished:
-            return
-        watching_subject, capturing = watched(self.mission)
-        st = self.vehicle.state()
-        x = Inputs(
-            now_s=now, last_telemetry_s=self.vehicle.last_telemetry_s(),
-            flight_mode=st.flight_mode if st is not None else "UNKNOWN",
-            streaming_offboard=self.streamer.enabled and self.offboard.confirmed,
-            mode_change_requested=self.offboard.mode_change_requested,
-            last_observation_s=self.last_seen_s if self.last_seen_s is not None else self._phase_start(),
-            last_plan_s=self.last_plan_s, planner_failed=self.planner_failed,
-            watch_observations=watching_subject, watch_planner=capturing,
-        )
-        step = decide(self.mission, st, x, self.offboard, self.monitor, self.streamer.enabled)
-        if step.action is Action.PILOT_TAKEOVER:
-            self._pilot_takeover(step.reason)
-        elif step.action is Action.LINK_LOST:
-            self._enter_link_lost(step.reason)
-        elif step.action is Action.LINK_LOST_WAIT:
-            self._handle_link_lost(now, x)
-        elif step.action is Action.FAILSAFE_ACTION:
-            self._start_failsafe_action(step.reason)
-        elif step.action is Action.HOVER:
-            self.streamer.hover_now()
-            self.counters["failsafe.hover"] += 1
-            self._to(State.HOVER, step.reason)
-        elif step.action is Action.RESUME:
-            if self.mission.resume_state is State.CAPTURING:
-                self.last_plan_s = now
-            self.mission.resume(step.reason, now)
-            self._publish_mission("hover", self.mission.state.value, step.reason)
-
-    def _phase_start(self) -> float:
-        """When the current watched phase began (the observation age counts from there until the first frame)."""
-        for t in reversed(self.mission.history):
-            if t.target in (State.CALIBRATING, State.CAPTURING):
-                return t.time_s
-        return self.clock.now_s()
-
-    def _enter_link_lost(self, reason: str) -> None:
-        if self._sequence is not None and self.mission.state is not State.HOVER:
-            self._sequence.cancel()
-        self.streamer.enabled = False
-        self.counters["failsafe.link_lost"] += 1
-        self._to(State.LINK_LOST, reason + "; waiting for the vehicle to come back")
-        self._link_lost_since = self.clock.now_s()
-        self._link_log_s = self._link_lost_since
-
-    def _handle_link_lost(self, now: float, x: Inputs) -> None:
-        fresh = x.last_telemetry_s is not None and now - x.last_telemetry_s < 0.5
-        if not fresh:
-            if now - self._link_log_s > max(5.0, self.s.vehicle.reconnect_interval_s):
-                log.warning("vehicle link still lost after %.0f s; still listening on %s", now - self._link_lost_since,
-                            getattr(self.vehicle, "url", "the link"))
-                self._link_log_s = now
-            return
-        st = self.vehicle.state()
-        if st is None:
-            return
-        if not st.in_air and not self._took_off:
-            self._to(State.WAITING_ARMABLE, f"link back; vehicle on the ground ({st.flight_mode}): starting over")
-            self._sequence = asyncio.create_task(self._mission_sequence(), name="sequence")
-        elif not st.in_air:
-            self._to(State.DONE, f"link back; vehicle on the ground ({st.flight_mode}, {'armed' if st.armed else 'disarmed'}): "
-                                 "not resuming the flight")
-            self._done.set()
-        elif st.flight_mode in ("OFFBOARD", "HOLD"):
-            self._to(State.HOVER, f"link back; vehicle in the air in {st.flight_mode}: hovering, then resuming")
-            self._action_task = asyncio.create_task(self._resume_after_link(), name="resume")
-        else:
-            self._to(State.PILOT_TAKEOVER, f"link back; PX4 is in {st.flight_mode}: not interfering")
-
-    async def _resume_after_link(self) -> None:
-        self.last_plan_s = self.last_seen_s = self.clock.now_s()
-        try:
-            await self._start_offboard()
-        except VehicleError as exc:
-            log.error("cannot restart offboard after the link came back: %s", exc)
-            return
-        self.last_plan_s = self.last_seen_s = self.clock.now_s()
-        if self._sequence is None or self._sequence.done():
-            # The sequence was cancelled with the link: carry on from the interrupted phase.
-            self._sequence = asyncio.create_task(self._continue_sequence(), name="sequence")
-
-    async def _continue_sequence(self) -> None:
-        while self.mission.state is State.HOVER:
-            await sleep(self.clock, 0.05)
-        try:
-            if self.mission.state is State.TO_START:
-                await self._fly_to_start()
-                self._to(State.CALIBRATING if self.s.mission.calibration == "orbit" else State.CAPTURING, "start reached")
-            if self.mission.state is State.CALIBRATING:
-                await self._calibrate_orbit()
-                await self._build_pipeline()
-                self._to(State.CAPTURING, "active capture")
-            if self.mission.state is State.CAPTURING:
-                if not self.capture_ready:
-                    self.bone_lengths_m = self.bone_lengths_m if self.bone_lengths_m is not None else AVERAGE_BONE_LENGTHS_M.copy()
-                    await self._build_pipeline()
-                await self._wait_capture_done()
-                self._to(State.FINISHING, f"captured {self.frames_captured} frames; {self.s.mission.finish_action}")
-                await self._finish(self.s.mission.finish_action)
-        except VehicleError as exc:
-            log.error("mission step failed after reconnecting: %s", exc)
-
-    def _pilot_takeover(self, reason: str) -> None:
-        if self._sequence is not None:
-            self._sequence.cancel()
-        if self._action_task is not None:
-            self._action_task.cancel()
-        self.streamer.enabled = False
-        self.counters["failsafe.pilot_takeover"] += 1
-        self._to(State.PILOT_TAKEOVER, reason + "; the daemon stops commanding")
-
-    def _start_failsafe_action(self, reason: str) -> None:
-        if self._sequence is not None:
-            self._sequence.cancel()
-        action = self.s.failsafe.action
-        self.counters["failsafe.action"] += 1
-        self._to(State.FAILSAFE_ACTION, f"{reason}: {action}")
-        self._action_task = asyncio.create_task(self._failsafe_action(action), name="failsafe-action")
-
-    async def _failsafe_action(self, action: str) -> None:
-        await self._hand_to_px4(action, "failsafe")
-        if action == "land":
-            await self._wait_landed(120.0)
-        elif action == "return":
-            await self._wait_landed(180.0)
-        if self.mission.state is State.FAILSAFE_ACTION:
-            self._to(State.DONE, f"failsafe {action} complete")
-            self._done.set()
-
     def _publish_vehicle(self, st) -> None:
         from core.messages import VehicleMsg
 
@@ -653,29 +335,12 @@ class Daemon:
             self._warn_once("publish.vehicle_failed", "cannot publish the vehicle state: %s", exc)
 
     def frame_to_setpoint_latencies_s(self) -> np.ndarray:
-        """Per commanded frame: seconds from the observation's arrival to the first setpoint sent for its command."""
-        first_sent: dict[int, float] = {}
-        for sent in self.streamer.sent:
-            first_sent.setdefault(sent.command_id, sent.time_s)
-        out = [first_sent[cid] - self.frame_received_s[fid] for cid, fid in self.command_frames.items()
-               if cid in first_sent and fid in self.frame_received_s]
-        return np.asarray(out, dtype=float)
+        """Per commanded frame, seconds (:func:`service.daemon.latency.frame_to_setpoint_s`)."""
+        return latency.frame_to_setpoint_s(self.streamer.sent, self.command_frames, self.frame_received_s)
 
     def latency_breakdown_s(self) -> dict[str, np.ndarray]:
-        """Per commanded frame, seconds: ``wait`` (arrival -> handed to the planner: the newest-frame
-        mailbox, a busy worker), ``handover`` (the worker round trip minus its compute: pickling, IPC,
-        scheduling), ``compute`` (the pipeline in the worker), ``send`` (decision back -> first setpoint
-        sent) and ``total`` (= :meth:`frame_to_setpoint_latencies_s`)."""
-        first_sent: dict[int, float] = {}
-        for sent in self.streamer.sent:
-            first_sent.setdefault(sent.command_id, sent.time_s)
-        rows = []
-        for cid, fid in self.command_frames.items():
-            if cid in first_sent and fid in self.frame_received_s and fid in self.frame_planner_s:
-                received, handed, back, compute = self.frame_received_s[fid], *self.frame_planner_s[fid]
-                rows.append((handed - received, back - handed - compute, compute, first_sent[cid] - back, first_sent[cid] - received))
-        arr = np.asarray(rows, dtype=float).reshape(-1, 5)
-        return dict(zip(("wait", "handover", "compute", "send", "total"), arr.T))
+        """Per commanded frame, seconds, by stage (:func:`service.daemon.latency.breakdown_s`)."""
+        return latency.breakdown_s(self.streamer.sent, self.command_frames, self.frame_received_s, self.frame_planner_s)
 
     def health_counters(self) -> dict[str, int]:
         out = dict(self.counters)

@@ -12,7 +12,7 @@ Failsafe states, entered from any airborne state:
 * FAILSAFE_ACTION: the configured action (hold, land, return) is running; ends in DONE.
 * PILOT_TAKEOVER: PX4 left offboard without the daemon asking; the daemon stops commanding.
 * LINK_LOST: no telemetry from the vehicle; the daemon keeps reconnecting and resumes only
-  from a safe state (see :mod:`service.daemon.app`).
+  from a safe state (see :mod:`service.daemon.responses`).
 
 Any state may go to DONE (stop requested, fatal error) and to ABORTED (a start-up failure).
 :class:`Mission` holds the current state, refuses transitions not in :data:`TRANSITIONS`
