@@ -21,6 +21,13 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
     E_ground = a_g * sum_f g_f * rho( max(X_f,rankle,d, X_f,lankle,d) - t_f )              (metres^2)
 
 * ``lift_world_fj = m_f R_f lift_fj`` is precomputed in the window (constant w.r.t. X).
+* Extra views (``WindowData.extra_views``, other cameras of a team, docs/fusion.md "Several
+  cameras"): view o measures frame ``s_o = slot[o]`` from its own camera and intrinsics, and adds
+  ``a_p sum_j c_oj ||Pi_o(X_{s_o} j) - u_oj||^2`` to E_proj and
+  ``a_l sum_j l_oj ||(X_{s_o} j - X_{s_o},pelvis) - lift_world_oj||^2`` to E_lift (with the same
+  Huber losses when they are on). The counts below do not change with them: ``a_p`` and ``a_l``
+  are per measurement, so each view weighs as much as the own camera's view of that frame and N
+  cameras carry N times the data of one against the same smoothness and bone priors.
 * Ground contact (off unless ``EnergyWeights.ground`` > 0 and the window has contact weights):
   the lower ankle of frame f (the larger NED down coordinate) should sit at the target ``t_f =
   WindowData.contact_d_m[f]`` (the ground's down coordinate minus the subject's ankle height),
@@ -62,7 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.camera import MIN_DEPTH_M, CameraPose, Intrinsics, project, world_to_camera
-from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
+from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, ExtraViews, WindowData
 from core.observation import InputError
 from core.skeleton import BONE_INCIDENCE, BONES, L_ANKLE, NUM_BONES, NUM_JOINTS, PELVIS, R_ANKLE
 
@@ -278,6 +285,11 @@ def energy_terms(poses_m, data: WindowData, weights: EnergyWeights) -> EnergyTer
     e_p = s.projection * float(np.sum(data.confidence * joint_huber(rp, weights.projection_huber_px)[0]))
     rl = (poses - poses[:, PELVIS : PELVIS + 1, :]) - data.lift_world_m
     e_l = s.lift * float(np.sum(data.lift_confidence * joint_huber(rl, weights.lift_huber_m)[0]))
+    if data.extra_views is not None:
+        views = data.extra_views
+        _, rp_o, rl_o = extra_view_residuals(poses, views)
+        e_p += s.projection * float(np.sum(views.confidence * joint_huber(rp_o, weights.projection_huber_px)[0]))
+        e_l += s.lift * float(np.sum(views.lift_confidence * joint_huber(rl_o, weights.lift_huber_m)[0]))
     d_x, const = smoothness_operator(data, weights.smoothness_order)
     r_s = d_x @ poses.reshape(data.num_frames, FRAME_VARS) + const
     e_s = s.smoothness * float(np.sum(r_s * r_s))
@@ -288,6 +300,17 @@ def energy_terms(poses_m, data: WindowData, weights: EnergyWeights) -> EnergyTer
         rho, _ = huber(ground_contact_residual(poses, data)[1], weights.ground_huber_m)
         e_g = s.ground * float(np.sum(data.contact_weight * rho))
     return EnergyTerms(e_p, e_l, e_s, e_b, e_g)
+
+
+def extra_view_residuals(poses: np.ndarray, views: ExtraViews) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(camera points (O, 15, 3), projection residuals (O, 15, 2) px, lift residuals (O, 15, 3) m)`` of the
+    extra views at poses (F, 15, 3): each view against the frame of its slot, in its own camera."""
+    points = poses[views.slot]
+    pc = np.matmul(points - views.camera.position_m[:, None, :], views.camera.rotation)
+    inv = 1.0 / np.maximum(pc[..., 2], MIN_DEPTH_M)
+    rp = (views.focal_px[:, None] * inv)[..., None] * pc[..., :2] + views.centre_px[:, None, :] - views.keypoints_px
+    rl = (points - points[:, PELVIS : PELVIS + 1, :]) - views.lift_world_m
+    return pc, rp, rl
 
 
 def energy(poses_m, data: WindowData, weights: EnergyWeights) -> float:
@@ -363,12 +386,51 @@ def frame_residuals_and_jacobians(poses: np.ndarray, data: WindowData, scales: T
     return r, jac
 
 
+def extra_view_residuals_and_jacobians(poses: np.ndarray, views: ExtraViews, scales: TermScales,
+                                       projection_huber_px: float = 0.0, lift_huber_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view residuals (O, 75) and Jacobians (O, 75, 45) of the extra views' projection and lift terms.
+
+    Row order within a view: projection (joint, u/v), then lift (joint, x/y/z), as in
+    :func:`frame_residuals_and_jacobians`; view o's rows depend on the variables of frame
+    ``views.slot[o]`` only (the Jacobian's columns are that frame's 45).
+    """
+    o = views.num_views
+    joints = np.arange(NUM_JOINTS)
+    eye = np.eye(3)
+    pc, raw_p, raw_l = extra_view_residuals(poses, views)
+    z = pc[..., 2]
+    zc = np.maximum(z, MIN_DEPTH_M)
+    f = views.focal_px[:, None]  # (O, 1)
+    a = np.zeros(pc.shape[:-1] + (2, 3))  # dPi/dp in the camera frame (zero depth part where clamped), then times R^T
+    a[..., 0, 0] = a[..., 1, 1] = f / zc
+    a[..., 0, 2] = np.where(z < MIN_DEPTH_M, 0.0, -f * pc[..., 0] / zc**2)
+    a[..., 1, 2] = np.where(z < MIN_DEPTH_M, 0.0, -f * pc[..., 1] / zc**2)
+    a = a @ np.swapaxes(views.camera.rotation, -1, -2)[:, None, :, :]
+    wp = np.sqrt(scales.projection * views.confidence)
+    scale_p, mix_p = _robust_rows(raw_p, projection_huber_px)
+    rp = (wp * scale_p)[..., None] * raw_p
+    a = wp[..., None, None] * (scale_p[..., None, None] * a + mix_p @ a)
+    jp = np.zeros((o, NUM_JOINTS, 2, NUM_JOINTS, 3))
+    jp[:, joints, :, joints, :] = np.swapaxes(a, 0, 1)
+    wl = np.sqrt(scales.lift * views.lift_confidence)
+    scale_l, mix_l = _robust_rows(raw_l, lift_huber_m)
+    rl = (wl * scale_l)[..., None] * raw_l
+    jl = np.zeros((o, NUM_JOINTS, 3, NUM_JOINTS, 3))
+    block = wl[..., None, None] * (scale_l[..., None, None] * eye + mix_l)
+    jl[:, joints, :, joints, :] += np.swapaxes(block, 0, 1)
+    jl[:, :, :, PELVIS, :] -= block
+    r = np.concatenate([rp.reshape(o, -1), rl.reshape(o, -1)], axis=1)
+    jac = np.concatenate([jp.reshape(o, -1, FRAME_VARS), jl.reshape(o, -1, FRAME_VARS)], axis=1)
+    return r, jac
+
+
 def residuals_and_jacobian(poses_m, data: WindowData, weights: EnergyWeights) -> tuple[np.ndarray, np.ndarray]:
     """All residuals r (R,) with E = r.r, and the dense Jacobian dr/dX (R, F*45).
 
-    R = F*89 + (F-order)*45 (+ F): the per-frame rows (frame-major, see :func:`frame_residuals_and_jacobians`)
-    followed by the smoothness rows (row of D, then joint, x/y/z) and, when the ground term is on,
-    one row per frame: ``sign(r) sqrt(a_g g_f rho(r_f))`` (:func:`ground_contact_residual`).
+    R = F*89 + (F-order)*45 (+ F) (+ O*75): the per-frame rows (frame-major, see :func:`frame_residuals_and_jacobians`)
+    followed by the smoothness rows (row of D, then joint, x/y/z), when the ground term is on,
+    one row per frame: ``sign(r) sqrt(a_g g_f rho(r_f))`` (:func:`ground_contact_residual`), and
+    the O extra views' rows (view-major, :func:`extra_view_residuals_and_jacobians`).
     Meant for tests and for whoever needs the full Gauss-Newton matrix; the solver uses
     :func:`normal_equations` (whose ground blocks are the IRLS form ``a_g g_f w_f``, equal to this
     Jacobian's product wherever the ground residual is inside the Huber threshold).
@@ -395,6 +457,13 @@ def residuals_and_jacobian(poses_m, data: WindowData, weights: EnergyWeights) ->
         slope = np.where(root > 0, w * np.abs(res) / np.where(root > 0, root, 1.0), 1.0)
         jac_g[np.arange(n), np.arange(n), ANKLES[lower], 2] = scale * slope
         jacs.append(jac_g.reshape(n, n * FRAME_VARS))
+    if data.extra_views is not None:
+        views = data.extra_views
+        r_o, j_o = extra_view_residuals_and_jacobians(poses, views, s, weights.projection_huber_px, weights.lift_huber_m)
+        jac_o = np.zeros((views.num_views, r_o.shape[1], n, FRAME_VARS))
+        jac_o[np.arange(views.num_views), :, views.slot, :] = j_o
+        rows.append(r_o.reshape(-1))
+        jacs.append(jac_o.reshape(-1, n * FRAME_VARS))
     return np.concatenate(rows), np.concatenate(jacs)
 
 
@@ -521,6 +590,20 @@ class EnergyPoint:
     ground: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (lower ankle, residual, Huber weight), each (F,); None: term off
     projection_irls: np.ndarray | None = None  # (F, 15) Huber weights of the projection residuals; None: quadratic
     lift_irls: np.ndarray | None = None  # (F, 15) Huber weights of the lift residuals; None: quadratic
+    extra: ExtraViewPoint | None = None  # the extra views' residual quantities; None: the window has none
+
+
+@dataclass(frozen=True)
+class ExtraViewPoint:
+    """The extra views' residual quantities at one point (O views), as :class:`EnergyPoint`'s per frame."""
+
+    camera_points: np.ndarray  # (O, 15, 3)
+    inv_depth: np.ndarray  # (O, 15)
+    unclamped: np.ndarray  # (O, 15)
+    projection_residual: np.ndarray  # (O, 15, 2) pixels
+    lift_residual: np.ndarray  # (O, 15, 3) metres
+    projection_irls: np.ndarray | None = None  # (O, 15); None: quadratic
+    lift_irls: np.ndarray | None = None  # (O, 15); None: quadratic
 
 
 class WindowEnergy:
@@ -558,6 +641,13 @@ class WindowEnergy:
         self._diff_const = const
         self._diff_t_scaled = s.smoothness * d_x.T
         self.frame_coupling = s.smoothness * (d_x.T @ d_x)
+        self._views = views = data.extra_views
+        if views is not None:
+            self._view_slot_sum = views.slot_sum(n)  # (F, O): sums per-view blocks into their frames
+            self._view_proj_w = s.projection * views.confidence  # (O, 15)
+            self._view_lift_w = s.lift * views.lift_confidence  # (O, 15)
+            self._view_lift_w_joint = self._view_lift_w.copy()
+            self._view_lift_w_joint[:, PELVIS] = 0.0
 
     def evaluate(self, poses: np.ndarray) -> EnergyPoint:
         """Cost and residuals at poses (F, 15, 3) (assumed checked: finite, right shape)."""
@@ -594,7 +684,30 @@ class WindowEnergy:
             rho, w = huber(res, self._ground_huber_m)
             cost += float(np.dot(self._ground_w, rho))
             ground = (lower, res, w)
-        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length, ground, irls_p, irls_l)
+        extra = None
+        if self._views is not None:
+            extra = self._evaluate_views(poses)
+            cost += extra[0]
+            extra = extra[1]
+        return EnergyPoint(poses, cost, pc, inv, unclamped, rp, rl, rs, d, length, ground, irls_p, irls_l, extra)
+
+    def _evaluate_views(self, poses: np.ndarray) -> tuple[float, ExtraViewPoint]:
+        """The extra views' projection and lift cost and residuals at poses (F, 15, 3)."""
+        pc, rp, rl = extra_view_residuals(poses, self._views)
+        z = pc[..., 2]
+        irls_p = irls_l = None
+        if self._projection_huber_px > 0:
+            rho_p, irls_p = joint_huber(rp, self._projection_huber_px)
+            cost = float(np.einsum("oj,oj->", self._view_proj_w, rho_p))
+        else:
+            cost = float(np.einsum("oj,ojk,ojk->", self._view_proj_w, rp, rp))
+        if self._lift_huber_m > 0:
+            rho_l, irls_l = joint_huber(rl, self._lift_huber_m)
+            cost += float(np.einsum("oj,oj->", self._view_lift_w, rho_l))
+        else:
+            cost += float(np.einsum("oj,ojk,ojk->", self._view_lift_w, rl, rl))
+        point = ExtraViewPoint(pc, 1.0 / np.maximum(z, MIN_DEPTH_M), (z >= MIN_DEPTH_M).astype(float), rp, rl, irls_p, irls_l)
+        return cost, point
 
     def cost(self, poses: np.ndarray) -> float:
         return self.evaluate(poses).cost
@@ -642,4 +755,33 @@ class WindowEnergy:
             gw = self._ground_w * w
             jtr[frames, ankles, 2] += gw * res
             blocks[frames, ankles, 2, 2] += gw
+        if point.extra is not None:
+            wl = wl + self._linearise_views(point.extra, jtr, blocks)
         return SkeletonNormalEquations(point.cost, jtr, blocks, bone, wl, self.frame_coupling, self.bandwidth)
+
+    def _linearise_views(self, point: ExtraViewPoint, jtr: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+        """Add the extra views' projection and lift products to ``jtr`` (F, 15, 3) and ``blocks`` (F, 15, 3, 3)
+        in place, each view onto its slot's frame; returns their lift weights per frame (F, 15) (the pelvis
+        coupling of :class:`SkeletonNormalEquations`). The same algebra as the own camera's, per view."""
+        views = self._views
+        o = views.num_views
+        rot = views.camera.rotation
+        fz = views.focal_px[:, None] * point.inv_depth  # (O, 15)
+        ratio = point.camera_points[..., :2] * (point.inv_depth * point.unclamped)[..., None]
+        cols = np.swapaxes(rot, -1, -2)
+        a = fz[..., None, None] * (cols[:, None, :2, :] - ratio[..., None] * cols[:, None, 2:3, :])  # (O, 15, 2, 3)
+        proj_w = self._view_proj_w if point.projection_irls is None else self._view_proj_w * point.projection_irls
+        wa = proj_w[..., None, None] * a
+        view_blocks = np.matmul(np.swapaxes(wa, -1, -2), a)  # (O, 15, 3, 3)
+        view_jtr = np.einsum("ojkv,ojk->ojv", wa, point.projection_residual)
+        wl = self._view_lift_w_joint if point.lift_irls is None else self._view_lift_w_joint * point.lift_irls
+        lift_g = wl[..., None] * point.lift_residual
+        view_jtr += lift_g
+        view_jtr[:, PELVIS] -= np.sum(lift_g, axis=1)
+        diag = view_blocks.reshape(o, NUM_JOINTS, 9)
+        diag[..., ::4] += wl[..., None]
+        diag[:, PELVIS, ::4] += np.sum(wl, axis=1)[:, None]
+        per_frame = self._view_slot_sum
+        blocks += (per_frame @ view_blocks.reshape(o, -1)).reshape(blocks.shape)
+        jtr += (per_frame @ view_jtr.reshape(o, -1)).reshape(jtr.shape)
+        return per_frame @ wl

@@ -5,6 +5,8 @@ numpy version is tested against this one (value and autograd gradient). Differen
 one for exact Hessians: ``torch.autograd.functional.hessian(lambda x: energy_torch(x, data, w), X)``.
 
 ``poses`` may carry leading batch dimensions (..., F, 15, 3); the result then has shape (...).
+Extra views (other cameras, ``WindowData.extra_views``) add their projection and lift terms,
+each view against the frame of its slot, in its own camera and intrinsics.
 """
 
 from __future__ import annotations
@@ -22,9 +24,22 @@ _B2 = torch.as_tensor(BONES[:, 1])
 
 
 def window_tensors(data: WindowData, dtype=torch.float64) -> dict[str, torch.Tensor]:
-    """The window's arrays as torch tensors (keypoints, confidences, lift, camera position/rotation, bones)."""
+    """The window's arrays as torch tensors (keypoints, confidences, lift, camera position/rotation, bones;
+    ``view_*`` for the extra views when the window has any)."""
     t = lambda a: torch.tensor(np.array(a), dtype=dtype)  # noqa: E731
-    return {
+    views = data.extra_views
+    extra = {} if views is None else {
+        "view_slot": torch.as_tensor(np.array(views.slot), dtype=torch.long),
+        "view_keypoints_px": t(views.keypoints_px),
+        "view_confidence": t(views.confidence),
+        "view_lift_world_m": t(views.lift_world_m),
+        "view_lift_confidence": t(views.lift_confidence),
+        "view_camera_position_m": t(views.camera.position_m),
+        "view_camera_rotation": t(views.camera.rotation),
+        "view_focal_px": t(views.focal_px),
+        "view_centre_px": t(views.centre_px),
+    }
+    return extra | {
         "keypoints_px": t(data.keypoints_px),
         "confidence": t(data.confidence),
         "lift_world_m": t(data.lift_world_m),
@@ -66,6 +81,16 @@ def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWei
     e_p = s.projection * (d["confidence"] * _joint_loss(rp, weights.projection_huber_px)).sum((-1, -2))
     rl = (poses - poses[..., PELVIS : PELVIS + 1, :]) - d["lift_world_m"]
     e_l = s.lift * (d["lift_confidence"] * _joint_loss(rl, weights.lift_huber_m)).sum((-1, -2))
+    if data.extra_views is not None:
+        points = poses[..., d["view_slot"], :, :]  # (..., O, 15, 3)
+        rel = points - d["view_camera_position_m"][:, None, :]
+        pc = torch.einsum("oji,...okj->...oki", d["view_camera_rotation"], rel)  # R^T rel
+        depth = torch.clamp(pc[..., 2], min=MIN_DEPTH_M)
+        px = d["view_focal_px"][:, None, None] * pc[..., :2] / depth[..., None] + d["view_centre_px"][:, None, :]
+        rp_o = px - d["view_keypoints_px"]
+        e_p = e_p + s.projection * (d["view_confidence"] * _joint_loss(rp_o, weights.projection_huber_px)).sum((-1, -2))
+        rl_o = (points - points[..., PELVIS : PELVIS + 1, :]) - d["view_lift_world_m"]
+        e_l = e_l + s.lift * (d["view_lift_confidence"] * _joint_loss(rl_o, weights.lift_huber_m)).sum((-1, -2))
     anchors = d["anchor_poses_m"].expand(poses.shape[:-3] + d["anchor_poses_m"].shape)
     diff = torch.cat([anchors, poses], dim=-3)
     for _ in range(weights.smoothness_order):

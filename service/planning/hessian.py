@@ -20,6 +20,10 @@ weights of :func:`service.fusion.energy.term_scales`). Each frame block is the s
 
       H_v = 2 a_b (v v^T / d^2 + (d - L) (I / d - v v^T / d^3)),   [[H_v, -H_v], [-H_v, H_v]]
 
+Extra views (other cameras, ``WindowData.extra_views``) add their own projection blocks (same
+formula, their camera and intrinsics) and lift blocks to the frame of their slot: only the
+diagonal blocks grow, the frame coupling stays the smoothness's.
+
 All of it is vectorised over frames (and over candidates for the projection Gauss-Newton part
 that the planner varies). Variable order is ``X.reshape(-1)``: frame, joint, x/y/z.
 """
@@ -41,12 +45,15 @@ from service.fusion.energy import (
     projection_jacobian,
     term_scales,
 )
-from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, WindowData
+from service.fusion.window import REFERENCE_FRAME_INTERVAL_S, ExtraViews, WindowData, slot_sum_matrix
 from core.skeleton import BONE_INCIDENCE, BONES, NUM_BONES, NUM_JOINTS, PELVIS
 
 __all__ = [
     "projection_gauss_newton_blocks",
     "projection_hessian_blocks",
+    "view_projection_hessian_blocks",
+    "add_view_blocks",
+    "view_lift_confidence",
     "lift_hessian_blocks",
     "bone_hessian_blocks",
     "bone_hessian_blocks_from_vectors",
@@ -91,16 +98,42 @@ def projection_hessian_blocks(points_m, camera: CameraPose, intrinsics: Intrinsi
     Both parts are formed in the camera frame, ``M = a^T a + sum_k r_k d2Pi_k/dp2`` with
     ``a = dPi/dp`` (2x3), and rotated once: ``2 a_p c R M R^T``.
     """
+    return _projection_hessian(points_m, camera, intrinsics.focal_px, intrinsics.cx_px, intrinsics.cy_px, keypoints_px, confidence, scale)
+
+
+def view_projection_hessian_blocks(poses_m, views: ExtraViews, scale: float) -> np.ndarray:
+    """:func:`projection_hessian_blocks` (O, 15, 3, 3) of the extra views at poses (F, 15, 3), each view in its
+    own camera and intrinsics against the frame of its slot (residual curvature included)."""
+    points = np.asarray(poses_m, dtype=float)[views.slot]
+    centre = views.centre_px
+    return _projection_hessian(points, views.camera, views.focal_px[:, None], centre[:, 0:1], centre[:, 1:2],
+                               views.keypoints_px, views.confidence, scale)
+
+
+def view_lift_confidence(views: ExtraViews, num_frames: int) -> np.ndarray:
+    """(F, 15): the extra views' lift confidences summed per frame (the lift Hessian is linear in them)."""
+    return views.slot_sum(num_frames) @ views.lift_confidence
+
+
+def add_view_blocks(blocks: np.ndarray, view_blocks: np.ndarray, slot: np.ndarray) -> np.ndarray:
+    """``blocks`` (F, 45, 45) += per-view joint blocks (V, 15, 3, 3) on the diagonal of the frames ``slot`` (V,), in place."""
+    n = blocks.shape[0]
+    blocks.reshape(n, -1)[:, JOINT_BLOCK_INDEX] += slot_sum_matrix(slot, n) @ view_blocks.reshape(slot.shape[0], -1)
+    return blocks
+
+
+def _projection_hessian(points_m, camera: CameraPose, f, cx, cy, keypoints_px, confidence, scale: float) -> np.ndarray:
+    """:func:`projection_hessian_blocks` with the focal length and principal point as numbers or arrays
+    broadcasting against (..., J)."""
     points = np.asarray(points_m, dtype=float)
     pc = world_to_camera(points, camera)
     x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
     clamped = z < MIN_DEPTH_M
     zc = np.maximum(z, MIN_DEPTH_M)
-    f = intrinsics.focal_px
     kp = np.asarray(keypoints_px, dtype=float)
     g = f / zc
-    ru = g * x + intrinsics.cx_px - kp[..., 0]
-    rv = g * y + intrinsics.cy_px - kp[..., 1]
+    ru = g * x + cx - kp[..., 0]
+    rv = g * y + cy - kp[..., 1]
     # dPi/dp = [[g, 0, a02], [0, g, a12]]; sum_k r_k d2Pi_k/dp2 has entries at (x,z), (y,z), (z,z). Zero where clamped.
     a02, a12 = -g * x / zc, -g * y / zc
     hxz, hyz = -f * ru / zc**2, -f * rv / zc**2
@@ -171,10 +204,11 @@ def _add_kron_eye3(blocks: np.ndarray, scalar: np.ndarray) -> np.ndarray:
 
 
 def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, projection_frames=None) -> np.ndarray:
-    """Diagonal blocks (F, 45, 45) of the exact Hessian at poses (F, 15, 3).
+    """Diagonal blocks (F, 45, 45) of the exact Hessian at poses (F, 15, 3), the extra views' terms included.
 
     ``projection_frames`` (F,) bool selects the frames whose projection term is included
-    (default all); the planner leaves the future frames out and adds them per candidate.
+    (default all; an extra view's projection counts where its slot's does); the planner leaves
+    the future frames out and adds them per candidate.
     """
     poses = np.asarray(poses_m, dtype=float)
     n = data.num_frames
@@ -185,7 +219,14 @@ def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, proj
         poses[frames], data.camera[frames], data.intrinsics, data.keypoints_px[frames], data.confidence[frames], s.projection
     )
     coupling = smoothness_coupling(weights, n, data.num_anchor_frames, dt)
-    h = frame_blocks_from_parts(poses, data.bone_lengths_m, data.lift_confidence, np.diag(coupling), s, proj, frames)
+    views = data.extra_views
+    lift_confidence = data.lift_confidence if views is None else data.lift_confidence + view_lift_confidence(views, n)
+    h = frame_blocks_from_parts(poses, data.bone_lengths_m, lift_confidence, np.diag(coupling), s, proj, frames)
+    if views is not None:
+        projected = np.isin(views.slot, frames)
+        if projected.any():
+            views = views.select(projected)
+            add_view_blocks(h, view_projection_hessian_blocks(poses, views, s.projection), views.slot)
     if s.ground > 0:
         add_ground_hessian(h, poses, data.contact_d_m, data.contact_weight, s.ground, weights.ground_huber_m)
     return h
