@@ -29,11 +29,14 @@ from service.fusion.energy import (
 )
 from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
 from service.fusion.initialise import anchored_lift_pose, backproject_pose, backprojection_depth, lift_pose
+from service.fusion.slots import ObservationSlots, SlotAssignment, assign_observations, assign_slots
 from service.fusion.solver import SolveResult, SolverOptions, solve_block_banded, solve_map
 from service.fusion.window import (
+    ExtraViews,
     WindowData,
     lift_scale,
     scaled_world_lift,
     window_from_observations,
     with_virtual_observations,
+    with_virtual_views,
 )

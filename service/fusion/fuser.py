@@ -14,11 +14,18 @@ that only smoothness and bone lengths constrain (the paper's forecast). Each upd
    anchors of the smoothness term, a fixed-lag smoother. Off by default: an anchor carries the
    previous window's depth error into the next one as a constant, and over long episodes (an
    abrupt reversal of the motion, or views 20 degrees apart) that feedback runs away to metres.
+
+A team's other drones film the same subject: :meth:`PoseFuser.add_views` takes their
+observations; every window built from then on holds each of them that lies within
+``max_slot_offset_s`` of one of its observed frames as an extra view of that frame
+(:mod:`service.fusion.slots`, docs/fusion.md "Several cameras"). Without them every window is
+exactly the single-camera one.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +34,8 @@ from service.fusion.energy import EnergyWeights
 from service.fusion.ground import GroundSettings, with_ground_contact
 from service.fusion.initialise import anchored_lift_pose
 from service.fusion.solver import SolveResult, SolverOptions, solve_map
-from service.fusion.window import PreparedFrame, WindowData, prepare_frame, window_from_frames
+from service.fusion.slots import assign_slots
+from service.fusion.window import ExtraViews, PreparedFrame, WindowData, frame_interval, prepare_frame, window_from_frames
 from core.observation import InputError, Observation, checked_array
 from core.skeleton import NUM_BONES, PELVIS
 
@@ -78,6 +86,11 @@ class FuserSettings:
     """How many MAP poses of frames that left the window stay as fixed smoothness anchors (0 = none)."""
     ground: GroundSettings = GroundSettings()
     """The ground under the subject (its term counts with ``weights.ground``)."""
+    max_slot_offset_s: float | None = None
+    """How far another member's observation may lie from the frame it is assigned to, seconds
+    (config ``team.max_slot_offset_s``); None = half the window's frame interval."""
+    max_pending_views: int = 256
+    """How many other members' observations the fuser holds at most (the oldest go first)."""
 
     def __post_init__(self) -> None:
         if self.past_frames < 1:
@@ -88,6 +101,10 @@ class FuserSettings:
             raise ValueError(f"fuser settings: anchor_frames must be >= 0, got {self.anchor_frames}")
         if not np.isfinite(self.lift_noise_std_m) or self.lift_noise_std_m < 0:
             raise ValueError(f"fuser settings: lift_noise_std_m must be >= 0, got {self.lift_noise_std_m}")
+        if self.max_slot_offset_s is not None and (not np.isfinite(self.max_slot_offset_s) or self.max_slot_offset_s < 0):
+            raise ValueError(f"fuser settings: max_slot_offset_s must be >= 0 or None, got {self.max_slot_offset_s}")
+        if self.max_pending_views < 0:
+            raise ValueError(f"fuser settings: max_pending_views must be >= 0, got {self.max_pending_views}")
 
     @classmethod
     def from_config(cls, cfg, rate_hz: float | None = None) -> "FuserSettings":
@@ -121,12 +138,50 @@ class PoseFuser:
         self._frames: deque[PreparedFrame] = deque(maxlen=settings.past_frames)  # the window's observations, prepared once
         self._previous: FusionResult | None = None
         self._anchors: deque[np.ndarray] = deque(maxlen=settings.anchor_frames)
+        self._views: list[_PendingView] = []  # other members' observations, prepared once, oldest arrival first
+        self._views_used = 0
+        self._views_rejected = 0
 
     def reset(self) -> None:
-        """Forget the window (the next observation is a first frame again)."""
+        """Forget the window and the other members' observations (the next observation is a first frame again)."""
         self._frames.clear()
         self._anchors.clear()
         self._previous = None
+        self._views.clear()
+
+    @property
+    def view_counts(self) -> dict[str, int]:
+        """Other members' observations: ``pending`` (held for this or later windows), ``used`` (in at
+        least one window, counted when they leave the fuser) and ``rejected`` (left without ever
+        fitting a frame: more than the slot tolerance from every frame, or pushed out of the buffer)."""
+        return {"pending": len(self._views), "used": self._views_used, "rejected": self._views_rejected}
+
+    def add_views(self, observations: Sequence[Observation]) -> int:
+        """Hold other members' observations (any order, their own cameras and intrinsics) for the windows to come.
+
+        From the next :meth:`update` on, each one that lies within the slot tolerance of an observed
+        frame of the window is fused as an extra view of the nearest one, for as long as that frame
+        stays in the window. Returns how many were rejected at once: older than the current window's
+        first frame by more than the tolerance (the window only moves on). InputError names a bad item.
+        """
+        if isinstance(observations, (str, bytes)) or not isinstance(observations, Sequence):
+            raise InputError(f"observations: expected a sequence of Observation, got {type(observations).__name__}")
+        for i, o in enumerate(observations):
+            if not isinstance(o, Observation):
+                raise InputError(f"observations[{i}]: expected an Observation, got {type(o).__name__}")
+        oldest = self._oldest_admissible_s()
+        rejected = 0
+        for o in observations:
+            if o.timestamp_s < oldest:
+                rejected += 1
+                continue
+            self._views.append(_PendingView(prepare_frame(o, self.bone_lengths_m, self.settings.lift_noise_std_m)))
+        overflow = len(self._views) - self.settings.max_pending_views
+        if overflow > 0:
+            self._retire(self._views[:overflow])
+            del self._views[:overflow]
+        self._views_rejected += rejected
+        return rejected
 
     @property
     def last_result(self) -> FusionResult | None:
@@ -152,6 +207,7 @@ class PoseFuser:
         window = window_from_frames(
             self._frames, num_future=self.settings.future_frames,
             anchor_poses_m=np.array(self._anchors) if self._anchors else None,
+            extra_views=self._window_views() if self._views else None,
         )
         if self.settings.weights.ground > 0:
             window = with_ground_contact(window, self.settings.ground)
@@ -163,6 +219,42 @@ class PoseFuser:
         result = self._result(window, solved)
         self._previous = result
         return result
+
+    def _slot_tolerance_s(self, frame_times_s: np.ndarray) -> float:
+        if self.settings.max_slot_offset_s is not None:
+            return self.settings.max_slot_offset_s
+        return 0.5 * frame_interval(frame_times_s)
+
+    def _oldest_admissible_s(self) -> float:
+        """The earliest time an observation of another member can still be fused at (-inf before the first frame)."""
+        if not self._frames:
+            return -np.inf
+        times = np.array([f.observation.timestamp_s for f in self._frames])
+        return float(times[0]) - self._slot_tolerance_s(times)
+
+    def _window_views(self) -> ExtraViews | None:
+        """The pending views that fit the observed frames now in the window (nearest frame within the
+        tolerance), after retiring those too old for it."""
+        times = np.array([f.observation.timestamp_s for f in self._frames])
+        tolerance = self._slot_tolerance_s(times)
+        view_times = np.array([v.frame.observation.timestamp_s for v in self._views])
+        stale = view_times < times[0] - tolerance
+        if stale.any():
+            self._retire([v for v, old in zip(self._views, stale) if old])
+            self._views = [v for v, old in zip(self._views, stale) if not old]
+            view_times = view_times[~stale]
+        assigned = assign_slots(view_times, times, tolerance)
+        taken = assigned.accepted_indices
+        if taken.size == 0:
+            return None
+        for i in taken:
+            self._views[i].used = True
+        return ExtraViews.from_frames([self._views[i].frame for i in taken], assigned.slot[taken])
+
+    def _retire(self, views: list[_PendingView]) -> None:
+        used = sum(v.used for v in views)
+        self._views_used += used
+        self._views_rejected += len(views) - used
 
     def _first_frame(self, frame: PreparedFrame, window: WindowData) -> np.ndarray:
         pose = anchored_lift_pose(frame.observation, self.bone_lengths_m, self.settings.lift_noise_std_m)
@@ -201,3 +293,13 @@ class PoseFuser:
             cost=solved.cost,
             window=window,
         )
+
+
+class _PendingView:
+    """Another member's observation held by the fuser: prepared once, and whether a window has used it."""
+
+    __slots__ = ("frame", "used")
+
+    def __init__(self, frame: PreparedFrame):
+        self.frame = frame
+        self.used = False
