@@ -22,6 +22,7 @@ from service.planning.uncertainty import (
     BLOCKS,
     SCORES,
     CandidateScores,
+    PlannedViews,
     PlanningWindow,
     UncertaintySettings,
     middle_frame_index,

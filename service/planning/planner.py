@@ -19,6 +19,7 @@ from core.observation import InputError
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.uncertainty import (
     CandidateScores,
+    PlannedViews,
     PlanningWindow,
     UncertaintySettings,
     planning_window,
@@ -81,7 +82,9 @@ def forecast_window(data: WindowData, poses_m, settings: PlannerSettings) -> Pla
     return planning_window(past, past_poses, future)
 
 
-def score_decision(window: PlanningWindow, cameras: CameraPose, settings: PlannerSettings, reference: bool = False) -> CandidateScores:
-    """Scores of the candidate cameras (C, M) (or (C,) when M = 1) for a planning window."""
+def score_decision(window: PlanningWindow, cameras: CameraPose, settings: PlannerSettings, reference: bool = False,
+                   planned_views: PlannedViews | None = None) -> CandidateScores:
+    """Scores of the candidate cameras (C, M) (or (C,) when M = 1) for a planning window, with the other
+    members' ``planned_views`` (:class:`~service.planning.uncertainty.PlannedViews`; None: a lone drone)."""
     scorer = score_candidates_reference if reference else score_candidates
-    return scorer(window, cameras, settings.uncertainty)
+    return scorer(window, cameras, settings.uncertainty, planned_views)

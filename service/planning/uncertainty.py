@@ -47,6 +47,14 @@ Two implementations with identical results (tests: 1e-6 relative):
   (trace of the whole window) follows from the same forward sweep, the other blocks and scores
   from the diagonal blocks of the inverse by Takahashi's recursion; other orders use dense A and S_c.
   The whole-window largest eigenvalue needs ``eigvalsh`` of every full H_c (slower; batched too).
+
+A team (docs/fusion.md "Several cameras"): the other members' planned cameras for the future
+frames (:class:`PlannedViews`) get virtual observations too, made as the candidate's are, so a
+candidate is scored with the information of every future view together. They do not depend on
+the candidate, so they go into the shared Hessian (its future diagonal blocks: ``2 a_p c A^T A``
+per visible joint and the lift's ``2 a_l [[I, -I], [-I, I]]`` per view) and both scorers stay as
+above. The other members' past observations in the window (``past.extra_views``) count in the
+past blocks with their real residuals, as the own camera's do.
 """
 
 from __future__ import annotations
@@ -56,9 +64,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.camera import MIN_DEPTH_M, CameraPose, in_front, in_image, project
+from core.camera import MIN_DEPTH_M, CameraPose, Intrinsics, in_front, in_image, project
 from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
-from service.fusion.window import WindowData, continued_times, frame_interval, with_virtual_observations
+from service.fusion.window import (
+    WindowData,
+    continued_times,
+    frame_indices,
+    frame_interval,
+    intrinsics_per_view,
+    with_virtual_observations,
+    with_virtual_views,
+)
 from core.observation import InputError, checked_array
 from service.planning import blocktri
 from service.planning import hessian as hz
@@ -130,6 +146,62 @@ class UncertaintySettings:
         )
 
 
+@dataclass(frozen=True)
+class PlannedViews:
+    """The cameras that the other members of a team plan to film the decision's future frames from: V views.
+
+    * ``camera``: :class:`CameraPose` with batch shape (V,).
+    * ``frame`` (V,) int: the future frame each view films, 0 = the first future frame (< M,
+      checked against the planning window).
+    * ``intrinsics``: one :class:`Intrinsics` per view (a single one is repeated).
+
+    A member with a plan of M steps gives M views (:meth:`from_plans`); one whose plan is stale
+    holds its position: its current camera for every future frame.
+    """
+
+    camera: CameraPose = field(repr=False)
+    frame: np.ndarray
+    intrinsics: tuple[Intrinsics, ...] | Intrinsics = field(default_factory=Intrinsics)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.camera, CameraPose) or len(self.camera.batch_shape) != 1:
+            shape = self.camera.batch_shape if isinstance(self.camera, CameraPose) else type(self.camera).__name__
+            raise InputError(f"planned_views.camera: expected a CameraPose with batch shape (V,), got {shape}")
+        v = self.camera.batch_shape[0]
+        frame = frame_indices(self.frame, v, "planned_views.frame")
+        frame.setflags(write=False)
+        object.__setattr__(self, "frame", frame)
+        object.__setattr__(self, "intrinsics", intrinsics_per_view(self.intrinsics, v, "planned_views.intrinsics"))
+
+    @classmethod
+    def from_plans(cls, cameras: CameraPose, intrinsics: Intrinsics | tuple[Intrinsics, ...] | None = None) -> PlannedViews:
+        """The views of P members' plans: ``cameras`` batch (P, M), member p's camera at each future frame;
+        ``intrinsics`` one for all or one per member (default: the default camera's)."""
+        if not isinstance(cameras, CameraPose) or len(cameras.batch_shape) != 2:
+            raise InputError(f"cameras: expected a CameraPose with batch shape (P, M), got {getattr(cameras, 'batch_shape', None)}")
+        p, m = cameras.batch_shape
+        per_member = intrinsics_per_view(Intrinsics() if intrinsics is None else intrinsics, p, "intrinsics")
+        return cls(
+            CameraPose(cameras.position_m.reshape(p * m, 3), cameras.rotation.reshape(p * m, 3, 3)),
+            np.tile(np.arange(m), p), tuple(i for i in per_member for _ in range(m)),
+        )
+
+    @property
+    def num_views(self) -> int:
+        return self.frame.shape[0]
+
+
+def _checked_planned(window: PlanningWindow, planned: PlannedViews | None) -> PlannedViews | None:
+    """``planned`` checked against the window's M future frames; None for none (or V = 0)."""
+    if planned is None:
+        return None
+    if not isinstance(planned, PlannedViews):
+        raise InputError(f"planned_views: expected PlannedViews or None, got {type(planned).__name__}")
+    if planned.num_views and int(planned.frame.max()) >= window.num_future:
+        raise InputError(f"planned_views.frame: future frame indices must be < {window.num_future}, got {int(planned.frame.max())}")
+    return planned if planned.num_views else None
+
+
 def decision_data(window: "PlanningWindow", settings: UncertaintySettings) -> WindowData:
     """The whole planning window as the decision energy sees it: with the ground contact on every frame when it is on."""
     if not settings.ground_on:
@@ -174,6 +246,8 @@ class PlanningWindow:
         if data.num_anchor_frames:
             raise InputError("data: a planning window has no anchor frames")
         k = data.num_frames - num_future
+        if data.num_extra_views and int(data.extra_views.slot.max()) >= k:
+            raise InputError("data.extra_views: views of the future frames are other members' plans: pass them as PlannedViews")
         window = cls(data.frames(slice(0, k)), poses_m, data.times_s[k:])
         window.__dict__["data"] = data  # the cached property, as given
         return window
@@ -295,17 +369,23 @@ def dense_score(hessian: np.ndarray, window: PlanningWindow, settings: Uncertain
     return value, regularised, cond
 
 
-def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> np.ndarray:
-    """Exact Hessians (C, n, n) by torch autograd of the energy with each candidate's virtual observations, one at a time."""
+def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings(),
+                       planned_views: PlannedViews | None = None) -> np.ndarray:
+    """Exact Hessians (C, n, n) by torch autograd of the energy with each candidate's virtual observations, one at a time
+    (and the other members' ``planned_views``, virtual extra views of the future frames, when given)."""
     import torch
 
     from service.fusion.torch_energy import energy_torch, window_tensors
 
     cameras = _check_cameras(window, cameras)
+    planned = _checked_planned(window, planned_views)
     n_var = window.num_frames * FRAME_VARS
     x0 = torch.tensor(np.array(window.poses_m), dtype=torch.float64)
     out = np.zeros((cameras.batch_shape[0], n_var, n_var))
     data = decision_data(window, settings)
+    if planned is not None:
+        data = with_virtual_views(data, window.poses_m, window.num_past + planned.frame, planned.camera, planned.intrinsics,
+                                  settings.visibility_margin_px)
     for c in range(cameras.batch_shape[0]):
         data_c = with_virtual_observations(data, window.poses_m, window.future_frames, cameras[c], settings.visibility_margin_px)
         tensors = window_tensors(data_c)
@@ -320,13 +400,15 @@ def scores_from_hessians(hessians: np.ndarray, window: PlanningWindow, visible: 
     return CandidateScores(out[:, 0], np.asarray(visible, dtype=bool), out[:, 1].astype(bool), out[:, 2])
 
 
-def score_candidates_reference(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> CandidateScores:
+def score_candidates_reference(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings(),
+                               planned_views: PlannedViews | None = None) -> CandidateScores:
     """Reference scores: torch autograd Hessian of the energy with each candidate's virtual observations, one at a time.
 
-    ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate.
+    ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate;
+    ``planned_views``: the other members' planned cameras (:class:`PlannedViews`; None: a lone drone).
     """
     cameras = _check_cameras(window, cameras)
-    hessians = reference_hessians(window, cameras, settings)
+    hessians = reference_hessians(window, cameras, settings, planned_views)
     return scores_from_hessians(hessians, window, visible_candidates(window, cameras, settings.visibility_margin_px), settings)
 
 
@@ -348,20 +430,39 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     """
     intr = window.past.intrinsics
     future = window.poses_m[window.num_past :]
-    rot = cameras.rotation  # (C, M, 3, 3), R_world_from_camera: its columns are the camera axes
-    pc = (future[None] - cameras.position_m[:, :, None, :]) @ rot  # (C, M, 15, 3): R^T (X - C) per joint
+    a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
+    return _virtual_projection_blocks(
+        future[None], cameras, intr.focal_px, (intr.cx_px, intr.cy_px), (intr.width_px, intr.height_px),
+        settings.visibility_margin_px, a_p,
+    )
+
+
+def planned_view_blocks(window: PlanningWindow, planned: PlannedViews, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
+    """``2 a_p c A^T A`` per joint (V, 15, 3, 3) and per-joint visibility (V, 15) of the other members' planned
+    views (:func:`candidate_projection_blocks` for each view's camera and intrinsics at its future frame's forecast)."""
+    points = window.poses_m[window.num_past + planned.frame]  # (V, 15, 3)
+    focal = np.array([i.focal_px for i in planned.intrinsics], dtype=float)[:, None]
+    centre = np.array([(i.cx_px, i.cy_px) for i in planned.intrinsics], dtype=float)[:, None, :]
+    size = np.array([(i.width_px, i.height_px) for i in planned.intrinsics], dtype=float)[:, None, :]
+    a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
+    return _virtual_projection_blocks(points, planned.camera, focal, centre, size, settings.visibility_margin_px, a_p)
+
+
+def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centre, size, margin: float, a_p: float):
+    """``2 a_p c A^T A`` (..., 15, 3, 3) and visibility (..., 15) of points (..., 15, 3) in cameras (...,) where the
+    residual is zero (virtual observations); ``f`` (a number or (..., 1)), ``centre`` and ``size`` ((2,) or (..., 1, 2)),
+    pixels, describe the cameras."""
+    rot = cameras.rotation  # (..., 3, 3), R_world_from_camera: its columns are the camera axes
+    pc = (points - cameras.position_m[..., None, :]) @ rot  # (..., 15, 3): R^T (X - C) per joint
     z = pc[..., 2]
     zc = np.maximum(z, MIN_DEPTH_M)
-    f = intr.focal_px
-    xy_z = pc[..., :2] / zc[..., None]  # (C, M, 15, 2)
-    px = f * xy_z + (intr.cx_px, intr.cy_px)  # (C, M, 15, 2): u, v
-    margin = settings.visibility_margin_px
-    inside = (px >= margin) & (px <= (intr.width_px - margin, intr.height_px - margin))
+    xy_z = pc[..., :2] / zc[..., None]  # (..., 15, 2)
+    px = np.asarray(f)[..., None] * xy_z + centre  # (..., 15, 2): u, v
+    inside = (px >= margin) & (px <= np.subtract(size, margin))
     visible = (z >= _IN_FRONT_M) & inside.all(axis=-1)
-    axes = np.swapaxes(rot, -1, -2)[:, :, None]  # (C, M, 1, 3, 3): rows = camera x, y, z axes in NED
-    # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (C, M, 15, 2, 3)
+    axes = np.swapaxes(rot, -1, -2)[..., None, :, :]  # (..., 1, 3, 3): rows = camera x, y, z axes in NED
+    # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (..., 15, 2, 3)
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
-    a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
     weight = np.where(visible, 2.0 * a_p, 0.0)
     wjac = weight[..., None, None] * jac
     return np.swapaxes(wjac, -1, -2) @ jac, visible
@@ -407,14 +508,17 @@ def _banded(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
     return h.reshape(n * FRAME_VARS, n * FRAME_VARS)
 
 
-def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
+def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings,
+                        planned_views: PlannedViews | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Diagonal blocks (F, 45, 45) and frame coupling K (F, F) of the candidate-independent Hessian (no eps).
 
     Built from arrays (no intermediate window): past frames with their projection, lift, bone
-    and smoothness terms; future frames with the virtual lift (confidence 1, as
-    :func:`with_virtual_observations` sets it), bone and smoothness terms.
+    and smoothness terms (and their extra views' projection and lift terms); future frames with
+    the virtual lift (confidence 1, as :func:`with_virtual_observations` sets it), bone and
+    smoothness terms, and the other members' ``planned_views`` (virtual projection and lift).
     """
     past, k, n = window.past, window.num_past, window.num_frames
+    planned = _checked_planned(window, planned_views)
     dt = window.frame_interval_s
     scales = term_scales(settings.weights, n, frame_interval_s=dt)
     coupling = hz.smoothness_coupling(settings.weights, n, frame_interval_s=dt)
@@ -422,21 +526,30 @@ def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings) -
         window.poses_m[:k], past.camera, past.intrinsics, past.keypoints_px, past.confidence, scales.projection
     )
     lift_conf = np.concatenate([past.lift_confidence, np.ones((n - k, NUM_JOINTS))])
+    if past.extra_views is not None:
+        lift_conf[:k] += hz.view_lift_confidence(past.extra_views, k)
+    if planned is not None:
+        np.add.at(lift_conf, k + planned.frame, 1.0)
     blocks = hz.frame_blocks_from_parts(window.poses_m, past.bone_lengths_m, lift_conf, np.diag(coupling), scales, proj, np.arange(k))
+    if past.extra_views is not None:
+        views = past.extra_views
+        hz.add_view_blocks(blocks, hz.view_projection_hessian_blocks(window.poses_m[:k], views, scales.projection), views.slot)
+    if planned is not None:
+        hz.add_view_blocks(blocks, planned_view_blocks(window, planned, settings)[0], k + planned.frame)
     if settings.ground_on:
         hz.add_ground_hessian(blocks, window.poses_m, np.full(n, float(settings.contact_d_m)), np.ones(n), scales.ground,
                               settings.weights.ground_huber_m)
     return blocks, coupling
 
 
-def factorise_shared(window: PlanningWindow, settings: UncertaintySettings) -> SharedFactorisation:
+def factorise_shared(window: PlanningWindow, settings: UncertaintySettings, planned_views: PlannedViews | None = None) -> SharedFactorisation:
     """Factorise the candidate-independent Hessian once per decision, densely (any smoothness order).
 
     The past block A is factorised densely (LAPACK Cholesky + inverse); the smoothness couples it to the future
     only through ``K[p, f] I_45`` between the last past and first future frames, so the Schur
     correction and G are small products with those rows of A^-1.
     """
-    return _factorise_dense(window, settings, *shared_frame_blocks(window, settings))
+    return _factorise_dense(window, settings, *shared_frame_blocks(window, settings, planned_views))
 
 
 def _factorise_dense(window: PlanningWindow, settings: UncertaintySettings, blocks: np.ndarray, coupling: np.ndarray) -> SharedFactorisation:
@@ -480,10 +593,13 @@ def _scatter_future(u: np.ndarray) -> np.ndarray:
     return out.reshape(c, m * FRAME_VARS, m * FRAME_VARS)
 
 
-def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings()) -> CandidateScores:
+def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings = UncertaintySettings(),
+                     planned_views: PlannedViews | None = None) -> CandidateScores:
     """Fast scores, equal to :func:`score_candidates_reference`: shared factorisation + batched Schur complements.
 
     ``cameras``: batch (C, M) (or (C,) when M = 1), the camera of each future frame per candidate.
+    ``planned_views``: the other members' planned cameras (:class:`PlannedViews`), folded into the
+    shared Hessian (None: a lone drone, today's scores exactly).
     With first-difference smoothness (the decision default) the window Hessian is block
     tridiagonal over frames with ``K[i, i+1] I_45`` couplings, and both the past block and the
     candidates' Schur complements are factorised and inverted frame by frame
@@ -493,7 +609,7 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     """
     cameras = _check_cameras(window, cameras)
     u, visible = candidate_projection_blocks(window, cameras, settings)
-    blocks, coupling = shared_frame_blocks(window, settings)
+    blocks, coupling = shared_frame_blocks(window, settings, planned_views)
     if settings.weights.smoothness_order == 1:  # first differences couple neighbouring frames only: K is tridiagonal
         scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
     else:
