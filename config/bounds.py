@@ -123,6 +123,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "failsafe.observation_hover_s": (0.05, 60.0),
     "failsafe.observation_action_s": (0.1, 600.0),
     "failsafe.link_timeout_s": (0.1, 60.0),
+    "failsafe.reacquire_margin_px": (0.0, 199.0),
     "flightmodel.alpha_xy": (0.001, 1.0),
     "flightmodel.alpha_z": (0.001, 1.0),
     "flightmodel.input_xy": (1e-6, 200.0),

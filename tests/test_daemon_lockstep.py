@@ -213,3 +213,39 @@ def test_stop_request_mid_capture_lands_and_finishes(tmp_path):
     assert result.outcome == "stopped"
     snap = ep.sim.vehicle.snapshot()
     assert not snap.armed and int(snap.landed_state) == 1
+
+
+@pytest.mark.parametrize("reacquire", [False, True])
+def test_a_subject_lost_under_the_fixed_camera_after_a_hold_is_found_again(tmp_path, reacquire):
+    # The case behind docs/planning.md "Framing that survives a stop": with the flight-accuracy
+    # profile the active drone climbs; a 3 s link loss leaves it in PX4's Hold while the subject
+    # walks on, and after the link comes back the subject is under the fixed camera's image. Hovering
+    # (turning to face it) never sees it again and T2 lands; the re-acquisition flies back to a
+    # viewpoint that frames it and the capture completes.
+    from sim_bridge.emulator.vehicle import VehicleConfig
+
+    overrides = {"mission.capture_frames": 30, "mission.calibration": "skip", "daemon.online_refit": False,
+                 "daemon.flight_log_dir": str(tmp_path), "failsafe.link_timeout_s": 1.0, "failsafe.reacquire": reacquire}
+    cfg = config.load(config.DEFAULT_PATH.with_name("flight_accuracy.toml"), overrides=overrides)
+    settings = DaemonSettings.from_config(cfg)
+    ep = make_episode(cfg, settings, still_s=8.0, seed=1, flight_log_path=tmp_path / "f.csv",
+                      vehicle_config=VehicleConfig(rc_link=True))
+    ep.sim.vehicle.set_param("COM_OBL_RC_ACT", 5)  # offboard lost: Hold
+
+    async def during(ep):
+        await _when_capturing(5)(ep)
+        ep.link.link_up = False
+        await sleep(ep.clock, 3.0)
+        ep.link.link_up = True
+
+    result = asyncio.run(run_episode(ep, max_time_s=200.0, during=during))
+    hovers = [t for t in result.transitions if t.target is State.HOVER and "no observation" in t.reason]
+    assert hovers, "the subject must be lost after the hold for this test to mean anything"
+    if not reacquire:
+        assert result.outcome == "failsafe"
+        return
+    assert result.outcome == "completed" and result.frames_captured == 30
+    assert result.counters["failsafe.reacquire"] >= 1
+    lost_s = hovers[0].time_s
+    sent = [s for s in ep.daemon.streamer.sent if s.source == "reacquire"]
+    assert sent and sent[0].time_s >= lost_s and envelope_violations(ep.daemon) == 0

@@ -217,8 +217,10 @@ class _Streamer:
 
 
 def _decision(frame_id, planned=True):
-    return SimpleNamespace(frame_id=frame_id, planned=planned, pelvis_m=np.array([3.0, 0.0, -1.0]), velocity_m_s=np.array([1.0, 0, 0]),
-                           gimbal_pitch_rad=-0.3, timings_ms={"total": 4.0})
+    pelvis = np.array([3.0, 0.0, -1.0])
+    return SimpleNamespace(frame_id=frame_id, timestamp_s=1.0 + frame_id, planned=planned, pelvis_m=pelvis,
+                           pose_m=np.tile(pelvis, (15, 1)), predicted_pelvis_m=pelvis + np.array([[0.2, 0.0, 0.0]]),
+                           velocity_m_s=np.array([1.0, 0, 0]), gimbal_pitch_rad=-0.3, timings_ms={"total": 4.0})
 
 
 def _handoff(state: State, planner, tmp_path, gimbal=False):
@@ -280,6 +282,10 @@ def test_handoff_commands_a_planned_decision_at_once_and_only_fuses_the_frames_b
     assert aimed == [-0.3, -0.3] and h.intake.gimbal_pitch_rad == -0.3
     assert set(h.frame_planner_s) == {0, 2} and len(log.steps) == 2
     np.testing.assert_array_equal(h.subject_m, [3.0, 0.0, -1.0])
+    track = h.subject_track  # from the last planned decision (frame 2): 0.2 m per 0.2 s control step
+    assert track.time_s == 3.0 and np.allclose(track.velocity_m_s, [1.0, 0.0, 0.0])
+    assert np.allclose(track.pose_at(4.0, max_extrapolation_s=3.0)[0], [4.0, 0.0, -1.0])
+    assert np.allclose(track.pose_at(10.0, max_extrapolation_s=3.0)[0], [6.0, 0.0, -1.0])
 
 
 def test_handoff_hovers_when_the_planner_fails(tmp_path):

@@ -13,7 +13,7 @@ from core.skeleton import PELVIS, bone_lengths
 from flightmodel.params import FlightModelParams
 from service.daemon.capture import _STANDING_M, CapturePipeline, Kinematics, PipelineSettings
 from service.fusion.fuser import FuserSettings
-from service.planning.framing import framed_for_s
+from service.planning.framing import framed_for_s, reacquisition_point
 from service.planning.policy import make_policy
 from service.planning.uncertainty import UncertaintySettings
 
@@ -84,3 +84,26 @@ def test_the_pipeline_keeps_only_the_candidates_that_hold_the_framing(hold_s):
     else:  # 2 s after a stop at the end of a climb the ankles are under the image
         assert not d.valid[climbing].any() and d.valid.any()
         assert names[d.chosen_index] not in ("up", "left_up", "right_up")
+
+
+def test_reacquisition_flies_out_to_the_nearest_viewpoint_the_geometry_allows():
+    # A subject 2 m ahead of a drone 3 m up is under the image; at the same altitude, the nearest
+    # framing distance is where the ankles reach the lower edge less the margin (the elevation test by hand).
+    k = Intrinsics()
+    pose = np.array([2.0, 0.0, -0.95]) + _STANDING_M
+    here = np.array([0.0, 0.0, -3.0])
+    distances = np.arange(1.0, 12.0, 0.05)
+    point = reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0]))
+    assert point is not None and point[2] == -3.0 and abs(point[1]) < 1e-9 and point[0] < 0  # backs off along the bearing
+    limit_rad = math.atan((k.height_px - k.cy_px - MARGIN_PX) / k.focal_px) - PITCH_RAD
+    ankle_drop_m = 3.0 - (0.95 - _STANDING_M[:, 2].max())
+    expected_m = ankle_drop_m / math.tan(limit_rad)
+    assert abs((pose[PELVIS, 0] - point[0]) - expected_m) < 0.1  # a few cm off: the ankles are not on the pelvis axis
+    camera = camera_pose_from_drone(point, math.atan2(pose[PELVIS, 1] - point[1], pose[PELVIS, 0] - point[0]), PITCH_RAD)
+    uv = project(pose, camera, k)
+    assert np.all((uv >= MARGIN_PX) & (uv <= np.array([k.width_px, k.height_px]) - MARGIN_PX))
+    lower = reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0, -1.5]))
+    assert lower[2] == -1.5 and np.linalg.norm(lower - here) < np.linalg.norm(point - here)  # lower is nearer here
+    assert reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, np.array([0.5, 1.0]), np.array([-3.0])) is None
+    with pytest.raises(ValueError, match="pose_m"):
+        reacquisition_point(here, pose[:3], PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0]))

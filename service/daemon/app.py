@@ -209,7 +209,7 @@ class Daemon:
                 self._to(State.ABORTED, str(exc))
             raise
         finally:
-            every = [self.sequence.task, self.responses.task, *tasks]
+            every = [self.sequence.task, self.responses.task, self.responses.reacquiring, *tasks]
             for task in every:
                 if task is not None and not task.done():
                     task.cancel()

@@ -29,7 +29,9 @@ class Verdict(enum.Enum):
 
 @dataclass(frozen=True)
 class FailsafeLimits:
-    """Thresholds in seconds; ``action`` is "hold", "land" or "return"."""
+    """Thresholds in seconds; ``action`` is "hold", "land" or "return"; ``reacquire``: while hovering for a
+    lost subject, a fixed camera flies back to a viewpoint that frames it, every joint ``reacquire_margin_px``
+    inside the image (:mod:`service.daemon.reacquire`)."""
 
     observation_hover_s: float = 1.0
     observation_action_s: float = 5.0
@@ -37,6 +39,8 @@ class FailsafeLimits:
     plan_action_s: float = 5.0
     link_timeout_s: float = 1.5
     action: str = "land"
+    reacquire: bool = True
+    reacquire_margin_px: float = 40.0
 
     def __post_init__(self) -> None:
         if not 0 < self.observation_hover_s < self.observation_action_s:
@@ -47,12 +51,18 @@ class FailsafeLimits:
             raise ValueError("failsafe: link_timeout_s must be positive")
         if self.action not in ("hold", "land", "return"):
             raise ValueError(f"failsafe: action must be hold, land or return, got {self.action!r}")
+        if not isinstance(self.reacquire, bool):
+            raise ValueError(f"failsafe: reacquire must be true or false, got {self.reacquire!r}")
+        if not 0 <= self.reacquire_margin_px < 200:
+            raise ValueError(f"failsafe: reacquire_margin_px must lie in [0, 200) pixels, got {self.reacquire_margin_px!r}")
 
 
 @dataclass(frozen=True)
 class Assessment:
     verdict: Verdict
     reason: str
+    subject_lost: bool = False
+    """HOVER because no frame showed the subject for T1 (a fixed camera may fly to see it again)."""
 
 
 @dataclass(frozen=True)
@@ -89,7 +99,8 @@ class FailsafeMonitor:
             if age > lim.observation_action_s:
                 return Assessment(Verdict.ACTION, f"no observation of the subject for {_fmt(age)} (T2 {lim.observation_action_s} s)")
             if age > lim.observation_hover_s:
-                return Assessment(Verdict.HOVER, f"no observation of the subject for {_fmt(age)} (T1 {lim.observation_hover_s} s)")
+                return Assessment(Verdict.HOVER, f"no observation of the subject for {_fmt(age)} (T1 {lim.observation_hover_s} s)",
+                                  subject_lost=True)
         if x.watch_planner:
             age = _age(x.now_s, x.last_plan_s)
             if age > lim.plan_action_s:

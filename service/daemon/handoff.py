@@ -9,6 +9,8 @@ published. A frame between two control steps is fused and published only: the co
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from service.daemon.capture import Decision, Kinematics
@@ -17,6 +19,21 @@ from service.daemon.setpoints import Command
 
 FRAMES_REMEMBERED = 10000
 """Planner timings kept for the latency figures, frames (the oldest are forgotten first)."""
+
+
+@dataclass(frozen=True)
+class SubjectTrack:
+    """The subject as the newest planned decision saw it: ``pose_m`` (15, 3) NED m at ``time_s`` (s) and
+    the forecast pelvis velocity ``velocity_m_s`` (3,) NED m/s."""
+
+    time_s: float
+    pose_m: np.ndarray
+    velocity_m_s: np.ndarray
+
+    def pose_at(self, time_s: float, max_extrapolation_s: float) -> np.ndarray:
+        """The pose (15, 3) carried on horizontally at the forecast velocity to ``time_s``, at most ``max_extrapolation_s`` on."""
+        dt = min(max(time_s - self.time_s, 0.0), max_extrapolation_s)
+        return self.pose_m + dt * self.velocity_m_s * np.array([1.0, 1.0, 0.0])
 
 
 class PlannerHandoff:
@@ -45,6 +62,8 @@ class PlannerHandoff:
         self.calibration_observations: list = []
         self.subject_m: np.ndarray | None = None
         """The newest fused pelvis (3,) NED m, or None before the first fusion."""
+        self.subject_track: SubjectTrack | None = None
+        """The newest planned decision's pose and forecast velocity (None before the first plan)."""
         self.frames_captured = 0
         self.decisions: list[Decision] = []
         self.last_plan_s: float | None = None
@@ -106,6 +125,10 @@ class PlannerHandoff:
     def _captured(self, decision: Decision) -> None:
         self.frames_captured += 1
         self.subject_m = np.array(decision.pelvis_m)
+        if decision.planned and len(decision.predicted_pelvis_m):
+            velocity = (np.asarray(decision.predicted_pelvis_m[0]) - decision.pelvis_m) / self._params().dt_s
+            if np.all(np.isfinite(velocity)) and np.all(np.isfinite(decision.pose_m)):
+                self.subject_track = SubjectTrack(decision.timestamp_s, np.array(decision.pose_m), velocity)
         if self.keep_decisions:
             self.decisions.append(decision)
 

@@ -9,7 +9,9 @@ and carries out its step:
   done; in the air in OFFBOARD or HOLD, hover, restart offboard and resume the mission sequence at
   the interrupted phase; in any other mode, a pilot has it;
 * the failsafe action: hand the vehicle to PX4 (hold, land or return) and finish when it is down;
-* hover, and resume the interrupted state when the inputs are fresh again.
+* hover, and resume the interrupted state when the inputs are fresh again; a hover for a subject
+  that no frame showed for T1 also flies a fixed camera back to a viewpoint that frames it
+  (:class:`~service.daemon.reacquire.Reacquisition`).
 
 :meth:`Responses.shut_down` is a stop request's path (SIGINT/SIGTERM): offboard stop into Hold,
 and land if configured, unless a pilot has control.
@@ -28,6 +30,7 @@ from service.daemon.failsafe import FailsafeMonitor, Inputs
 from service.daemon.handoff import PlannerHandoff
 from service.daemon.intake import ObservationIntake
 from service.daemon.mission import Mission, State
+from service.daemon.reacquire import Reacquisition
 from service.daemon.sequence import MissionSequence
 from service.daemon.settings import DaemonSettings
 from service.daemon.supervisor import Action, decide, watched
@@ -61,11 +64,14 @@ class Responses:
         self.monitor = FailsafeMonitor(settings.failsafe)
         self.task: asyncio.Task | None = None
         """The running response (the failsafe action, or the offboard restart after the link came back)."""
+        self.reacquisition = Reacquisition(settings, mission, vehicle, clock, self.streamer, handoff)
+        self.reacquiring: asyncio.Task | None = None
         self._link_lost_since = self._link_log_s = 0.0
 
     def cancel(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
+        for task in (self.task, self.reacquiring):
+            if task is not None:
+                task.cancel()
 
     # --- the verdict -----------------------------------------------------------------------
     def inputs(self, now: float) -> Inputs:
@@ -102,6 +108,9 @@ class Responses:
             self.streamer.hover_now()
             self.counters["failsafe.hover"] += 1
             self.to(State.HOVER, step.reason)
+            if step.subject_lost and self.reacquisition.applies():
+                self.counters["failsafe.reacquire"] += 1
+                self.reacquiring = asyncio.create_task(self.reacquisition.run(), name="reacquire")
         elif step.action is Action.RESUME:
             if self.mission.resume_state is State.CAPTURING:
                 self.handoff.last_plan_s = now

@@ -46,6 +46,8 @@ class Action(enum.Enum):
 class Step:
     action: Action
     reason: str = ""
+    subject_lost: bool = False
+    """With HOVER: the cause is the subject unseen for T1 (:attr:`~service.daemon.failsafe.Assessment.subject_lost`)."""
 
 
 NOTHING = Step(Action.NONE)
@@ -95,7 +97,7 @@ def decide(mission: Mission, st, x: Inputs, offboard: OffboardHandshake, monitor
     if v is Verdict.ACTION:
         return Step(Action.FAILSAFE_ACTION, verdict.reason)
     if v is Verdict.HOVER:
-        return Step(Action.HOVER, verdict.reason) if state is not State.HOVER else NOTHING
+        return Step(Action.HOVER, verdict.reason, verdict.subject_lost) if state is not State.HOVER else NOTHING
     if state is State.HOVER:
         return Step(Action.RESUME, "inputs fresh again")
     return NOTHING

@@ -8,6 +8,9 @@ predicts the error"). :func:`framed_for_s` asks, for each candidate's last predi
 for how long a drone stopped there and turned to face the subject (as the setpoint streamer does while
 hovering) would keep every joint in the image while the subject walks on at its forecast
 horizontal velocity, up to ``hold_s`` seconds. Pure numpy, vectorised over candidates and times.
+
+When a subject is lost all the same, :func:`reacquisition_point` says where to fly to see it again:
+the nearest viewpoint, on the subject's bearing, from which a drone facing it frames every joint.
 """
 
 from __future__ import annotations
@@ -54,4 +57,40 @@ def framed_for_s(
     return np.concatenate([[0.0], times_s])[kept]
 
 
-__all__ = ["framed_for_s"]
+def reacquisition_point(
+    position_m, pose_m, pitch_rad: float, intrinsics: Intrinsics, margin_px: float, distances_m, down_m,
+    offset_body_m=(0.0, 0.0, 0.0),
+) -> np.ndarray | None:
+    """The viewpoint (3,) NED m nearest to ``position_m`` (3,) from which a drone facing the pelvis of
+    ``pose_m`` (15, 3) NED m keeps every joint ``margin_px`` inside the image of its fixed-pitch
+    (``pitch_rad``) camera; None when no viewpoint of the grid does.
+
+    The grid keeps the drone's bearing from the subject (moving along it changes the elevation of
+    the view and nothing else): horizontal distances ``distances_m`` (D,) from the pelvis times NED
+    down coordinates ``down_m`` (A,) (the caller keeps both inside the safety envelope). A subject
+    lost under the image's lower edge gives a point further out or lower; one above the upper edge,
+    closer or higher.
+    """
+    here = np.asarray(position_m, dtype=float)
+    pose = np.asarray(pose_m, dtype=float)
+    distances, downs = np.asarray(distances_m, dtype=float).ravel(), np.asarray(down_m, dtype=float).ravel()
+    if here.shape != (3,) or pose.shape != (15, 3) or not (np.all(np.isfinite(here)) and np.all(np.isfinite(pose))):
+        raise ValueError(f"position_m (3,) and pose_m (15, 3) must be finite, got {here.shape} and {pose.shape}")
+    if distances.size == 0 or downs.size == 0 or not (np.all(np.isfinite(distances)) and np.all(np.isfinite(downs))):
+        raise ValueError("distances_m and down_m: need at least one finite value each")
+    pelvis = pose[PELVIS]
+    away = here[:2] - pelvis[:2]
+    norm = float(np.hypot(*away))
+    bearing = away / norm if norm > 1e-6 else np.array([1.0, 0.0])
+    d, a = np.meshgrid(distances, downs, indexing="ij")  # (D, A)
+    points = np.stack([pelvis[0] + d * bearing[0], pelvis[1] + d * bearing[1], a], axis=-1).reshape(-1, 3)
+    yaw = np.arctan2(pelvis[1] - points[:, 1], pelvis[0] - points[:, 0])
+    cameras = camera_pose_from_drone(points, yaw, pitch_rad, offset_body_m)
+    framed = np.all(visible(np.broadcast_to(pose, (len(points), 15, 3)), cameras, intrinsics, margin_px), axis=1)
+    if not framed.any():
+        return None
+    candidates = points[framed]
+    return candidates[np.argmin(np.linalg.norm(candidates - here, axis=1))].copy()
+
+
+__all__ = ["framed_for_s", "reacquisition_point"]
