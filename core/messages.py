@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -33,6 +34,10 @@ MAX_IMAGE_BYTES = 16 << 20
 MAX_TEXT_CHARS = 256
 """Longest free-text field (names, modes, reasons, counter names), characters."""
 MAX_CANDIDATES = 4096
+MAX_PLAN_STEPS = 1024
+"""Most predicted positions in one team plan."""
+MAX_PLAN_HORIZON_S = 60.0
+"""Furthest a team plan may predict past its own timestamp, seconds."""
 MAX_COUNTERS = 1024
 MAX_FRAME_ID = 2**63 - 1
 ROTATION_TOLERANCE = 1e-4
@@ -44,6 +49,19 @@ IMAGE_ENCODINGS: dict[str, bytes] = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r
 
 class MessageError(ValueError):
     """A message is malformed; the text names the schema and the field."""
+
+
+MEMBER_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""A team member's id (config ``team.id``, ``team.members``): one Zenoh key chunk, so the id can name its key prefix."""
+
+
+def member_id_problem(value: Any) -> str:
+    """What is wrong with a team member id ("" when nothing): shared by the config and the messages."""
+    if not isinstance(value, str):
+        return f"expected a string, got {type(value).__name__}"
+    if not MEMBER_ID_PATTERN.fullmatch(value):
+        return f"{value[:64]!r} must be 1-64 letters, digits, '_' or '-' (one key chunk)"
+    return ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -765,13 +783,67 @@ class HealthMsg(_JsonMessage):
         return {"timestamp_s": self.timestamp_s, "source": self.source, "counters": dict(self.counters)}
 
 
+@dataclass(frozen=True, eq=False)
+class TeamPlanMsg(_JsonMessage):
+    """What one drone of a team announces to the others at each decision: where it is and where it will fly.
+
+    The others keep their separation from it (safety envelope, candidate filter) and fold its views
+    into their own decisions. Times are on the team's shared clock (NTP-synchronised, docs/messages.md).
+
+    * ``member_id``: the sender's team id (config ``team.id``; its key prefix ends with it).
+    * ``timestamp_s``: the decision's time, s; ``position_m`` (3,) NED m and ``velocity_m_s`` (3,) NED m/s:
+      the sender's state then.
+    * ``times_s`` (M,): strictly increasing, in [timestamp_s, timestamp_s + 60], s; ``positions_m`` (M, 3):
+      the chosen candidate's predicted NED positions at those times, m. M = 0: no candidate was chosen,
+      the sender holds its position.
+    """
+
+    SCHEMA: ClassVar[str] = "activemocap.team_plan"
+    VERSION: ClassVar[int] = 1
+
+    member_id: str
+    timestamp_s: float
+    position_m: np.ndarray = _shaped(3)
+    velocity_m_s: np.ndarray = _shaped(3)
+    times_s: np.ndarray = _shaped(None)
+    positions_m: np.ndarray = _shaped(None, 3)
+
+    def __post_init__(self) -> None:
+        def check() -> None:
+            problem = member_id_problem(self.member_id)
+            if problem:
+                raise MessageError(f"member_id: {problem}")
+            t0 = _float("timestamp_s", self.timestamp_s)
+            _set(self, "timestamp_s", t0)
+            _set(self, "position_m", _array("position_m", self.position_m, (3,), lo=-1e7, hi=1e7))
+            _set(self, "velocity_m_s", _array("velocity_m_s", self.velocity_m_s, (3,), lo=-1e4, hi=1e4))
+            times = _array("times_s", self.times_s, (None,))
+            if times.size > MAX_PLAN_STEPS:
+                raise MessageError(f"times_s: more than {MAX_PLAN_STEPS} steps")
+            if times.size and (times[0] < t0 or times[-1] > t0 + MAX_PLAN_HORIZON_S):
+                raise MessageError(f"times_s: must lie in [timestamp_s, timestamp_s + {MAX_PLAN_HORIZON_S:g}]")
+            if np.any(np.diff(times) <= 0):
+                raise MessageError("times_s: must be strictly increasing")
+            _set(self, "times_s", times)
+            _set(self, "positions_m", _array("positions_m", self.positions_m, (times.size, 3), lo=-1e7, hi=1e7))
+
+        _wrap_init(self.SCHEMA, check)
+
+    def _to_json(self) -> dict:
+        return {"member_id": self.member_id, "timestamp_s": self.timestamp_s, "position_m": self.position_m.tolist(),
+                "velocity_m_s": self.velocity_m_s.tolist(), "times_s": self.times_s.tolist(),
+                "positions_m": self.positions_m.tolist()}
+
+
 JSON_MESSAGES: tuple[type, ...] = (
     ObservationMsg, GroundTruthMsg, FusedPoseMsg, PlanMsg, WindowMsg, VehicleMsg, MissionMsg, HealthMsg,
+    TeamPlanMsg,
 )
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in JSON_MESSAGES + (FrameMsg,)}
 """Schema name -> message class."""
 
-Message = ObservationMsg | GroundTruthMsg | FrameMsg | FusedPoseMsg | PlanMsg | WindowMsg | VehicleMsg | MissionMsg | HealthMsg
+Message = (ObservationMsg | GroundTruthMsg | FrameMsg | FusedPoseMsg | PlanMsg | WindowMsg | VehicleMsg | MissionMsg
+           | HealthMsg | TeamPlanMsg)
 
 
 def decode_any(payload: bytes | bytearray | memoryview, attachment: bytes | bytearray | memoryview | None = None) -> Message:
@@ -832,6 +904,20 @@ class Keys:
     @property
     def health(self) -> str:
         return f"{self.prefix}/health"
+
+    @property
+    def team_plan(self) -> str:
+        """A team member's :class:`TeamPlanMsg` (``{prefix}/plan`` keeps the viewer's :class:`PlanMsg`)."""
+        return f"{self.prefix}/team_plan"
+
+    def member(self, member_id: str) -> "Keys":
+        """The keys of team member ``member_id``: the same root as this prefix, the id as its last chunk
+        (``activemocap/drone1`` -> ``activemocap/drone2``)."""
+        problem = member_id_problem(member_id)
+        if problem:
+            raise ValueError(f"team member id: {problem}")
+        root = self.prefix.rpartition("/")[0]
+        return Keys(f"{root}/{member_id}" if root else member_id)
 
     @property
     def all(self) -> str:

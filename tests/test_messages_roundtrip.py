@@ -21,6 +21,7 @@ from core.messages import (
     MissionMsg,
     ObservationMsg,
     PlanMsg,
+    TeamPlanMsg,
     VehicleMsg,
     WindowMsg,
     decode_any,
@@ -65,6 +66,8 @@ def _all_messages(rng):
         VehicleMsg(2.0, [1.0, 2.0, -5.0], [0.1, -0.2, 0.0], -1.0, "OFFBOARD", True),
         MissionMsg(2.0, "capture", "calibrate", "bone lengths estimated"),
         HealthMsg(2.0, "daemon", {"observation.dropped": 3, "observation.malformed": 0}),
+        TeamPlanMsg("drone2", 5.0, [1.0, 2.0, -3.0], [0.5, 0.0, -0.1], [5.2, 5.4, 5.6], rng.normal(size=(3, 3))),
+        TeamPlanMsg("drone_3-b", 5.0, [1.0, 2.0, -3.0], [0.0, 0.0, 0.0], [], np.zeros((0, 3))),
     ]
 
 
@@ -278,3 +281,65 @@ def test_window_message_checks_its_frames():
         WindowMsg(1, 1.0, [0.0, 0.2, 0.4], joints, 3, [0.0, 0.0, 0.0], 0.0)
     with pytest.raises(MessageError, match="activemocap.window.times_s"):
         WindowMsg(1, 1.0, [], np.zeros((0, 15, 3)), 0, [0.0, 0.0, 0.0], 0.0)
+
+
+def _team_plan(**changes) -> TeamPlanMsg:
+    fields = dict(member_id="drone2", timestamp_s=10.0, position_m=[1.0, 2.0, -3.0], velocity_m_s=[0.5, 0.0, 0.0],
+                  times_s=[10.2, 10.4], positions_m=[[1.1, 2.0, -3.0], [1.2, 2.0, -3.0]])
+    fields.update(changes)
+    return TeamPlanMsg(**fields)
+
+
+@pytest.mark.parametrize(
+    "changes, named",
+    [
+        ({"member_id": ""}, "member_id"),
+        ({"member_id": "drone/2"}, "member_id"),
+        ({"member_id": "a*"}, "member_id"),
+        ({"member_id": 2}, "member_id"),
+        ({"position_m": [1.0, 2.0]}, "position_m"),
+        ({"velocity_m_s": [0.0, np.nan, 0.0]}, "velocity_m_s"),
+        ({"times_s": [10.2, 10.4, 10.6]}, "positions_m"),
+        ({"positions_m": [[1.0, 2.0], [1.0, 2.0]]}, "positions_m"),
+        ({"positions_m": np.zeros((2, 3, 1))}, "positions_m"),
+        ({"times_s": [10.4, 10.2]}, "times_s: must be strictly increasing"),
+        ({"times_s": [10.2, 10.2]}, "times_s: must be strictly increasing"),
+        ({"times_s": [9.9, 10.4]}, "times_s: must lie"),
+        ({"times_s": [10.2, 100.0]}, "times_s: must lie"),
+        ({"times_s": [[10.2], [10.4]]}, "times_s"),
+        ({"timestamp_s": np.inf}, "timestamp_s"),
+    ],
+)
+def test_team_plan_rejects_bad_fields(changes, named):
+    with pytest.raises(MessageError, match=named) as info:
+        _team_plan(**changes)
+    assert str(info.value).startswith("activemocap.team_plan")
+
+
+@pytest.mark.parametrize(
+    "path, value, named",
+    [
+        (("positions_m",), [[1.0, 2.0, -3.0]], "positions_m"),
+        (("positions_m", 0), [1.0, "x", -3.0], "positions_m"),
+        (("times_s",), [10.2, None], "times_s"),
+        (("times_s",), [10.2] * 2000, "times_s: more than"),
+        (("member_id",), None, "member_id"),
+        (("velocity_m_s",), _DELETE, "velocity_m_s"),
+        (("extra",), 1, "extra"),
+    ],
+)
+def test_team_plan_decoder_names_the_field(path, value, named):
+    with pytest.raises(MessageError, match=named):
+        TeamPlanMsg.decode(_mutate(_team_plan(), path, value))
+
+
+def test_team_plan_hold_and_keys():
+    hold = TeamPlanMsg.decode(_team_plan(times_s=[], positions_m=[]).encode())
+    assert hold.times_s.shape == (0,) and hold.positions_m.shape == (0, 3)
+    keys = Keys("activemocap/drone1")
+    assert keys.team_plan == "activemocap/drone1/team_plan"
+    assert keys.member("drone2").team_plan == "activemocap/drone2/team_plan"
+    assert Keys("drone1").member("drone3").prefix == "drone3"
+    for bad in ("", "a/b", "*"):
+        with pytest.raises(ValueError, match="team member id"):
+            keys.member(bad)
