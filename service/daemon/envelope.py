@@ -17,6 +17,23 @@ The envelope is the intersection of: an altitude band above the ground (home's d
 coordinate is the ground), a geofence around home (vertical cylinder: radius + ceiling
 above home), and a shell around the subject's pelvis (minimum and maximum 3D distance).
 The subject shell is skipped while the subject is unknown.
+
+In a team, the other members' current and predicted positions over the horizon may be given
+(``others_m``; absent: all of the above exactly as for one drone). Each member then carries a
+sphere of ``min_separation_m`` around its path, and the setpoint
+
+* slows the velocity component towards a member to what the braking distance allows on the
+  *relative* velocity (``(v_out - v_member) . n <= sqrt(2 * braking_decel * gap)``): a member
+  that comes closer makes the drone back off;
+* flown for one control horizon, ``p + v t`` for t in [0, horizon_s], keeps the separation from
+  every member's path (straight between its given positions, :mod:`service.planning.separation`)
+  whenever holding still would keep it: when the braked request does not, the nearest of a few
+  slower and evasive setpoints that does, all within the limits above, is sent (``"separation"``);
+  when even hovering does not (a member flying at the drone), the admissible one that keeps the
+  most distance;
+* from inside a member's sphere, commands outwards, away from it at ``return_speed_m_s`` plus
+  the member's approach speed (still within the speed limits, and braked before the other
+  boundaries, which come first).
 """
 
 from __future__ import annotations
@@ -25,7 +42,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.planning.separation import interpolate_tracks, path_min_distance
+
 _EPS = 1e-9
+_SEPARATION_TOLERANCE_M = 1e-9
 
 
 @dataclass(frozen=True)
@@ -44,6 +64,8 @@ class EnvelopeLimits:
     braking_decel_m_s2: float = 1.5
     horizon_s: float = 0.5
     return_speed_m_s: float = 0.5
+    min_separation_m: float = 3.0
+    """From every other team member (config ``team.min_separation_m``); used only when members are given."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -58,6 +80,8 @@ class EnvelopeLimits:
             raise ValueError("safety: need 0 <= min_altitude_m < min(max_altitude_m, geofence_ceiling_m)")
         if not 0 <= self.min_subject_distance_m < self.max_subject_distance_m:
             raise ValueError("safety: need 0 <= min_subject_distance_m < max_subject_distance_m")
+        if self.min_separation_m < 0:
+            raise ValueError(f"team: min_separation_m must be >= 0, got {self.min_separation_m}")
 
     @property
     def ceiling_m(self) -> float:
@@ -131,11 +155,15 @@ class SafetyEnvelope:
         return not self.violations(position_m, home_m, subject_m, tolerance_m)
 
     # --- the rule -------------------------------------------------------------------------
-    def apply(self, position_m, home_m, subject_m, velocity_request_m_s, yaw_request_rad, current_yaw_rad=0.0) -> Setpoint:
+    def apply(self, position_m, home_m, subject_m, velocity_request_m_s, yaw_request_rad, current_yaw_rad=0.0,
+              others_m=None, others_times_s=None) -> Setpoint:
         """The setpoint to send for a planner's request; see the module docstring.
 
         ``position_m``, ``home_m`` (3,) NED m; ``subject_m`` (3,) NED m of the pelvis or None;
-        ``velocity_request_m_s`` (3,) NED m/s; yaws in radians.
+        ``velocity_request_m_s`` (3,) NED m/s; yaws in radians. ``others_m``: the other team members,
+        (K, T, 3) NED m at ``others_times_s`` (T,) s from now (increasing, the first 0: where they are
+        now; e.g. :meth:`service.planning.separation.MemberTracks.horizon`), or (K, 3) where they hold;
+        None (or K = 0): no team. Non-finite or misshapen members give a hover.
         """
         keep_yaw = float(current_yaw_rad) if np.isfinite(current_yaw_rad) else 0.0
         try:
@@ -145,21 +173,41 @@ class SafetyEnvelope:
         u = np.asarray(velocity_request_m_s, dtype=float).reshape(-1)
         if u.shape != (3,) or not np.all(np.isfinite(u)) or not np.isfinite(yaw_request_rad):
             return Setpoint.hover(keep_yaw)
+        try:
+            others = self._others(others_m, others_times_s)
+        except ValueError:
+            return Setpoint(np.zeros(3), keep_yaw, ("others_invalid", "hover"))
         yaw = wrap_angle(float(yaw_request_rad))
         constraints = self._constraints(p, h, s)
         outside = [(name, dist, n) for name, dist, n in constraints if dist < 0]
+        gaps = self._gaps(p, others) if others is not None else []
+        crowded = [g for g in gaps if g[1] < 0]
         if outside:
-            return self._return_inwards(outside, yaw)
+            return self._return_inwards(outside, yaw, crowded)
+        lim = self.limits
+        bounds = [(name, min(np.sqrt(2.0 * lim.braking_decel_m_s2 * dist), dist / lim.horizon_s), n)
+                  for name, dist, n in constraints]
+        if crowded:
+            return self._leave_separation(crowded, bounds, yaw)
         limited: list[str] = []
         u = u.copy()
         if self._clip_speed(u):
             limited.append("speed")
-        lim = self.limits
-        # Slow the outward component at each boundary; a few passes settle coupled boundaries.
+        # Towards a member, the braking distance bounds the closing speed, relative to its velocity.
+        separation = [("separation", min(np.sqrt(2.0 * lim.braking_decel_m_s2 * gap), gap / lim.horizon_s) + receding, n)
+                      for _, gap, n, receding in gaps]
+        self._brake(u, bounds + separation, limited)
+        if others is None:
+            if not self._predicted_inside(p, h, s, u):
+                return Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",))
+            return Setpoint(u, yaw, tuple(limited))
+        return self._keep_separation(p, h, s, u, yaw, limited, bounds, others)
+
+    def _brake(self, u: np.ndarray, bounds, limited: list[str]) -> None:
+        """Slow ``u`` (3,) in place so that ``u . n <= allowed`` at each bound; a few passes settle coupled ones."""
         for _ in range(3):
             changed = False
-            for name, dist, n in constraints:
-                allowed = min(np.sqrt(2.0 * lim.braking_decel_m_s2 * dist), dist / lim.horizon_s)
+            for name, allowed, n in bounds:
                 outward = float(u @ n)
                 if outward > allowed + 1e-12:
                     u -= (outward - allowed) * n
@@ -170,18 +218,125 @@ class SafetyEnvelope:
                 changed = True
             if not changed:
                 break
-        if not self._predicted_inside(p, h, s, u):
-            return Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",))
-        return Setpoint(u, yaw, tuple(limited))
 
-    def _return_inwards(self, outside, yaw: float) -> Setpoint:
-        direction = -sum(n for _, _, n in outside)
+    def _return_inwards(self, outside, yaw: float, crowded=()) -> Setpoint:
+        direction = -sum(n for _, _, n in outside) - sum(n for _, _, n, _ in crowded)
         norm = float(np.linalg.norm(direction))
         if norm < _EPS:
             return Setpoint(np.zeros(3), yaw, ("outside", "hover"))
-        u = direction / norm * self.limits.return_speed_m_s
+        approach = max([0.0] + [-receding for _, _, _, receding in crowded])
+        u = direction / norm * (self.limits.return_speed_m_s + approach)
         self._clip_speed(u)
-        return Setpoint(u, yaw, ("outside",) + tuple(name for name, _, _ in outside))
+        return Setpoint(u, yaw, ("outside",) + tuple(name for name, _, _ in outside) + (("separation",) if crowded else ()))
+
+    # --- separation from the other team members ------------------------------------------------
+    @staticmethod
+    def _others(others_m, others_times_s):
+        """(positions (K, T, 3) NED m, offsets (T,) s) or None for no members; ValueError when malformed."""
+        if others_m is None:
+            return None
+        q = np.asarray(others_m, dtype=float)
+        if q.ndim == 2:
+            q = q[:, None, :]
+        t = np.zeros(1) if others_times_s is None else np.asarray(others_times_s, dtype=float).reshape(-1)
+        if q.ndim != 3 or q.shape[2] != 3 or q.shape[1] != t.size or t.size < 1:
+            raise ValueError("envelope: others_m must be (K, T, 3) with others_times_s (T,)")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))) or np.any(np.diff(t) <= 0) or t[0] < 0:
+            raise ValueError("envelope: others must be finite, their times increasing from >= 0")
+        return None if q.shape[0] == 0 else (q, t)
+
+    def _gaps(self, p, others):
+        """Per member: (name, gap beyond min_separation_m now (m), unit normal towards it (3,),
+        its velocity along that normal (m/s, positive: moving away from the drone))."""
+        q, t = others
+        times = np.broadcast_to(t, q.shape[:2])
+        now = interpolate_tracks(times, q, [0.0])[:, 0]
+        span = min(float(t[-1]), self.limits.horizon_s)
+        # The members' mean velocity over the horizon (zero for a member that holds).
+        velocity = (interpolate_tracks(times, q, [span])[:, 0] - now) / span if span > 0 else np.zeros_like(now)
+        out = []
+        for j in range(q.shape[0]):
+            rel = now[j] - p
+            d = float(np.linalg.norm(rel))
+            n = rel / d if d > _EPS else np.array([1.0, 0.0, 0.0])
+            out.append(("separation", d - self.limits.min_separation_m, n, float(velocity[j] @ n)))
+        return out
+
+    def _separation_margin(self, p, velocities, others) -> np.ndarray:
+        """(V,) smallest distance minus min_separation_m over the horizon and the members, for each of
+        ``velocities`` (V, 3) flown from ``p`` (the members straight between their given positions)."""
+        q, t = others
+        lim = self.limits
+        knots = np.unique(np.concatenate([[0.0, lim.horizon_s], t[(t > 0) & (t < lim.horizon_s)]]))
+        members = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, knots)  # (K, S, 3)
+        own = p + velocities[:, None, :] * knots[None, :, None]  # (V, S, 3)
+        relative = own[:, None] - members[None]  # (V, K, S, 3)
+        return path_min_distance(relative).min(axis=1) - lim.min_separation_m
+
+    def _admissible(self, p, h, s, u, bounds) -> bool:
+        """Within the speed limits, braked at every boundary of the envelope, and inside it after the horizon."""
+        lim = self.limits
+        speed_ok = (float(np.hypot(u[0], u[1])) <= lim.max_horizontal_speed_m_s + 1e-9
+                    and -lim.max_climb_speed_m_s - 1e-9 <= u[2] <= lim.max_descent_speed_m_s + 1e-9)
+        return (speed_ok and all(float(u @ n) <= allowed + 1e-9 for _, allowed, n in bounds)
+                and self._predicted_inside(p, h, s, u))
+
+    def _keep_separation(self, p, h, s, u, yaw, limited, bounds, others) -> Setpoint:
+        """``u`` if it keeps every limit and the separation over the horizon; else the nearest admissible
+        setpoint of a few slower and evasive ones that does; else the admissible one that keeps the most."""
+        if not self._predicted_inside(p, h, s, u):  # as for one drone
+            u, limited = np.zeros(3), limited + ["hover"]
+        options = [u] + [a * u for a in (0.75, 0.5, 0.25)] + [np.zeros(3)]
+        q, t = others
+        margin = float(self._separation_margin(p, u[None], others)[0])
+        # Unchanged by the members, the setpoint is the single drone's; braked for them, it must still be admissible.
+        if margin >= -_SEPARATION_TOLERANCE_M and ("separation" not in limited or self._admissible(p, h, s, u, bounds)):
+            return Setpoint(u, yaw, tuple(limited))
+        limited = [name for name in limited if name != "hover"]
+        lim = self.limits
+        now = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, [0.0])[:, 0]
+        far = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, [lim.horizon_s])[:, 0]
+        away = []
+        for point in (now, far):
+            rel = p - point  # (K, 3)
+            norm = np.linalg.norm(rel, axis=1, keepdims=True)
+            unit = np.where(norm > _EPS, rel / np.maximum(norm, _EPS), 0.0)
+            away += list(unit) + [unit.sum(axis=0)]
+        for direction in list(away):
+            away.append(direction * np.array([1.0, 1.0, 0.0]))
+        for direction in away:
+            norm = float(np.linalg.norm(direction))
+            if norm < _EPS:
+                continue
+            for speed in (lim.return_speed_m_s, 0.5 * lim.max_horizontal_speed_m_s, lim.max_horizontal_speed_m_s):
+                v = direction / norm * speed
+                self._clip_speed(v)
+                self._brake(v, bounds, [])
+                options.append(v)
+        velocities = np.array(options)
+        margins = self._separation_margin(p, velocities, others)
+        admissible = np.array([self._admissible(p, h, s, v, bounds) for v in velocities])
+        safe = admissible & (margins >= -_SEPARATION_TOLERANCE_M)
+        if safe.any():
+            pick = int(np.argmin(np.where(safe, np.linalg.norm(velocities - u, axis=1), np.inf)))
+        else:  # hovering is always admissible from inside: the most distance among the admissible
+            pick = int(np.argmax(np.where(admissible, margins, -np.inf)))
+        v = velocities[pick]
+        names = tuple(limited) + (() if "separation" in limited else ("separation",)) + (("hover",) if not np.any(v) else ())
+        return Setpoint(v, yaw, names)
+
+    def _leave_separation(self, crowded, bounds, yaw: float) -> Setpoint:
+        """From inside members' spheres (and inside the envelope): away from them, braked before the boundaries."""
+        direction = -sum(n for _, _, n, _ in crowded)
+        norm = float(np.linalg.norm(direction))
+        if norm < _EPS:
+            return Setpoint(np.zeros(3), yaw, ("separation", "hover"))
+        approach = max([0.0] + [-receding for _, _, _, receding in crowded])
+        u = direction / norm * (self.limits.return_speed_m_s + approach)
+        limited = ["separation"]
+        self._clip_speed(u)
+        self._brake(u, bounds, limited)
+        return Setpoint(u, yaw, tuple(limited))
 
     def _clip_speed(self, u: np.ndarray) -> bool:
         """Clip ``u`` (3,) in place to the speed limits; True if it changed."""
