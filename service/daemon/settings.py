@@ -1,13 +1,15 @@
 """The daemon's settings as frozen dataclasses, read once from the ``[daemon]``, ``[vehicle]``, ``[mission]``,
-``[safety]``, ``[failsafe]`` (and ``[camera]``, ``[zenoh]``) config tables. Units are in the names."""
+``[safety]``, ``[failsafe]``, ``[team]`` (and ``[camera]``, ``[zenoh]``) config tables. Units are in the names."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from config import Config, ConfigError
 from core.camera import Intrinsics
+from core.messages import Keys, member_id_problem
 from service.daemon.envelope import EnvelopeLimits
 from service.daemon.failsafe import FailsafeLimits
 from service.fusion.calibration import CalibrationChecks
@@ -80,6 +82,79 @@ class ZenohSettings:
     config_file: str = ""
 
 
+MAX_TEAM_MEMBERS = 16
+"""Most drones in one team (5 is the largest team the issue asks to work; the decision cost grows with each)."""
+
+
+@dataclass(frozen=True)
+class TeamSettings:
+    """Config ``[team]``: the drones filming one subject together. ``members`` empty: a single drone, as before.
+
+    ``members`` (the team's drone ids, this one's ``id`` among them), ``subject_id``, ``min_separation_m``
+    (m, from every other member), ``plan_stale_s`` (s: an older plan means the member holds its position),
+    ``member_timeout_s`` (s: nothing heard for this, the member has dropped out), ``max_slot_offset_s``
+    (s: an observation further from its frame slot is rejected by the multi-view fusion).
+    """
+
+    members: tuple[str, ...] = ()
+    id: str = "drone1"
+    subject_id: str = "subject1"
+    min_separation_m: float = 3.0
+    plan_stale_s: float = 1.0
+    member_timeout_s: float = 3.0
+    max_slot_offset_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if isinstance(self.members, str) or not isinstance(self.members, (list, tuple)):
+            raise ValueError(f"team.members: expected a list of drone ids, got {type(self.members).__name__}")
+        members = tuple(self.members)
+        for i, name in enumerate(members):
+            problem = member_id_problem(name)
+            if problem:
+                raise ValueError(f"team.members[{i}]: {problem}")
+        seen = set()
+        for name in members:
+            if name in seen:
+                raise ValueError(f"team.members: duplicate id {name!r}")
+            seen.add(name)
+        if len(members) > MAX_TEAM_MEMBERS:
+            raise ValueError(f"team.members: {len(members)} drones, at most {MAX_TEAM_MEMBERS}")
+        for key in ("id", "subject_id"):
+            problem = member_id_problem(getattr(self, key))
+            if problem:
+                raise ValueError(f"team.{key}: {problem}")
+        if members and self.id not in members:
+            raise ValueError(f"team.id: {self.id!r} is not one of team.members {list(members)}")
+        for key in ("min_separation_m", "plan_stale_s", "member_timeout_s", "max_slot_offset_s"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"team.{key}: must be a positive number, got {value!r}")
+            object.__setattr__(self, key, float(value))
+        if self.member_timeout_s < self.plan_stale_s:
+            raise ValueError(f"team.member_timeout_s = {self.member_timeout_s} must be at least team.plan_stale_s = "
+                             f"{self.plan_stale_s} (a plan goes stale before its member drops out)")
+        object.__setattr__(self, "members", members)
+
+    @classmethod
+    def from_config(cls, section: dict) -> "TeamSettings":
+        """From the ``[team]`` table (the argument > config > default precedence is the loader's: config.load overrides)."""
+        return cls(**{**section, "members": tuple(section["members"])})
+
+    @property
+    def enabled(self) -> bool:
+        """A team is configured (else the daemon is the single drone it always was)."""
+        return bool(self.members)
+
+    @property
+    def others(self) -> tuple[str, ...]:
+        """The other members' ids, in the team's order."""
+        return tuple(m for m in self.members if m != self.id)
+
+    def member_keys(self, own: Keys) -> dict[str, Keys]:
+        """Each other member's keys, under the root of this drone's own prefix (``activemocap/<id>``)."""
+        return {m: own.member(m) for m in self.others}
+
+
 _NETWORK_SCHEMES = ("udpin", "udpout", "udp", "tcpin", "tcpout", "tcp")
 _SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
 
@@ -121,6 +196,7 @@ class DaemonSettings:
     gimbal_pitch_rad: float = -0.1
     camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     calibration_checks: CalibrationChecks = field(default_factory=_default_calibration_checks)
+    team: TeamSettings = field(default_factory=TeamSettings)
     source: str = "<defaults>"
 
     @classmethod
@@ -131,11 +207,12 @@ class DaemonSettings:
         cam = cfg.section("camera")
         stop_action = f.pop("stop_action")
         try:
+            team = TeamSettings.from_config(cfg.section("team"))
             out = cls(
                 loop=LoopSettings(**d),
                 vehicle=VehicleSettings(**v),
                 mission=MissionSettings(**{**m, "subject_position_m": tuple(m["subject_position_m"])}),
-                safety=EnvelopeLimits(**{k: float(x) for k, x in s.items()}),
+                safety=EnvelopeLimits(**{k: float(x) for k, x in s.items()}, min_separation_m=team.min_separation_m),
                 failsafe=FailsafeLimits(plan_hover_s=d["plan_hover_s"], plan_action_s=d["plan_action_s"], **f),
                 stop_action=stop_action,
                 zenoh=ZenohSettings(key_prefix=z["key_prefix"], mode=z["mode"], connect=tuple(z["connect"]),
@@ -145,6 +222,7 @@ class DaemonSettings:
                 gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
                 calibration_checks=CalibrationChecks.from_config(cfg.section("calibration")),
+                team=team,
                 source=cfg.source,
             )
         except (TypeError, ValueError) as exc:
@@ -181,6 +259,7 @@ class DaemonSettings:
         if loop.plan_hover_s <= 1.0 / loop.frame_rate_hz:
             raise ConfigError(f"{src}: config key 'daemon.plan_hover_s' = {loop.plan_hover_s} must exceed one frame "
                               f"period (1 / daemon.frame_rate_hz = {1.0 / loop.frame_rate_hz:.3f} s)")
+        self._check_team()
         if loop.refit_holdout_steps >= loop.refit_window_steps:
             raise ConfigError(f"{src}: config key 'daemon.refit_holdout_steps' must be below daemon.refit_window_steps")
         if m.calibration == "load" and not m.calibration_file:
@@ -189,3 +268,23 @@ class DaemonSettings:
             raise ConfigError(f"{src}: config key 'mission.calibration_file': {m.calibration_file} not found")
         if loop.flightmodel_params and not Path(loop.flightmodel_params).is_file():
             raise ConfigError(f"{src}: config key 'daemon.flightmodel_params': {loop.flightmodel_params} not found")
+
+    @property
+    def team_keys(self) -> dict[str, Keys]:
+        """The other team members' keys (empty for a single drone)."""
+        return self.team.member_keys(Keys(self.zenoh.key_prefix))
+
+    def _check_team(self) -> None:
+        src, team, loop = self.source, self.team, self.loop
+        if not team.enabled:
+            return
+        own = Keys(self.zenoh.key_prefix)
+        if own.prefix.rpartition("/")[2] != team.id:
+            raise ConfigError(f"{src}: config key 'team.id' = {team.id!r} must be the last chunk of zenoh.key_prefix = "
+                              f"{own.prefix!r} (each member publishes under its own {{root}}/{{id}})")
+        if team.plan_stale_s <= 1.0 / loop.frame_rate_hz:
+            raise ConfigError(f"{src}: config key 'team.plan_stale_s' = {team.plan_stale_s} must exceed one frame period "
+                              f"(1 / daemon.frame_rate_hz = {1.0 / loop.frame_rate_hz:.3f} s): members plan at most once a frame")
+        if team.member_timeout_s <= loop.health_interval_s:
+            raise ConfigError(f"{src}: config key 'team.member_timeout_s' = {team.member_timeout_s} must exceed "
+                              f"daemon.health_interval_s = {loop.health_interval_s} (a member's vehicle state comes that often)")
