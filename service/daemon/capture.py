@@ -15,8 +15,9 @@ Stages:
    window if the next frames were taken from each candidate's predicted cameras.
 5. The policy picks one valid candidate (kinematically valid, the forecast subject in view, and
    for a fixed camera with ``framing_hold_s`` the framing kept if the drone stopped after it:
-   :mod:`service.planning.framing`); its commanded velocity and the yaw towards the predicted
-   pelvis are the decision.
+   :mod:`service.planning.framing`; in a team, clear of the other members' predicted paths by
+   ``min_separation_m``: :mod:`service.planning.separation`); its commanded velocity and the yaw
+   towards the predicted pelvis are the decision.
 
 Rates: the fuser takes every frame (a detector runs at up to 30 Hz); stages 2-5 run once per
 control step of the flight model (``FlightModelParams.dt_s``, 0.2 s: 5 Hz), on the fused window
@@ -42,6 +43,7 @@ from service.fusion.window import WindowData
 from core.observation import Observation
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.framing import framed_for_s
+from service.planning.separation import MemberTracks, separated_candidates
 from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
 from core.skeleton import PELVIS
 
@@ -105,6 +107,8 @@ class PipelineSettings:
     offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     fixed_pitch_rad: float | None = -0.1
     """Camera pitch of the candidate cameras when there is no gimbal; None: each candidate's aimed pitch."""
+    min_separation_m: float = 3.0
+    """From the other team members' predicted paths (config ``team.min_separation_m``); used only when given members."""
 
 
 def observed_window(result: FusionResult, stride: int = 1) -> tuple[WindowData, np.ndarray]:
@@ -177,7 +181,10 @@ class CapturePipeline:
         # that came back with another time base): a plan is never carried over a time it did not see.
         return not 0.0 <= elapsed < self.flight_params.dt_s - 0.5 * frame_dt, stride
 
-    def step(self, observation: Observation, kin: Kinematics) -> Decision:
+    def step(self, observation: Observation, kin: Kinematics, others: MemberTracks | None = None) -> Decision:
+        """One frame. ``others``: the other team members' paths on the frames' clock (None or empty: one drone);
+        the candidates that would come within ``min_separation_m`` of them are not chosen, even when that
+        leaves none (then the drone hovers, and the safety envelope keeps it clear)."""
         s = self.settings
         t0 = time.perf_counter()
         fused = self.fuser.update(observation)
@@ -214,6 +221,10 @@ class CapturePipeline:
             valid = np.asarray(cands.valid, bool).copy()
         if not getattr(self.policy, "needs_uncertainty", False):  # the fixed policies fly the paper's fixed sphere
             valid[len(CANDIDATE_NAMES):] = False
+        if others is not None and len(others):
+            times = observation.timestamp_s + self.flight_params.dt_s * np.arange(1, steps + 1)
+            now = others.at([observation.timestamp_s])[:, 0]
+            valid &= separated_candidates(cands.positions_m, others.at(times), s.min_separation_m, kin.position_m, now)
         t3 = time.perf_counter()
         chosen = self._choose(cands, cameras, valid, np.asarray(scored.scores, float), kin.position_m, pelvis)
         if chosen >= 0:

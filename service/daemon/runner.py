@@ -68,7 +68,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
         geofence_max_altitude_m=min(cands.geofence_max_altitude_m, s.geofence_ceiling_m),
     )
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
-                            offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad)
+                            offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad,
+                            min_separation_m=settings.team.min_separation_m)
 
 
 def make_policy(name: str, seed: int = 0, *, top_speed_m_s: float = 4.0, dt_s: float = 0.2, radius_m: float = 7.0):
