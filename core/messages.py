@@ -793,7 +793,7 @@ class TeamPlanMsg(_JsonMessage):
     * ``member_id``: the sender's team id (config ``team.id``; its key prefix ends with it).
     * ``timestamp_s``: the decision's time, s; ``position_m`` (3,) NED m and ``velocity_m_s`` (3,) NED m/s:
       the sender's state then.
-    * ``times_s`` (M,): strictly increasing, in [timestamp_s, timestamp_s + 60], s; ``positions_m`` (M, 3):
+    * ``times_s`` (M,): strictly increasing, in (timestamp_s, timestamp_s + 60], s; ``positions_m`` (M, 3):
       the chosen candidate's predicted NED positions at those times, m. M = 0: no candidate was chosen,
       the sender holds its position.
     """
@@ -820,8 +820,8 @@ class TeamPlanMsg(_JsonMessage):
             times = _array("times_s", self.times_s, (None,))
             if times.size > MAX_PLAN_STEPS:
                 raise MessageError(f"times_s: more than {MAX_PLAN_STEPS} steps")
-            if times.size and (times[0] < t0 or times[-1] > t0 + MAX_PLAN_HORIZON_S):
-                raise MessageError(f"times_s: must lie in [timestamp_s, timestamp_s + {MAX_PLAN_HORIZON_S:g}]")
+            if times.size and (times[0] <= t0 or times[-1] > t0 + MAX_PLAN_HORIZON_S):
+                raise MessageError(f"times_s: must lie in (timestamp_s, timestamp_s + {MAX_PLAN_HORIZON_S:g}]")
             if np.any(np.diff(times) <= 0):
                 raise MessageError("times_s: must be strictly increasing")
             _set(self, "times_s", times)

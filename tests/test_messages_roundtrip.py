@@ -305,6 +305,7 @@ def _team_plan(**changes) -> TeamPlanMsg:
         ({"times_s": [10.4, 10.2]}, "times_s: must be strictly increasing"),
         ({"times_s": [10.2, 10.2]}, "times_s: must be strictly increasing"),
         ({"times_s": [9.9, 10.4]}, "times_s: must lie"),
+        ({"times_s": [10.0, 10.4]}, "times_s: must lie"),
         ({"times_s": [10.2, 100.0]}, "times_s: must lie"),
         ({"times_s": [[10.2], [10.4]]}, "times_s"),
         ({"timestamp_s": np.inf}, "timestamp_s"),
