@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.planning.separation import interpolate_tracks, path_min_distance
+from service.planning.separation import path_min_distance
 
 _EPS = 1e-9
 _SEPARATION_TOLERANCE_M = 1e-9
@@ -231,6 +231,17 @@ class SafetyEnvelope:
 
     # --- separation from the other team members ------------------------------------------------
     @staticmethod
+    def _at(others, at_s) -> np.ndarray:
+        """(K, S, 3): the members at offsets ``at_s`` (S,) s, straight between their common times, held outside."""
+        q, t = others
+        x = np.asarray(at_s, dtype=float)
+        if t.size == 1:
+            return np.broadcast_to(q, (q.shape[0], x.size, 3))
+        idx = np.clip(np.searchsorted(t, x, side="right") - 1, 0, t.size - 2)
+        w = np.clip((x - t[idx]) / (t[idx + 1] - t[idx]), 0.0, 1.0)[None, :, None]
+        return (1.0 - w) * q[:, idx] + w * q[:, idx + 1]
+
+    @staticmethod
     def _others(others_m, others_times_s):
         """(positions (K, T, 3) NED m, offsets (T,) s) or None for no members; ValueError when malformed."""
         if others_m is None:
@@ -248,14 +259,13 @@ class SafetyEnvelope:
     def _gaps(self, p, others):
         """Per member: (name, gap beyond min_separation_m now (m), unit normal towards it (3,),
         its velocity along that normal (m/s, positive: moving away from the drone))."""
-        q, t = others
-        times = np.broadcast_to(t, q.shape[:2])
-        now = interpolate_tracks(times, q, [0.0])[:, 0]
+        t = others[1]
+        now = self._at(others, [0.0])[:, 0]
         span = min(float(t[-1]), self.limits.horizon_s)
         # The members' mean velocity over the horizon (zero for a member that holds).
-        velocity = (interpolate_tracks(times, q, [span])[:, 0] - now) / span if span > 0 else np.zeros_like(now)
+        velocity = (self._at(others, [span])[:, 0] - now) / span if span > 0 else np.zeros_like(now)
         out = []
-        for j in range(q.shape[0]):
+        for j in range(now.shape[0]):
             rel = now[j] - p
             d = float(np.linalg.norm(rel))
             n = rel / d if d > _EPS else np.array([1.0, 0.0, 0.0])
@@ -265,10 +275,10 @@ class SafetyEnvelope:
     def _separation_margin(self, p, velocities, others) -> np.ndarray:
         """(V,) smallest distance minus min_separation_m over the horizon and the members, for each of
         ``velocities`` (V, 3) flown from ``p`` (the members straight between their given positions)."""
-        q, t = others
+        t = others[1]
         lim = self.limits
         knots = np.unique(np.concatenate([[0.0, lim.horizon_s], t[(t > 0) & (t < lim.horizon_s)]]))
-        members = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, knots)  # (K, S, 3)
+        members = self._at(others, knots)  # (K, S, 3)
         own = p + velocities[:, None, :] * knots[None, :, None]  # (V, S, 3)
         relative = own[:, None] - members[None]  # (V, K, S, 3)
         return path_min_distance(relative).min(axis=1) - lim.min_separation_m
@@ -287,15 +297,13 @@ class SafetyEnvelope:
         if not self._predicted_inside(p, h, s, u):  # as for one drone
             u, limited = np.zeros(3), limited + ["hover"]
         options = [u] + [a * u for a in (0.75, 0.5, 0.25)] + [np.zeros(3)]
-        q, t = others
         margin = float(self._separation_margin(p, u[None], others)[0])
         # Unchanged by the members, the setpoint is the single drone's; braked for them, it must still be admissible.
         if margin >= -_SEPARATION_TOLERANCE_M and ("separation" not in limited or self._admissible(p, h, s, u, bounds)):
             return Setpoint(u, yaw, tuple(limited))
         limited = [name for name in limited if name != "hover"]
         lim = self.limits
-        now = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, [0.0])[:, 0]
-        far = interpolate_tracks(np.broadcast_to(t, q.shape[:2]), q, [lim.horizon_s])[:, 0]
+        now, far = self._at(others, [0.0, lim.horizon_s]).transpose(1, 0, 2)
         away = []
         for point in (now, far):
             rel = p - point  # (K, 3)
