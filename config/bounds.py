@@ -164,6 +164,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "planning.tikhonov_eps": (1e-15, 1.0),
     "planning.visibility_margin_px": (0.0, 1000.0),
     "planning.framing_hold_s": (0.0, 30.0),
+    "planning.subject_clearance_m": (0.0, 50.0),
     "planning.forecast.acceleration_weight": (0.0, 1e6),
     "planning.forecast.bone_weight": (0.0, 1e6),
     "planning.forecast.max_iterations": (1, 1000),

@@ -107,3 +107,34 @@ def test_reacquisition_flies_out_to_the_nearest_viewpoint_the_geometry_allows():
     assert reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, np.array([0.5, 1.0]), np.array([-3.0])) is None
     with pytest.raises(ValueError, match="pose_m"):
         reacquisition_point(here, pose[:3], PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0]))
+
+
+def _closest_approach_m(start_m, positions_m, pelvis_now_m, predicted_m, samples: int = 200) -> np.ndarray:
+    """(C,) closest distance of each candidate's straight segments to the forecast pelvis, by dense sampling."""
+    drone = np.concatenate([np.broadcast_to(start_m, (len(positions_m), 1, 3)), positions_m], axis=1)
+    subject = np.concatenate([pelvis_now_m[None], predicted_m])[None]
+    s = np.linspace(0.0, 1.0, samples)[:, None, None, None]
+    rel = (drone[:, :-1] - subject[:, :-1]) * (1 - s) + (drone[:, 1:] - subject[:, 1:]) * s  # (S, C, N, 3)
+    return np.linalg.norm(rel, axis=-1).min(axis=(0, 2))
+
+
+@pytest.mark.parametrize("clearance_m", [0.0, 3.0])
+def test_the_pipeline_keeps_the_forecast_subject_at_a_distance(clearance_m):
+    # A runner coming in at 4.5 m/s, faster than the drone's 4 m/s, straight at a drone 2 m up: no
+    # candidate keeps 3 m from where it will be (nor sees it: it is under the image), and the
+    # descending ones close in most. The rule keeps those within CLEARANCE_TIE_M of the best.
+    from service.daemon.capture import CLEARANCE_TIE_M
+
+    bones = bone_lengths(np.array([0.0, 0.0, -0.95]) + _STANDING_M)
+    settings = PipelineSettings(fuser=FuserSettings(past_frames=6, future_frames=3),
+                                uncertainty=UncertaintySettings(subject_clearance_m=clearance_m), fixed_pitch_rad=PITCH_RAD)
+    pipe = CapturePipeline(bones, make_policy("active"), FlightModelParams(), settings)
+    drone = np.array([0.0, 0.0, -2.0])
+    d = _approach(pipe, drone, speed_m_s=4.5)
+    closest = _closest_approach_m(drone, d.positions_m, d.pelvis_m, d.predicted_pelvis_m)
+    assert d.planned and closest.max() < 3.0 and closest.max() - closest.min() > CLEARANCE_TIE_M
+    if clearance_m == 0:
+        assert d.valid.all()
+    else:
+        assert not d.valid.all() and np.all(closest[d.valid] >= closest.max() - CLEARANCE_TIE_M - 1e-3)
+        assert not d.valid[list(d.candidate_names).index("down")]

@@ -43,9 +43,13 @@ from service.fusion.window import WindowData
 from core.observation import Observation
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.framing import framed_for_s
-from service.planning.separation import MemberTracks, separated_candidates
+from service.planning.separation import MemberTracks, path_min_distance, separated_candidates
 from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
 from core.skeleton import PELVIS
+
+CLEARANCE_TIE_M = 0.25
+"""Where no candidate keeps ``planning.subject_clearance_m`` from the forecast subject, those within this
+of the best closest approach stay valid, metres."""
 
 # A standing subject (15, 3) relative to the pelvis, NED, facing north-west-ish: only to exercise the code once.
 _STANDING_M = np.array([
@@ -219,6 +223,14 @@ class CapturePipeline:
             valid &= framed >= framed[valid].max()
         if not valid.any():
             valid = np.asarray(cands.valid, bool).copy()
+        if s.uncertainty.subject_clearance_m > 0:
+            # Keep the forecast subject at a distance, whether it is in view or not: those that keep
+            # the clearance, or where none does (a runner closing in faster than any candidate
+            # escapes), those within CLEARANCE_TIE_M of the largest closest approach.
+            ahead = cands.positions_m - predicted_pelvis[None]  # (C, N, 3)
+            rel = np.concatenate([np.broadcast_to(kin.position_m - pelvis, (len(ahead), 1, 3)), ahead], axis=1)
+            closest = path_min_distance(rel)
+            valid &= closest >= min(s.uncertainty.subject_clearance_m, closest[valid].max() - CLEARANCE_TIE_M)
         if not getattr(self.policy, "needs_uncertainty", False):  # the fixed policies fly the paper's fixed sphere
             valid[len(CANDIDATE_NAMES):] = False
         if others is not None and len(others):

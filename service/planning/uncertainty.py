@@ -107,6 +107,11 @@ class UncertaintySettings:
     """A fixed camera's candidate must keep the subject framed this long after its last step if the
     drone stopped there (:mod:`service.planning.framing`; where none can, those that keep it longest),
     seconds; 0 = not checked."""
+    subject_clearance_m: float = 0.0
+    """A candidate whose predicted path (its segments from now) comes closer than this to the forecast
+    pelvis at the same times is not chosen while another keeps clear, metres; 0 = not checked. The
+    safety envelope holds the distance to the *current* estimate; a runner closes in faster than
+    that reacts (docs/flight_experiment.md, run_circle)."""
     contact_d_m: float | None = None
     """The down coordinate of an ankle on the ground (``GroundSettings.ankle_d_m``), NED metres: with
     ``weights.ground`` > 0 every frame of the window, observed and forecast, carries the
@@ -123,6 +128,8 @@ class UncertaintySettings:
             raise ValueError(f"uncertainty: visibility_margin_px must be >= 0, got {self.visibility_margin_px!r}")
         if not np.isfinite(self.framing_hold_s) or self.framing_hold_s < 0:
             raise ValueError(f"uncertainty: framing_hold_s must be >= 0, got {self.framing_hold_s!r}")
+        if not np.isfinite(self.subject_clearance_m) or self.subject_clearance_m < 0:
+            raise ValueError(f"uncertainty: subject_clearance_m must be >= 0, got {self.subject_clearance_m!r}")
         if self.weights.robust:
             raise ValueError("uncertainty: the decision energy has no robust (Huber) projection or lift terms; set their thresholds to 0")
         if self.contact_d_m is not None and not np.isfinite(self.contact_d_m):
@@ -142,6 +149,7 @@ class UncertaintySettings:
             tikhonov_eps=float(planning["tikhonov_eps"]),
             visibility_margin_px=float(planning["visibility_margin_px"]),
             framing_hold_s=float(planning["framing_hold_s"]),
+            subject_clearance_m=float(planning["subject_clearance_m"]),
             contact_d_m=contact_d_m,
         )
 
