@@ -105,6 +105,9 @@ def test_reacquisition_flies_out_to_the_nearest_viewpoint_the_geometry_allows():
     lower = reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0, -1.5]))
     assert lower[2] == -1.5 and np.linalg.norm(lower - here) < np.linalg.norm(point - here)  # lower is nearer here
     assert reacquisition_point(here, pose, PITCH_RAD, k, MARGIN_PX, np.array([0.5, 1.0]), np.array([-3.0])) is None
+    framed_here = np.array([-6.0, 0.0, -3.0])  # 8 m back: it frames the subject already, so it stays
+    np.testing.assert_array_equal(reacquisition_point(framed_here, pose, PITCH_RAD, k, MARGIN_PX, distances, np.array([-2.0])),
+                                  framed_here)
     with pytest.raises(ValueError, match="pose_m"):
         reacquisition_point(here, pose[:3], PITCH_RAD, k, MARGIN_PX, distances, np.array([-3.0]))
 

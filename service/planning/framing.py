@@ -63,7 +63,8 @@ def reacquisition_point(
 ) -> np.ndarray | None:
     """The viewpoint (3,) NED m nearest to ``position_m`` (3,) from which a drone facing the pelvis of
     ``pose_m`` (15, 3) NED m keeps every joint ``margin_px`` inside the image of its fixed-pitch
-    (``pitch_rad``) camera; None when no viewpoint of the grid does.
+    (``pitch_rad``) camera; None when no viewpoint of the grid does. ``position_m`` itself when it
+    frames the subject already (a frame lost to the detector, not to the geometry: stay).
 
     The grid keeps the drone's bearing from the subject (moving along it changes the elevation of
     the view and nothing else): horizontal distances ``distances_m`` (D,) from the pelvis times NED
@@ -79,18 +80,27 @@ def reacquisition_point(
     if distances.size == 0 or downs.size == 0 or not (np.all(np.isfinite(distances)) and np.all(np.isfinite(downs))):
         raise ValueError("distances_m and down_m: need at least one finite value each")
     pelvis = pose[PELVIS]
+    if _framed_from(here[None], pose, pitch_rad, intrinsics, margin_px, offset_body_m)[0]:
+        return here.copy()
     away = here[:2] - pelvis[:2]
     norm = float(np.hypot(*away))
     bearing = away / norm if norm > 1e-6 else np.array([1.0, 0.0])
     d, a = np.meshgrid(distances, downs, indexing="ij")  # (D, A)
     points = np.stack([pelvis[0] + d * bearing[0], pelvis[1] + d * bearing[1], a], axis=-1).reshape(-1, 3)
-    yaw = np.arctan2(pelvis[1] - points[:, 1], pelvis[0] - points[:, 0])
-    cameras = camera_pose_from_drone(points, yaw, pitch_rad, offset_body_m)
-    framed = np.all(visible(np.broadcast_to(pose, (len(points), 15, 3)), cameras, intrinsics, margin_px), axis=1)
+    framed = _framed_from(points, pose, pitch_rad, intrinsics, margin_px, offset_body_m)
     if not framed.any():
         return None
     candidates = points[framed]
     return candidates[np.argmin(np.linalg.norm(candidates - here, axis=1))].copy()
+
+
+def _framed_from(points_m: np.ndarray, pose_m: np.ndarray, pitch_rad: float, intrinsics: Intrinsics, margin_px: float,
+                 offset_body_m) -> np.ndarray:
+    """(P,) whether a drone at each of ``points_m`` (P, 3), facing the pelvis, frames every joint of ``pose_m`` (15, 3)."""
+    pelvis = pose_m[PELVIS]
+    yaw = np.arctan2(pelvis[1] - points_m[:, 1], pelvis[0] - points_m[:, 0])
+    cameras = camera_pose_from_drone(points_m, yaw, pitch_rad, offset_body_m)
+    return np.all(visible(np.broadcast_to(pose_m, (len(points_m), 15, 3)), cameras, intrinsics, margin_px), axis=1)
 
 
 __all__ = ["framed_for_s", "reacquisition_point"]
