@@ -1,11 +1,12 @@
 """A PX4-dialect MAVLink 2 endpoint over UDP for an emulated :class:`~sim_bridge.emulator.vehicle.Vehicle`.
 
-Speaks as system 1, component 1 (the autopilot), what MAVSDK's action, offboard, telemetry and
-param plugins use against PX4: HEARTBEAT (MAV_AUTOPILOT_PX4, MAV_TYPE_QUADROTOR, PX4
-custom_mode, SAFETY_ARMED), COMMAND_LONG / COMMAND_INT with a COMMAND_ACK for every command,
-REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, SET_POSITION_TARGET_LOCAL_NED, the PARAM protocol with
-PX4's byte-wise encoding, TIMESYNC, and the telemetry streams; optionally a pitch gimbal that it
-manages (gimbal protocol v2, :mod:`sim_bridge.emulator.gimbal`).
+Speaks as system 1 (``system_id``: another for each vehicle of a team), component 1 (the
+autopilot), what MAVSDK's action, offboard, telemetry and param plugins use against PX4:
+HEARTBEAT (MAV_AUTOPILOT_PX4, MAV_TYPE_QUADROTOR, PX4 custom_mode, SAFETY_ARMED), COMMAND_LONG /
+COMMAND_INT with a COMMAND_ACK for every command, REQUEST_MESSAGE, SET_MESSAGE_INTERVAL,
+SET_POSITION_TARGET_LOCAL_NED, the PARAM protocol with PX4's byte-wise encoding, TIMESYNC, and the
+telemetry streams; optionally a pitch gimbal that it manages (gimbal protocol v2,
+:mod:`sim_bridge.emulator.gimbal`).
 
 Like PX4 SITL it sends to ``udpout://HOST:PORT`` (a client listens there with ``udpin://``) and
 replies to wherever the client's packets come from; ``udpin://HOST:PORT`` binds instead and
@@ -144,9 +145,13 @@ class MavlinkServer:
     of a gimbal attached to it; :meth:`gimbal_pitch_rad` reads its pitch.
     """
 
-    def __init__(self, vehicle: Vehicle, address: str, time_scale: float = 1.0, tick_hz: float = 250.0, gimbal: GimbalModel | None = None):
+    def __init__(self, vehicle: Vehicle, address: str, time_scale: float = 1.0, tick_hz: float = 250.0, gimbal: GimbalModel | None = None,
+                 system_id: int = SYSTEM_ID):
         if not (math.isfinite(time_scale) and 0.0 < time_scale <= 20.0):
             raise ValueError(f"time_scale must be in (0, 20], got {time_scale!r}")
+        if isinstance(system_id, bool) or not isinstance(system_id, int) or not 1 <= system_id <= 254:
+            raise ValueError(f"system_id must be an integer in [1, 254], got {system_id!r}")
+        self.system_id = system_id
         self.vehicle = vehicle
         self.address = UdpAddress.parse(address)
         self.time_scale = time_scale
@@ -157,12 +162,12 @@ class MavlinkServer:
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._peer: tuple[str, int] | None = None
-        self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=COMPONENT_ID)
         self._mav.robust_parsing = True
         self.gimbal = gimbal
         self._gimbal: GimbalEndpoint | None = None
         if gimbal is not None:
-            device = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=GIMBAL_COMPONENT_ID)
+            device = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=GIMBAL_COMPONENT_ID)
             self._gimbal = GimbalEndpoint(gimbal, mavlink, self._mav, self._send, device, self._send_packed(device))
         self._rates_hz = dict(DEFAULT_RATES_HZ)
         self._next_send_s: dict[int, float] = {}
@@ -299,9 +304,9 @@ class MavlinkServer:
 
     # ------------------------------------------------------------ incoming
     def _for_us(self, msg) -> bool:
-        ts = getattr(msg, "target_system", SYSTEM_ID)
+        ts = getattr(msg, "target_system", self.system_id)
         tc = getattr(msg, "target_component", COMPONENT_ID)
-        if ts not in (0, SYSTEM_ID) or tc not in (0, COMPONENT_ID):
+        if ts not in (0, self.system_id) or tc not in (0, COMPONENT_ID):
             self.counters["wrong_target"] += 1
             return False
         return True
