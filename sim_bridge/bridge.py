@@ -25,6 +25,7 @@ import asyncio
 import logging
 import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 from core.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
@@ -200,47 +201,85 @@ class Bridge:
         capture starts, then the time since), and its timestamp the clock time. A frame whose slot
         passed while the bridge was busy is not made up for (counted as late).
         """
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
-        clock = clock or RealClock()
-        period = 1.0 / rate_hz
-        start = clock.now_s()
-        self.motion_started_s = start if self.mission is None else None
-        slot = 0
-        frame_id = 0
-        while (stop is None or not stop.is_set()) and (max_frames is None or frame_id < max_frames):
-            due = start + slot * period
-            await clock.sleep_until(due)
-            if stop is not None and stop.is_set():
-                break
-            now = clock.now_s()
-            pose = vehicle.latest_pose()
-            if pose is None:
-                self.counters.skipped_no_pose += 1
-            elif now - pose.time_s > max_pose_age_s:
-                self.counters.skipped_stale_pose += 1
-                if self.counters.skipped_stale_pose == 1:
-                    log.warning("sim bridge: vehicle pose is %.2f s old; skipping frames until it is fresh", now - pose.time_s)
-            else:
-                if self.motion_started_s is None and self.mission.capturing:
-                    self.motion_started_s = now
-                    self.world.restart_noise()
-                episode_s = 0.0 if self.motion_started_s is None else now - self.motion_started_s
-                capture = self.world.capture(frame_id, episode_s, extrapolate(pose, now), timestamp_s=now)
-                self.publish_capture(capture)
-                frame_id += 1
-            self.publish_health(now)
-            next_slot = slot + 1
-            behind = int((clock.now_s() - start) // period) + 1
-            if behind > next_slot:
-                self.counters.late_frames += behind - next_slot
-                next_slot = behind
-            slot = next_slot
-        self.publish_health(clock.now_s(), force=True)
-        return self.counters
+        return (await run_bridges([(self, vehicle)], rate_hz=rate_hz, clock=clock, stop=stop, max_frames=max_frames,
+                                  max_pose_age_s=max_pose_age_s))[0]
 
     def close(self) -> None:
         close_quietly(self.mission, self._observation, self._ground_truth, self._frame, self._health)
 
 
-__all__ = ["Bridge", "BridgeCounters", "MissionFollower", "CAPTURING_STATE", "extrapolate", "MAX_EXTRAPOLATION_S"]
+async def run_bridges(
+    members: Sequence[tuple[Bridge, PoseSource]],
+    *,
+    rate_hz: float = 5.0,
+    clock: Clock | None = None,
+    stop: asyncio.Event | None = None,
+    max_frames: int | None = None,
+    max_pose_age_s: float = 1.0,
+) -> list[BridgeCounters]:
+    """Film every (bridge, vehicle) pair at the same frame instants: one frame clock for all the cameras,
+    so the drones' frames of one slot share their timestamp (what a multi-view fusion pairs).
+
+    Each bridge numbers its own published frames and counts its own skips; ``max_frames`` is per
+    bridge (a bridge that reached it stops publishing; the run ends when all have). The subject
+    starts moving when every bridge that follows a mission has heard its daemon say capturing
+    (one subject: it waits for the last drone's calibration), episode time 0 then.
+    """
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
+    if not members:
+        raise WorldError("sim bridge: no vehicle to film")
+    clock = clock or RealClock()
+    period = 1.0 / rate_hz
+    start = clock.now_s()
+    following = [b for b, _ in members if b.mission is not None]
+    moving_since = None if following else start
+    for b, _ in members:
+        b.motion_started_s = moving_since
+    slot = 0
+    frame_ids = [0] * len(members)
+
+    def wanted(i: int) -> bool:
+        return max_frames is None or frame_ids[i] < max_frames
+
+    while (stop is None or not stop.is_set()) and any(wanted(i) for i in range(len(members))):
+        due = start + slot * period
+        await clock.sleep_until(due)
+        if stop is not None and stop.is_set():
+            break
+        now = clock.now_s()
+        for i, (bridge, vehicle) in enumerate(members):
+            if not wanted(i):
+                continue
+            pose = vehicle.latest_pose()
+            if pose is None:
+                bridge.counters.skipped_no_pose += 1
+            elif now - pose.time_s > max_pose_age_s:
+                bridge.counters.skipped_stale_pose += 1
+                if bridge.counters.skipped_stale_pose == 1:
+                    log.warning("sim bridge %s: vehicle pose is %.2f s old; skipping frames until it is fresh",
+                                bridge.keys.prefix, now - pose.time_s)
+            else:
+                if moving_since is None and all(b.mission.capturing for b in following):
+                    moving_since = now
+                    for b, _ in members:
+                        b.motion_started_s = now
+                        b.world.restart_noise()
+                episode_s = 0.0 if moving_since is None else now - moving_since
+                capture = bridge.world.capture(frame_ids[i], episode_s, extrapolate(pose, now), timestamp_s=now)
+                bridge.publish_capture(capture)
+                frame_ids[i] += 1
+            bridge.publish_health(now)
+        next_slot = slot + 1
+        behind = int((clock.now_s() - start) // period) + 1
+        if behind > next_slot:
+            for bridge, _ in members:
+                bridge.counters.late_frames += behind - next_slot
+            next_slot = behind
+        slot = next_slot
+    for bridge, _ in members:
+        bridge.publish_health(clock.now_s(), force=True)
+    return [bridge.counters for bridge, _ in members]
+
+
+__all__ = ["Bridge", "run_bridges", "BridgeCounters", "MissionFollower", "CAPTURING_STATE", "extrapolate", "MAX_EXTRAPOLATION_S"]
