@@ -26,9 +26,19 @@ def register(subparsers) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML config file over the built-in defaults")
     p.add_argument("--motion", metavar="NAME|PATH", help="procedural motion (walk, run_circle, dance, stand) or .amc/.bvh file")
     p.add_argument("--vehicle", choices=("emulator", "external"), help="emulated vehicle, or an external PX4 (default sim.vehicle)")
-    p.add_argument("--mavlink", metavar="URL",
+    p.add_argument("--drones", type=int, default=1, metavar="N",
+                   help="N vehicles filmed by one bridge on one Zenoh router, homes on a circle around the subject, "
+                        "drone K under {root}/droneK with MAVLink system id K (default 1: one drone, as before)")
+    p.add_argument("--mavlink", metavar="URL", action="append",
                    help="emulator: where it sends MAVLink (udpout://HOST:PORT, default sim.mavlink); "
-                        "external: where the bridge listens for PX4's ground-station stream (default sim.external_mavlink)")
+                        "external: where the bridge listens for PX4's ground-station stream (default sim.external_mavlink). "
+                        "With --drones N: once per drone, or once for all (emulators: ports PORT..PORT+N-1; "
+                        "external: one link carrying every autopilot, told apart by --system-id)")
+    p.add_argument("--system-id", type=int, action="append", metavar="ID",
+                   help="external with --drones N on one link: the autopilots' MAVLink system ids, drone 1 first "
+                        "(default 1..N: px4-sih instances 0..N-1)")
+    p.add_argument("--write-configs", metavar="DIR",
+                   help="also write one daemon config per drone (DIR/droneK.toml) for `activemocap run --config`")
     p.add_argument("--zenoh", metavar="ENDPOINT", action="append",
                    help="Zenoh endpoint the bridge listens on, e.g. tcp/127.0.0.1:7447 (repeatable; default sim.zenoh_listen)")
     p.add_argument("--key-prefix", metavar="PREFIX", help="Zenoh key prefix of this drone (default zenoh.key_prefix)")
@@ -56,7 +66,8 @@ def run_sim(args: argparse.Namespace) -> int:
     from core.arguments import CliError, check_seed
     from core.messages import Keys
     from core.zenoh_io import ZenohError, close_quietly, open_session
-    from sim_bridge.bridge import Bridge
+    from sim_bridge.bridge import Bridge, run_bridges
+    from sim_bridge.team import member_seed, member_world, team_members
     from sim_bridge.world import world_from_config
 
     check_seed("--seed", args.seed)
@@ -72,14 +83,17 @@ def run_sim(args: argparse.Namespace) -> int:
         prefix = cfg.resolve("zenoh.key_prefix", args.key_prefix)
         render = bool(cfg.resolve("sim.render", args.render))
         publish_observations = bool(cfg.resolve("sim.observations", args.observations))
-        mavlink_url = cfg.resolve("sim.mavlink" if vehicle_kind == "emulator" else "sim.external_mavlink", args.mavlink)
-        keys = Keys(prefix)
+        members = team_members(args.drones, prefix, cfg.get_key("sim.subject_position_m"))
+        mavlink_urls = _mavlink_urls(args, cfg.get_key("sim.mavlink" if vehicle_kind == "emulator" else "sim.external_mavlink"),
+                                     vehicle_kind, len(members))
         still = cfg.resolve("sim.still", "fixed" if args.still is None and args.still_s is not None else args.still)
         follow_mission = still == "until-capture"
         world = world_from_config(cfg, motion=args.motion, rate_hz=rate_hz, still_s=0.0 if follow_mission else args.still_s,
                                   seed=args.seed, gimbal=args.gimbal)
+        worlds = [world] + [member_world(world, m.home_ned_m, member_seed(world.seed, m.index)) for m in members[1:]]
     except ValueError as exc:  # ConfigError, MotionError, WorldError: all name the key or file
         raise CliError(str(exc)) from None
+    single = len(members) == 1
 
     zenoh_file = cfg.get_key("sim.zenoh_config_file")
     try:
@@ -88,41 +102,42 @@ def run_sim(args: argparse.Namespace) -> int:
     except ZenohError as exc:
         raise CliError(str(exc).replace("zenoh.config_file", "sim.zenoh_config_file")) from None
 
-    server = external = None
+    servers, links, bridges = [], [], []
     try:
         if vehicle_kind == "emulator":
-            from sim_bridge.emulator.mavlink_server import MavlinkServer
-            from sim_bridge.emulator.vehicle import Vehicle
-
-            from sim_bridge.emulator.gimbal import GimbalModel
-
-            gimbal = GimbalModel(pitch_rad=world.fixed_pitch_rad) if world.gimbal == "vehicle" else None
-            try:
-                server = MavlinkServer(Vehicle(), mavlink_url, gimbal=gimbal).start()
-            except (ValueError, OSError) as exc:
-                raise CliError(f"--mavlink {mavlink_url}: {exc}") from None
-            pose_source = EmulatorPoses(server)
-            client_url = _client_url(mavlink_url)
-            print(f"activemocap sim: vehicle emulator sending MAVLink to {mavlink_url} (connect with {client_url})", flush=True)
+            pose_sources, client_urls = _start_emulators(members, mavlink_urls, world, servers, single)
         else:
-            from sim_bridge.external import ExternalVehicle, ExternalVehicleError
-
-            try:
-                external = ExternalVehicle(mavlink_url).start()
-            except ExternalVehicleError as exc:
-                raise CliError(str(exc)) from None
-            pose_source = external
-            print(f"activemocap sim: reading the external vehicle's pose from {mavlink_url}", flush=True)
-        bridge = Bridge(session, keys, world, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
-                        publish_observations=publish_observations, follow_mission=follow_mission)
-        still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
+            pose_sources, client_urls = _start_external(members, mavlink_urls, args.system_id, links, single)
+        for member, w in zip(members, worlds):
+            bridges.append(Bridge(session, Keys(member.prefix), w, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
+                                  publish_observations=publish_observations, follow_mission=follow_mission))
+        keys = bridges[0].keys
+        if single:
+            still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
+        else:
+            still_text = (f"still until every drone's {{prefix}}/mission says capturing" if follow_mission
+                          else f"still {world.still_s:g} s")
+        published = (f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
+                     f"{', ' + keys.frame if render else ''} and {keys.health}")
+        if not single:
+            published = (f"{'observation, ' if publish_observations else ''}ground_truth{', frame' if render else ''} "
+                         f"and health under {', '.join(m.prefix for m in members)}")
         print(
             f"activemocap sim: Zenoh {'config ' + zenoh_file if zenoh_file else cfg.get_key('sim.zenoh_mode') + ' on ' + ', '.join(listen)}; publishing "
-            f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
-            f"{', ' + keys.frame if render else ''} and {keys.health} "
-            f"at {rate_hz:g} Hz (motion {world.clip.name!r}, {still_text})",
+            f"{published} at {rate_hz:g} Hz (motion {world.clip.name!r}, {still_text})",
             flush=True,
         )
+        if args.write_configs:
+            from sim_bridge.daemon_configs import write_member_configs
+
+            endpoint = listen[0] if listen else "tcp/127.0.0.1:7447"
+            try:
+                paths = write_member_configs(args.write_configs, members, mavlink_urls=client_urls, zenoh_endpoint=endpoint,
+                                             subject_position_m=cfg.get_key("sim.subject_position_m"))
+            except (ValueError, OSError) as exc:
+                raise CliError(str(exc) if isinstance(exc, ValueError) else f"--write-configs {args.write_configs}: {exc}") from None
+            print(f"activemocap sim: wrote {', '.join(str(p) for p in paths)} (activemocap run --config FILE, one per drone)",
+                  flush=True)
 
         async def main() -> None:
             stop = asyncio.Event()
@@ -130,8 +145,8 @@ def run_sim(args: argparse.Namespace) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
             try:
-                await bridge.run(pose_source, rate_hz=rate_hz, stop=stop, max_frames=args.frames or None,
-                                 max_pose_age_s=cfg.get_key("sim.external_timeout_s"))
+                await run_bridges(list(zip(bridges, pose_sources)), rate_hz=rate_hz, stop=stop, max_frames=args.frames or None,
+                                  max_pose_age_s=cfg.get_key("sim.external_timeout_s"))
             finally:
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
@@ -141,20 +156,108 @@ def run_sim(args: argparse.Namespace) -> int:
             asyncio.run(main())
         except KeyboardInterrupt:  # Ctrl-C before the signal handlers were installed
             pass
-        c = bridge.counters
-        print(
-            f"activemocap sim: stopped after {time.monotonic() - started:.1f} s: {c.frames} frames published, "
-            f"{c.skipped_no_pose + c.skipped_stale_pose} skipped without a fresh vehicle pose, {c.late_frames} late",
-            flush=True,
-        )
-        bridge.close()
+        for member, bridge in zip(members, bridges):
+            c = bridge.counters
+            print(
+                f"activemocap sim: {'' if single else member.id + ' '}stopped after {time.monotonic() - started:.1f} s: "
+                f"{c.frames} frames published, "
+                f"{c.skipped_no_pose + c.skipped_stale_pose} skipped without a fresh vehicle pose, {c.late_frames} late",
+                flush=True,
+            )
     finally:
-        if server is not None:
+        close_quietly(*bridges)
+        for server in servers:
             server.stop()
-        if external is not None:
-            external.stop()
+        for link in links:
+            link.stop()
         close_quietly(session)
     return 0
+
+
+def _mavlink_urls(args, default: str, vehicle_kind: str, n: int) -> list[str]:
+    """One MAVLink address per drone: as given (once per drone), or from one (emulators: its port plus K - 1;
+    external: the one link all the autopilots share)."""
+    from core.arguments import CliError
+
+    given = list(args.mavlink or [])
+    if len(given) not in (0, 1, n):
+        raise CliError(f"--mavlink: given {len(given)} times for {n} drone{'s' if n > 1 else ''} (once, or once per drone)")
+    if args.system_id and (vehicle_kind != "external" or len(given) == n > 1 or n == 1):
+        raise CliError("--system-id: only for external vehicles sharing one --mavlink link (--drones N > 1)")
+    if len(given) == n:
+        return given
+    base = given[0] if given else default
+    if n == 1 or vehicle_kind == "external":
+        return [base] * n
+    scheme, _, rest = base.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not port.isdigit() or int(port) + n - 1 > 65535:
+        raise CliError(f"--mavlink {base}: needs a port with {n - 1} free ports above it for {n} drones")
+    return [f"{scheme}://{host}:{int(port) + k}" for k in range(n)]
+
+
+def _start_emulators(members, urls, world, servers: list, single: bool):
+    """An emulator per drone (system id K, booting at its home); their pose sources and the daemons' addresses."""
+    from core.arguments import CliError
+    from sim_bridge.emulator.gimbal import GimbalModel
+    from sim_bridge.emulator.mavlink_server import MavlinkServer
+    from sim_bridge.emulator.vehicle import Vehicle
+    from sim_bridge.team import member_vehicle_config
+
+    sources, clients = [], []
+    for member, url in zip(members, urls):
+        gimbal = GimbalModel(pitch_rad=world.fixed_pitch_rad) if world.gimbal == "vehicle" else None
+        option = "--mavlink" if single else f"--mavlink ({member.id})"
+        try:
+            server = MavlinkServer(Vehicle(member_vehicle_config(member.home_ned_m)), url, gimbal=gimbal,
+                                   system_id=member.system_id).start()
+        except (ValueError, OSError) as exc:
+            raise CliError(f"{option} {url}: {exc}") from None
+        servers.append(server)
+        sources.append(EmulatorPoses(server))
+        clients.append(_client_url(url))
+        if single:
+            print(f"activemocap sim: vehicle emulator sending MAVLink to {url} (connect with {clients[-1]})", flush=True)
+        else:
+            n, e, _ = member.home_ned_m
+            print(f"activemocap sim: {member.id}: vehicle emulator (system id {member.system_id}, home {n:g} m N {e:g} m E) "
+                  f"sending MAVLink to {url} (connect with {clients[-1]})", flush=True)
+    return sources, clients
+
+
+def _start_external(members, urls, system_ids, links: list, single: bool):
+    """The external autopilots' pose readers: one link per drone, or one shared link told apart by system id.
+    The daemons' addresses: PX4's API links by px4-sih's default ports (14540 + instance)."""
+    from core.arguments import CliError
+    from sim_bridge.external import ExternalLink, ExternalVehicle, ExternalVehicleError
+
+    shared = not single and len(set(urls)) == 1
+    try:
+        if shared:
+            ids = list(system_ids or [m.system_id for m in members])
+            if len(ids) != len(members):
+                raise CliError(f"--system-id: given {len(ids)} times for {len(members)} drones")
+            link = ExternalLink(urls[0], ids).start()
+            links.append(link)
+            sources = list(link.vehicles)
+        else:
+            sources = []
+            for url in urls:
+                vehicle = ExternalVehicle(url).start()
+                links.append(vehicle)
+                sources.append(vehicle)
+    except ExternalVehicleError as exc:
+        raise CliError(str(exc)) from None
+    if single:
+        print(f"activemocap sim: reading the external vehicle's pose from {urls[0]}", flush=True)
+    else:
+        for member, url, source in zip(members, urls, sources):
+            n, e, _ = member.home_ned_m
+            which = f"system id {source.system_id}" if shared else "the first system heard"
+            print(f"activemocap sim: {member.id}: reading the external vehicle's pose ({which}, home {n:g} m N {e:g} m E) "
+                  f"from {url}", flush=True)
+    api_ids = [s.system_id for s in sources] if shared else [m.system_id for m in members]
+    return sources, [f"udpin://0.0.0.0:{14539 + k}" for k in api_ids]
 
 
 def _client_url(url: str) -> str:

@@ -179,3 +179,73 @@ class ExternalVehicle:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class ExternalLink:
+    """Several autopilots on one ground-station link: one socket, one :class:`ExternalVehicle` per system id.
+
+    PX4 instances started side by side (``px4-sih start -i K``, system id K + 1) all send their
+    ground-station stream to UDP 14550 unless told otherwise; the bridge then reads them all from
+    one port and tells them apart by system id. Passive like :class:`ExternalVehicle`.
+    """
+
+    def __init__(self, url: str, system_ids) -> None:
+        ids = [int(s) for s in system_ids]
+        if not ids or len(set(ids)) != len(ids) or not all(1 <= s <= 255 for s in ids):
+            raise ExternalVehicleError(f"--system-id: distinct MAVLink system ids in [1, 255] expected, got {ids}")
+        self.url = url
+        self.address = pymavlink_address(url)
+        self.vehicles = [ExternalVehicle(url, system_id=s) for s in ids]
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._connection = None
+
+    def start(self) -> "ExternalLink":
+        from pymavlink import mavutil
+
+        if self._thread is not None:
+            return self
+        try:
+            self._connection = mavutil.mavlink_connection(self.address, source_system=255, source_component=190)
+        except OSError as exc:
+            raise ExternalVehicleError(f"sim.external_mavlink: cannot open {self.url}: {exc}") from None
+        for v in self.vehicles:
+            v._connection = self._connection
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="external-link", daemon=True)
+        self._thread.start()
+        log.info("external vehicles %s: listening for MAVLink on %s", [v.system_id for v in self.vehicles], self.url)
+        return self
+
+    def _run(self) -> None:
+        conn = self._connection
+        while not self._stop.is_set():
+            try:
+                msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT"], blocking=True, timeout=0.1)
+            except Exception:  # noqa: BLE001 - a bad datagram must not end the reader
+                log.debug("external link: receive error", exc_info=True)
+                continue
+            if msg is not None:
+                for v in self.vehicles:
+                    v._handle(msg)
+
+    def stop(self) -> None:
+        """Stop the thread and close the one socket (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        for v in self.vehicles:
+            v._connection = None
+        if self._connection is not None:
+            try:
+                self._connection.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._connection = None
+
+    def __enter__(self) -> "ExternalLink":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
