@@ -16,6 +16,12 @@ With ``SimSpec.external_mavlink`` (PX4's ground-station link, e.g. a PX4 SITL's)
 emulator: the bridge films from that vehicle's pose (``activemocap sim --vehicle external``),
 ``set_mode`` is a pilot's MAV_CMD_DO_SET_MODE sent on that link, and ``snapshot`` reports the
 vehicle's heartbeat (mode, armed; ``landed_state`` is None) and its position.
+
+With ``SimSpec.members`` (:meth:`SimSpec.team`) the child runs several vehicles (an emulator per
+member, each on its own MAVLink port with its own system id and home, or an external link per
+member) and one bridge that films them all at the same frame instants, each member's messages under
+its own prefix, all on the one router (sim_bridge/team.py: the world frame and each member's local
+frame). A command goes to one vehicle: ``command(..., drone=K)``, K its index (default 0, drone 1).
 """
 
 from __future__ import annotations
@@ -27,6 +33,27 @@ import subprocess
 import sys
 import threading
 from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class MemberSpec:
+    """One vehicle of a several-drone loopback: where its emulator sends MAVLink (or, with ``external_mavlink``,
+    the external autopilot's ground-station link the bridge reads instead), its key prefix, its home in the
+    world frame (NED m; the emulator's local origin, as a PX4's EKF origin) and its MAVLink system id."""
+
+    mavlink_port: int
+    key_prefix: str
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    external_mavlink: str | None = None
+    system_id: int = 1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "home_ned_m", tuple(float(v) for v in self.home_ned_m))
+
+    @property
+    def mavlink_url(self) -> str:
+        """Where this vehicle's daemon listens for its emulator (MAVSDK URL)."""
+        return f"udpin://127.0.0.1:{self.mavlink_port}"
 
 
 @dataclass(frozen=True)
@@ -51,6 +78,28 @@ class SimSpec:
     render: bool = False
     """Also publish rendered JPEG frames (``{prefix}/frame``), e.g. for a recording of the demo."""
     external_mavlink: str | None = None
+    members: tuple[MemberSpec, ...] = ()
+    """Several vehicles (:meth:`team`), one bridge filming all, one Zenoh router; empty: the one vehicle
+    of ``mavlink_port``, ``key_prefix`` and ``external_mavlink``, at the world's origin (today's loopback)."""
+
+    def __post_init__(self) -> None:
+        members = tuple(m if isinstance(m, MemberSpec) else MemberSpec(**m) for m in self.members)
+        object.__setattr__(self, "members", members)
+
+    @classmethod
+    def team(cls, members, zenoh_port: int, **kwargs) -> "SimSpec":
+        """A loopback of several vehicles: drone 1's port, prefix and link are ``members[0]``'s."""
+        members = tuple(members)
+        if not members:
+            raise ValueError("SimSpec.team: needs at least one member")
+        first = members[0]
+        return cls(mavlink_port=first.mavlink_port, zenoh_port=zenoh_port, key_prefix=first.key_prefix,
+                   external_mavlink=first.external_mavlink, members=members, **kwargs)
+
+    @property
+    def vehicles(self) -> tuple[MemberSpec, ...]:
+        """The vehicles the child runs, drone 1 first."""
+        return self.members or (MemberSpec(self.mavlink_port, self.key_prefix, external_mavlink=self.external_mavlink),)
 
 
 def _child(spec: SimSpec) -> None:
@@ -62,13 +111,14 @@ def _child(spec: SimSpec) -> None:
     from core.camera import Intrinsics
     from core.messages import Keys
     from core.zenoh_io import close_quietly, open_session
-    from sim_bridge.bridge import Bridge
+    from sim_bridge.bridge import Bridge, run_bridges
     from sim_bridge.emulator.gimbal import GimbalModel
     from sim_bridge.emulator.mavlink_server import MavlinkServer
     from sim_bridge.emulator.vehicle import HOLD, LAND, POSCTL, RTL, FlightMode, Vehicle
     from sim_bridge.external import ExternalVehicle
     from sim_bridge.lockstep import pose_from_snapshot
     from sim_bridge.observe import ObservationNoise
+    from sim_bridge.team import member_seed, member_vehicle_config, member_world
     from sim_bridge.world import World, load_clip
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
@@ -80,40 +130,56 @@ def _child(spec: SimSpec) -> None:
         out.flush()
 
     cfg = config.load(overrides=spec.overrides or None)
-    truth: dict[int, list] = {}
-
     publishing = {"on": True}
 
     class RecordingBridge(Bridge):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.truth: dict[int, tuple] = {}
+
         def publish_capture(self, capture):
             if not publishing["on"]:
                 return
-            truth[int(capture.frame_id)] = (float(capture.observation.timestamp_s), capture.joints_m.tolist())
+            self.truth[int(capture.frame_id)] = (float(capture.observation.timestamp_s), capture.joints_m.tolist())
             super().publish_capture(capture)
 
-    vehicle = Vehicle()
-    gimbal = GimbalModel(pitch_rad=spec.gimbal_pitch_rad) if spec.gimbal else None
-    address = f"udpout://127.0.0.1:{spec.mavlink_port}"
-    external = ExternalVehicle(spec.external_mavlink).start() if spec.external_mavlink else None
-    holder = {"server": None if external else MavlinkServer(vehicle, address, gimbal=gimbal).start()}
+    class Drone:
+        """One vehicle of the loopback: its emulator (or external link), its pose source and its bridge."""
 
-    class Poses:
+        def __init__(self, member: MemberSpec, world: World):
+            self.member = member
+            self.vehicle = Vehicle(member_vehicle_config(member.home_ned_m))
+            self.gimbal = GimbalModel(pitch_rad=spec.gimbal_pitch_rad) if spec.gimbal else None
+            self.address = f"udpout://127.0.0.1:{member.mavlink_port}"
+            self.external = ExternalVehicle(member.external_mavlink).start() if member.external_mavlink else None
+            self.server = None if self.external else self.serve()
+            self.bridge = RecordingBridge(session, Keys(member.key_prefix), world, render=spec.render,
+                                          jpeg_quality=cfg.get_key("sim.jpeg_quality"), follow_mission=follow_mission)
+
+        def serve(self):
+            return MavlinkServer(self.vehicle, self.address, gimbal=self.gimbal, system_id=self.member.system_id).start()
+
         def latest_pose(self):
-            import time
-
-            if external is not None:
-                return external.latest_pose()
-            s = holder["server"]
+            if self.external is not None:
+                return self.external.latest_pose()
+            s = self.server
             if s is None or not s.running:
                 return None
             return pose_from_snapshot(s.snapshot(), time_s=time.time(), gimbal_pitch_rad=s.gimbal_pitch_rad())
 
-    def external_snapshot() -> dict:
-        beat, pose = external.heartbeat(), external.latest_pose()
-        return {"position_ned_m": None if pose is None else [float(x) for x in pose.position_m],
-                "mode": None if beat is None else FlightMode.from_custom_mode(beat[0]).name,
-                "armed": None if beat is None else beat[1], "landed_state": None,
-                "heartbeat_age_s": None if beat is None else time.time() - beat[2]}
+        def external_snapshot(self) -> dict:
+            beat, pose = self.external.heartbeat(), self.external.latest_pose()
+            return {"position_ned_m": None if pose is None else [float(x) for x in pose.position_m],
+                    "mode": None if beat is None else FlightMode.from_custom_mode(beat[0]).name,
+                    "armed": None if beat is None else beat[1], "landed_state": None,
+                    "heartbeat_age_s": None if beat is None else time.time() - beat[2]}
+
+        def close(self) -> None:
+            self.bridge.close()
+            if self.server is not None:
+                self.server.stop()
+            if self.external is not None:
+                self.external.stop()
 
     session = open_session(listen=[f"tcp/127.0.0.1:{spec.zenoh_port}"], mode="router")
     follow_mission = spec.still == "until-capture"
@@ -124,9 +190,42 @@ def _child(spec: SimSpec) -> None:
     world = World(clip, still_s=still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                   noise=ObservationNoise.from_config(cfg.section("observation")),
                   gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
-    bridge = RecordingBridge(session, Keys(spec.key_prefix), world, render=spec.render,
-                             jpeg_quality=cfg.get_key("sim.jpeg_quality"), follow_mission=follow_mission)
+    drones: list[Drone] = []
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
+
+    def handle(drone: Drone, name: str, item: tuple):
+        if name == "pause_vehicle":
+            drone.server.stop()
+            drone.server = None
+            return "paused"
+        if name == "resume_vehicle":
+            drone.server = drone.serve()
+            return "resumed"
+        if name == "pause_bridge":
+            publishing["on"] = False
+            return "bridge paused"
+        if name == "resume_bridge":
+            publishing["on"] = True
+            return "bridge resumed"
+        if name == "set_mode" and drone.external is not None:
+            mode = modes[item[1]]
+            drone.external.send_command(176, 1.0, float(mode.main), float(mode.sub))  # MAV_CMD_DO_SET_MODE
+            return "SENT"
+        if name == "snapshot" and drone.external is not None:
+            return drone.external_snapshot()
+        if name == "set_mode":
+            result = drone.server.call(lambda v: v.set_mode(modes[item[1]]))
+            return f"{result.result.name} {result.reason}".strip()
+        if name == "snapshot":
+            s = drone.server
+            snap = s.snapshot() if s is not None else drone.vehicle.snapshot()
+            return {"position_ned_m": list(snap.position_ned_m), "mode": snap.mode.name, "armed": bool(snap.armed),
+                    "landed_state": int(snap.landed_state), "time_s": float(snap.time_s),
+                    "gimbal_pitch_rad": None if drone.gimbal is None else float(drone.gimbal.pitch_rad),
+                    "gimbal_commands": None if drone.gimbal is None else int(drone.gimbal.commands)}
+        if name == "ground_truth":
+            return {str(k): v for k, v in drone.bridge.truth.items()}
+        return f"unknown command {name!r}"
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -144,7 +243,8 @@ def _child(spec: SimSpec) -> None:
             commands.put(("stop",))
 
         threading.Thread(target=reader, daemon=True).start()
-        task = asyncio.create_task(bridge.run(Poses(), rate_hz=spec.rate_hz, stop=stop, max_pose_age_s=0.5))
+        task = asyncio.create_task(run_bridges([(d.bridge, d) for d in drones], rate_hz=spec.rate_hz, stop=stop,
+                                               max_pose_age_s=0.5))
         send("ready")
         while True:
             try:
@@ -152,44 +252,16 @@ def _child(spec: SimSpec) -> None:
             except queue.Empty:
                 await asyncio.sleep(0.02)
                 continue
+            index = 0
+            if item and isinstance(item[0], int) and not isinstance(item[0], bool):
+                index, item = item[0], item[1:]
+            if not item:
+                continue
             name = item[0]
             if name == "stop":
                 break
             try:
-                if name == "pause_vehicle":
-                    holder["server"].stop()
-                    holder["server"] = None
-                    reply = "paused"
-                elif name == "resume_vehicle":
-                    holder["server"] = MavlinkServer(vehicle, address, gimbal=gimbal).start()
-                    reply = "resumed"
-                elif name == "pause_bridge":
-                    publishing["on"] = False
-                    reply = "bridge paused"
-                elif name == "resume_bridge":
-                    publishing["on"] = True
-                    reply = "bridge resumed"
-                elif name == "set_mode" and external is not None:
-                    mode = modes[item[1]]
-                    external.send_command(176, 1.0, float(mode.main), float(mode.sub))  # MAV_CMD_DO_SET_MODE
-                    reply = "SENT"
-                elif name == "snapshot" and external is not None:
-                    reply = external_snapshot()
-                elif name == "set_mode":
-                    s = holder["server"]
-                    result = s.call(lambda v: v.set_mode(modes[item[1]]))
-                    reply = f"{result.result.name} {result.reason}".strip()
-                elif name == "snapshot":
-                    s = holder["server"]
-                    snap = s.snapshot() if s is not None else vehicle.snapshot()
-                    reply = {"position_ned_m": list(snap.position_ned_m), "mode": snap.mode.name, "armed": bool(snap.armed),
-                             "landed_state": int(snap.landed_state), "time_s": float(snap.time_s),
-                             "gimbal_pitch_rad": None if gimbal is None else float(gimbal.pitch_rad),
-                             "gimbal_commands": None if gimbal is None else int(gimbal.commands)}
-                elif name == "ground_truth":
-                    reply = {str(k): v for k, v in truth.items()}
-                else:
-                    reply = f"unknown command {name!r}"
+                reply = handle(drones[index], name, item) if 0 <= index < len(drones) else f"no drone {index}"
             except Exception as exc:  # noqa: BLE001 - report, never die on a control command
                 reply = f"error: {exc}"
             send(reply)
@@ -200,13 +272,12 @@ def _child(spec: SimSpec) -> None:
             task.cancel()
 
     try:
+        for member in spec.vehicles:
+            drones.append(Drone(member, member_world(world, member.home_ned_m, member_seed(spec.seed, member.system_id))))
         asyncio.run(main())
     finally:
-        bridge.close()
-        if holder["server"] is not None:
-            holder["server"].stop()
-        if external is not None:
-            external.stop()
+        for drone in drones:
+            drone.close()
         close_quietly(session)
 
 
@@ -227,6 +298,11 @@ class SimProcess:
     def mavlink_url(self) -> str:
         """Where the daemon listens for the emulator (MAVSDK URL)."""
         return f"udpin://127.0.0.1:{self.spec.mavlink_port}"
+
+    @property
+    def mavlink_urls(self) -> list[str]:
+        """Where each vehicle's daemon listens for its emulator, drone 1 first."""
+        return [m.mavlink_url for m in self.spec.vehicles]
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -264,8 +340,11 @@ class SimProcess:
                 continue
         self._replies.put(None)
 
-    def command(self, *item, timeout_s: float = 10.0):
-        """Send a control command and wait for its reply (see the module docstring for the commands)."""
+    def command(self, *item, timeout_s: float = 10.0, drone: int | None = None):
+        """Send a control command and wait for its reply (see the module docstring for the commands);
+        ``drone``: to the vehicle of that index in :attr:`SimSpec.vehicles` (default: the first)."""
+        if drone is not None:
+            item = (int(drone), *item)
         with self._lock:
             if self._proc is None or self._proc.poll() is not None:
                 raise RuntimeError("loopback: the simulation process is not running")
@@ -276,9 +355,10 @@ class SimProcess:
             except queue.Empty:
                 raise TimeoutError(f"loopback: no answer to {item[0]!r} within {timeout_s} s") from None
 
-    def ground_truth(self) -> dict[int, tuple[float, list]]:
-        """{frame_id: (timestamp_s, joints (15, 3) as lists)} of every frame the bridge published."""
-        return {int(k): (float(v[0]), v[1]) for k, v in self.command("ground_truth").items()}
+    def ground_truth(self, drone: int = 0) -> dict[int, tuple[float, list]]:
+        """{frame_id: (timestamp_s, joints (15, 3) as lists)} of every frame the bridge published for
+        vehicle ``drone``, in that vehicle's local frame (its daemon's)."""
+        return {int(k): (float(v[0]), v[1]) for k, v in self.command("ground_truth", drone=drone).items()}
 
     def stop(self) -> None:
         if self._proc is None:
