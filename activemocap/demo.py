@@ -31,6 +31,9 @@ def register(subparsers) -> None:
     demo.add_argument("--frames", type=int, default=None, help="frames to capture (default mission.capture_frames)")
     demo.add_argument("--calibration-s", type=float, default=None, help="calibration orbit, seconds (default mission.calibration_duration_s)")
     demo.add_argument("--seed", type=int, default=None, help="seed of the motion and the noise (default sim.seed)")
+    demo.add_argument("--drones", type=int, default=1, metavar="N",
+                      help="N drones: N emulators, one bridge, one Zenoh router, N daemons in their own processes "
+                           "(default 1: the one-drone demo)")
     demo.add_argument("--json", metavar="FILE", help="also write the result as JSON ('-' for stdout)")
     demo.add_argument("--record", metavar="FILE.mcap",
                       help="also record the flight (every Zenoh key, rendered frames) as MCAP for Foxglove or `activemocap view`")
@@ -53,6 +56,8 @@ def _demo(args) -> int:
             load_clip(args.motion, rate_hz=5.0, still_s=0.0, num_frames=2)
         except ValueError as exc:
             raise CliError(f"--motion {args.motion}: {exc}") from None
+    if args.drones != 1:
+        return _team_demo(args)
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
                        seed=args.seed, record_path=args.record)
@@ -77,6 +82,49 @@ def _demo(args) -> int:
             print(f"wrote {args.json}")
     if out.get("recording"):
         print(f"wrote {out['recording']}")
+    return 0 if out["outcome"] == "completed" else 1
+
+
+def _team_demo(args) -> int:
+    """``--drones N``: per-drone outcome and error, then the team's outcome."""
+    from core.arguments import CliError
+    from sim_bridge.team import check_drones
+
+    try:
+        check_drones(args.drones)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.record:
+        raise CliError("--record: records one drone; with --drones N record each prefix with `activemocap record`")
+    from activemocap.team_demo import run_team_demo
+
+    try:
+        out = run_team_demo(args.drones, config_path=args.config, motion=args.motion, frames=args.frames,
+                            calibration_s=args.calibration_s, seed=args.seed)
+    except (ValueError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    for d in out["drones"]:
+        err, now = d.get("mean_joint_error_m"), d.get("mean_joint_error_current_frame_m")
+        line = f"{d['drone']}: mission outcome {d['outcome']}"
+        if "frames_captured" in d:
+            line += (f", {d['frames_captured']} frames captured, mean per-joint error "
+                     f"{'n/a' if err is None else f'{err:.3f} m'} at the window's middle frame, "
+                     f"{'n/a' if now is None else f'{now:.3f} m'} at the newest, over {d['frames_evaluated']} frames; "
+                     f"setpoints {d['setpoints_sent']} sent, largest gap {d['max_setpoint_gap_s'] * 1e3:.0f} ms, "
+                     f"{d['setpoints_outside_envelope']} outside the envelope")
+        print(line)
+        if "log_tail" in d:
+            print(d["log_tail"])
+    print(f"team outcome: {out['outcome']} ({len(out['drones'])} drones; configs and logs in {out['work_dir']})")
+    if args.json:
+        text = json.dumps(out, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            from flightmodel.params import atomic_write_text
+
+            atomic_write_text(args.json, text + "\n")
+            print(f"wrote {args.json}")
     return 0 if out["outcome"] == "completed" else 1
 
 

@@ -1,0 +1,107 @@
+"""``activemocap demo --drones N``: N vehicles, one bridge, one Zenoh router, N daemons in their own processes.
+
+The loopback child runs N emulators and the bridge that films the subject from each
+(:meth:`~activemocap.loopback.SimSpec.team`); the per-drone daemon configs are the ones
+``activemocap sim --write-configs`` writes (sim_bridge/daemon_configs.py), and each daemon flies in
+its own process (:mod:`activemocap.member_process`), as ``activemocap run --config droneK.toml``
+would. Each drone's fused poses are scored against the ground truth of that drone (its own frame).
+Until the daemons' team wiring lands they fly as independent single drones under their own
+prefixes: two daemons, two vehicles, one router, and no message of one reaching the other's keys.
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from pathlib import Path
+
+
+def team_spec(n: int, cfg, settings, *, mavlink_ports, zenoh_port: int, external_mavlink=None, still_s: float = 20.0):
+    """The loopback's spec for ``n`` drones (their ports, prefixes under ``zenoh.key_prefix``'s root, homes on the circle)."""
+    from activemocap.loopback import MemberSpec, SimSpec
+    from sim_bridge.team import team_members
+
+    members = team_members(n, settings.zenoh.key_prefix, cfg.get_key("sim.subject_position_m"))
+    links = list(external_mavlink or [None] * n)
+    specs = [MemberSpec(port, m.prefix, m.home_ned_m, external_mavlink=link, system_id=m.system_id)
+             for m, port, link in zip(members, mavlink_ports, links)]
+    return members, SimSpec.team(specs, zenoh_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
+                                 still=cfg.get_key("sim.still"), seed=int(cfg.get_key("sim.seed")),
+                                 rate_hz=settings.loop.frame_rate_hz, gimbal_pitch_rad=settings.gimbal_pitch_rad)
+
+
+def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_tables: dict | None = None,
+             timeout_s: float = 300.0) -> list[dict]:
+    """Write each member's config into ``work_dir``, fly every daemon in its own process until all end
+    (or ``timeout_s``: then each is stopped with SIGTERM), and return each one's result with its error."""
+    from activemocap.member_process import MemberProcess, member_error
+    from sim_bridge.daemon_configs import member_config, to_toml
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    processes = []
+    for m, url in zip(members, mavlink_urls):
+        base = {name: dict(values) for name, values in (base_tables or {}).items()}
+        base.setdefault("daemon", {})["flight_log_dir"] = str(work / m.id)
+        tables = member_config(m, mavlink_url=url, zenoh_endpoint=sim.zenoh_endpoint, members=members,
+                               subject_position_m=subject_position_m, base=base)
+        path = work / f"{m.id}.toml"
+        path.write_text(to_toml(tables, f"{m.id} of {len(members)}: the loopback's daemon config"))
+        processes.append(MemberProcess(path, work / f"{m.id}.result.json", work / f"{m.id}.log"))
+    try:
+        for proc in processes:
+            proc.start()
+        deadline = time.monotonic() + timeout_s
+        codes = [proc.wait(max(1.0, deadline - time.monotonic())) for proc in processes]
+    finally:
+        for proc in processes:
+            proc.stop()
+    out = []
+    for k, (m, proc, code) in enumerate(zip(members, processes, codes)):
+        result = proc.result()
+        if result is None:
+            out.append({"drone": m.id, "prefix": m.prefix, "outcome": "no result" if code is not None else "timed out",
+                        "exit_status": code, "log_tail": proc.log_tail()})
+            continue
+        truth = sim.ground_truth(drone=k)
+        err, n = member_error(result, truth)
+        err_now, _ = member_error(result, truth, frame="current")
+        result.pop("estimates", None)
+        out.append({"drone": m.id, "home_ned_m": list(m.home_ned_m), "exit_status": code, **result,
+                    "frames_evaluated": n, "mean_joint_error_m": err, "mean_joint_error_current_frame_m": err_now,
+                    "config": str(proc.config_path), "log": str(proc.log_path)})
+    return out
+
+
+def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None) -> dict:
+    """The N-drone loopback demo; returns {"outcome", "drones": [per-drone result]} as JSON-ready data."""
+    import tempfile
+
+    from activemocap.demo import _free_port, demo_config
+    from activemocap.loopback import SimProcess
+
+    ports = []
+    while len(ports) < n:
+        port = _free_port(2)
+        if port not in ports:
+            ports.append(port)
+    z_port = _free_port(1)
+    work = Path(tempfile.mkdtemp(prefix="activemocap-team-demo-"))
+    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                mavlink_port=ports[0], zenoh_port=z_port, flight_log_dir=str(work))
+    base = {}
+    if config_path is not None:
+        with open(config_path, "rb") as fh:
+            base = tomllib.load(fh)
+    for dotted, value in (("mission.capture_frames", frames), ("mission.calibration_duration_s", calibration_s),
+                          ("sim.motion", motion), ("sim.seed", seed)):
+        if value is not None:
+            table, key = dotted.split(".")
+            base.setdefault(table, {})[key] = value
+    members, spec = team_spec(n, cfg, settings, mavlink_ports=ports, zenoh_port=z_port,
+                              still_s=settings.mission.calibration_duration_s + 25.0)
+    with SimProcess(spec) as sim:
+        drones = fly_team(sim, members, work, mavlink_urls=sim.mavlink_urls, base_tables=base,
+                          subject_position_m=cfg.get_key("sim.subject_position_m"))
+    outcome = "completed" if all(d.get("outcome") == "completed" for d in drones) else "failed"
+    return {"outcome": outcome, "drones": drones, "motion": spec.motion, "seed": spec.seed, "work_dir": str(work)}
