@@ -2,8 +2,8 @@
 
 Each drone's daemon flies in its own process, as ``activemocap run --config droneK.toml`` does beside
 each vehicle: its own MAVSDK link, its own Zenoh session, its own CPU. When the flight ends it
-writes what the parent scores (the outcome, the setpoint stream's figures and, per decision, the
-fused pose the error protocol reads) to RESULT_JSON; the parent matches those against the
+writes what the parent scores (the outcome, the setpoint stream's figures, per decision the
+fused pose the error protocol reads and the planner's time, and the frame-to-setpoint latencies) to RESULT_JSON; the parent matches those against the
 bridge's ground truth of that drone (:func:`member_error`).
 """
 
@@ -69,6 +69,8 @@ def _child(config_path: str, result_path: str) -> int:
         "counters": result.counters,
         "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
         "estimates": _estimates(result.decisions),
+        "decision_ms": [float(d.timings_ms["total"]) for d in result.decisions],
+        "frame_to_setpoint_ms": [float(v) * 1e3 for v in daemon.frame_to_setpoint_latencies_s()],
     }
     Path(result_path).write_text(json.dumps(out))
     return 0 if result.outcome == "completed" else 1
