@@ -115,7 +115,7 @@ def run_sim(args: argparse.Namespace) -> int:
         if single:
             still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
         else:
-            still_text = (f"still until every drone's {{prefix}}/mission says capturing" if follow_mission
+            still_text = ("still until every drone's {prefix}/mission says capturing" if follow_mission
                           else f"still {world.still_s:g} s")
         published = (f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
                      f"{', ' + keys.frame if render else ''} and {keys.health}")
