@@ -86,6 +86,12 @@ MAX_TEAM_MEMBERS = 16
 """Most drones in one team (5 is the largest team the issue asks to work; the decision cost grows with each)."""
 
 
+TEAM_MODES = ("coordinated", "fusion", "independent")
+"""What a member uses the others' messages for, besides keeping the separation (always): "coordinated" their
+observations in its fusion and their plans in its decision; "fusion" their observations only (a fixed
+formation); "independent" neither (each one the single-drone daemon)."""
+
+
 @dataclass(frozen=True)
 class TeamSettings:
     """Config ``[team]``: the drones filming one subject together. ``members`` empty: a single drone, as before.
@@ -93,7 +99,9 @@ class TeamSettings:
     ``members`` (the team's drone ids, this one's ``id`` among them), ``subject_id``, ``min_separation_m``
     (m, from every other member), ``plan_stale_s`` (s: an older plan means the member holds its position),
     ``member_timeout_s`` (s: nothing heard for this, the member has dropped out), ``max_slot_offset_s``
-    (s: an observation further from its frame slot is rejected by the multi-view fusion).
+    (s: an observation further from its frame slot is rejected by the multi-view fusion), ``home_ned_m``
+    (3,) m: this drone's home, the origin of its PX4 local NED frame, in the team's shared NED frame;
+    ``mode``: what the others' messages are used for besides the separation (:data:`TEAM_MODES`).
     """
 
     members: tuple[str, ...] = ()
@@ -103,8 +111,17 @@ class TeamSettings:
     plan_stale_s: float = 1.0
     member_timeout_s: float = 3.0
     max_slot_offset_s: float = 0.05
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mode: str = "coordinated"
 
     def __post_init__(self) -> None:
+        home = self.home_ned_m
+        if isinstance(home, (str, bytes)) or not isinstance(home, (list, tuple)) or len(home) != 3 or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in home):
+            raise ValueError(f"team.home_ned_m: expected [north, east, down] finite metres, got {home!r}")
+        object.__setattr__(self, "home_ned_m", tuple(float(x) for x in home))
+        if self.mode not in TEAM_MODES:
+            raise ValueError(f"team.mode: {self.mode!r} is not one of {', '.join(TEAM_MODES)}")
         if isinstance(self.members, str) or not isinstance(self.members, (list, tuple)):
             raise ValueError(f"team.members: expected a list of drone ids, got {type(self.members).__name__}")
         members = tuple(self.members)
@@ -138,7 +155,20 @@ class TeamSettings:
     @classmethod
     def from_config(cls, section: dict) -> "TeamSettings":
         """From the ``[team]`` table (the argument > config > default precedence is the loader's: config.load overrides)."""
-        return cls(**{**section, "members": tuple(section["members"])})
+        out = {**section, "members": tuple(section["members"])}
+        if "home_ned_m" in section:
+            out["home_ned_m"] = tuple(section["home_ned_m"])
+        return cls(**out)
+
+    @property
+    def shares_views(self) -> bool:
+        """The others' observations go into this drone's fusion."""
+        return self.enabled and self.mode in ("coordinated", "fusion")
+
+    @property
+    def plans_together(self) -> bool:
+        """The others' plans go into this drone's decision (sequential best response)."""
+        return self.enabled and self.mode == "coordinated"
 
     @property
     def enabled(self) -> bool:
