@@ -910,6 +910,11 @@ class Keys:
         """A team member's :class:`TeamPlanMsg` (``{prefix}/plan`` keeps the viewer's :class:`PlanMsg`)."""
         return f"{self.prefix}/team_plan"
 
+    @property
+    def team_observation(self) -> str:
+        """A team member's own observations (:class:`ObservationMsg`) with its camera pose in the team's frame."""
+        return f"{self.prefix}/team_observation"
+
     def member(self, member_id: str) -> "Keys":
         """The keys of team member ``member_id``: the same root as this prefix, the id as its last chunk
         (``activemocap/drone1`` -> ``activemocap/drone2``)."""
