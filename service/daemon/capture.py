@@ -44,7 +44,7 @@ from core.observation import Observation
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.framing import framed_for_s
 from service.planning.separation import MemberTracks, path_min_distance, separated_candidates
-from service.planning.uncertainty import UncertaintySettings, planning_window, score_candidates
+from service.planning.uncertainty import PlannedViews, UncertaintySettings, planning_window, score_candidates
 from core.skeleton import PELVIS
 
 CLEARANCE_TIE_M = 0.25
@@ -103,6 +103,21 @@ class Decision:
 
 
 @dataclass(frozen=True)
+class TeamStep:
+    """What a team gives one capture step (small: it travels to the worker with the step), in the local frame.
+
+    * ``views``: the other members' observations that arrived since the last step, each with its own camera.
+    * ``tracks``: the other active members' paths (:class:`~service.planning.separation.MemberTracks`; a
+      stale plan is a held position), for the candidates' separation and, with ``plan_together``, their
+      planned views of the future frames in the decision Hessian.
+    """
+
+    views: tuple[Observation, ...] = ()
+    tracks: MemberTracks = field(default_factory=MemberTracks.empty)
+    plan_together: bool = False
+
+
+@dataclass(frozen=True)
 class PipelineSettings:
     fuser: FuserSettings = FuserSettings()
     forecast: ForecastSettings = ForecastSettings()
@@ -117,10 +132,12 @@ class PipelineSettings:
 
 def observed_window(result: FusionResult, stride: int = 1) -> tuple[WindowData, np.ndarray]:
     """The observed frames of a fusion window and their MAP poses (n, 15, 3): every ``stride``-th frame
-    back from the newest (all k with stride 1)."""
+    back from the newest (all k with stride 1), with the other members' views of those frames."""
     w = result.window
     k = result.current_index + 1
     sl = slice((k - 1) % stride, k, stride)
+    if w.extra_views is not None:
+        return w.frames(sl), result.poses_m[sl]
     data = WindowData(
         keypoints_px=w.keypoints_px[sl], confidence=w.confidence[sl], lift_world_m=w.lift_world_m[sl],
         lift_confidence=w.lift_confidence[sl], camera=w.camera[sl], intrinsics=w.intrinsics,
@@ -185,12 +202,35 @@ class CapturePipeline:
         # that came back with another time base): a plan is never carried over a time it did not see.
         return not 0.0 <= elapsed < self.flight_params.dt_s - 0.5 * frame_dt, stride
 
-    def step(self, observation: Observation, kin: Kinematics, others: MemberTracks | None = None) -> Decision:
+    def _planned_views(self, tracks: MemberTracks, times_s: np.ndarray, future: np.ndarray, intrinsics) -> PlannedViews | None:
+        """The other members' cameras at the future frames ``times_s`` (N,): each at its planned (or held)
+        position, facing the forecast pelvis ``future`` (N, 15, 3) with this drone's camera model."""
+        if not len(tracks):
+            return None
+        s = self.settings
+        positions = tracks.at(times_s)  # (K, N, 3)
+        d = future[None, :, PELVIS] - positions
+        yaw = np.arctan2(d[..., 1], d[..., 0])
+        pitch = (np.arctan2(-d[..., 2], np.hypot(d[..., 0], d[..., 1])) if s.fixed_pitch_rad is None
+                 else np.full(yaw.shape, s.fixed_pitch_rad))
+        return PlannedViews.from_plans(camera_pose_from_drone(positions, yaw, pitch, s.offset_body_m), intrinsics)
+
+    def step(self, observation: Observation, kin: Kinematics, others: MemberTracks | None = None,
+             team: TeamStep | None = None) -> Decision:
         """One frame. ``others``: the other team members' paths on the frames' clock (None or empty: one drone);
         the candidates that would come within ``min_separation_m`` of them are not chosen, even when that
-        leaves none (then the drone hovers, and the safety envelope keeps it clear)."""
+        leaves none (then the drone hovers, and the safety envelope keeps it clear). ``team``: a team's
+        inputs (:class:`TeamStep`; its tracks replace ``others``): the others' views go into the fusion,
+        and with ``plan_together`` their planned views into every candidate's score."""
         s = self.settings
         t0 = time.perf_counter()
+        planned_tracks = None
+        if team is not None:
+            others = team.tracks
+            if team.views:
+                self.fuser.add_views(list(team.views))
+            if team.plan_together and len(team.tracks):
+                planned_tracks = team.tracks
         fused = self.fuser.update(observation)
         t1 = time.perf_counter()
         due, stride = self._plan_due(fused, observation.timestamp_s)
@@ -212,7 +252,11 @@ class CapturePipeline:
         pitch = cands.pitch_rad if s.fixed_pitch_rad is None else np.full_like(cands.yaw_rad, s.fixed_pitch_rad)
         cameras = camera_pose_from_drone(cands.positions_m, cands.yaw_rad, pitch, s.offset_body_m)
         window = planning_window(past, past_poses, future)
-        scored = score_candidates(window, cameras, s.uncertainty)
+        planned = None
+        if planned_tracks is not None:
+            planned = self._planned_views(planned_tracks, np.asarray(window.future_times_s), future, window.past.intrinsics)
+        scored = (score_candidates(window, cameras, s.uncertainty) if planned is None
+                  else score_candidates(window, cameras, s.uncertainty, planned_views=planned))
         valid = np.asarray(cands.valid, bool) & np.asarray(scored.visible, bool)
         if s.fixed_pitch_rad is not None and s.uncertainty.framing_hold_s > 0 and valid.any():
             # Those that keep the subject framed longest if the drone stopped after them: all that

@@ -26,7 +26,7 @@ import multiprocessing as mp
 
 import numpy as np
 
-from service.daemon.capture import CapturePipeline, Decision, Kinematics, PipelineSettings, warm_up
+from service.daemon.capture import CapturePipeline, Decision, Kinematics, PipelineSettings, TeamStep, warm_up
 from core.skeleton import AVERAGE_BONE_LENGTHS_M, PELVIS
 from service.threads import limit_numeric_threads
 
@@ -84,11 +84,11 @@ def _start_capture(bone_lengths_m) -> None:
     _STATE["pipeline"] = CapturePipeline(bone_lengths_m, _STATE["policy"], _STATE["flight_params"], _STATE["settings"])
 
 
-def _step(obs, kin: Kinematics, flight_params) -> Decision:
+def _step(obs, kin: Kinematics, flight_params, team: TeamStep | None = None) -> Decision:
     pipeline: CapturePipeline = _STATE["pipeline"]
     pipeline.set_flight_params(flight_params)
     try:
-        return pipeline.step(obs, kin)
+        return pipeline.step(obs, kin) if team is None else pipeline.step(obs, kin, team=team)
     except Exception:
         pipeline.reset()  # a failed window is no warm start for the next frame, its plan no plan for it
         raise
@@ -122,8 +122,8 @@ class InlinePlanner:
     async def start_capture(self, bone_lengths_m) -> None:
         _start_capture(bone_lengths_m)
 
-    async def step(self, obs, kin, flight_params) -> Decision:
-        return _step(obs, kin, flight_params)
+    async def step(self, obs, kin, flight_params, team: TeamStep | None = None) -> Decision:
+        return _step(obs, kin, flight_params, team)
 
     async def refit(self, params, steps, window_steps, holdout_steps):
         return _refit(params, steps, window_steps, holdout_steps)
@@ -250,8 +250,9 @@ class ProcessPlanner:
     async def start_capture(self, bone_lengths_m) -> None:
         await self._call(_start_capture, bone_lengths_m)
 
-    async def step(self, obs, kin, flight_params) -> Decision:
-        return await self._call(_step, obs, kin, flight_params)
+    async def step(self, obs, kin, flight_params, team: TeamStep | None = None) -> Decision:
+        """One capture step; ``team``: the team's inputs of this step (:class:`~service.daemon.capture.TeamStep`), pickled with it."""
+        return await self._call(_step, obs, kin, flight_params, team)
 
     async def refit(self, params, steps, window_steps, holdout_steps):
         return await self._call(_refit, params, steps, window_steps, holdout_steps)
