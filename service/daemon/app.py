@@ -53,12 +53,17 @@ from service.daemon.responses import Responses
 from service.daemon.sequence import MissionSequence
 from service.daemon.settings import DaemonSettings
 from service.daemon.setpoints import SetpointStreamer
+from service.daemon.teamlink import TeamLink
 from service.daemon.vehicle import VehicleError
 
 log = logging.getLogger("activemocap.daemon")
 
 PELVIS_HEIGHT_M = 0.95
 """Prior pelvis height above the ground before the subject has been fused, metres."""
+
+TEAM_VEHICLE_INTERVAL_S = 0.2
+"""In a team the vehicle state is published this often (the others keep their separation from it
+whenever no fresh plan of this drone flies), seconds; alone, every ``daemon.health_interval_s``."""
 
 
 class StartupError(RuntimeError):
@@ -101,18 +106,23 @@ class Daemon:
 
         self.envelope = SafetyEnvelope(settings.safety)
         self.mission = Mission(clock.now_s())
+        self.team = TeamLink(settings) if settings.team.enabled else None
+        """A team's link (service.daemon.teamlink): None for a single drone, which then runs exactly as before."""
         self.streamer = SetpointStreamer(vehicle, clock, self.envelope, settings.loop.setpoint_rate_hz,
-                                         settings.loop.plan_hover_s, self.subject_estimate)
+                                         settings.loop.plan_hover_s, self.subject_estimate,
+                                         others=self._team_others if self.team is not None else None)
         self.counters: Counter[str] = Counter()
         self._warned: set[str] = set()
         # The units of the flight, each with its own state (docs/daemon.md "The units of Daemon").
         self.flight_log = FlightLog(settings.loop, flight_log_path, self._warn_once)
-        self.intake = ObservationIntake(settings, vehicle, clock, self.counters, self._warn_once)
+        self.intake = ObservationIntake(settings, vehicle, clock, self.counters, self._warn_once,
+                                        on_posed=self._share_observation if self.team is not None else None)
         self.handoff = PlannerHandoff(self.mission, planner, vehicle, clock, self.streamer,
                                       params=lambda: self.flight_params,
                                       publish=lambda key, msg: self.outputs.publish(key, msg),
                                       intake=self.intake, flight_log=self.flight_log, counters=self.counters,
-                                      warn=self._warn_once, keep_decisions=keep_decisions)
+                                      warn=self._warn_once, keep_decisions=keep_decisions,
+                                      team=self._team_now if self.team is not None else None)
         self.refitter = OnlineRefit(settings.loop, planner, self._warn_once)
         self.calibration = BoneCalibration(settings.mission, settings.calibration_checks, planner, self.counters)
         self.offboard = OffboardHandshake()
@@ -158,6 +168,17 @@ class Daemon:
             return None
         n, e = self.s.mission.subject_position_m
         return state.home_m + np.array([n, e, -PELVIS_HEIGHT_M])
+
+    # --- the team (service.daemon.teamlink): the port is polled whenever a unit asks ----------
+    def _team_now(self) -> TeamLink:
+        self.team.poll(self.inputs, self.clock.now_s())
+        return self.team
+
+    def _team_others(self, now_s: float):
+        return self._team_now().envelope_others(now_s, self.envelope.limits.horizon_s)
+
+    def _share_observation(self, obs) -> None:
+        self.outputs.publish("team_observation", self.team.observation_msg(obs))
 
     def _warn_once(self, kind: str, message: str, *args) -> None:
         self.counters[kind] += 1
@@ -303,6 +324,7 @@ class Daemon:
     async def _supervisor(self) -> None:
         period = 0.05
         next_health = 0.0
+        next_vehicle = 0.0  # a team's vehicle state, every TEAM_VEHICLE_INTERVAL_S; alone, with the health
         last_log_t = -math.inf
         while True:
             now = self.clock.now_s()
@@ -317,8 +339,9 @@ class Daemon:
                     sent = self.streamer.sent[-1] if self.streamer.sent and self.streamer.enabled else None
                     self.flight_log.write_row(st, sent, self.mission.state.value, self.offboard.confirmed)
                     last_log_t = st.time_s
-                if now >= next_health:
+                if now >= (next_health if self.team is None else next_vehicle):
                     self._publish_vehicle(st)
+                    next_vehicle = now + TEAM_VEHICLE_INTERVAL_S
             if now >= next_health:
                 self._publish_health(now)
                 next_health = now + self.s.loop.health_interval_s
@@ -328,9 +351,10 @@ class Daemon:
         from core.messages import VehicleMsg
 
         try:
-            self.outputs.publish("vehicle", VehicleMsg(timestamp_s=st.time_s, position_m=st.position_m, velocity_m_s=st.velocity_m_s,
-                                                       yaw_rad=float(np.arctan2(np.sin(st.yaw_rad), np.cos(st.yaw_rad))),
-                                                       flight_mode=st.flight_mode, armed=st.armed))
+            msg = VehicleMsg(timestamp_s=st.time_s, position_m=st.position_m, velocity_m_s=st.velocity_m_s,
+                             yaw_rad=float(np.arctan2(np.sin(st.yaw_rad), np.cos(st.yaw_rad))),
+                             flight_mode=st.flight_mode, armed=st.armed)
+            self.outputs.publish("vehicle", msg if self.team is None else self.team.vehicle_msg(msg))
         except Exception as exc:  # noqa: BLE001
             self._warn_once("publish.vehicle_failed", "cannot publish the vehicle state: %s", exc)
 
@@ -352,6 +376,8 @@ class Daemon:
         out["setpoints.sent"] = len(self.streamer.sent)
         out["setpoints.send_errors"] = self.streamer.send_errors
         out["setpoints.limited"] = sum(1 for s in self.streamer.sent if s.setpoint.limited_by)
+        if self.team is not None:
+            out.update(self.team.counters())
         if self.refitter.attempts:
             out["flightmodel.refits"] = self.refitter.attempts
         out["flightmodel.refits_adopted"] = self.refitter.adopted

@@ -43,7 +43,7 @@ class PlannerHandoff:
     (its step buffer gets each control step)."""
 
     def __init__(self, mission, planner, vehicle, clock, streamer, *, params, publish, intake, flight_log, counters, warn,
-                 keep_decisions: bool = False):
+                 keep_decisions: bool = False, team=None):
         self.mission = mission
         self.planner = planner
         self.vehicle = vehicle
@@ -56,6 +56,9 @@ class PlannerHandoff:
         self.counters = counters
         self._warn = warn
         self.keep_decisions = keep_decisions
+        self.team = team
+        """A team: a zero-argument callable giving the :class:`~service.daemon.teamlink.TeamLink` up to date
+        (its port polled), whose inputs go with each step and which makes this drone's plan for the others."""
         self.gimbal = False
         """Whether a gimbal aims the camera (each decision's pitch is commanded to it)."""
         self.capture_ready = False
@@ -97,8 +100,12 @@ class PlannerHandoff:
         if kin is None:
             return
         handed_s = self.clock.now_s()
+        link = self.team() if self.team is not None else None
         try:
-            decision = await self.planner.step(obs, kin, self._params())
+            if link is None:
+                decision = await self.planner.step(obs, kin, self._params())
+            else:
+                decision = await self.planner.step(obs, kin, self._params(), link.step_inputs(handed_s))
         except Exception as exc:  # noqa: BLE001 - planner exception: hover and keep running
             self.planner_failed = True
             self._warn("planner.failed", "planner failed on frame %d: %s; hovering", obs.frame_id, exc)
@@ -121,6 +128,8 @@ class PlannerHandoff:
             await self.aim_gimbal(decision.gimbal_pitch_rad)
         self.record_step()
         self.publish_decision(decision)
+        if link is not None:
+            self.publish_team_plan(link, decision, kin)
 
     def _captured(self, decision: Decision) -> None:
         self.frames_captured += 1
@@ -167,6 +176,13 @@ class PlannerHandoff:
             self._publish("fused_pose", FusedPoseMsg(frame_id=d.frame_id, timestamp_s=d.timestamp_s, joints_m=d.pose_m))
         except Exception as exc:  # noqa: BLE001
             self._warn("publish.failed", "cannot publish frame %d: %s", d.frame_id, exc)
+
+    def publish_team_plan(self, link, d: Decision, kin: Kinematics) -> None:
+        """This drone's chosen path for the other members (``team_plan``, in the team frame)."""
+        try:
+            self._publish("team_plan", link.plan_msg(d, kin.position_m, kin.velocity_m_s, self._params().dt_s))
+        except Exception as exc:  # noqa: BLE001
+            self._warn("publish.failed", "cannot publish the team plan of frame %d: %s", d.frame_id, exc)
 
     def publish_decision(self, d: Decision) -> None:
         from core.messages import PlanMsg, WindowMsg

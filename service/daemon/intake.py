@@ -19,8 +19,10 @@ class ObservationIntake:
     """``vehicle``: the :class:`~service.daemon.vehicle.VehicleLink` (its pose history); ``warn(kind, message,
     *args)``: the daemon's once-per-kind warning; ``counters``: the daemon's counters."""
 
-    def __init__(self, settings, vehicle, clock, counters, warn):
+    def __init__(self, settings, vehicle, clock, counters, warn, on_posed=None):
         self.s = settings
+        self.on_posed = on_posed
+        """A team: called with each posed observation that sees the subject (the daemon shares it with the others)."""
         self.vehicle = vehicle
         self.clock = clock
         self.counters = counters
@@ -53,6 +55,11 @@ class ObservationIntake:
             self.counters["observation.subject_not_seen"] += 1
             return None
         self.last_seen_s = self.clock.now_s()
+        if self.on_posed is not None:
+            try:
+                self.on_posed(obs)
+            except Exception as exc:  # noqa: BLE001 - sharing a frame never costs the frame
+                self._warn("team.observation.publish_failed", "cannot share frame %d with the team: %s", obs.frame_id, exc)
         self.frame_received_s[obs.frame_id] = self.last_seen_s
         if len(self.frame_received_s) > FRAMES_REMEMBERED:
             self.frame_received_s.pop(next(iter(self.frame_received_s)))

@@ -42,6 +42,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
     from service.planning.uncertainty import DECISION_WEIGHTS, UncertaintySettings
 
     fuser = FuserSettings.from_config(cfg, settings.loop.frame_rate_hz) if _section(cfg, "fusion") else FuserSettings()
+    if settings.team.shares_views:  # the other members' views fall into the window's slots within the team's tolerance
+        fuser = dataclasses.replace(fuser, max_slot_offset_s=settings.team.max_slot_offset_s)
     planning = _section(cfg, "planning")
     weights = DECISION_WEIGHTS
     fusion = _section(cfg, "fusion")
@@ -129,8 +131,13 @@ async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=No
     clock = RealClock()
     v = settings.vehicle
     vehicle = MavsdkVehicle(v.connection_url, clock.now_s, v.history_s, v.command_timeout_s)
+    team_keys = ()
+    if settings.team.enabled:
+        from service.daemon.teamlink import TeamLink
+
+        team_keys = TeamLink(settings).keys
     try:
-        ports = ZenohPorts.open(settings.zenoh, settings.loop.frames_dir)
+        ports = ZenohPorts.open(settings.zenoh, settings.loop.frames_dir, team_keys)
     except ZenohError as exc:
         raise StartupError(str(exc)) from None
     try:

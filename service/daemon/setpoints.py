@@ -66,9 +66,12 @@ def facing_yaw(position_m, subject_m) -> float | None:
 
 def compose_setpoint(
     command: Command | None, state: VehicleState, subject_m: np.ndarray | None, now_s: float,
-    hover_after_s: float, envelope: SafetyEnvelope,
+    hover_after_s: float, envelope: SafetyEnvelope, others_m=None, others_times_s=None,
 ) -> tuple[Setpoint, str]:
-    """The setpoint to send now and its source ("hover:stale", "planner", ...). Pure."""
+    """The setpoint to send now and its source ("hover:stale", "planner", ...). Pure.
+
+    ``others_m``, ``others_times_s``: the other team members over the envelope's horizon
+    (:meth:`~service.daemon.envelope.SafetyEnvelope.apply`); None: a single drone."""
     if command is None or not now_s - command.time_s <= hover_after_s:
         velocity, source = np.zeros(3), "hover:stale" if command is not None else "hover:none"
         yaw = None
@@ -78,24 +81,31 @@ def compose_setpoint(
         yaw = facing_yaw(state.position_m, subject_m)
     if yaw is None:
         yaw = state.yaw_rad
-    sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad)
+    if others_m is None:
+        sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad)
+    else:
+        sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad,
+                            others_m=others_m, others_times_s=others_times_s)
     return sp, source
 
 
 class SetpointStreamer:
     """Streams :func:`compose_setpoint` to ``vehicle.send_setpoint`` at ``rate_hz`` while enabled.
 
-    ``subject`` is a zero-argument callable returning the pelvis estimate (3,) NED m or None.
+    ``subject`` is a zero-argument callable returning the pelvis estimate (3,) NED m or None; ``others``
+    (a team) one of ``now_s`` returning the other members over the envelope's horizon, ``(positions (K, S, 3)
+    NED m, offsets (S,) s)`` or ``(None, None)``, so that every setpoint keeps the team's separation.
     """
 
     def __init__(self, vehicle, clock: Clock, envelope: SafetyEnvelope, rate_hz: float, hover_after_s: float,
-                 subject, record: int = 20000):
+                 subject, record: int = 20000, others=None):
         self.vehicle = vehicle
         self.clock = clock
         self.envelope = envelope
         self.period_s = 1.0 / float(rate_hz)
         self.hover_after_s = float(hover_after_s)
         self._subject = subject
+        self._others = others
         self._command: Command | None = None
         self._enabled = False
         self.segment = 0
@@ -135,7 +145,12 @@ class SetpointStreamer:
         state = self.vehicle.state()
         if state is None:
             return None
-        return compose_setpoint(self._command, state, self._subject(), self.clock.now_s(), self.hover_after_s, self.envelope)
+        now = self.clock.now_s()
+        if self._others is None:
+            return compose_setpoint(self._command, state, self._subject(), now, self.hover_after_s, self.envelope)
+        others_m, others_times_s = self._others(now)
+        return compose_setpoint(self._command, state, self._subject(), now, self.hover_after_s, self.envelope,
+                                others_m, others_times_s)
 
     async def tick(self) -> None:
         """Compose and send one setpoint (when enabled and the vehicle state is known)."""
