@@ -101,39 +101,51 @@ def _refit(params, steps, window_steps: int, holdout_steps: int):
 
 
 class InlinePlanner:
-    """Runs the worker functions in the calling thread (lockstep: time must not move while it thinks)."""
+    """Runs the worker functions in the calling thread (lockstep: time must not move while it thinks).
+
+    Each one keeps its own state (the fuser, the policy), bound as the worker functions' state for the
+    length of each call, so the N daemons of a lockstep team can plan in one process."""
 
     def __init__(self, policy, flight_params, settings: PipelineSettings, warm_up: bool = False):
-        self.warm_up_s = _init(policy, flight_params, settings, warm_up)
+        self._state: dict = {}
+        self.warm_up_s = self._run(_init, policy, flight_params, settings, warm_up)
+
+    def _run(self, fn, *args):
+        global _STATE
+        saved, _STATE = _STATE, self._state
+        try:
+            return fn(*args)
+        finally:
+            _STATE = saved
 
     async def start(self) -> None:
         """Nothing to start: the state lives in this process."""
 
     def aim_pitch_at_subject(self) -> None:
         """The camera has a gimbal aimed at the pelvis: score each candidate with its aimed pitch, not the fixed one."""
-        _STATE["settings"] = dataclasses.replace(_STATE["settings"], fixed_pitch_rad=None)
+        self._state["settings"] = dataclasses.replace(self._state["settings"], fixed_pitch_rad=None)
 
     async def calibration_fuse(self, obs):
-        return _calibration_fuse(obs)
+        return self._run(_calibration_fuse, obs)
 
     async def calibrate(self, observations, checks=None):
-        return _calibrate(observations, checks)
+        return self._run(_calibrate, observations, checks)
 
     async def start_capture(self, bone_lengths_m) -> None:
-        _start_capture(bone_lengths_m)
+        self._run(_start_capture, bone_lengths_m)
 
     async def step(self, obs, kin, flight_params, team: TeamStep | None = None) -> Decision:
-        return _step(obs, kin, flight_params, team)
+        return self._run(_step, obs, kin, flight_params, team)
 
     async def refit(self, params, steps, window_steps, holdout_steps):
-        return _refit(params, steps, window_steps, holdout_steps)
+        return self._run(_refit, params, steps, window_steps, holdout_steps)
 
     def close(self) -> None:
         """Forget the state and give BLAS and torch their thread counts back."""
-        threads = _STATE.pop("threads", None)
+        threads = self._state.pop("threads", None)
         if threads is not None:
             threads.restore()
-        _STATE.clear()
+        self._state.clear()
 
 
 class WorkerDied(RuntimeError):
