@@ -185,3 +185,122 @@ async def run_episode(episode: Episode, max_time_s: float = 600.0, during=None):
         return await with_side_task(run_to_end, extra)
     finally:
         episode.daemon.planner.close()
+
+
+# --- a team: N daemons on one lockstep clock --------------------------------------------------
+
+@dataclass
+class TeamEpisode:
+    """A lockstep team: one world, N in-process vehicles (each with its home offset), N real daemons on one
+    :class:`EventClock`, their ports joined by a :class:`~service.daemon.io.MemoryBus`.
+
+    ``truth``: ``{frame_id: (timestamp_s, joints (15, 3))}`` (one subject, the same for every member);
+    ``feeds[i] = False`` stops member i's camera reaching its daemon; ``stopped[i]``: member i's daemon
+    was stopped (:func:`stop_member`)."""
+
+    member_ids: tuple[str, ...]
+    daemons: list
+    sim: object
+    links: list
+    clock: EventClock
+    bus: object
+    inputs: list
+    outputs: list
+    truth: dict = field(default_factory=dict)
+    feeds: list = field(default_factory=list)
+    tasks: list = field(default_factory=list)
+
+
+def team_member_config(cfg, members, index: int, *, home_ned_m, start_bearing_rad: float, subject_ne_m,
+                       mode: str = "coordinated", root: str = "activemocap"):
+    """Member ``index``'s config: its id and key prefix, its home in the team frame, its start bearing and the
+    subject's expected position (``subject_ne_m``, team frame) relative to its own home."""
+    home = [float(x) for x in home_ned_m]
+    member = members[index]
+    return cfg.with_overrides({
+        "team.members": list(members), "team.id": member, "zenoh.key_prefix": f"{root}/{member}",
+        "team.home_ned_m": home, "team.mode": mode, "mission.start_bearing_rad": float(start_bearing_rad),
+        "mission.subject_position_m": [float(subject_ne_m[0]) - home[0], float(subject_ne_m[1]) - home[1]],
+    }, source=f"team member {member}")
+
+
+def make_team_episode(cfgs, world, *, rate_hz: float, physics_dt_s: float, seed: int = 0, outputs=None,
+                      flight_log_dir=None, on_capture=None) -> TeamEpisode:
+    """N daemons (one per config in ``cfgs``, each a team member: :func:`team_member_config`) over ``world``.
+
+    ``outputs(i, bus, keys)``: member i's output port (default :class:`~service.daemon.io.MemoryOutputs` on the
+    bus); ``on_capture(i, capture)``: called for each frame before it reaches member i's daemon.
+    Member i's vehicle has seed ``seed + i``. Drive it with :func:`run_team_episode`.
+    """
+    from activemocap.inprocess import InProcessVehicle
+    from core.messages import Keys, ObservationMsg
+    from service.daemon.io import MemoryBus, MemoryInputs, MemoryOutputs
+    from service.daemon.runner import build_daemon
+    from service.daemon.settings import DaemonSettings
+    from service.daemon.teamlink import TeamLink
+    from sim_bridge.lockstep import TeamLockstepSim, lockstep_vehicle
+
+    settings = [DaemonSettings.from_config(c) for c in cfgs]
+    ids = tuple(s.team.id for s in settings)
+    if not all(s.team.enabled for s in settings) or len(set(ids)) != len(ids):
+        raise ValueError(f"team episode: every config must be a team member with its own team.id, got {ids}")
+    vehicles = [lockstep_vehicle(physics_dt_s, start_position_ned_m=(0.0, 0.0, 0.0), seed=int(seed) + i)
+                for i in range(len(cfgs))]
+    sim = TeamLockstepSim(world, vehicles, [s.team.home_ned_m for s in settings], rate_hz=rate_hz, dt_s=physics_dt_s)
+    clock = EventClock(sim)
+    bus = MemoryBus(clock)
+    episode = TeamEpisode(ids, [], sim, [], clock, bus, [], [], feeds=[True] * len(cfgs))
+    for i, (cfg, s) in enumerate(zip(cfgs, settings)):
+        keys = Keys(s.zenoh.key_prefix)
+        inputs = MemoryInputs()
+        out = outputs(i, bus, keys) if outputs is not None else MemoryOutputs(bus=bus, keys=keys)
+        bus.subscribe(TeamLink(s).keys, inputs)
+        link = InProcessVehicle(vehicles[i], clock, s.vehicle.history_s)
+        log_path = None if flight_log_dir is None else f"{flight_log_dir}/{s.team.id}.csv"
+        daemon = build_daemon(cfg, s, link, clock, inputs, out, lockstep=True, flight_log_path=log_path, keep_decisions=True)
+        episode.inputs.append(inputs)
+        episode.outputs.append(out)
+        episode.links.append(link)
+        episode.daemons.append(daemon)
+
+    def deliver(i: int, capture) -> None:
+        episode.truth.setdefault(capture.frame_id, (float(capture.observation.timestamp_s), capture.joints_m))
+        if on_capture is not None:
+            on_capture(i, capture)
+        if episode.feeds[i]:
+            episode.inputs[i].put(ObservationMsg.from_observation(capture.observation, include_camera=False))
+
+    sim.on_capture(deliver)
+    return episode
+
+
+def stop_member(episode: TeamEpisode, i: int, reason: str = "member stopped") -> None:
+    """Member i disappears: its daemon stops, its link to the team goes silent and its camera stops."""
+    episode.daemons[i].request_stop(reason)
+    episode.bus.down.add(episode.daemons[i].s.zenoh.key_prefix)
+    episode.feeds[i] = False
+
+
+async def run_team_episode(episode: TeamEpisode, max_time_s: float = 600.0, during=None) -> list:
+    """Run every member's daemon to DONE (or ``max_time_s`` of simulated time); their results in the team's order.
+    ``during(episode)`` is awaited alongside."""
+    episode.tasks = [asyncio.create_task(d.run(), name=f"daemon-{m}") for d, m in zip(episode.daemons, episode.member_ids)]
+    extra = asyncio.create_task(during(episode)) if during is not None else None
+
+    def all_done() -> bool:
+        return all(t.done() for t in episode.tasks)
+
+    async def run_to_end():
+        await episode.clock.drive(all_done, max_time_s)
+        if not all_done():
+            for d, t in zip(episode.daemons, episode.tasks):
+                if not t.done():
+                    d.request_stop("lockstep time limit")
+            await episode.clock.drive(all_done, max_time_s + 120.0)
+        return [await t for t in episode.tasks]
+
+    try:
+        return await with_side_task(run_to_end, extra)
+    finally:
+        for d in reversed(episode.daemons):
+            d.planner.close()

@@ -204,6 +204,84 @@ class LockstepSim:
         return out
 
 
+class TeamLockstepSim:
+    """One world and N in-process vehicles (a team), advanced together in steps of at most ``dt_s``.
+
+    Each vehicle flies in its own local NED frame, whose origin (its home) lies at ``homes_m[i]``
+    (N, 3) NED m in the world's frame: the world films vehicle i from its local position plus that
+    offset. At every frame time ``k / rate_hz`` every vehicle still ``active`` takes frame ``k``,
+    in the team's order (the world's noise generator is shared, so the order is part of the seed).
+    ``on_capture(callback)``: ``callback(i, capture)`` for vehicle i's frame.
+    """
+
+    def __init__(self, world: World, vehicles, homes_m, *, rate_hz: float = 5.0, dt_s: float = 0.01) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise WorldError(f"sim.lockstep_dt_s: must be > 0, got {dt_s!r}")
+        self.vehicles = list(vehicles)
+        homes = np.asarray(homes_m, dtype=float)
+        if homes.shape != (len(self.vehicles), 3) or not np.all(np.isfinite(homes)):
+            raise WorldError(f"homes_m: expected ({len(self.vehicles)}, 3) finite metres, got shape {homes.shape}")
+        self.world = world
+        self.homes_m = homes
+        self.rate_hz = float(rate_hz)
+        self.dt_s = float(dt_s)
+        self.active = [True] * len(self.vehicles)
+        """False: vehicle i takes no more frames (its camera or its daemon is gone); it still flies."""
+        self._now_s = 0.0
+        self._next_frame = 0
+        self._callbacks: list[Callable[[int, Capture], None]] = []
+        self.steps = 0
+
+    @property
+    def now_s(self) -> float:
+        return self._now_s
+
+    @property
+    def next_frame_time_s(self) -> float:
+        return self._next_frame / self.rate_hz
+
+    def on_capture(self, callback: Callable[[int, Capture], None]) -> None:
+        self._callbacks.append(callback)
+
+    def world_position_m(self, i: int) -> np.ndarray:
+        """Vehicle i's position (3,) NED m in the world's frame."""
+        return np.asarray(self.vehicles[i].snapshot().position_ned_m, dtype=float) + self.homes_m[i]
+
+    def vehicle_pose(self, i: int) -> VehiclePose:
+        pose = pose_from_snapshot(self.vehicles[i].snapshot(), self._now_s)
+        return VehiclePose(pose.time_s, pose.position_m + self.homes_m[i], pose.yaw_rad, pose.velocity_m_s)
+
+    def _step_vehicles_to(self, t_s: float) -> None:
+        while self._now_s < t_s - 1e-12:
+            h = min(self.dt_s, t_s - self._now_s)
+            for vehicle in self.vehicles:
+                vehicle.step(h)
+            self._now_s += h
+            self.steps += 1
+        self._now_s = max(self._now_s, t_s)
+
+    def _capture(self) -> None:
+        frame_id = self._next_frame
+        self._next_frame += 1
+        for i in range(len(self.vehicles)):
+            if not self.active[i]:
+                continue
+            capture = self.world.capture(frame_id, self._now_s, self.vehicle_pose(i), timestamp_s=self._now_s)
+            for callback in self._callbacks:
+                callback(i, capture)
+
+    def advance_to(self, t_s: float) -> None:
+        """Step to time ``t_s`` (no-op if already past), every vehicle taking each frame due on the way."""
+        if not math.isfinite(t_s):
+            raise WorldError(f"lockstep: advance_to needs a finite time, got {t_s!r}")
+        while self.next_frame_time_s <= t_s + 1e-9:
+            self._step_vehicles_to(self.next_frame_time_s)
+            self._capture()
+        self._step_vehicles_to(t_s)
+
+
 LOCKSTEP_PHYSICS_DT_S = 0.02
 """Default physics step of the in-process vehicle in lockstep, seconds. The UDP emulator steps at
 0.004 s; at 0.02 s a 22 s take-off and offboard flight ends within 2.2 cm of it (0.01 s: 0.8 cm)
