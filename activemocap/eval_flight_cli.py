@@ -31,7 +31,11 @@ def register(subparsers) -> None:
     p.add_argument("--motion", action="append", required=True, metavar="NAME|PATH",
                    help="procedural motion (walk, run_circle, dance, stand) or a .amc/.bvh file; repeat or comma-separate")
     p.add_argument("--policies", default=DEFAULT_POLICIES,
-                   help=f"comma-separated: active, rotation-cw, rotation-ccw, random, angle, active-uniform (default {DEFAULT_POLICIES})")
+                   help=f"comma-separated: active, rotation-cw, rotation-ccw, random, angle, active-uniform; with --drones >= 2 "
+                        f"also formation-opposite, formation-90, independent, coordinated (default {DEFAULT_POLICIES})")
+    p.add_argument("--drones", default="1", metavar="N[,N...]",
+                   help="team sizes (default 1): the single-drone policies fly alone, the team policies "
+                        "(formation-opposite, formation-90, independent, coordinated) with each size >= 2")
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="N seeds per motion and policy (default 1)")
     p.add_argument("--first-seed", type=int, default=0, metavar="S", help="the seeds are S..S+N-1 (default 0)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder: results.json, tables.md, trajectories_*.png")
@@ -63,9 +67,23 @@ def handler(args) -> int:
 
     motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
-    unknown = [p for p in policies if p not in flight.POLICIES]
+    from activemocap.experiments.team_flight import TEAM_POLICIES
+
+    known = flight.POLICIES + TEAM_POLICIES
+    unknown = [p for p in policies if p not in known]
     if unknown:
-        raise CliError(f"--policies: unknown {', '.join(unknown)}; choose from {', '.join(flight.POLICIES)}")
+        raise CliError(f"--policies: unknown {', '.join(unknown)}; choose from {', '.join(known)}")
+    try:
+        drones = [int(n) for n in args.drones.split(",") if n.strip()]
+    except ValueError:
+        raise CliError(f"--drones: expected comma-separated team sizes, got {args.drones!r}") from None
+    if not drones or any(not 1 <= n <= 5 for n in drones):
+        raise CliError(f"--drones: every team size must be 1 to 5, got {args.drones!r}")
+    if not flight.team_combinations(policies, drones):
+        raise CliError(f"--policies {args.policies} and --drones {args.drones}: no policy fits a team size "
+                       f"(single-drone policies fly with 1 drone, {', '.join(TEAM_POLICIES)} with 2 or more)")
+    if args.record and any(n > 1 for n in drones):
+        raise CliError("--record: recording team episodes is not supported yet; record single-drone runs (--drones 1)")
     if not motions or not policies:
         raise CliError("--motion and --policies must name at least one motion and one policy")
     if args.jobs < 1:
@@ -89,7 +107,7 @@ def handler(args) -> int:
     if args.first_seed < 0:
         raise CliError(f"--first-seed: must be >= 0, got {args.first_seed}")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    record = flight.settings_record(exp, motions, policies, seeds, cfg.source)
+    record = flight.settings_record(exp, motions, policies, seeds, cfg.source, drones)
     for name in ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel"):
         logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
     done: list = []
@@ -100,7 +118,7 @@ def handler(args) -> int:
 
     try:
         results = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
-                                        on_episode=keep, jobs=args.jobs, record_dir=args.record)
+                                        on_episode=keep, jobs=args.jobs, record_dir=args.record, drones=drones)
     except flight.FlightExperimentError as exc:
         raise CliError(str(exc)) from None
     paths = flight.write_outputs(args.out, results, record, plots=not args.no_plots)
@@ -109,5 +127,7 @@ def handler(args) -> int:
         print(f"wrote {path}")
     if args.record:
         for r in results:
+            if r.drones > 1:
+                continue
             print(f"wrote {Path(args.record) / (flight.recording_name(r.motion, r.policy, r.seed) + '.mcap')}")
     return 0

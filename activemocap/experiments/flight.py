@@ -133,6 +133,12 @@ class EpisodeResult:
     scores: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
     candidate_names: tuple[str, ...] = ()
     camera_errors: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    drones: int = 1
+    """Team size (:mod:`activemocap.experiments.team_flight`); with several, ``mean_error_m`` is the mean over the
+    members of each member's own mean (``member_errors_m``), ``drone_m`` the first member's track."""
+    member_errors_m: tuple[float, ...] = ()
+    min_separation_m: float = math.inf
+    """A team: the smallest true distance between two members at any capture-phase frame, metres."""
 
     def score_spread(self) -> float:
         """Median over decisions of (max - min) / min of the valid candidates' uncertainty: how much the choice matters."""
@@ -158,6 +164,8 @@ class EpisodeResult:
             "camera_position_error_m": float(self.camera_errors[:, 0].mean()) if len(self.camera_errors) else 0.0,
             "camera_axis_error_rad": float(self.camera_errors[:, 1].mean()) if len(self.camera_errors) else 0.0,
             "counters": {k: int(v) for k, v in sorted(self.counters.items())},
+            **({"drones": self.drones, "member_errors_m": list(self.member_errors_m),
+                "min_separation_m": self.min_separation_m} if self.drones > 1 else {}),
         }
 
 
@@ -459,15 +467,32 @@ several times faster single-threaded, above all on a shared machine."""
 
 
 def _episode_job(job):
-    motion, policy, seed, exp, cfg, record_dir = job
+    motion, policy, seed, exp, cfg, record_dir, drones = job
+    if drones > 1:
+        from activemocap.experiments.team_flight import run_team_episode
+
+        return run_team_episode(motion, policy, seed, drones, exp, cfg)
     return run_episode(motion, policy, seed, exp, cfg, record_dir)
 
 
+def team_combinations(policies, drones) -> list[tuple[int, str]]:
+    """The (drones, policy) pairs that fit: the single-drone policies with 1 drone, the team policies with 2 or more."""
+    from activemocap.experiments.team_flight import TEAM_POLICIES
+
+    return [(int(n), p) for n in drones for p in policies
+            if (int(n) == 1 and p in POLICIES) or (int(n) > 1 and p in TEAM_POLICIES)]
+
+
 def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=None, progress: bool = True,
-                   on_episode=None, jobs: int = 1, record_dir: str | Path | None = None) -> list[EpisodeResult]:
+                   on_episode=None, jobs: int = 1, record_dir: str | Path | None = None,
+                   drones=(1,)) -> list[EpisodeResult]:
     """Every (motion, policy, seed) episode, seed by seed, in ``jobs`` worker processes; ``on_episode(result)``
     after each (in completion order). Workers are fresh interpreters (spawn) with single-threaded BLAS.
-    ``record_dir``: one MCAP recording per episode there (:func:`run_episode`)."""
+    ``record_dir``: one MCAP recording per episode there (:func:`run_episode`; single drones only).
+    ``drones``: team sizes; the single-drone policies fly with 1, the team ones
+    (:data:`~activemocap.experiments.team_flight.TEAM_POLICIES`) with each size of 2 or more."""
+    from activemocap.experiments.team_flight import TEAM_POLICIES
+
     import concurrent.futures
     import multiprocessing
     import os
@@ -477,11 +502,17 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
 
     cfg = cfg if cfg is not None else config_mod.load()
     for p in policies:
-        if p not in POLICIES:
-            raise FlightExperimentError(f"--policies: unknown policy {p!r}; choose from {', '.join(POLICIES)}")
+        if p not in POLICIES + TEAM_POLICIES:
+            raise FlightExperimentError(f"--policies: unknown policy {p!r}; choose from {', '.join(POLICIES + TEAM_POLICIES)}")
     if int(jobs) < 1:
         raise FlightExperimentError(f"--jobs: must be >= 1, got {jobs}")
-    order = [(m, p, int(s)) for s in seeds for m in motions for p in policies]  # seed by seed: a cut run has whole tables
+    if any(int(n) < 1 for n in drones):
+        raise FlightExperimentError(f"--drones: every team size must be >= 1, got {list(drones)}")
+    pairs = team_combinations(policies, drones)
+    if not pairs:
+        raise FlightExperimentError("--policies and --drones: no policy fits a team size (single-drone policies fly "
+                                    f"with 1 drone; {', '.join(TEAM_POLICIES)} with 2 or more)")
+    order = [(m, p, int(s), n) for s in seeds for m in motions for n, p in pairs]  # seed by seed: a cut run has whole tables
     saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
     for k in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(k, "1")
@@ -489,8 +520,8 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
     try:
         with concurrent.futures.ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool, \
                 tqdm(total=len(order), desc="flight episodes", unit="ep", disable=not progress) as bar:
-            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg, None if record_dir is None else str(record_dir))): i
-                       for i, (m, p, s) in enumerate(order)}
+            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg, None if record_dir is None else str(record_dir), n)): i
+                       for i, (m, p, s, n) in enumerate(order)}
             for fut in concurrent.futures.as_completed(futures):
                 i = futures[fut]
                 try:
@@ -500,7 +531,7 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
                         other.cancel()
                     raise
                 results[i] = r
-                bar.set_postfix_str(f"{r.motion}/{r.policy}/{r.seed}: {r.mean_error_m:.3f} m")
+                bar.set_postfix_str(f"{r.motion}/{r.policy}/{r.drones}/{r.seed}: {r.mean_error_m:.3f} m")
                 bar.update(1)
                 if on_episode is not None:
                     on_episode(r)
@@ -531,6 +562,8 @@ def summarise(results: list[EpisodeResult]) -> dict[str, dict[str, Cell]]:
     """{policy: {motion: Cell}} plus a ``rotation`` row pooling rotation-cw and rotation-ccw (the paper's Table 2)."""
     table: dict[str, dict[str, list[float]]] = {}
     for r in results:
+        if r.drones > 1:
+            continue
         table.setdefault(r.policy, {}).setdefault(r.motion, []).append(r.mean_error_m)
         if r.policy in ("rotation-cw", "rotation-ccw"):
             table.setdefault("rotation", {}).setdefault(r.motion, []).append(r.mean_error_m)
@@ -556,6 +589,35 @@ def markdown_table(summary: dict[str, dict[str, Cell]], motions: list[str], rows
     return "\n".join(lines) + "\n"
 
 
+def team_summary(results: list[EpisodeResult]) -> dict[str, dict[str, Cell]]:
+    """{row: {motion: Cell}} for the team table: ``active x1`` (the single drone) and ``<team policy> xN``."""
+    table: dict[str, dict[str, list[float]]] = {}
+    for r in results:
+        if r.drones > 1 or r.policy == "active":
+            table.setdefault(f"{r.policy} x{r.drones}", {}).setdefault(r.motion, []).append(r.mean_error_m)
+    return {p: {m: Cell(float(np.mean(v)), float(np.std(v)), len(v)) for m, v in row.items()} for p, row in table.items()}
+
+
+def team_markdown(results: list[EpisodeResult]) -> str:
+    """The team table (rows by team size, then policy), or "" without team episodes."""
+    from activemocap.experiments.team_flight import TEAM_POLICIES
+
+    teams = [r for r in results if r.drones > 1]
+    if not teams:
+        return ""
+    motions = list(dict.fromkeys(r.motion for r in results))
+    sizes = sorted({r.drones for r in teams})
+    rows = ["active x1"] + [f"{p} x{n}" for n in sizes for p in TEAM_POLICIES]
+    summary = team_summary(results)
+    seps = [r.min_separation_m for r in teams]
+    return "\n".join([
+        markdown_table(summary, motions, rows, "Teams: N drones, one subject"),
+        "Team error: each member's middle-frame MPJPE over its own fused windows, averaged over the episode, then "
+        "the mean over the members; `active x1` is the single-drone active policy. Formations fuse every member's "
+        "views and fly a fixed orbit; independent members fly the single-drone active policy and share nothing but "
+        f"the separation. Smallest true distance between two members over every team episode: {min(seps):.2f} m.", ""])
+
+
 def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
     """The markdown report: Table 2, the CW/CCW table and the flight-model ablation (those with data)."""
     summary = summarise(results)
@@ -570,6 +632,7 @@ def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
         markdown_table(summary, motions, ["active", "rotation", "random", "angle"], "Table 2: policies"),
         markdown_table(summary, motions, ["active", "rotation-cw", "rotation-ccw"], "Constant rotation by direction"),
         markdown_table(summary, motions, ["active", "active-uniform"], "Ablation: active with and without the flight model"),
+        *([team_markdown(results)] if any(r.drones > 1 for r in results) else []),
         "Paper (AirSim, noisy ground truth), walk/dance/run: active 0.26/0.22/0.44, constant rotation 0.28/0.21/0.41, "
         "random 0.60/0.44/0.81, constant angle 0.41/0.63/1.26 m; ablation total 0.18 (with) vs 0.45 (without).", "",
     ]
@@ -578,13 +641,18 @@ def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
 
 # --- outputs -------------------------------------------------------------------------------------
 
-def settings_record(exp: FlightExperimentSettings, motions, policies, seeds, cfg_source: str) -> dict:
+def settings_record(exp: FlightExperimentSettings, motions, policies, seeds, cfg_source: str, drones=(1,)) -> dict:
     """What results.json records about the run: the settings, the config file and the code version."""
     from dataclasses import asdict
 
-    return {**asdict(exp), "motions": [str(m) for m in motions], "policies": list(policies), "seeds": [int(s) for s in seeds],
-            "config": cfg_source, "code_version": code_version(),
-            "metric": "middle-frame MPJPE (m) of each full fusion window, averaged over the episode's frames"}
+    out = {**asdict(exp), "motions": [str(m) for m in motions], "policies": list(policies), "seeds": [int(s) for s in seeds],
+           "config": cfg_source, "code_version": code_version(),
+           "metric": "middle-frame MPJPE (m) of each full fusion window, averaged over the episode's frames"}
+    if any(int(n) > 1 for n in drones):
+        out["drones"] = [int(n) for n in drones]
+        out["team_metric"] = ("the mean over the members of each member's episode error (its own fused windows, the metric "
+                              "above); member_errors_m lists them")
+    return out
 
 
 def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: dict, plots: bool = True) -> dict[str, Path]:
@@ -601,13 +669,17 @@ def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: d
         "episodes": [r.as_json() for r in results],
         "summary": {p: {m: {"mean_m": c.mean_m, "std_m": c.std_m, "n": c.n} for m, c in row.items()} for p, row in summary.items()},
     }
+    if any(r.drones > 1 for r in results):
+        doc["team_summary"] = {p: {m: {"mean_m": c.mean_m, "std_m": c.std_m, "n": c.n} for m, c in row.items()}
+                               for p, row in team_summary(results).items()}
     paths = {"results": out / "results.json", "tables": out / "tables.md"}
     atomic_write_text(paths["results"], json.dumps(doc, indent=1) + "\n")
     atomic_write_text(paths["tables"], tables_markdown(results, settings))
-    if plots and results:
+    singles = [r for r in results if r.drones == 1]
+    if plots and singles:
         from activemocap.experiments.flight_plots import plot_trajectories
 
-        for i, p in enumerate(plot_trajectories(results, out)):
+        for i, p in enumerate(plot_trajectories(singles, out)):
             paths[f"plot{i}"] = p
     return paths
 
@@ -623,5 +695,7 @@ def results_from_json(doc: dict) -> list[EpisodeResult]:
             frames_evaluated=int(e["frames_evaluated"]), outcome=e["outcome"],
             drone_m=np.asarray(e["trajectory"]["drone_m"], dtype=float).reshape(-1, 3),
             pelvis_m=np.asarray(e["trajectory"]["pelvis_m"], dtype=float).reshape(-1, 3), chosen=chosen,
-            sim_time_s=float(e["sim_time_s"]), wall_time_s=float(e["wall_time_s"]), counters=dict(e.get("counters", {}))))
+            sim_time_s=float(e["sim_time_s"]), wall_time_s=float(e["wall_time_s"]), counters=dict(e.get("counters", {})),
+            drones=int(e.get("drones", 1)), member_errors_m=tuple(float(x) for x in e.get("member_errors_m", ())),
+            min_separation_m=float(e.get("min_separation_m", math.inf))))
     return out
