@@ -28,6 +28,10 @@ class EventClock:
         self.sim = sim
         self._waiters: list[tuple[float, int, asyncio.Future]] = []
         self._count = itertools.count()
+        self.deliveries: list = []
+        """Zero-argument callables run one at a time once the loop is idle after a step, the loop settling
+        after each: a team's frames reach its members in the team's order, each member done with its
+        frame (its plan published) before the next one gets its own, whatever the tasks' scheduling."""
 
     def now_s(self) -> float:
         return self.sim.now_s
@@ -67,6 +71,11 @@ class EventClock:
                 _, _, other = heapq.heappop(self._waiters)
                 if not other.done():
                     other.set_result(None)
+            if self.deliveries:
+                await self._settle()
+                while self.deliveries:
+                    self.deliveries.pop(0)()
+                    await self._settle()
 
 
 @dataclass
@@ -268,7 +277,8 @@ def make_team_episode(cfgs, world, *, rate_hz: float, physics_dt_s: float, seed:
         if on_capture is not None:
             on_capture(i, capture)
         if episode.feeds[i]:
-            episode.inputs[i].put(ObservationMsg.from_observation(capture.observation, include_camera=False))
+            msg = ObservationMsg.from_observation(capture.observation, include_camera=False)
+            clock.deliveries.append(lambda: episode.inputs[i].put(msg))  # member by member (EventClock.deliveries)
 
     sim.on_capture(deliver)
     return episode
