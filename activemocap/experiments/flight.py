@@ -138,7 +138,9 @@ class EpisodeResult:
     members of each member's own mean (``member_errors_m``), ``drone_m`` the first member's track."""
     member_errors_m: tuple[float, ...] = ()
     min_separation_m: float = math.inf
-    """A team: the smallest true distance between two members at any capture-phase frame, metres."""
+    """A team: the smallest true distance between two members both in the air at any capture-phase frame, metres."""
+    min_distance_m: float = math.inf
+    """A team: the same with landed members counted, metres."""
 
     def score_spread(self) -> float:
         """Median over decisions of (max - min) / min of the valid candidates' uncertainty: how much the choice matters."""
@@ -165,7 +167,7 @@ class EpisodeResult:
             "camera_axis_error_rad": float(self.camera_errors[:, 1].mean()) if len(self.camera_errors) else 0.0,
             "counters": {k: int(v) for k, v in sorted(self.counters.items())},
             **({"drones": self.drones, "member_errors_m": list(self.member_errors_m),
-                "min_separation_m": self.min_separation_m} if self.drones > 1 else {}),
+                "min_separation_m": self.min_separation_m, "min_distance_m": self.min_distance_m} if self.drones > 1 else {}),
         }
 
 
@@ -610,12 +612,14 @@ def team_markdown(results: list[EpisodeResult]) -> str:
     rows = ["active x1"] + [f"{p} x{n}" for n in sizes for p in TEAM_POLICIES]
     summary = team_summary(results)
     seps = [r.min_separation_m for r in teams]
+    near = [r.min_distance_m for r in teams]
     return "\n".join([
         markdown_table(summary, motions, rows, "Teams: N drones, one subject"),
         "Team error: each member's middle-frame MPJPE over its own fused windows, averaged over the episode, then "
         "the mean over the members; `active x1` is the single-drone active policy. Formations fuse every member's "
         "views and fly a fixed orbit; independent members fly the single-drone active policy and share nothing but "
-        f"the separation. Smallest true distance between two members over every team episode: {min(seps):.2f} m.", ""])
+        f"the separation. Smallest true distance between two members in the air over every team episode: "
+        f"{min(seps):.2f} m ({min(near):.2f} m counting a landed member).", ""])
 
 
 def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
@@ -697,5 +701,6 @@ def results_from_json(doc: dict) -> list[EpisodeResult]:
             pelvis_m=np.asarray(e["trajectory"]["pelvis_m"], dtype=float).reshape(-1, 3), chosen=chosen,
             sim_time_s=float(e["sim_time_s"]), wall_time_s=float(e["wall_time_s"]), counters=dict(e.get("counters", {})),
             drones=int(e.get("drones", 1)), member_errors_m=tuple(float(x) for x in e.get("member_errors_m", ())),
-            min_separation_m=float(e.get("min_separation_m", math.inf))))
+            min_separation_m=float(e.get("min_separation_m", math.inf)),
+            min_distance_m=float(e.get("min_distance_m", math.inf))))
     return out

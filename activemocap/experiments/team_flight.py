@@ -15,6 +15,10 @@ Team policies (:data:`TEAM_POLICIES`), each member's ``daemon.policy`` and ``tea
   information in fusion or planning (``team.mode = "independent"``: only the separation).
 * ``coordinated``: spread evenly, team fusion and coordinated planning (``team.mode = "coordinated"``).
 
+Separation: ``min_separation_m`` is the smallest true distance between two members both in the
+air at any frame of the capture (what the envelope keeps), ``min_distance_m`` the same with a
+landed member counted (a member whose daemon landed and exited has dropped out of the others' view).
+
 Metric: each member's middle-frame MPJPE of its own fused windows (the single drone's metric,
 :func:`activemocap.experiments.flight.middle_frame_errors`), and the team's error is the mean over
 the members of each member's episode mean.
@@ -136,6 +140,7 @@ async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: in
         tracks: list[list[np.ndarray]] = [[] for _ in range(drones)]
         pelvis_track: list[np.ndarray] = []
         gaps: list[float] = []
+        gaps_any: list[float] = []
         holder: dict = {}
 
         def on_capturing(i: int) -> None:
@@ -152,8 +157,12 @@ async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: in
             if i == drones - 1:
                 sim = holder["episode"].sim
                 at = np.array([sim.world_position_m(j) for j in range(drones)])
-                d = np.linalg.norm(at[:, None] - at[None], axis=-1)[np.triu_indices(drones, 1)]
-                gaps.append(float(d.min()))
+                flying = np.array([int(v.snapshot().landed_state) in (2, 3, 4) for v in sim.vehicles])
+                pairs = np.triu_indices(drones, 1)
+                d = np.linalg.norm(at[:, None] - at[None], axis=-1)[pairs]
+                both = flying[pairs[0]] & flying[pairs[1]]
+                gaps.append(float(d[both].min()) if both.any() else math.inf)
+                gaps_any.append(float(d.min()))
 
         physics_dt_s = float(base.get_key("sim.lockstep_physics_dt_s"))
         episode = make_team_episode(
@@ -187,6 +196,7 @@ async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: in
         drone_m=np.array(tracks[0]).reshape(-1, 3), pelvis_m=np.array(pelvis_track).reshape(-1, 3), chosen=chosen,
         sim_time_s=float(episode.sim.now_s), wall_time_s=time.perf_counter() - wall0, counters=counters,
         drones=drones, member_errors_m=tuple(means), min_separation_m=float(min(gaps)) if gaps else math.inf,
+        min_distance_m=float(min(gaps_any)) if gaps_any else math.inf,
     )
 
 
