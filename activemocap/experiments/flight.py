@@ -138,9 +138,9 @@ class EpisodeResult:
     members of each member's own mean (``member_errors_m``), ``drone_m`` the first member's track."""
     member_errors_m: tuple[float, ...] = ()
     min_separation_m: float = math.inf
-    """A team: the smallest true distance between two members both in the air at any capture-phase frame, metres."""
+    """A team: the smallest true distance between two members in the air, both daemons running, at any capture-phase frame, metres."""
     min_distance_m: float = math.inf
-    """A team: the same with landed members counted, metres."""
+    """A team: the same at any frame, members whose daemon finished (holding or landed) counted, metres."""
 
     def score_spread(self) -> float:
         """Median over decisions of (max - min) / min of the valid candidates' uncertainty: how much the choice matters."""
@@ -618,8 +618,8 @@ def team_markdown(results: list[EpisodeResult]) -> str:
         "Team error: each member's middle-frame MPJPE over its own fused windows, averaged over the episode, then "
         "the mean over the members; `active x1` is the single-drone active policy. Formations fuse every member's "
         "views and fly a fixed orbit; independent members fly the single-drone active policy and share nothing but "
-        f"the separation. Smallest true distance between two members in the air over every team episode: "
-        f"{min(seps):.2f} m ({min(near):.2f} m counting a landed member).", ""])
+        f"the separation. Smallest true distance between two members in the air, both daemons running, over every "
+        f"team episode: {min(seps):.2f} m ({min(near):.2f} m counting members whose daemon had finished).", ""])
 
 
 def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:

@@ -16,8 +16,9 @@ Team policies (:data:`TEAM_POLICIES`), each member's ``daemon.policy`` and ``tea
 * ``coordinated``: spread evenly, team fusion and coordinated planning (``team.mode = "coordinated"``).
 
 Separation: ``min_separation_m`` is the smallest true distance between two members both in the
-air at any frame of the capture (what the envelope keeps), ``min_distance_m`` the same with a
-landed member counted (a member whose daemon landed and exited has dropped out of the others' view).
+air with both daemons running at any frame of the capture (what the envelope keeps),
+``min_distance_m`` the smallest at any frame, a member whose daemon finished (holding in the air
+or landed: it has dropped out of the others' view) counted.
 
 Metric: each member's middle-frame MPJPE of its own fused windows (the single drone's metric,
 :func:`activemocap.experiments.flight.middle_frame_errors`), and the team's error is the mean over
@@ -160,7 +161,8 @@ async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: in
                 flying = np.array([int(v.snapshot().landed_state) in (2, 3, 4) for v in sim.vehicles])
                 pairs = np.triu_indices(drones, 1)
                 d = np.linalg.norm(at[:, None] - at[None], axis=-1)[pairs]
-                both = flying[pairs[0]] & flying[pairs[1]]
+                running = np.array([not d.mission.finished for d in holder["episode"].daemons])
+                both = flying[pairs[0]] & flying[pairs[1]] & running[pairs[0]] & running[pairs[1]]
                 gaps.append(float(d[both].min()) if both.any() else math.inf)
                 gaps_any.append(float(d.min()))
 
