@@ -277,3 +277,35 @@ def test_without_a_team_the_daemon_decides_as_before(tmp_path):
     assert float(np.abs(p).sum()) == pytest.approx(1811.175873041386, rel=1e-7)
     assert not any(k.startswith("team.") for k in result.counters)
     assert "team_plan" not in ep.daemon.outputs.messages and "team_observation" not in ep.daemon.outputs.messages
+
+
+@pytest.mark.slow
+def test_a_lockstep_team_reproduces_exactly_and_plans_in_the_teams_order(tmp_path):
+    """Two runs give the same decisions to the last bit; within each frame drone1 decides before drone2,
+    so drone2 always holds drone1's plan of the same frame (the sequential best response)."""
+    from service.daemon import teamlink
+
+    runs = []
+    for k in range(2):
+        ep = _team(tmp_path / str(k), frames=10)
+        heard: dict = {}
+        receive = teamlink.TeamLink.receive
+
+        def spy(self, key, payload, received_s, heard=heard, receive=receive, ep=ep):
+            if self.settings.id == "drone2" and key.endswith("drone1/team_plan"):
+                mine = ep.daemons[1].decisions
+                heard[TeamPlanMsg.decode(payload).timestamp_s] = mine[-1].timestamp_s if mine else -1.0
+            return receive(self, key, payload, received_s)
+
+        teamlink.TeamLink.receive = spy
+        try:
+            asyncio.run(run_team_episode(ep, max_time_s=200.0))
+        finally:
+            teamlink.TeamLink.receive = receive
+        one = {round(d.timestamp_s, 6) for d in ep.daemons[0].decisions if d.planned}
+        both = [d.timestamp_s for d in ep.daemons[1].decisions if d.planned and round(d.timestamp_s, 6) in one]
+        assert len(both) >= 5
+        for t in both:  # drone1's plan of frame t reached drone2 before drone2 decided on frame t
+            assert heard[t] < t
+        runs.append([(d.chosen_index, d.velocity_m_s.tobytes(), d.pose_m.tobytes()) for dm in ep.daemons for d in dm.decisions])
+    assert runs[0] == runs[1]
