@@ -142,3 +142,29 @@ def test_orbit_calibration_episode_flies_the_daemons_calibration_and_captures():
     assert r.outcome == "completed" and r.frames_captured == 8 and r.frames_evaluated == 3
     assert np.all(np.isfinite(r.errors_m)) and 0.0 < r.mean_error_m < 1.0
     assert r.camera_errors.shape == (8, 2) and np.all(r.camera_errors[:, 0] < 0.5)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--drones", "0"], "--drones"),
+    (["--drones", "two"], "--drones"),
+    (["--drones", "2", "--policies", "active"], "no policy fits"),
+    (["--drones", "1", "--policies", "coordinated"], "no policy fits"),
+])
+def test_team_sizes_and_policies_that_do_not_fit_are_one_line_errors(tmp_path, capsys, args, says):
+    assert main(["eval", "flight", "--motion", "walk", "--out", str(tmp_path), *args]) == 2
+    assert says in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_tiny_team_experiment_reports_the_team_and_its_members(tmp_path, capsys):
+    rc = main(["eval", "flight", "--motion", "walk", "--drones", "1,2", "--policies", "active,coordinated",
+               "--frames", "12", "--out", str(tmp_path), "--no-plots", "--no-progress"])
+    assert rc == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    single, team = doc["episodes"]
+    assert "drones" not in single and team["drones"] == 2 and team["policy"] == "coordinated"
+    assert team["mean_error_m"] == pytest.approx(np.mean(team["member_errors_m"]))
+    assert team["min_separation_m"] >= 3.0 - 0.05 and team["outcome"] == "completed"
+    assert set(doc["team_summary"]) == {"active x1", "coordinated x2"} and "team_metric" in doc["settings"]
+    assert "Teams: N drones" in (tmp_path / "tables.md").read_text()
+    assert [r.drones for r in flight.results_from_json(doc)] == [1, 2]
