@@ -49,9 +49,14 @@ def test_observation_stream_stops_hover_then_failsafe(loopback, tmp_path):
     assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3 + lag.max_s, (action[0] - marks["stop"], lag.max_s)
     after = [s for s in daemon.streamer.sent if s.time_s > hover[0] + 0.06 + lag.max_s]
     # Hover: no horizontal motion; vertically at most the envelope's return speed, which brings a drone
-    # that overshot the altitude band (an active policy climbing for elevation) back inside.
-    assert after and all(np.all(s.setpoint.velocity_ned_m_s[:2] == 0) for s in after)
-    assert all(abs(s.setpoint.velocity_ned_m_s[2]) <= daemon.s.safety.return_speed_m_s + 1e-9 for s in after)
+    # that overshot the altitude band (an active policy climbing for elevation) back inside. The
+    # subject walks on while the feed is cut: where its carried-on pose leaves the fixed camera's
+    # view, the re-acquisition flies towards a framing viewpoint, at the approach speed at most.
+    held = [s for s in after if s.source != "reacquire"]
+    flown = [s for s in after if s.source == "reacquire"]
+    assert after and all(np.all(s.setpoint.velocity_ned_m_s[:2] == 0) for s in held)
+    assert all(abs(s.setpoint.velocity_ned_m_s[2]) <= daemon.s.safety.return_speed_m_s + 1e-9 for s in held)
+    assert all(np.linalg.norm(s.setpoint.velocity_ned_m_s) <= daemon.s.mission.approach_speed_m_s + 1e-9 for s in flown)
     snap = loopback.command("snapshot")
     assert not snap["armed"], snap
 

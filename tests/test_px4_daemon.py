@@ -222,7 +222,12 @@ def test_observation_loss_hovers_then_takes_the_configured_action_on_px4(px4_fac
     assert hover[0] - marks["stop"] < 0.5
     assert 2.0 - 0.25 <= action[0] - marks["stop"] <= 2.0 + 0.3
     after = [s for s in daemon.streamer.sent if hover[0] + 0.06 < s.time_s]
-    assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in after)
+    # A motionless hover, except where the walking subject's carried-on pose leaves the fixed camera's
+    # view: the re-acquisition then flies towards a framing viewpoint, at the approach speed at most.
+    held = [s for s in after if s.source != "reacquire"]
+    flown = [s for s in after if s.source == "reacquire"]
+    assert after and all(np.all(s.setpoint.velocity_ned_m_s == 0) for s in held)
+    assert all(np.linalg.norm(s.setpoint.velocity_ned_m_s) <= daemon.s.mission.approach_speed_m_s + 1e-9 for s in flown)
     assert not [s for s in daemon.streamer.sent if s.time_s > action[0] + 0.06]
     seen_s, snap = marks["after"]
     assert snap["armed"] and seen_s - action[0] < 2.5, snap  # PX4 in Hold, in the air
