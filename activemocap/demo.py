@@ -72,17 +72,22 @@ def _demo(args) -> int:
     print(f"setpoints: {out['setpoints_sent']} sent, largest gap {out['max_setpoint_gap_s'] * 1e3:.0f} ms, "
           f"{out['setpoints_outside_envelope']} outside the envelope")
     if args.json:
-        text = json.dumps(out, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            from flightmodel.params import atomic_write_text
-
-            atomic_write_text(args.json, text + "\n")
-            print(f"wrote {args.json}")
+        _write_json(args.json, out)
     if out.get("recording"):
         print(f"wrote {out['recording']}")
     return 0 if out["outcome"] == "completed" else 1
+
+
+def _write_json(target: str, out: dict) -> None:
+    """``--json FILE``: the result as JSON on standard output ("-") or written atomically to FILE."""
+    text = json.dumps(out, indent=2)
+    if target == "-":
+        print(text)
+    else:
+        from flightmodel.params import atomic_write_text
+
+        atomic_write_text(target, text + "\n")
+        print(f"wrote {target}")
 
 
 def _team_demo(args) -> int:
@@ -117,14 +122,7 @@ def _team_demo(args) -> int:
             print(d["log_tail"])
     print(f"team outcome: {out['outcome']} ({len(out['drones'])} drones; configs and logs in {out['work_dir']})")
     if args.json:
-        text = json.dumps(out, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            from flightmodel.params import atomic_write_text
-
-            atomic_write_text(args.json, text + "\n")
-            print(f"wrote {args.json}")
+        _write_json(args.json, out)
     return 0 if out["outcome"] == "completed" else 1
 
 

@@ -163,22 +163,27 @@ class ExternalVehicle:
 
     def stop(self) -> None:
         """Stop the thread and close the socket (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._connection is not None:
-            try:
-                self._connection.close()
-            except Exception:  # noqa: BLE001
-                pass
-            self._connection = None
+        _stop_reader(self)
 
     def __enter__(self) -> "ExternalVehicle":
         return self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _stop_reader(owner) -> None:
+    """Stop ``owner``'s reader thread and close its MAVLink connection (idempotent; a close that fails is ignored)."""
+    owner._stop.set()
+    if owner._thread is not None:
+        owner._thread.join(timeout=2.0)
+        owner._thread = None
+    if owner._connection is not None:
+        try:
+            owner._connection.close()
+        except Exception:  # noqa: BLE001
+            pass
+        owner._connection = None
 
 
 class ExternalLink:
@@ -231,18 +236,9 @@ class ExternalLink:
 
     def stop(self) -> None:
         """Stop the thread and close the one socket (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
         for v in self.vehicles:
             v._connection = None
-        if self._connection is not None:
-            try:
-                self._connection.close()
-            except Exception:  # noqa: BLE001
-                pass
-            self._connection = None
+        _stop_reader(self)
 
     def __enter__(self) -> "ExternalLink":
         return self.start()
