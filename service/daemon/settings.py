@@ -112,7 +112,7 @@ class TeamSettings:
     member_timeout_s: float = 3.0
     max_slot_offset_s: float = 0.05
     home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    mode: str = "independent"
+    mode: str = "coordinated"
 
     def __post_init__(self) -> None:
         home = self.home_ned_m
