@@ -69,7 +69,8 @@ def _child(config_path: str, result_path: str) -> int:
         "counters": result.counters,
         "flight_log": str(daemon.flight_log_path) if daemon.flight_log_path else None,
         "estimates": _estimates(result.decisions),
-        "decision_ms": [float(d.timings_ms["total"]) for d in result.decisions],
+        "decision_ms": [float(d.timings_ms["total"]) for d in result.decisions if d.planned],
+        "decision_cpu_ms": [float(d.timings_ms["cpu"]) for d in result.decisions if d.planned],
         "frame_to_setpoint_ms": [float(v) * 1e3 for v in daemon.frame_to_setpoint_latencies_s()],
     }
     Path(result_path).write_text(json.dumps(out))

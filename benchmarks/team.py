@@ -7,10 +7,10 @@ daemon: the planner's decision time (``timings_ms["total"]`` of every decision: 
 candidates, scoring, policy, in its worker process) and the frame-to-setpoint latency (observation
 arrival to the first setpoint of the command it produced), p50 and p99.
 
-The team inputs (the other members' plans folded into the decision, their observations fused)
-arrive with the daemons' team wiring: this script already gives every daemon its ``[team]``
-section, so once that lands the same runs measure the coordinated decision; until then each
-member decides alone and the figures show what N daemons on one machine cost each other.
+Every daemon runs its team's ``team.mode`` (the default, ``coordinated``: the other members'
+observations fused, their plans folded into the decision). ``decision_cpu_ms``: the same decisions'
+CPU time on the worker's thread (the compute is single-threaded), which is what a decision costs on
+a core of its own, the issue's measure; the wall time adds the wait for a core on a shared machine.
 ``cpu_count`` says how many cores the N daemons and the simulator shared (the issue's target is one
 core per daemon; on a smaller machine the p99 measures the scheduler as well).
 
@@ -58,11 +58,14 @@ def run_members(n: int, frames: int, calibration_s: float, work: Path) -> dict:
     return {"members": n, "daemons": [{
         "drone": d["drone"], "outcome": d.get("outcome"), "frames_captured": d.get("frames_captured"),
         "mean_joint_error_m": d.get("mean_joint_error_m"),
-        "decision_ms": _stats(d.get("decision_ms", [])), "frame_to_setpoint_ms": _stats(d.get("frame_to_setpoint_ms", [])),
+        "decision_ms": _stats(d.get("decision_ms", [])), "decision_cpu_ms": _stats(d.get("decision_cpu_ms", [])),
+        "frame_to_setpoint_ms": _stats(d.get("frame_to_setpoint_ms", [])),
     } for d in drones]}
 
 
 def main() -> None:
+    import config
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--members", default="1,2,3,5", help="team sizes to fly, comma-separated (default 1,2,3,5)")
     parser.add_argument("--frames", type=int, default=30, help="frames each daemon captures (default 30)")
@@ -73,10 +76,12 @@ def main() -> None:
     runs = [run_members(n, args.frames, args.calibration_s, work) for n in sizes]
     for run in runs:
         d = [x["decision_ms"]["p99"] for x in run["daemons"] if x["decision_ms"]["p99"] is not None]
+        cpu = [x["decision_cpu_ms"]["p99"] for x in run["daemons"] if x["decision_cpu_ms"]["p99"] is not None]
         lat = [x["frame_to_setpoint_ms"]["p99"] for x in run["daemons"] if x["frame_to_setpoint_ms"]["p99"] is not None]
-        run["worst_daemon"] = {"decision_ms_p99": max(d) if d else None, "frame_to_setpoint_ms_p99": max(lat) if lat else None}
+        run["worst_daemon"] = {"decision_ms_p99": max(d) if d else None, "decision_cpu_ms_p99": max(cpu) if cpu else None,
+                               "frame_to_setpoint_ms_p99": max(lat) if lat else None}
     print(json.dumps({"cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()), "frames": args.frames,
-                      "team_inputs": "none yet (each member decides alone until the team wiring lands)",
+                      "team_mode": config.load().get_key("team.mode"),
                       "targets": {"decision_ms_at_3_members": 20.0}, "runs": runs, "work_dir": str(work)}, indent=2))
 
 

@@ -79,7 +79,8 @@ class Decision:
     * ``candidate_names`` (C,), ``positions_m`` (C, N, 3), ``uncertainty`` (C,), ``valid`` (C,):
       every candidate; ``chosen_index`` (-1: none valid, hover).
     * ``velocity_m_s`` (3,) NED and ``yaw_rad``: the command; ``gimbal_pitch_rad``: to aim at the pelvis.
-    * ``timings_ms``: per stage.
+    * ``timings_ms``: wall time per stage and in all (``total``); ``cpu``: the step's CPU time on its
+      thread (single-threaded compute: what the step costs on a core of its own, however loaded the machine).
     """
 
     frame_id: int
@@ -223,7 +224,7 @@ class CapturePipeline:
         inputs (:class:`TeamStep`; its tracks replace ``others``): the others' views go into the fusion,
         and with ``plan_together`` their planned views into every candidate's score."""
         s = self.settings
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         planned_tracks = None
         if team is not None:
             others = team.tracks
@@ -239,7 +240,8 @@ class CapturePipeline:
             return dataclasses.replace(
                 last, frame_id=observation.frame_id, timestamp_s=observation.timestamp_s, fused=fused,
                 pose_m=fused.current_pose_m.copy(), pelvis_m=fused.current_pose_m[PELVIS].copy(), planned=False,
-                timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 0.0, "score": 0.0, "choose": 0.0, "total": 1e3 * (t1 - t0)},
+                timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 0.0, "score": 0.0, "choose": 0.0, "total": 1e3 * (t1 - t0),
+                            "cpu": 1e3 * (time.thread_time() - cpu0)},
             )
         past, past_poses = observed_window(fused, stride)
         steps = s.candidates.steps
@@ -301,7 +303,7 @@ class CapturePipeline:
             valid=valid, chosen_index=chosen, velocity_m_s=velocity, yaw_rad=yaw, gimbal_pitch_rad=gimbal,
             policy=getattr(self.policy, "name", type(self.policy).__name__),
             timings_ms={"fuse": 1e3 * (t1 - t0), "forecast": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2),
-                        "choose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)},
+                        "choose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0), "cpu": 1e3 * (time.thread_time() - cpu0)},
         )
         return self._last_plan
 
