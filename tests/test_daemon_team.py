@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.messages import Keys, TeamPlanMsg, VehicleMsg
+from core.messages import Keys, MissionMsg, TeamPlanMsg, VehicleMsg
 from service.daemon.envelope import EnvelopeLimits, SafetyEnvelope
 from service.daemon.settings import TeamSettings
 from service.daemon.team import TeamView
@@ -32,8 +32,7 @@ def _state(t, position) -> VehicleMsg:
 
 def test_it_listens_to_the_other_members_only():
     view = _view()
-    assert set(view.keys) == {"activemocap/drone2/team_plan", "activemocap/drone2/vehicle",
-                              "activemocap/drone3/team_plan", "activemocap/drone3/vehicle"}
+    assert set(view.keys) == {f"activemocap/{m}/{k}" for m in ("drone2", "drone3") for k in ("team_plan", "vehicle", "mission")}
     assert view.members(0.0) == () and len(view.tracks(0.0)) == 0
     assert TeamView(TeamSettings(), OWN).keys == ()  # a single drone hears no team
 
@@ -79,6 +78,45 @@ def test_a_silent_member_drops_out_and_returns_when_heard_again():
     assert view.counters["team.member.returned"] == 1 and view.counters["team.member.dropped_out"] == 2
 
 
+def _mission(t, state, previous="capturing") -> MissionMsg:
+    return MissionMsg(t, state, previous, "test")
+
+
+def test_a_member_that_finished_is_parked_where_it_was_last_heard_and_films_nothing():
+    """Its daemon exits after announcing ``done``: the others keep clear of it however long it is silent."""
+    view = _view()
+    view.receive(D2.team_plan, _plan().encode(), 10.05)
+    view.receive(D2.vehicle, _state(10.5, [0.0, 2.0, -2.0]).encode(), 10.5)
+    assert view.receive(D2.mission, _mission(10.6, "done", "finishing").encode(), 10.6)
+    assert view.finished(10.7) == ("drone2",) and view.counters["team.member.finished"] == 1
+    for now in (10.7, 60.0, 3600.0):  # never drops out, holds where it was last heard (its plan is ignored)
+        ids, at = view.positions_at(now, [now, now + 1.0])
+        assert ids == ("drone2",)
+        np.testing.assert_allclose(at[0], [[0.0, 2.0, -2.0]] * 2)
+    assert "team.member.dropped_out" not in view.counters
+    # It comes back: a new mission (a restarted daemon) makes it a member like the others.
+    view.receive(D2.mission, _mission(4000.0, "connecting", "").encode(), 4000.0)
+    assert view.finished(4000.0) == ()
+    assert view.members(4000.0 + 3.5) == ()  # and silent again for longer than member_timeout_s: dropped out
+
+
+def test_a_member_heard_only_on_its_mission_key_has_no_track():
+    view = _view()
+    view.receive(D2.mission, _mission(10.0, "aborted").encode(), 10.0)
+    assert view.finished(10.0) == ("drone2",) and len(view.tracks(10.0)) == 0
+
+
+def test_the_team_step_keeps_clear_of_parked_members_but_does_not_plan_with_them():
+    from service.daemon.capture import TeamStep
+    from service.planning.separation import MemberTracks
+
+    tracks = MemberTracks.from_paths({"drone2": (np.array([1.0]), np.zeros((1, 3))),
+                                      "drone3": (np.array([1.0]), np.ones((1, 3)))})
+    assert tracks.without(("drone2",)).member_ids == ("drone3",)
+    assert tracks.without(("drone9",)) is tracks and len(tracks.without(("drone2", "drone3"))) == 0
+    assert TeamStep(tracks=tracks, parked=("drone2",)).parked == ("drone2",)
+
+
 @pytest.mark.parametrize("key, payload, counter", [
     (D2.team_plan, b"not json", "team.plan.malformed"),
     (D2.team_plan, b'{"schema": "activemocap.team_plan", "version": 1}', "team.plan.malformed"),
@@ -89,6 +127,8 @@ def test_a_silent_member_drops_out_and_returns_when_heard_again():
     ("activemocap/drone9/team_plan", _plan(member="drone9").encode(), "team.unknown_key"),
     (D2.team_plan, _plan(t0=20.0).encode(), "team.plan.clock"),  # stamped 10 s from its arrival
     (D2.vehicle, _state(4.0, [0.0, 0.0, -2.0]).encode(), "team.vehicle.clock"),
+    (D2.mission, _state(10.0, [0.0, 0.0, -2.0]).encode(), "team.mission.malformed"),
+    (D2.mission, MissionMsg(2.0, "done").encode(), "team.mission.clock"),
 ])
 def test_bad_samples_are_counted_and_dropped(key, payload, counter):
     view = _view()

@@ -98,10 +98,11 @@ def test_team_samples_through_the_port_are_counted_never_raised():
     link.poll(inputs, 10.05)
     c = link.counters()
     assert c["team.observation.malformed"] == 1 and c["team.plan.malformed"] == 1 and c["team.vehicle.malformed"] == 1
+    assert c["team.mission.malformed"] == 1
     assert c["team.observation.received"] == 1 and c["team.observation.out_of_order"] == 1
     assert c["team.plan.wrong_id"] == 1
     assert len(link.step_inputs(10.05).views) == 1
-    assert inputs.counters()["team.samples.received"] == 6
+    assert inputs.counters()["team.samples.received"] == 7
 
 
 def test_the_memory_bus_delivers_by_key_and_not_to_the_sender():
@@ -178,6 +179,26 @@ def test_the_team_step_fuses_the_others_views_and_plans_with_their_cameras():
     assert b.fused.window.extra_views is not None  # the other camera's frames are in the window
     assert np.all(b.uncertainty[b.valid] < a.uncertainty[b.valid])  # its planned views make every candidate more certain
     assert team.fuser.view_counts["used"] > 0
+
+
+def test_a_parked_member_is_kept_clear_of_but_adds_no_planned_views():
+    """A member that finished holds where it stopped: its candidates-in-the-way are dropped, and the
+    scores are those of a drone alone (its camera films nothing any more)."""
+    from flightmodel.params import FlightModelParams
+    from service.planning.policy import make_policy
+    from core.skeleton import AVERAGE_BONE_LENGTHS_M
+
+    alone = CapturePipeline(AVERAGE_BONE_LENGTHS_M, make_policy("active"), FlightModelParams())
+    team = CapturePipeline(AVERAGE_BONE_LENGTHS_M, make_policy("active"), FlightModelParams())
+    kin = Kinematics(np.array([0.0, 0.0, -2.0]), np.zeros(3), np.zeros(3), 0.0, np.zeros(3))
+    parked = MemberTracks.from_paths({"drone2": (np.array([0.0]), np.array([[0.0, 1.5, -2.0]]))})  # 1.5 m east of it
+    for (own,) in _frames(10, False):
+        a = alone.step(own, kin)
+        b = team.step(own, kin, team=TeamStep(tracks=parked, plan_together=True, parked=("drone2",)))
+        np.testing.assert_array_equal(a.uncertainty, b.uncertainty)
+    first = b.positions_m[:, 0]
+    assert np.any(a.valid & ~b.valid)  # the separation still drops candidates
+    assert np.all(np.linalg.norm(first[b.valid] - [0.0, 1.5, -2.0], axis=1) > np.linalg.norm(first[a.valid & ~b.valid] - [0.0, 1.5, -2.0], axis=1).min())
 
 
 # --- N daemons in lockstep -----------------------------------------------------------------------

@@ -111,11 +111,14 @@ class TeamStep:
     * ``tracks``: the other active members' paths (:class:`~service.planning.separation.MemberTracks`; a
       stale plan is a held position), for the candidates' separation and, with ``plan_together``, their
       planned views of the future frames in the decision Hessian.
+    * ``parked``: the ids in ``tracks`` of members that have finished (their daemons announced it): kept
+      clear of where they were last heard, never counted as cameras in the decision.
     """
 
     views: tuple[Observation, ...] = ()
     tracks: MemberTracks = field(default_factory=MemberTracks.empty)
     plan_together: bool = False
+    parked: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -230,8 +233,9 @@ class CapturePipeline:
             others = team.tracks
             if team.views:
                 self.fuser.add_views(list(team.views))
-            if team.plan_together and len(team.tracks):
-                planned_tracks = team.tracks
+            filming = team.tracks.without(team.parked)
+            if team.plan_together and len(filming):
+                planned_tracks = filming
         fused = self.fuser.update(observation)
         t1 = time.perf_counter()
         due, stride = self._plan_due(fused, observation.timestamp_s)

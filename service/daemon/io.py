@@ -166,7 +166,7 @@ class MemoryOutputs:
         pass
 
 
-TEAM_KINDS = ("team_observation", "team_plan", "vehicle")
+TEAM_KINDS = ("team_observation", "team_plan", "vehicle", "mission")
 """The outputs a team's other members read."""
 
 

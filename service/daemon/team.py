@@ -9,8 +9,13 @@ members' keys (``{root}/{member}/team_plan``: :class:`~core.messages.TeamPlanMsg
   plan's announced positions (its own position at the plan's timestamp first), holding the last;
 * a member whose plan is stale (or that has none, or announced none: M = 0) holds its last known
   position (the newer of its vehicle state and its plan's own position);
-* a member heard from neither key for ``team.member_timeout_s`` has dropped out and is left out
-  until it is heard again.
+* a member heard from none of its keys for ``team.member_timeout_s`` has dropped out and is left out
+  until it is heard again;
+* a member whose daemon announced that it finished (``{root}/{member}/mission``: :class:`~core.messages.MissionMsg`
+  entering ``done`` or ``aborted``) is *parked*: it holds its last known position and never drops
+  out, since a drone that hovers or stands where its daemon left it is still there to be kept clear
+  of (its daemon has exited and says nothing more); it is no longer a camera (:meth:`finished`), and
+  it is a member like the others again once it announces any other state.
 
 Times are on the team's shared clock: the daemons' clocks are assumed NTP-synchronised, and each
 sample's timestamp is checked against its receive time (a sample stamped more than
@@ -30,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.messages import Keys, MessageError, TeamPlanMsg, VehicleMsg
+from core.messages import Keys, MessageError, MissionMsg, TeamPlanMsg, VehicleMsg
 from service.daemon.settings import TeamSettings
 from service.planning.separation import MemberTracks
 
@@ -45,6 +50,15 @@ class _Member:
     plan_received_s: float = -math.inf
     active: bool = False
     joined: bool = False
+    mission: MissionMsg | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.mission is not None and self.mission.state in FINISHED_STATES
+
+
+FINISHED_STATES = frozenset({"done", "aborted"})
+"""Mission states (``service.daemon.mission.State`` values) after which a member's daemon says nothing more."""
 
 
 class TeamView:
@@ -56,12 +70,13 @@ class TeamView:
         for member, keys in settings.member_keys(own_keys).items():
             self._routes[keys.team_plan] = (member, "plan")
             self._routes[keys.vehicle] = (member, "vehicle")
+            self._routes[keys.mission] = (member, "mission")
         self._members = {member: _Member() for member in settings.others}
         self.counters: dict[str, int] = {}
 
     @property
     def keys(self) -> tuple[str, ...]:
-        """The key expressions to subscribe to: every other member's plan and vehicle state."""
+        """The key expressions to subscribe to: every other member's plan, vehicle state and mission."""
         return tuple(self._routes)
 
     def _count(self, name: str) -> None:
@@ -75,12 +90,14 @@ class TeamView:
             self._count("team.unknown_key")
             return False
         member, kind = route
+        decode, keep = {"plan": (TeamPlanMsg, self.on_plan), "vehicle": (VehicleMsg, self.on_state),
+                        "mission": (MissionMsg, self.on_mission)}[kind]
         try:
-            msg = TeamPlanMsg.decode(payload) if kind == "plan" else VehicleMsg.decode(payload)
+            msg = decode.decode(payload)
         except MessageError:
             self._count(f"team.{kind}.malformed")
             return False
-        return self.on_plan(member, msg, received_s) if kind == "plan" else self.on_state(member, msg, received_s)
+        return keep(member, msg, received_s)
 
     def on_plan(self, member_id: str, msg: TeamPlanMsg, received_s: float) -> bool:
         """Keep ``member_id``'s decoded plan; False when dropped (counted)."""
@@ -109,12 +126,26 @@ class TeamView:
         self._count("team.vehicle.received")
         return True
 
+    def on_mission(self, member_id: str, msg: MissionMsg, received_s: float) -> bool:
+        """Keep ``member_id``'s latest mission transition (whether it has finished); False when dropped (counted)."""
+        m = self._checked(member_id, msg, received_s, "mission")
+        if m is None:
+            return False
+        if m.mission is not None and msg.timestamp_s < m.mission.timestamp_s:
+            self._count("team.mission.out_of_order")
+            return False
+        was = m.finished
+        m.mission, m.heard_s = msg, max(m.heard_s, float(received_s))
+        if m.finished and not was:
+            self._count("team.member.finished")
+        return True
+
     def _checked(self, member_id: str, msg, received_s: float, kind: str) -> _Member | None:
         m = self._members.get(member_id)
         if m is None:
             self._count("team.unknown_member")
             return None
-        if not isinstance(msg, TeamPlanMsg if kind == "plan" else VehicleMsg):
+        if not isinstance(msg, {"plan": TeamPlanMsg, "vehicle": VehicleMsg, "mission": MissionMsg}[kind]):
             self._count(f"team.{kind}.malformed")
             return None
         if not math.isfinite(received_s):
@@ -127,10 +158,10 @@ class TeamView:
 
     # --- queries ----------------------------------------------------------------------------
     def members(self, now_s: float) -> tuple[str, ...]:
-        """The other members heard within ``member_timeout_s`` of ``now_s``, in the team's order."""
+        """The other members heard within ``member_timeout_s`` of ``now_s``, and the parked ones, in the team's order."""
         out = []
         for member, m in self._members.items():
-            active = now_s - m.heard_s <= self.settings.member_timeout_s
+            active = m.finished or now_s - m.heard_s <= self.settings.member_timeout_s
             if active != m.active:
                 self._count(("team.member.returned" if m.joined else "team.member.joined") if active
                             else "team.member.dropped_out")
@@ -138,6 +169,10 @@ class TeamView:
             if active:
                 out.append(member)
         return tuple(out)
+
+    def finished(self, now_s: float) -> tuple[str, ...]:
+        """The parked members among :meth:`members` (finished: kept clear of, filming nothing), in the team's order."""
+        return tuple(member for member in self.members(now_s) if self._members[member].finished)
 
     def _last_position(self, m: _Member) -> np.ndarray:
         plan, state = m.plan, m.state
@@ -153,7 +188,10 @@ class TeamView:
         for member in self.members(now_s):
             m = self._members[member]
             plan = m.plan
-            if plan is not None and plan.times_s.size and now_s - m.plan_received_s <= self.settings.plan_stale_s:
+            if plan is None and m.state is None:
+                continue  # heard only on its mission key: nowhere known to keep clear of yet
+            if (not m.finished and plan is not None and plan.times_s.size
+                    and now_s - m.plan_received_s <= self.settings.plan_stale_s):
                 newer_state = m.state is not None and m.state.timestamp_s > plan.times_s[-1]
                 if not newer_state:  # a state newer than the whole plan says where the member really is
                     paths[member] = (np.concatenate([[plan.timestamp_s], plan.times_s]),

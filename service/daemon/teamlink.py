@@ -155,7 +155,8 @@ class TeamLink:
         """What the capture step needs now: the others' new observations (when shared), their paths, whether to plan with them."""
         views = tuple(self._pending) if self.settings.shares_views else ()
         self._pending.clear()
-        return TeamStep(views=views, tracks=self.tracks(now_s), plan_together=self.settings.plans_together)
+        return TeamStep(views=views, tracks=self.tracks(now_s), plan_together=self.settings.plans_together,
+                        parked=self.view.finished(now_s))
 
     # --- what the daemon sends --------------------------------------------------------------
     def observation_msg(self, obs) -> ObservationMsg:

@@ -120,6 +120,15 @@ class MemberTracks:
     def __len__(self) -> int:
         return len(self.member_ids)
 
+    def without(self, member_ids) -> "MemberTracks":
+        """The same tracks less the members ``member_ids`` (ids not held are ignored)."""
+        keep = [k for k, m in enumerate(self.member_ids) if m not in set(member_ids)]
+        if len(keep) == len(self.member_ids):
+            return self
+        if not keep:
+            return MemberTracks.empty()
+        return MemberTracks(tuple(self.member_ids[k] for k in keep), self.times_s[keep], self.positions_m[keep])
+
     def at(self, times_s) -> np.ndarray:
         """(K, S, 3) NED m: every member at ``times_s`` (S,) s."""
         if not self.member_ids:
