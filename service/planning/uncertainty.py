@@ -766,7 +766,7 @@ def _fast_scores(window: PlanningWindow, settings: UncertaintySettings, shared: 
         fs = slice(sl.start - n_p, sl.stop - n_p)
         return _scalar(s_inv[:, fs, fs], score)
     g_b = shared.g[:, sl]  # (len(coupled), 45)
-    sigma = shared.a_inv[sl, sl] + np.einsum("ia,cij,jb->cab", g_b, s_inv[:, cs, cs], g_b)
+    sigma = shared.a_inv[sl, sl] + g_b.T @ s_inv[:, cs, cs] @ g_b  # G_b^T S^-1 G_b per candidate, batched products
     return _scalar(sigma, score)
 
 
