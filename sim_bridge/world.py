@@ -187,16 +187,18 @@ class World:
 
 def load_clip(motion: str, *, rate_hz: float, still_s: float, subject_position_m=(7.0, 0.0),
               subject_heading_rad: float = math.pi, num_frames: int | None = None, seed: int = 0):
-    """The motion ``motion`` placed at ``subject_position_m`` (north, east) from home, sampled at ``rate_hz``,
-    after a still phase of ``still_s`` seconds; episode times start at 0."""
-    from sim_bridge.motion import load_motion
+    """The motion ``motion`` placed at ``subject_position_m`` (north, east) from home, ``num_frames`` frames of
+    ``rate_hz`` long (loaded at :func:`~sim_bridge.motion.sampling_rate`), after a still phase of ``still_s``
+    seconds; episode times start at 0."""
+    from sim_bridge.motion import load_motion, sampling_rate
 
+    fine_hz, factor = sampling_rate(rate_hz)  # frames are sampled at any phase: keep the motion's curvature
     clip = load_motion(
         motion,
-        rate_hz=rate_hz,
+        rate_hz=fine_hz,
         position_m=tuple(float(v) for v in subject_position_m),
         heading_rad=float(subject_heading_rad),
-        num_frames=num_frames,
+        num_frames=None if num_frames is None else (int(num_frames) - 1) * factor + 1,
         seed=seed,
     )
     if still_s > 0:

@@ -243,12 +243,15 @@ class _MissionWatch:
 
 
 def load_episode_clip(motion: str, *, num_frames: int, rate_hz: float, subject_position_m, heading_rad: float, seed: int = 0):
-    """The motion placed at ``subject_position_m`` (north, east), ``num_frames`` long (files looped when short)."""
-    from sim_bridge.motion import load_motion
+    """The motion placed at ``subject_position_m`` (north, east), ``num_frames`` frames of ``rate_hz`` long (files
+    looped when short), loaded at :func:`~sim_bridge.motion.sampling_rate`."""
+    from sim_bridge.motion import load_motion, sampling_rate
 
+    fine_hz, factor = sampling_rate(rate_hz)  # the camera frames fall at any phase of it: keep the curvature
     try:
-        return load_motion(motion, rate_hz=rate_hz, position_m=tuple(float(x) for x in subject_position_m),
-                           heading_rad=float(heading_rad), num_frames=int(num_frames), seed=int(seed), extend="loop")
+        return load_motion(motion, rate_hz=fine_hz, position_m=tuple(float(x) for x in subject_position_m),
+                           heading_rad=float(heading_rad), num_frames=(int(num_frames) - 1) * factor + 1,
+                           seed=int(seed), extend="loop")
     except (OSError, ValueError) as exc:
         raise FlightExperimentError(f"--motion {motion}: {exc}") from None
 

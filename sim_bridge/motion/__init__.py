@@ -28,10 +28,25 @@ __all__ = [
     "facing_yaw_rad",
     "load_motion",
     "read_articulated",
+    "SAMPLING_RATE_HZ",
+    "sampling_rate",
 ]
 
 MAX_RATE_HZ = 1000.0
 EXTEND_MODES = ("error", "loop", "mirror")
+
+SAMPLING_RATE_HZ = 60.0
+"""The least rate of a clip that a world samples at any time (its cameras' frames, which follow a capture
+that starts between two frames): linearly interpolated between samples at the 5 Hz camera rate, the motion
+would lose its curvature by an amount that depends on that phase, and with it the error of the fused
+estimate (up to 13 % with two cameras, docs/motion.md)."""
+
+
+def sampling_rate(rate_hz: float) -> tuple[float, int]:
+    """(the rate to load a clip at, its multiple of ``rate_hz``): the least whole multiple of ``rate_hz`` that
+    reaches :data:`SAMPLING_RATE_HZ`, so that the frames at ``rate_hz`` are still exactly samples."""
+    factor = max(1, math.ceil(SAMPLING_RATE_HZ / float(rate_hz) - 1e-9))
+    return float(rate_hz) * factor, factor
 _AMC_WITH_ASF = re.compile(r"^(?P<amc>.+\.amc):(?P<asf>.+\.asf)$", re.IGNORECASE)
 
 
