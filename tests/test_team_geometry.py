@@ -1,0 +1,36 @@
+"""benchmarks/team_geometry.py: a second camera 90 degrees from the first cuts the fused error (a short walk)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+
+import config
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "team_geometry.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("team_geometry_benchmark", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_two_cameras_90_degrees_apart_beat_one_and_fuse_every_view():
+    bench = _bench()
+    setup = bench.episode_setup("walk", config.load(), frames=24)
+    first = setup["settings"].mission.start_bearing_rad
+    one = bench.run_case(setup, 0, [first], 7.0)
+    two = bench.run_case(setup, 0, first + math.radians(90.0) * np.arange(2), 7.0)
+    assert one["frames_evaluated"] == two["frames_evaluated"] == 24 - setup["fuser"].past_frames + 1
+    assert one["mean_views_per_window"] == 0.0
+    # Every observed frame of every window carries the other camera's view of it (k of them once the window is full).
+    k = setup["fuser"].past_frames
+    assert two["mean_views_per_window"] == np.mean([min(i + 1, k) for i in range(24)])
+    # The second camera sees the first one's depth side-on: the pelvis error drops several-fold.
+    assert two["mean_error_m"] < 0.7 * one["mean_error_m"]
+    assert two["pelvis_error_m"] < 0.5 * one["pelvis_error_m"]
