@@ -15,11 +15,11 @@ How, per (motion, seed, N, separation):
   horizontally, at the drones' start altitude (``mission.start_altitude_m`` above the ground) with
   the fixed camera pitch the flight experiment films with (``camera.gimbal_pitch_rad``), yaw
   facing the pelvis;
-* every frame on a sample of the clip (``--motion-phase-frames 0``). A flight's subject starts
-  moving when the daemon starts capturing, between two frames, so its frames fall between the
-  clip's 5 Hz samples, where it is linearly interpolated: a smoother motion, which lowers the error
-  under the default (paper) smoothness weight by up to about 13 % (walk, two cameras 90 degrees
-  apart: 0.0425 m on the samples, 0.037 m half a frame off). Give the phase to compare with a flight;
+* every frame on a sample of the camera rate's grid (``--motion-phase-frames 0``), or that fraction of a
+  frame off it. Worlds load the clip at 60 Hz (:func:`sim_bridge.motion.sampling_rate`), so the
+  phase no longer matters; before they did, a flight's frames fell between the clip's 5 Hz samples
+  where it is linearly interpolated, a smoother motion, which lowered the error by up to about 13 %
+  (walk, two cameras 90 degrees apart: 0.0425 m on the samples, 0.037 m half a frame off);
 * observations from :class:`sim_bridge.world.World` exactly as the (team) flight experiment makes
   them: one world seeded with the seed, the fixed-pitch camera, the config's observation noise,
   each frame captured camera by camera in member order;
