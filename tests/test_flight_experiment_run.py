@@ -165,3 +165,16 @@ def test_a_tiny_team_experiment_reports_the_team_and_its_members(tmp_path, capsy
     assert set(doc["team_summary"]) == {"active x1", "coordinated x2"} and "team_metric" in doc["settings"]
     assert "Teams: N drones" in (tmp_path / "tables.md").read_text()
     assert [r.drones for r in flight.results_from_json(doc)] == [1, 2]
+
+
+@pytest.mark.parametrize("drones", [2, 3, 5])
+def test_team_start_bearings_are_spread_and_inside_the_config_bounds(drones):
+    """Every member's start bearing is a valid ``mission.start_bearing_rad`` (a team of 3 once reached 7.33 rad)."""
+    from activemocap.experiments.team_flight import start_bearings_rad
+
+    first = config.load().get_key("mission.start_bearing_rad")
+    for policy in ("formation-opposite", "coordinated", "formation-90"):
+        b = start_bearings_rad(policy, drones, first)
+        assert b[0] == pytest.approx(first) and np.all((b >= -math.pi) & (b < math.pi))
+        gaps = np.mod(np.diff(b), 2 * math.pi)
+        assert gaps == pytest.approx(math.pi / 2 if policy == "formation-90" else 2 * math.pi / drones)

@@ -54,10 +54,10 @@ def member_ids(drones: int) -> tuple[str, ...]:
 
 
 def start_bearings_rad(policy: str, drones: int, first_rad: float) -> np.ndarray:
-    """(N,) bearings subject -> each member's start viewpoint: member 0 at ``first_rad`` (the single drone's)."""
+    """(N,) bearings subject -> each member's start viewpoint, in [-pi, pi): member 0 at ``first_rad`` (the single drone's)."""
     step = _LAYOUT[policy][2]
     step = 2.0 * math.pi / drones if step is None else step
-    return float(first_rad) + step * np.arange(int(drones))
+    return np.mod(float(first_rad) + step * np.arange(int(drones)) + math.pi, 2.0 * math.pi) - math.pi
 
 
 class _MemberOutputs:
