@@ -145,7 +145,7 @@ def test_singular_hessian_gives_finite_flagged_result():
 
 
 def test_indefinite_hessian_is_clamped_and_flagged_identically():
-    """Bones squeezed far below their length make the bone Hessian indefinite: the eigenvalue clamp kicks in."""
+    """Bones squeezed far below their length make the bone Hessian indefinite: both scorers flag it and agree."""
     window, cams = random_state(6, k=2, m=1, num_candidates=3)
     data = window.data.replace(bone_lengths_m=window.data.bone_lengths_m * 30.0)
     from service.planning.uncertainty import PlanningWindow
@@ -155,6 +155,59 @@ def test_indefinite_hessian_is_clamped_and_flagged_identically():
     ref = score_candidates_reference(squeezed, cams)
     assert fast.regularised.all() and ref.regularised.all()
     assert np.all(np.isfinite(fast.scores))
+    assert _rel(fast.scores, ref.scores) <= 1e-6
+
+
+def test_a_compressed_bone_loses_its_negative_curvature_first_and_stays_on_the_fast_path():
+    """The squeezed window of the test above: both scorers leave the compressed bones' curvature out (the Hessian is
+    then positive definite, no eigenvalue clamp), and their scores are those of that Hessian, computed here apart."""
+    from service.fusion.energy import term_scales
+    from service.planning import hessian as hz
+    from service.planning.uncertainty import PlanningWindow, _block_slice, _scalar
+
+    window, cams = random_state(6, k=2, m=1, num_candidates=3)
+    squeezed = PlanningWindow.from_data(window.data.replace(bone_lengths_m=window.data.bone_lengths_m * 30.0), window.poses_m, 1)
+    settings = UncertaintySettings(block="middle")
+    hessians = reference_hessians(squeezed, cams, settings)
+    scale = term_scales(settings.weights, squeezed.num_frames, frame_interval_s=squeezed.frame_interval_s).bone
+    compression = hz.assemble_dense(hz.bone_compression_blocks(squeezed.poses_m, squeezed.past.bone_lengths_m, scale),
+                                    np.zeros((squeezed.num_frames,) * 2))
+    assert np.linalg.eigvalsh(compression).max() <= 1e-12  # only negative curvature is taken away
+    fixed = hessians - compression + settings.tikhonov_eps * np.eye(compression.shape[0])
+    assert np.all(np.linalg.eigvalsh(hessians)[:, 0] < 0) and np.all(np.linalg.eigvalsh(fixed)[:, 0] > 0)
+    sl = _block_slice(squeezed, "middle")
+    expected = np.array([_scalar(np.linalg.inv(h)[sl, sl], "trace") for h in fixed])
+    fast = score_candidates(squeezed, cams, settings)
+    ref = score_candidates_reference(squeezed, cams, settings)
+    assert fast.regularised.all() and ref.regularised.all()
+    assert _rel(fast.scores, expected) <= 1e-6 and _rel(ref.scores, expected) <= 1e-6
+
+
+def test_the_bone_term_without_its_compression_is_positive_semidefinite():
+    from service.planning import hessian as hz
+
+    rng = np.random.default_rng(3)
+    poses = rng.normal(0.0, 0.5, (4, 15, 3))
+    lengths = rng.uniform(0.1, 1.5, 14)  # some bones compressed, some stretched
+    exact = hz.bone_hessian_blocks(poses, lengths, 0.7)
+    compression = hz.bone_compression_blocks(poses, lengths, 0.7)
+    assert np.linalg.eigvalsh(exact).min() < -1e-3  # the exact term is indefinite here
+    assert np.linalg.eigvalsh(exact - compression).min() >= -1e-10
+    stretched = hz.bone_compression_blocks(poses, np.full(14, 1e-3), 0.7)  # every bone longer than its length
+    assert not stretched.any()
+
+
+def test_what_stays_indefinite_is_clamped_identically(monkeypatch):
+    """With nothing to take away (compression patched to zero) the saddle-free clamp is the remedy of both scorers."""
+    from service.planning import hessian as hz
+    from service.planning.uncertainty import PlanningWindow
+
+    monkeypatch.setattr(hz, "bone_compression_blocks", lambda poses, lengths, scale: np.zeros((len(poses), 45, 45)))
+    window, cams = random_state(6, k=2, m=1, num_candidates=3)
+    squeezed = PlanningWindow.from_data(window.data.replace(bone_lengths_m=window.data.bone_lengths_m * 30.0), window.poses_m, 1)
+    fast = score_candidates(squeezed, cams)
+    ref = score_candidates_reference(squeezed, cams)
+    assert fast.regularised.all() and ref.regularised.all() and np.all(np.isfinite(fast.scores))
     assert _rel(fast.scores, ref.scores) <= 1e-6
 
 

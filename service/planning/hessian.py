@@ -57,6 +57,7 @@ __all__ = [
     "lift_hessian_blocks",
     "bone_hessian_blocks",
     "bone_hessian_blocks_from_vectors",
+    "bone_compression_blocks",
     "frame_hessian_blocks",
     "frame_blocks_from_parts",
     "add_ground_hessian",
@@ -191,6 +192,19 @@ def _bone_parts(v: np.ndarray, d: np.ndarray, bone_lengths_m, scale: float) -> t
     outer = np.swapaxes(w * (2.0 * scale * ratio / (d * d))[..., None], -1, -2) @ w
     scalar = (_INCIDENCE.T * (2.0 * scale * (1.0 - ratio))[:, None, :]) @ _INCIDENCE
     return outer, scalar
+
+
+def bone_compression_blocks(poses_m, bone_lengths_m, scale: float) -> np.ndarray:
+    """(F, 45, 45): the bone term's negative curvature at poses (F, 15, 3), ``2 a_b (1 - L / d) I_3`` across each
+    bone shorter than its calibrated length (d < L), zero for the others. Subtracted from a Hessian it leaves
+    the bone term positive semi-definite (each bone's ``2 a_b L / d^3 v v^T`` part and a stretched bone's
+    ``(1 - L / d) I`` stay): the planner's first remedy for a Hessian that is not positive definite."""
+    poses = np.asarray(poses_m, dtype=float)
+    v = _INCIDENCE @ poses
+    d = np.sqrt(np.einsum("fbi,fbi->fb", v, v) + BONE_EPS_M2)
+    negative = np.minimum(2.0 * scale * (1.0 - np.asarray(bone_lengths_m, dtype=float) / d), 0.0)  # (F, 14)
+    scalar = (_INCIDENCE.T * negative[:, None, :]) @ _INCIDENCE  # (F, 15, 15)
+    return _add_kron_eye3(np.zeros((poses.shape[0], FRAME_VARS, FRAME_VARS)), scalar)
 
 
 def _add_kron_eye3(blocks: np.ndarray, scalar: np.ndarray) -> np.ndarray:

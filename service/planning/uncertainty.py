@@ -18,9 +18,13 @@ Regularisation (never NaN, never a crash): the Hessian used is ``H_c + eps I`` w
 the weakest curvature of a normal window, so it changes scores by ~1e-7 relative). If that
 matrix is still not positive definite (a bone shorter than its calibrated length bends the
 bone term's curvature negative across the bone, -2 a_b (L - d) / d, and a large projection
-residual can do the same) its eigenvalues are replaced by their absolute values, floored at
-eps (the "saddle-free" convention: a negative curvature constrains as much as a positive one
-of the same size) and the candidate is flagged ``regularised``. ``condition_estimate`` is the ratio of the largest to the
+residual can do the same), the candidate is flagged ``regularised`` and, first, that negative
+curvature of the compressed bones is left out (:func:`service.planning.hessian.bone_compression_blocks`:
+what a weakly constrained window, such as the flight-accuracy profile's, needs in about a quarter
+of its decisions, and what keeps them on the fast path). If the Hessian is still not positive
+definite, its eigenvalues are replaced by their absolute values, floored at eps (the
+"saddle-free" convention: a negative curvature constrains as much as a positive one of the same
+size). ``condition_estimate`` is the ratio of the largest to the
 smallest squared pivot of the Cholesky factor (a cheap lower bound on the condition number).
 A (near-)singular Hessian thus gives finite scores of order 1/eps with a huge condition
 estimate; such scores say "unconstrained" and, being dominated by eps, are only reproducible
@@ -302,7 +306,8 @@ class CandidateScores:
     * ``scores`` (C,): the chosen scalar of the chosen covariance block (finite).
     * ``visible`` (C,) bool: every forecast joint of every future frame is in front of the
       candidate camera and inside its image.
-    * ``regularised`` (C,) bool: the eigenvalue clamp was needed (H_c + eps I not positive definite).
+    * ``regularised`` (C,) bool: H_c + eps I was not positive definite (the compressed bones' curvature
+      was left out, or the eigenvalue clamp applied: see the module docstring).
     * ``condition_estimate`` (C,): max/min squared Cholesky pivot of the regularised Hessian.
     """
 
@@ -350,17 +355,25 @@ def _scalar(sigma_block: np.ndarray, score: str) -> np.ndarray:
     return np.linalg.slogdet(sigma_block)[1]
 
 
-def dense_score(hessian: np.ndarray, window: PlanningWindow, settings: UncertaintySettings) -> tuple[float, bool, float]:
-    """Score, regularised flag and condition estimate of one dense Hessian (n, n) (the reference path)."""
+def dense_score(hessian: np.ndarray, window: PlanningWindow, settings: UncertaintySettings,
+                compression: np.ndarray | None = None) -> tuple[float, bool, float]:
+    """Score, regularised flag and condition estimate of one dense Hessian (n, n) (the reference path).
+
+    ``compression`` (n, n): the compressed bones' negative curvature (:func:`compression_dense`), left out
+    when the Hessian is not positive definite before the eigenvalue clamp is tried (None: the clamp at once)."""
     eps = settings.tikhonov_eps
     h = 0.5 * (hessian + hessian.T) + eps * np.eye(hessian.shape[0])
-    try:
-        chol = np.linalg.cholesky(h)
+    attempts = [(h, False)] + ([] if compression is None or not np.any(compression) else [(h - compression, True)])
+    for matrix, regularised in attempts:
+        try:
+            chol = np.linalg.cholesky(matrix)
+        except np.linalg.LinAlgError:
+            continue
         pivots = np.diag(chol) ** 2
-        sigma = np.linalg.inv(h)
+        sigma = np.linalg.inv(matrix)
         logdet_h = float(np.sum(np.log(pivots)))
-        regularised = False
-    except np.linalg.LinAlgError:
+        break
+    else:
         w, v = np.linalg.eigh(h)
         w = np.maximum(np.abs(w), eps)  # saddle-free: negative curvature counts by its magnitude
         pivots = w
@@ -402,9 +415,17 @@ def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: Un
     return out
 
 
+def compression_dense(window: PlanningWindow, settings: UncertaintySettings) -> np.ndarray:
+    """The compressed bones' negative curvature (n, n) over the window's poses (:func:`~service.planning.hessian.bone_compression_blocks`)."""
+    scales = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s)
+    blocks = hz.bone_compression_blocks(window.poses_m, window.past.bone_lengths_m, scales.bone)
+    return hz.assemble_dense(blocks, np.zeros((window.num_frames, window.num_frames)))
+
+
 def scores_from_hessians(hessians: np.ndarray, window: PlanningWindow, visible: np.ndarray, settings: UncertaintySettings) -> CandidateScores:
     """Candidate scores from dense Hessians (C, n, n), one :func:`dense_score` each (the reference path)."""
-    out = np.array([dense_score(h, window, settings) for h in hessians], dtype=float).reshape(-1, 3)
+    compression = compression_dense(window, settings)
+    out = np.array([dense_score(h, window, settings, compression) for h in hessians], dtype=float).reshape(-1, 3)
     return CandidateScores(out[:, 0], np.asarray(visible, dtype=bool), out[:, 1].astype(bool), out[:, 2])
 
 
@@ -618,27 +639,43 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     cameras = _check_cameras(window, cameras)
     u, visible = candidate_projection_blocks(window, cameras, settings)
     blocks, coupling = shared_frame_blocks(window, settings, planned_views)
-    if settings.weights.smoothness_order == 1:  # first differences couple neighbouring frames only: K is tridiagonal
-        scores, regularised, cond = _scores_tridiagonal(window, settings, blocks, coupling, u)
-    else:
-        scores, regularised, cond = _scores_dense(window, settings, _factorise_dense(window, settings, blocks, coupling), u)
+
+    def batched(frame_blocks: np.ndarray, u_some: np.ndarray):
+        if settings.weights.smoothness_order == 1:  # first differences couple neighbouring frames only: K is tridiagonal
+            return _scores_tridiagonal(window, settings, frame_blocks, coupling, u_some)
+        return _scores_dense(window, settings, _factorise_dense(window, settings, frame_blocks, coupling), u_some)
+
+    scores, ok, cond = batched(blocks, u)
+    regularised = ~ok
+    if not ok.all():  # not positive definite (module docstring): without the compressed bones' curvature, batched
+        scales = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s)
+        compression = hz.bone_compression_blocks(window.poses_m, window.past.bone_lengths_m, scales.bone)
+        if np.any(compression):
+            bad = np.flatnonzero(~ok)
+            again, ok_again, cond_again = batched(blocks - compression, u[bad])
+            fixed = bad[ok_again]
+            scores[fixed], cond[fixed], ok[fixed] = again[ok_again], cond_again[ok_again], True
+        dense = _shared_dense(blocks, coupling, settings.tikhonov_eps)
+        for c in np.flatnonzero(~ok):  # still not (rare): the documented eigenvalue clamp, dense
+            scores[c], _, cond[c] = _dense_candidate(window, settings, dense, u[c])
     return CandidateScores(scores, visible.all(axis=(1, 2)), regularised, cond)
 
 
 def _dense_candidate(window: PlanningWindow, settings: UncertaintySettings, shared_dense: np.ndarray, u_c: np.ndarray) -> tuple[float, bool, float]:
-    """One candidate through :func:`dense_score` (its Hessian is not positive definite: the eigenvalue clamp)."""
+    """One candidate through :func:`dense_score`'s eigenvalue clamp (its Hessian is not positive definite, even
+    without the compressed bones' curvature)."""
     h = _with_candidate(shared_dense, window, u_c)
     h[np.diag_indices_from(h)] -= settings.tikhonov_eps  # dense_score adds it back
     return dense_score(h, window, settings)
 
 
 def _scores_dense(window: PlanningWindow, settings: UncertaintySettings, shared: SharedFactorisation, u: np.ndarray):
-    """Scores, regularised flags and condition estimates (C,) through dense Schur complements (any smoothness order)."""
+    """Scores, positive-definite flags and condition estimates (C,) through dense Schur complements (any smoothness
+    order); a candidate flagged False has no score yet (:func:`score_candidates` takes it on)."""
     import torch
 
     n_c = u.shape[0]
     scores = np.zeros(n_c)
-    regularised = np.zeros(n_c, dtype=bool)
     cond = np.zeros(n_c)
     ok = np.zeros(n_c, dtype=bool)
     if shared.a_inv.size:
@@ -654,15 +691,12 @@ def _scores_dense(window: PlanningWindow, settings: UncertaintySettings, shared:
             s_piv = np.diagonal(chol_ok.numpy(), axis1=-2, axis2=-1) ** 2
             cond[ok] = np.maximum(s_piv.max(-1), shared.a_pivots.max()) / np.minimum(s_piv.min(-1), shared.a_pivots.min())
             scores[ok] = _fast_scores(window, settings, shared, chol_ok, s_piv, u[ok])
-    if not ok.all():
-        dense = shared.shared_dense
-        for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
-            scores[c], regularised[c], cond[c] = _dense_candidate(window, settings, dense, u[c])
-    return scores, regularised, cond
+    return scores, ok, cond
 
 
 def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, blocks: np.ndarray, coupling: np.ndarray, u: np.ndarray):
-    """Scores, regularised flags and condition estimates (C,) when K is tridiagonal (first differences), frame by frame.
+    """Scores, positive-definite flags and condition estimates (C,) when K is tridiagonal (first differences), frame
+    by frame; a candidate flagged False has no score yet (:func:`score_candidates` takes it on).
 
     Past block A (frames 0..k-1) is eliminated once. The only coupling to the future is beta I
     between frames k-1 and k (beta = K[k-1, k]), so the candidates' Schur complements are block
@@ -681,7 +715,6 @@ def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, b
     eps = settings.tikhonov_eps
     regularised_blocks = blocks + eps * _EYE_FRAME
     scores = np.zeros(n_c)
-    regularised = np.zeros(n_c, dtype=bool)
     cond = np.zeros(n_c)
     ok = np.zeros(n_c, dtype=bool)
     block, score = settings.block, settings.score
@@ -725,11 +758,7 @@ def _scores_tridiagonal(window: PlanningWindow, settings: UncertaintySettings, b
                     scores = _scalar(a_sigma[frame] + beta**2 * (c_m @ s_sigma[:, 0] @ c_m.T), score)
         ok = future.ok
         cond = np.maximum(future.pivots.max(-1), past.pivots.max()) / np.minimum(future.pivots.min(-1), past.pivots.min())
-    if not ok.all():
-        dense = _shared_dense(blocks, coupling, eps)
-        for c in np.flatnonzero(~ok):  # not positive definite (rare): the documented eigenvalue clamp, dense
-            scores[c], regularised[c], cond[c] = _dense_candidate(window, settings, dense, u[c])
-    return scores, regularised, cond
+    return scores, ok, cond
 
 
 def _shared_dense(blocks: np.ndarray, coupling: np.ndarray, eps: float) -> np.ndarray:
