@@ -415,11 +415,16 @@ def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: Un
     return out
 
 
-def compression_dense(window: PlanningWindow, settings: UncertaintySettings) -> np.ndarray:
-    """The compressed bones' negative curvature (n, n) over the window's poses (:func:`~service.planning.hessian.bone_compression_blocks`)."""
+def compression_blocks(window: PlanningWindow, settings: UncertaintySettings) -> np.ndarray:
+    """The compressed bones' negative curvature (F, 45, 45) over the window's poses, at the decision weights'
+    bone scale (:func:`~service.planning.hessian.bone_compression_blocks`)."""
     scales = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s)
-    blocks = hz.bone_compression_blocks(window.poses_m, window.past.bone_lengths_m, scales.bone)
-    return hz.assemble_dense(blocks, np.zeros((window.num_frames, window.num_frames)))
+    return hz.bone_compression_blocks(window.poses_m, window.past.bone_lengths_m, scales.bone)
+
+
+def compression_dense(window: PlanningWindow, settings: UncertaintySettings) -> np.ndarray:
+    """:func:`compression_blocks` as one dense (n, n) matrix (the reference path)."""
+    return hz.assemble_dense(compression_blocks(window, settings), np.zeros((window.num_frames, window.num_frames)))
 
 
 def scores_from_hessians(hessians: np.ndarray, window: PlanningWindow, visible: np.ndarray, settings: UncertaintySettings) -> CandidateScores:
@@ -648,8 +653,7 @@ def score_candidates(window: PlanningWindow, cameras: CameraPose, settings: Unce
     scores, ok, cond = batched(blocks, u)
     regularised = ~ok
     if not ok.all():  # not positive definite (module docstring): without the compressed bones' curvature, batched
-        scales = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s)
-        compression = hz.bone_compression_blocks(window.poses_m, window.past.bone_lengths_m, scales.bone)
+        compression = compression_blocks(window, settings)
         if np.any(compression):
             bad = np.flatnonzero(~ok)
             again, ok_again, cond_again = batched(blocks - compression, u[bad])
