@@ -256,6 +256,27 @@ def load_episode_clip(motion: str, *, num_frames: int, rate_hz: float, subject_p
         raise FlightExperimentError(f"--motion {motion}: {exc}") from None
 
 
+def episode_clip_and_config(motion: str, user_cfg, exp: FlightExperimentSettings, policy_name: str, seed: int, tmp: str):
+    """(the episode's placed clip, its daemon's config): :func:`episode_config` for ``policy_name``; with the
+    true calibration, the clip's bones written into ``tmp`` for the daemon to load and its ankle height set."""
+    subject_ne = tuple(float(x) for x in user_cfg.get_key("mission.subject_position_m"))
+    # The motion must cover the capture plus the window's lag; a margin costs nothing.
+    clip = load_episode_clip(motion, num_frames=int(exp.frames) + 2 * (exp.past_frames + exp.future_frames) + 10,
+                             rate_hz=exp.rate_hz, subject_position_m=subject_ne,
+                             heading_rad=float(user_cfg.get_key("sim.subject_heading_rad")))
+    calibration_file = ""
+    if exp.calibration == "true":
+        from service.fusion.calibration import Calibration, save_calibration
+
+        calibration_file = str(Path(tmp) / "true_calibration.json")
+        save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
+                                                       cost=0.0, num_frames=0, converged=True, iterations=0))
+    cfg = episode_config(user_cfg, exp, policy_name, seed, tmp, calibration_file)
+    if exp.calibration == "true":  # the subject's true ankle height goes with its true bones
+        cfg = cfg.with_overrides({"fusion.ground.ankle_height_m": min(clip.ankle_contact_height_m, 0.5)}, source="flight experiment")
+    return clip, cfg
+
+
 def planning_steps(exp: FlightExperimentSettings) -> int:
     """The candidates' predicted control steps covering the window's future (M frames at the camera rate)."""
     from flightmodel.params import FlightModelParams
@@ -322,21 +343,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
     if policy_name not in POLICIES:
         raise FlightExperimentError(f"--policies: unknown policy {policy_name!r}; choose from {', '.join(POLICIES)}")
     with tempfile.TemporaryDirectory(prefix="activemocap-flight-") as tmp:
-        subject_ne = tuple(float(x) for x in user_cfg.get_key("mission.subject_position_m"))
-        # The motion must cover the capture plus the window's lag; a margin costs nothing.
-        clip = load_episode_clip(motion, num_frames=int(exp.frames) + 2 * (exp.past_frames + exp.future_frames) + 10,
-                                 rate_hz=exp.rate_hz, subject_position_m=subject_ne,
-                                 heading_rad=float(user_cfg.get_key("sim.subject_heading_rad")))
-        calibration_file = ""
-        if exp.calibration == "true":
-            from service.fusion.calibration import Calibration, save_calibration
-
-            calibration_file = str(Path(tmp) / "true_calibration.json")
-            save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
-                                                           cost=0.0, num_frames=0, converged=True, iterations=0))
-        cfg = episode_config(user_cfg, exp, policy_name, seed, tmp, calibration_file)
-        if exp.calibration == "true":  # the subject's true ankle height goes with its true bones
-            cfg = cfg.with_overrides({"fusion.ground.ankle_height_m": min(clip.ankle_contact_height_m, 0.5)}, source="flight experiment")
+        clip, cfg = episode_clip_and_config(motion, user_cfg, exp, policy_name, seed, tmp)
         flight_log_path = Path(tmp) / "flight.csv"
         if record_dir is not None:
             cfg = cfg.with_overrides({"daemon.record_mcap": True}, source="flight experiment --record")

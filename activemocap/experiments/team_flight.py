@@ -31,7 +31,6 @@ import asyncio
 import math
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -92,7 +91,7 @@ def run_team_episode(motion: str, policy_name: str, seed: int, drones: int, exp,
 
 async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: int, exp, user_cfg):
     from activemocap.experiments.flight import (
-        EpisodeResult, FlightExperimentError, _DeferredClip, episode_config, load_episode_clip, middle_frame_errors,
+        EpisodeResult, FlightExperimentError, _DeferredClip, episode_clip_and_config, middle_frame_errors,
         motion_label)
     from activemocap.lockstep import make_team_episode, run_team_episode as drive, team_member_config
     from core.camera import Intrinsics
@@ -109,19 +108,7 @@ async def _run_team_episode(motion: str, policy_name: str, seed: int, drones: in
     ids = member_ids(drones)
     with tempfile.TemporaryDirectory(prefix="activemocap-team-flight-") as tmp:
         subject_ne = np.array(user_cfg.get_key("mission.subject_position_m"), dtype=float)
-        clip = load_episode_clip(motion, num_frames=int(exp.frames) + 2 * (exp.past_frames + exp.future_frames) + 10,
-                                 rate_hz=exp.rate_hz, subject_position_m=tuple(subject_ne),
-                                 heading_rad=float(user_cfg.get_key("sim.subject_heading_rad")))
-        calibration_file = ""
-        if exp.calibration == "true":
-            from service.fusion.calibration import Calibration, save_calibration
-
-            calibration_file = str(Path(tmp) / "true_calibration.json")
-            save_calibration(calibration_file, Calibration(pose_m=np.asarray(clip.joints_m[0]), bone_lengths_m=clip.bone_lengths_m,
-                                                           cost=0.0, num_frames=0, converged=True, iterations=0))
-        base = episode_config(user_cfg, exp, member_policy, seed, tmp, calibration_file)
-        if exp.calibration == "true":
-            base = base.with_overrides({"fusion.ground.ankle_height_m": min(clip.ankle_contact_height_m, 0.5)}, source="flight experiment")
+        clip, base = episode_clip_and_config(motion, user_cfg, exp, member_policy, seed, tmp)
         first_settings = DaemonSettings.from_config(base)
         bearings = start_bearings_rad(policy_name, drones, first_settings.mission.start_bearing_rad)
         radius = first_settings.mission.start_radius_m
