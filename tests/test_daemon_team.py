@@ -106,15 +106,16 @@ def test_a_member_heard_only_on_its_mission_key_has_no_track():
     assert view.finished(10.0) == ("drone2",) and len(view.tracks(10.0)) == 0
 
 
-def test_the_team_step_keeps_clear_of_parked_members_but_does_not_plan_with_them():
-    from service.daemon.capture import TeamStep
+def test_member_tracks_without_the_parked_ones():
+    """What the capture step plans with (tests/test_daemon_teamwire.py checks the step itself)."""
     from service.planning.separation import MemberTracks
 
     tracks = MemberTracks.from_paths({"drone2": (np.array([1.0]), np.zeros((1, 3))),
                                       "drone3": (np.array([1.0]), np.ones((1, 3)))})
-    assert tracks.without(("drone2",)).member_ids == ("drone3",)
+    rest = tracks.without(("drone2",))
+    assert rest.member_ids == ("drone3",)
+    np.testing.assert_array_equal(rest.at([1.0]), np.ones((1, 1, 3)))
     assert tracks.without(("drone9",)) is tracks and len(tracks.without(("drone2", "drone3"))) == 0
-    assert TeamStep(tracks=tracks, parked=("drone2",)).parked == ("drone2",)
 
 
 @pytest.mark.parametrize("key, payload, counter", [
