@@ -65,7 +65,10 @@ def test_capture_completes_inside_the_envelope_and_logs_the_flight(tmp_path):
     assert len(steps) >= 10
     fused = [FusedPoseMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["fused_pose"]]
     plans = [PlanMsg.decode(m.encode()) for m in ep.daemon.outputs.messages["plan"]]
-    assert len(fused) == len(plans) == 12 and all(p.uncertainty.shape == (9,) for p in plans)
+    from flightmodel.candidates import CANDIDATE_NAMES, RADIAL_NAMES
+
+    count = len(CANDIDATE_NAMES) + len(RADIAL_NAMES)  # the defaults offer the two distance candidates
+    assert len(fused) == len(plans) == 12 and all(p.uncertainty.shape == (count,) for p in plans)
 
 
 def test_observation_stream_stops_hover_then_failsafe(tmp_path):
@@ -217,8 +220,8 @@ def test_stop_request_mid_capture_lands_and_finishes(tmp_path):
 
 @pytest.mark.parametrize("reacquire", [False, True])
 def test_a_subject_lost_under_the_fixed_camera_after_a_hold_is_found_again(tmp_path, reacquire):
-    # The case behind docs/planning.md "Framing that survives a stop": with the flight-accuracy
-    # profile the active drone climbs; a 3 s link loss leaves it in PX4's Hold while the subject
+    # The case behind docs/planning.md "Framing that survives a stop": with the default decision
+    # energy the active drone climbs; a 3 s link loss leaves it in PX4's Hold while the subject
     # walks on, and after the link comes back the subject is under the fixed camera's image. Hovering
     # (turning to face it) never sees it again and T2 lands; the re-acquisition flies back to a
     # viewpoint that frames it and the capture completes.
@@ -226,7 +229,7 @@ def test_a_subject_lost_under_the_fixed_camera_after_a_hold_is_found_again(tmp_p
 
     overrides = {"mission.capture_frames": 30, "mission.calibration": "skip", "daemon.online_refit": False,
                  "daemon.flight_log_dir": str(tmp_path), "failsafe.link_timeout_s": 1.0, "failsafe.reacquire": reacquire}
-    cfg = config.load(config.DEFAULT_PATH.with_name("flight_accuracy.toml"), overrides=overrides)
+    cfg = config.load(overrides=overrides)
     settings = DaemonSettings.from_config(cfg)
     ep = make_episode(cfg, settings, still_s=8.0, seed=1, flight_log_path=tmp_path / "f.csv",
                       vehicle_config=VehicleConfig(rc_link=True))

@@ -282,7 +282,8 @@ def test_a_member_that_drops_out_mid_capture_leaves_the_other_to_complete(tmp_pa
 
 @pytest.mark.slow
 def test_without_a_team_the_daemon_decides_as_before(tmp_path):
-    """A single-drone lockstep flight: the decisions of main without the team wiring (e57902f: chosen candidates, sums)."""
+    """A single-drone lockstep flight: the decisions of main before the team wiring, under today's defaults
+    (recorded at 23585ab with the flight-accuracy settings as defaults: chosen candidates, sums)."""
     from activemocap.lockstep import make_episode, run_episode
 
     cfg = config.load(overrides={"mission.capture_frames": 15, "mission.calibration": "skip", "daemon.online_refit": False,
@@ -291,11 +292,11 @@ def test_without_a_team_the_daemon_decides_as_before(tmp_path):
     ep = make_episode(cfg, settings, still_s=20.0)
     result = asyncio.run(run_episode(ep, max_time_s=200.0))
     assert ep.daemon.team is None and ep.daemon.streamer._others is None
-    assert [d.chosen_index for d in result.decisions] == [5, 5, 5, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    assert [d.chosen_index for d in result.decisions] == [3, 10, 1, 3, 3, 9, 0, 0, 0, 9, 0, 2, 6, 6, 10]
     v = np.array([d.velocity_m_s for d in result.decisions])
     p = np.array([d.pose_m for d in result.decisions])
-    assert float(v.sum()) == pytest.approx(-20.450192241429455, rel=1e-7)
-    assert float(np.abs(p).sum()) == pytest.approx(1811.175873041386, rel=1e-7)
+    assert float(v.sum()) == pytest.approx(4.697667830950039, rel=1e-7)
+    assert float(np.abs(p).sum()) == pytest.approx(1794.3031849946242, rel=1e-7)
     assert not any(k.startswith("team.") for k in result.counters)
     assert "team_plan" not in ep.daemon.outputs.messages and "team_observation" not in ep.daemon.outputs.messages
 

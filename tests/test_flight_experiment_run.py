@@ -22,7 +22,10 @@ def _result(motion, policy, seed, error):
 
 def test_tiny_experiment_through_the_daemon_writes_results_tables_and_plots(tmp_path, capsys):
     out = tmp_path / "flight"
+    # The paper's settings: their fixed sphere keeps the rotation's sideways steps valid (the defaults' framing
+    # rule may take them away, and the rotation then steps down).
     rc = main(["eval", "flight", "--motion", "walk", "--policies", "active,rotation-cw", "--seeds", "1",
+               "--config", str(config.DEFAULT_PATH.with_name("paper.toml")),
                "--frames", "20", "--out", str(out), "--no-progress", "--record", str(tmp_path / "rec")])
     assert rc == 0
     printed = capsys.readouterr().out
