@@ -24,6 +24,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "fusion.smoothness_order": (1, 2),
     "fusion.lift_noise_std_m": (0.0, 2.0),
     "fusion.anchor_frames": (0, 100),
+    "fusion.restart_gap_s": (0.0, 3600.0),
     "fusion.max_iterations": (1, 10000),
     "fusion.rel_tolerance": (1e-15, 1.0),
     "fusion.step_tolerance_m": (1e-12, 1.0),

@@ -206,3 +206,61 @@ def test_stretched_bone_curvature_completes_the_bone_hessian(scene):
     compressed = data.replace(bone_lengths_m=10.0 * data.bone_lengths_m)  # no bone stretched: plain Gauss-Newton
     np.testing.assert_allclose(normal_equations(poses, compressed, w, bone_curvature=True).jtj_diag,
                                normal_equations(poses, compressed, w).jtj_diag)
+
+
+# --- uneven frame steps: divided differences -------------------------------------------------------
+UNEVEN_TIMES_S = np.array([0.0, 0.2, 0.6, 0.8, 1.2, 1.4])  # two dropped frames in a 5 Hz window
+
+
+def test_divided_differences_are_exact_on_polynomials_and_plain_for_even_steps():
+    from service.fusion.energy import difference_matrix
+
+    t = UNEVEN_TIMES_S
+    h, dt = np.diff(t), 0.2
+    # Order 1 on x = 3 t: each row is the velocity 3 times sqrt(dt h_f) (sqrt of the time it stands for, scaled).
+    np.testing.assert_allclose(difference_matrix(6, 1, t) @ (3.0 * t), 3.0 * np.sqrt(dt * h), rtol=1e-12)
+    # Order 2 on x = t^2 (acceleration 2) and on x = 5 t (none): the divided differences see through the gaps.
+    a, b = h[:-1], h[1:]
+    np.testing.assert_allclose(difference_matrix(6, 2, t) @ t ** 2, 2.0 * np.sqrt((a + b) / 2.0) * dt ** 1.5, rtol=1e-12)
+    np.testing.assert_allclose(difference_matrix(6, 2, t) @ (5.0 * t), 0.0, atol=1e-12)
+    plain = difference_matrix(6, 2)
+    assert np.abs(plain @ (5.0 * t)).max() > 0.5, "plain differences read a dropped frame as an acceleration"
+    even = 0.2 * np.arange(6) + 1e-9 * np.array([0, 1, -1, 0, 1, 0])  # float noise in the stamps: still even
+    for order in (1, 2):
+        assert np.array_equal(difference_matrix(6, order, even), difference_matrix(6, order))
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_uneven_steps_keep_numpy_torch_and_the_hessian_consistent(scene, order):
+    from service.planning.hessian import energy_hessian
+    from service.fusion.energy import smoothness_operator
+
+    joints, cams, obs = scene
+    data, poses = _window(scene, anchors=True, rng=np.random.default_rng(4))
+    data = data.replace(times_s=UNEVEN_TIMES_S + 3.0)
+    weights = EnergyWeights(smoothness_order=order)
+    d_x, _ = smoothness_operator(data, order)
+    assert not np.allclose(d_x, smoothness_operator(data.replace(times_s=3.0 + 0.2 * np.arange(6)), order)[0])
+    r, jac = residuals_and_jacobian(poses, data, weights)
+    assert r @ r == pytest.approx(energy(poses, data, weights), rel=1e-12)
+    np.testing.assert_allclose(jac, fd_jacobian(lambda x: residuals_and_jacobian(x, data, weights)[0], poses), atol=1e-5)
+    x = torch.tensor(poses, dtype=torch.float64, requires_grad=True)
+    e = energy_torch(x, data, weights)
+    e.backward()
+    assert float(e.detach()) == pytest.approx(energy(poses, data, weights), rel=1e-10)
+    np.testing.assert_allclose(x.grad.numpy(), gradient(poses, data, weights), rtol=1e-8, atol=1e-10)
+    h_torch = torch.autograd.functional.hessian(lambda p: energy_torch(p, data, weights), torch.tensor(poses, dtype=torch.float64))
+    n = poses.size
+    np.testing.assert_allclose(energy_hessian(poses, data, weights), h_torch.reshape(n, n).numpy(), rtol=1e-6, atol=1e-8)
+
+
+def test_a_constant_velocity_walk_costs_no_smoothness_across_dropped_frames(scene):
+    from service.fusion.energy import energy_terms
+
+    joints, cams, obs = scene
+    data, _ = _window(scene, anchors=False, rng=np.random.default_rng(5))
+    t = data.replace(times_s=UNEVEN_TIMES_S)
+    walk = joints[2][None] + np.array([1.3, 0.0, 0.0]) * UNEVEN_TIMES_S[:, None, None]  # (6, 15, 3) at 1.3 m/s
+    assert energy_terms(walk, t, EnergyWeights()).smoothness == pytest.approx(0.0, abs=1e-20)
+    # The same poses stamped as if no frame had been dropped: the gaps read as accelerations.
+    assert energy_terms(walk, data.replace(times_s=0.2 * np.arange(6)), EnergyWeights()).smoothness > 1e-3

@@ -133,3 +133,31 @@ def test_bad_inputs_raise_input_error_naming_the_field():
     with pytest.raises(InputError, match="timestamp_s"):
         fuser.update(obs[0])
     assert fuser.last_result is not None and fuser.last_result.poses_m.shape[0] == 4  # the bad input changed nothing
+
+
+@pytest.mark.parametrize("dropped, restarts", [(range(10, 25), 1), (range(10, 12), 0)])
+def test_a_long_gap_starts_the_window_anew_and_a_short_one_keeps_it(dropped, restarts):
+    # 3 s without frames (a link loss) is longer than fusion.restart_gap_s = 1 s: the smoothness prior and
+    # the warm start would tie the frames after it to the walk before it. Two dropped frames (0.6 s step)
+    # stay in the window, bridged by the divided differences over the uneven steps.
+    joints, _, obs = orbit_scene("walk", num_frames=30, seed=0)
+    settings = FuserSettings.from_config(config.load())
+    assert settings.restart_gap_s == 1.0
+    fuser = PoseFuser(bone_lengths(joints[0]), settings)
+    first_after = dropped[-1] + 1
+    for i, o in enumerate(obs):
+        if i in dropped:
+            continue
+        r = fuser.update(o)
+        if i == first_after:
+            assert r.current_index == (0 if restarts else settings.past_frames - 1)
+        if i >= first_after:
+            assert np.linalg.norm(r.current_pose_m - joints[i], axis=-1).mean() < 0.3
+    assert fuser.restarts == restarts
+    never = PoseFuser(bone_lengths(joints[0]), dataclasses.replace(settings, restart_gap_s=0.0))
+    for i, o in enumerate(obs):
+        if i not in dropped:
+            never.update(o)
+    assert never.restarts == 0
+    with pytest.raises(ValueError, match="restart_gap_s"):
+        FuserSettings(restart_gap_s=-1.0)

@@ -242,3 +242,22 @@ def test_the_whole_window_is_built_on_demand_and_round_trips():
         PlanningWindow.from_data(data, window.poses_m, 4)
     with pytest.raises(InputError, match="poses_m"):
         PlanningWindow(window.past, window.poses_m[:3], window.future_times_s)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_fast_equals_reference_over_uneven_frame_steps(order):
+    """A dropped past frame: both paths take the divided differences, and the scores agree."""
+    from dataclasses import replace
+
+    window, cams = random_state(21 + order, k=3, m=2, num_candidates=3)
+    t0 = float(window.past.times_s[0])
+    uneven = replace(window, past=window.past.replace(times_s=t0 + np.array([0.0, 0.4, 0.6])),
+                     future_times_s=t0 + np.array([0.8, 1.0]))
+    weights = EnergyWeights(1e-3, 0.1, 1.0, 1.0, smoothness_order=order)
+    for block in BLOCKS:
+        settings = UncertaintySettings(weights=weights, block=block)
+        ref = score_candidates_reference(uneven, cams, settings)
+        fast = score_candidates(uneven, cams, settings)
+        assert _rel(fast.scores, ref.scores) <= 1e-6, block
+    even = score_candidates(window, cams, UncertaintySettings(weights=weights))
+    assert not np.allclose(even.scores, score_candidates(uneven, cams, UncertaintySettings(weights=weights)).scores)

@@ -43,6 +43,13 @@ effective weights ``a_t = w_t / n_t`` of :func:`term_scales` (``n_t`` = the norm
   squared term is then the discretised integral of the squared velocity (order 1) or acceleration
   (order 2) over the window, the same prior on the same motion at any frame rate, equal to the
   plain finite differences at 5 Hz (:func:`term_scales`).
+* Uneven steps (a dropped frame, a link loss inside the window): ``D`` becomes the divided
+  differences over the frames' times (:func:`difference_matrix` with ``times_s``), each row
+  weighted by the time it stands for, relative to the smallest step ``dt`` that the rate scaling
+  uses: a constant velocity (order 2) or a standing subject (order 1) costs nothing across a gap,
+  and the term stays the integral of the squared derivative. Anchors are taken ``dt`` apart
+  before the first frame. With steps equal to within :data:`UNIFORM_STEP_TOLERANCE_S` ``D`` is
+  the plain differences above, bit for bit.
 * ``|d|_eps = sqrt(d.d + BONE_EPS_M2)`` keeps the bone term differentiable at zero length.
 * Normalisation (``EnergyWeights.normalisation``, config ``fusion.normalisation``):
   ``"mean"`` divides each term by a count that depends only on the window size, never on the
@@ -221,22 +228,73 @@ class EnergyTerms:
         return self.projection + self.lift + self.smoothness + self.bone + self.ground
 
 
-def difference_matrix(num_frames: int, order: int) -> np.ndarray:
-    """Finite-difference operator D (max(F - order, 0), F) over frames: first or second differences."""
-    d = np.eye(num_frames)
-    for _ in range(order):
-        d = d[1:] - d[:-1]
+UNIFORM_STEP_TOLERANCE_S = 1e-6
+"""Frame steps that differ by less than this are one step (float noise in the time stamps), seconds."""
+
+
+def uneven_times(times_s) -> np.ndarray | None:
+    """``times_s`` (n,) as floats when its steps are uneven and all positive, else None (plain differences)."""
+    t = np.asarray(times_s, dtype=float)
+    steps = np.diff(t)
+    if steps.size == 0 or np.ptp(steps) <= UNIFORM_STEP_TOLERANCE_S or np.any(steps <= UNIFORM_STEP_TOLERANCE_S):
+        return None
+    return t
+
+
+def difference_matrix(num_frames: int, order: int, times_s=None) -> np.ndarray:
+    """Finite-difference operator D (max(F - order, 0), F) over frames: first or second differences.
+
+    With ``times_s`` (F,) whose steps are uneven (:func:`uneven_times`), the divided differences, row
+    by row scaled so that ``sum(rows^2) * (dt_ref / dt)^(2 order - 1)`` (the rate scaling of
+    :func:`term_scales`, ``dt`` the smallest step) is the integral of the squared velocity (order 1)
+    or acceleration (order 2) times ``dt_ref^(2 order - 1)``, exactly as the plain differences are for
+    even steps: row f of order 1 is ``(X_f - X_{f-1}) sqrt(dt / h_f)``; of order 2,
+    ``2 / (h_f + h_{f+1}) ((X_{f+1} - X_f) / h_{f+1} - (X_f - X_{f-1}) / h_f) sqrt((h_f + h_{f+1}) / 2) dt^(3/2)``.
+    """
+    t = None if times_s is None else uneven_times(times_s)
+    if t is None:
+        d = np.eye(num_frames)
+        for _ in range(order):
+            d = d[1:] - d[:-1]
+        return d
+    if t.shape != (num_frames,):
+        raise InputError(f"times_s: expected shape ({num_frames},), got {t.shape}")
+    h = np.diff(t)
+    dt = float(h.min())
+    rows = np.arange(num_frames - order)
+    d = np.zeros((max(num_frames - order, 0), num_frames))
+    if order == 1:
+        scale = np.sqrt(dt / h)
+        d[rows, rows], d[rows, rows + 1] = -scale, scale
+        return d
+    a, b = h[:-1], h[1:]
+    scale = 2.0 / (a + b) * np.sqrt((a + b) / 2.0) * dt ** 1.5
+    d[rows, rows] = scale / a
+    d[rows, rows + 1] = -scale * (1.0 / a + 1.0 / b)
+    d[rows, rows + 2] = scale / b
     return d
+
+
+def operator_times(data: WindowData) -> np.ndarray | None:
+    """The times (A + F,) of the anchor and window frames when the window's steps are uneven, else None.
+
+    The anchors (no times of their own) are taken the window's frame interval apart before its first frame."""
+    t = uneven_times(data.times_s)
+    if t is None:
+        return None
+    a = data.num_anchor_frames
+    return np.concatenate([t[0] - data.frame_interval_s * np.arange(a, 0, -1), t])
 
 
 def smoothness_operator(data: WindowData, order: int) -> tuple[np.ndarray, np.ndarray]:
     """``(D_x (R, F), c (R, 45))`` with the smoothness residuals ``D_x @ X.reshape(F, 45) + c`` (R = max(A + F - order, 0)).
 
-    D is :func:`difference_matrix` over the A anchor frames followed by the F window frames;
-    ``c = D_a @ anchors`` is the anchors' constant part (zero rows without anchors).
+    D is :func:`difference_matrix` over the A anchor frames followed by the F window frames (divided
+    differences over :func:`operator_times` when the steps are uneven); ``c = D_a @ anchors`` is the
+    anchors' constant part (zero rows without anchors).
     """
     a = data.num_anchor_frames
-    d = difference_matrix(a + data.num_frames, order)
+    d = difference_matrix(a + data.num_frames, order, operator_times(data))
     const = d[:, :a] @ data.anchor_poses_m.reshape(a, FRAME_VARS)
     return d[:, a:], const
 

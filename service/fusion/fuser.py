@@ -91,6 +91,10 @@ class FuserSettings:
     (config ``team.max_slot_offset_s``); None = half the window's frame interval."""
     max_pending_views: int = 256
     """How many other members' observations the fuser holds at most (the oldest go first)."""
+    restart_gap_s: float = 1.0
+    """A frame that comes more than this after the previous one starts the window anew, seconds (0 = never).
+    Across a long gap (a link loss, the subject out of view) a smoothness prior ties the frames after it to
+    a motion that no longer holds, and the warm start extrapolates the old velocity over the whole gap."""
 
     def __post_init__(self) -> None:
         if self.past_frames < 1:
@@ -105,6 +109,8 @@ class FuserSettings:
             raise ValueError(f"fuser settings: max_slot_offset_s must be >= 0 or None, got {self.max_slot_offset_s}")
         if self.max_pending_views < 0:
             raise ValueError(f"fuser settings: max_pending_views must be >= 0, got {self.max_pending_views}")
+        if not np.isfinite(self.restart_gap_s) or self.restart_gap_s < 0:
+            raise ValueError(f"fuser settings: restart_gap_s must be >= 0, got {self.restart_gap_s}")
 
     @classmethod
     def from_config(cls, cfg, rate_hz: float | None = None) -> "FuserSettings":
@@ -120,6 +126,7 @@ class FuserSettings:
             lift_noise_std_m=float(fusion["lift_noise_std_m"]),
             anchor_frames=int(fusion["anchor_frames"]),
             ground=GroundSettings.from_config(fusion["ground"]),
+            restart_gap_s=float(fusion["restart_gap_s"]),
         )
 
 
@@ -141,6 +148,8 @@ class PoseFuser:
         self._views: list[_PendingView] = []  # other members' observations, prepared once, oldest arrival first
         self._views_used = 0
         self._views_rejected = 0
+        self.restarts = 0
+        """How many times a long gap started the window anew (:attr:`FuserSettings.restart_gap_s`)."""
 
     def reset(self) -> None:
         """Forget the window and the other members' observations (the next observation is a first frame again)."""
@@ -199,6 +208,12 @@ class PoseFuser:
                 )
             if observation.intrinsics != last.intrinsics:
                 raise InputError("intrinsics: differ from the previous frame's (reset the fuser first)")
+            gap = self.settings.restart_gap_s
+            if gap > 0 and observation.timestamp_s - last.timestamp_s > gap:
+                self._frames.clear()
+                self._anchors.clear()
+                self._previous = None
+                self.restarts += 1
         full = len(self._frames) == self._frames.maxlen
         if full and self._previous is not None and self._anchors.maxlen:
             self._anchors.append(self._previous.poses_m[0])

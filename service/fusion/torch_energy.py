@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from core.camera import MIN_DEPTH_M
-from service.fusion.energy import ANKLES, BONE_EPS_M2, EnergyWeights, term_scales
+from service.fusion.energy import ANKLES, BONE_EPS_M2, EnergyWeights, difference_matrix, operator_times, term_scales
 from service.fusion.window import WindowData
 from core.skeleton import BONES, PELVIS
 
@@ -93,8 +93,13 @@ def energy_terms_torch(poses: torch.Tensor, data: WindowData, weights: EnergyWei
         e_l = e_l + s.lift * (d["view_lift_confidence"] * _joint_loss(rl_o, weights.lift_huber_m)).sum((-1, -2))
     anchors = d["anchor_poses_m"].expand(poses.shape[:-3] + d["anchor_poses_m"].shape)
     diff = torch.cat([anchors, poses], dim=-3)
-    for _ in range(weights.smoothness_order):
-        diff = diff[..., 1:, :, :] - diff[..., :-1, :, :]
+    times = operator_times(data)
+    if times is None:
+        for _ in range(weights.smoothness_order):
+            diff = diff[..., 1:, :, :] - diff[..., :-1, :, :]
+    else:  # uneven steps: the divided differences
+        op = torch.as_tensor(difference_matrix(len(times), weights.smoothness_order, times), dtype=poses.dtype)
+        diff = torch.einsum("rf,...fjc->...rjc", op, diff)
     e_s = s.smoothness * (diff * diff).sum((-1, -2, -3))
     bone = poses[..., _B1, :] - poses[..., _B2, :]
     length = torch.sqrt((bone * bone).sum(-1) + BONE_EPS_M2)

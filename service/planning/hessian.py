@@ -42,6 +42,7 @@ from service.fusion.energy import (
     TermScales,
     ANKLES,
     difference_matrix,
+    operator_times,
     projection_jacobian,
     term_scales,
 )
@@ -232,7 +233,7 @@ def frame_hessian_blocks(poses_m, data: WindowData, weights: EnergyWeights, proj
     proj = projection_hessian_blocks(
         poses[frames], data.camera[frames], data.intrinsics, data.keypoints_px[frames], data.confidence[frames], s.projection
     )
-    coupling = smoothness_coupling(weights, n, data.num_anchor_frames, dt)
+    coupling = smoothness_coupling(weights, n, data.num_anchor_frames, dt, _times_key(data))
     views = data.extra_views
     lift_confidence = data.lift_confidence if views is None else data.lift_confidence + view_lift_confidence(views, n)
     h = frame_blocks_from_parts(poses, data.bone_lengths_m, lift_confidence, np.diag(coupling), s, proj, frames)
@@ -281,17 +282,25 @@ def frame_blocks_from_parts(
     return h
 
 
+def _times_key(data: WindowData) -> tuple[float, ...] | None:
+    """The anchor and window times as a cache key when the steps are uneven (:func:`~service.fusion.energy.operator_times`)."""
+    times = operator_times(data)
+    return None if times is None else tuple(times.tolist())
+
+
 @functools.lru_cache(maxsize=32)
 def smoothness_coupling(
-    weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0, frame_interval_s: float = REFERENCE_FRAME_INTERVAL_S
+    weights: EnergyWeights, num_frames: int, num_anchor_frames: int = 0, frame_interval_s: float = REFERENCE_FRAME_INTERVAL_S,
+    times_s: tuple[float, ...] | None = None,
 ) -> np.ndarray:
     """The frame coupling K = 2 a_s D_x^T D_x (F, F): the smoothness Hessian is ``K kron I_45``.
 
     D runs over the A fixed anchor frames followed by the F window frames; D_x is its window part;
-    a_s carries the rate scaling of :func:`service.fusion.energy.term_scales`. Read-only and
-    cached (it depends on the sizes, the frame interval and the weights alone).
+    a_s carries the rate scaling of :func:`service.fusion.energy.term_scales`; ``times_s`` (A + F,):
+    the frames' times when their steps are uneven (divided differences), None for even steps.
+    Read-only and cached (it depends on the sizes, the frame interval, the times and the weights alone).
     """
-    d = difference_matrix(num_anchor_frames + num_frames, weights.smoothness_order)[:, num_anchor_frames:]
+    d = difference_matrix(num_anchor_frames + num_frames, weights.smoothness_order, times_s)[:, num_anchor_frames:]
     coupling = 2.0 * term_scales(weights, num_frames, num_anchor_frames, frame_interval_s).smoothness * (d.T @ d)
     coupling.setflags(write=False)
     return coupling
@@ -312,5 +321,5 @@ def assemble_dense(blocks: np.ndarray, coupling: np.ndarray) -> np.ndarray:
 
 def energy_hessian(poses_m, data: WindowData, weights: EnergyWeights) -> np.ndarray:
     """The exact Hessian d2E/dX2 (F*45, F*45) of :func:`service.fusion.energy.energy` at poses (F, 15, 3)."""
-    coupling = smoothness_coupling(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s)
+    coupling = smoothness_coupling(weights, data.num_frames, data.num_anchor_frames, data.frame_interval_s, _times_key(data))
     return assemble_dense(frame_hessian_blocks(poses_m, data, weights), coupling)

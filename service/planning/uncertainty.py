@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.camera import MIN_DEPTH_M, CameraPose, Intrinsics, in_front, in_image, project
-from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales
+from service.fusion.energy import FRAME_VARS, EnergyWeights, term_scales, uneven_times
 from service.fusion.window import (
     WindowData,
     continued_times,
@@ -279,7 +279,12 @@ class PlanningWindow:
     @property
     def frame_interval_s(self) -> float:
         """The frame interval of the whole window (past and future times), seconds (:func:`frame_interval`)."""
-        return frame_interval(np.concatenate([self.past.times_s, self.future_times_s]))
+        return frame_interval(self.times_s)
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """(k + M,) the past frames' times, then the forecast frames', seconds."""
+        return np.concatenate([self.past.times_s, self.future_times_s])
 
     @property
     def num_frames(self) -> int:
@@ -555,7 +560,8 @@ def shared_frame_blocks(window: PlanningWindow, settings: UncertaintySettings,
     planned = _checked_planned(window, planned_views)
     dt = window.frame_interval_s
     scales = term_scales(settings.weights, n, frame_interval_s=dt)
-    coupling = hz.smoothness_coupling(settings.weights, n, frame_interval_s=dt)
+    times = uneven_times(window.times_s)
+    coupling = hz.smoothness_coupling(settings.weights, n, frame_interval_s=dt, times_s=None if times is None else tuple(times.tolist()))
     proj = hz.projection_hessian_blocks(
         window.poses_m[:k], past.camera, past.intrinsics, past.keypoints_px, past.confidence, scales.projection
     )
