@@ -9,6 +9,7 @@ the bridge's ground truth.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import tempfile
 
@@ -161,8 +162,13 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
 
 
 def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None) -> dict:
+             record_path=None, watch=None, keep: dict | None = None) -> dict:
     """The loopback demo; returns the result as a JSON-ready dict.
+
+    ``watch(cfg, settings)``: a context manager entered while the daemon flies (a tool that listens
+    on the loopback's Zenoh router beside it). ``keep``: filled with the flight's ``cfg``,
+    ``settings``, ``daemon``, ``result`` (:class:`~service.daemon.runner.DaemonResult`) and ``truth``
+    for a caller that needs more than the summary.
 
     ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
     then renders frames too), as ``activemocap record`` would.
@@ -190,12 +196,15 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     with SimProcess(spec) as sim:
         recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
         try:
-            result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
-                                           on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
+            with watch(cfg, settings) if watch is not None else contextlib.nullcontext():
+                result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
+                                               on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
         finally:
             recorded = _stop_recording(recording)
         truth = sim.ground_truth()
     daemon = holder["d"]
+    if keep is not None:
+        keep.update(cfg=cfg, settings=settings, daemon=daemon, result=result, truth=truth)
     err, n = mean_joint_error(result.decisions, truth)
     err_now, _ = mean_joint_error(result.decisions, truth, frame="current")
     gaps = daemon.streamer.gaps_s()

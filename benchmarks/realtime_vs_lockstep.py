@@ -168,47 +168,17 @@ def lockstep_run(config_path, motion, frames, seed, calibration_s) -> dict:
 
 
 @contextlib.contextmanager
-def _watch_demo(holder: dict):
-    """``run_demo`` keeps its daemon, result and truth to itself: catch them on the way (restored afterwards).
+def _true_camera_listener(cameras: dict, cfg, settings):
+    """While the daemon flies, a Zenoh client of the loopback's router keeps the true camera of every frame
+    (``ground_truth``; the child's own truth store has the joints only), for the daemon's camera-pose error."""
+    from core.zenoh_io import close_quietly, undeclare_quietly
 
-    ``activemocap.demo.run_async`` is wrapped to keep the daemon and the result, and the demo's first
-    ``mean_joint_error`` call (decisions, truth) to keep the truth. While the daemon flies, a Zenoh client
-    of the loopback's router keeps the true camera of every frame (``ground_truth``; the child's own truth
-    store has the joints only), for the daemon's camera-pose error."""
-    import activemocap.demo as demo
-
-    real_run, real_error = demo.run_async, demo.mean_joint_error
-
-    async def run_async(cfg, settings, **kwargs):
-        inner = kwargs.get("on_daemon")
-
-        def on_daemon(d):
-            holder["daemon"] = d
-            if inner is not None:
-                inner(d)
-
-        kwargs["on_daemon"] = on_daemon
-        holder["cfg"], holder["settings"] = cfg, settings
-        cameras = holder.setdefault("cameras", {})
-        session, subscriber = _true_cameras(settings, cameras)
-        try:
-            holder["result"] = await real_run(cfg, settings, **kwargs)
-        finally:
-            from core.zenoh_io import close_quietly, undeclare_quietly
-
-            undeclare_quietly(subscriber)
-            close_quietly(session)
-        return holder["result"]
-
-    def mean_joint_error(decisions, truth, *args, **kwargs):
-        holder.setdefault("truth", truth)
-        return real_error(decisions, truth, *args, **kwargs)
-
-    demo.run_async, demo.mean_joint_error = run_async, mean_joint_error
+    session, subscriber = _true_cameras(settings, cameras)
     try:
-        yield holder
+        yield
     finally:
-        demo.run_async, demo.mean_joint_error = real_run, real_error
+        undeclare_quietly(subscriber)
+        close_quietly(session)
 
 
 def _true_cameras(settings, cameras: dict):
@@ -233,11 +203,12 @@ def realtime_run(config_path, motion, frames, seed, calibration_s, burn_cores: i
     """The real-time flight (``run_demo``) with ``burn_cores`` busy processes beside it."""
     from activemocap.demo import run_demo
 
-    holder: dict = {}
+    holder: dict = {"cameras": {}}
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    with burners(burn_cores) as pids, _watch_demo(holder):
-        out = run_demo(config_path=config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed)
+    with burners(burn_cores) as pids:
+        out = run_demo(config_path=config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                       watch=lambda cfg, settings: _true_camera_listener(holder["cameras"], cfg, settings), keep=holder)
     holder.update(out=out, wall_s=time.perf_counter() - t0, load_at_start=load, load_at_end=os.getloadavg()[0],
                   burner_pids=pids)
     return holder
