@@ -5,7 +5,8 @@ camera from its own telemetry with its gimbal's pitch, or, where the vehicle rep
 SIH, the emulator without ``--gimbal vehicle``), with ``camera.gimbal_pitch_rad``. A bridge that aimed
 its pitch at the subject while the daemon assumed the fixed one put every frame's pitch 1-6 degrees
 off (9-55 px at f = 512 px): against PX4 SITL the calibration was refused at 13.9 and 15.3 px and
-the fused error was 2.1 m (docs/px4.md "Frame and pose times").
+the fused error was 2.1 m (docs/px4.md "Frame and pose times"). A sender that still films with
+another pitch, and says so in its messages, is warned about by the daemon.
 """
 
 from __future__ import annotations
@@ -46,3 +47,44 @@ def test_the_bridges_default_camera_is_the_one_the_daemon_computes_without_a_gim
         d = pelvis - np.asarray(position)
         aimed = math.atan2(-d[2], math.hypot(d[0], d[1]))
         assert abs(aimed - settings.gimbal_pitch_rad) > math.radians(1.0)
+
+
+class _Clock:
+    def now_s(self) -> float:
+        return 0.0
+
+
+def _intake_fed(gimbal: str, frames: int):
+    """The daemon's intake fed ``frames`` messages of a bridge filming with ``gimbal`` from a still vehicle; (counters, warnings)."""
+    from collections import Counter
+
+    from core.messages import ObservationMsg
+
+    cfg = config.load()
+    world = world_from_config(cfg, motion="walk", still_s=0.0, num_frames=2, gimbal=gimbal)
+    settings = DaemonSettings.from_config(cfg)
+    position, yaw = [0.0, 0.0, -2.0], 0.0
+    telemetry = _Telemetry(0.0, position, yaw)
+    counters, warnings = Counter(), []
+
+    def warn(kind, message, *args):
+        counters[kind] += 1
+        warnings.append(message % args)
+
+    intake = ObservationIntake(settings, telemetry, _Clock(), counters, warn)
+    for k in range(frames):
+        t = 0.01 * k
+        telemetry.history.add(t, position, yaw)
+        capture = world.capture(k, 0.0, VehiclePose(t, position, yaw), timestamp_s=t)
+        assert intake.pose(ObservationMsg.from_observation(capture.observation, source="sim_bridge")) is not None
+    return counters, warnings
+
+
+def test_a_sender_filming_with_another_pitch_is_warned_about():
+    counters, warnings = _intake_fed("aim", 24)
+    assert not warnings  # not before SENDER_PITCH_FRAMES frames: a gimbal's slew is not a wrong camera
+    counters, warnings = _intake_fed("aim", 30)
+    assert counters["observation.camera_pitch_differs"] == 6 and warnings
+    assert "2.9 deg off the daemon's -5.7 deg" in warnings[0] and "--gimbal fixed" in warnings[0]
+    counters, warnings = _intake_fed("fixed", 30)
+    assert not warnings and not counters
