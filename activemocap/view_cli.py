@@ -10,6 +10,11 @@ import importlib.util
 
 MISSING_RERUN = "the viewer needs rerun-sdk: pip install 'activemocap[viewer]' (or pip install rerun-sdk)"
 
+VIEWER_HOST, VIEWER_PORT = "127.0.0.1", 9876
+"""Where a Rerun viewer listens: rerun's default, the one ``rerun`` opens and ``spawn`` connects to."""
+
+HEADLESS_HINT = "on a headless machine use --save FILE.rrd (open it later with `rerun FILE.rrd`)"
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -31,12 +36,13 @@ def register(subparsers) -> None:
 
 
 def run_view(args: argparse.Namespace) -> int:
-    from activemocap.cli import CliError
+    from core.arguments import CliError, check_output_file
 
     if (args.recording is None) == (args.zenoh is None):
         raise CliError("give a recording (FLIGHT.mcap) or --zenoh ENDPOINT, not both")
     if args.save is not None and not args.save.endswith(".rrd"):
         raise CliError(f"--save {args.save}: the file name must end in .rrd")
+    check_output_file("--save", args.save)
     if importlib.util.find_spec("rerun") is None:
         raise CliError(MISSING_RERUN)
     import rerun as rr
@@ -52,14 +58,13 @@ def run_view(args: argparse.Namespace) -> int:
     rec = rr.RecordingStream("activemocap", recording_id=None)
     partial = None
     if args.save:
-        Path(args.save).parent.mkdir(parents=True, exist_ok=True)
         partial = f"{args.save}.part"
-        rec.save(partial)
-    else:
         try:
-            rec.spawn()
-        except Exception as exc:  # noqa: BLE001 - no display, no viewer binary
-            raise CliError(f"cannot start the Rerun viewer ({exc}); on a headless machine use --save FILE.rrd") from None
+            rec.save(partial)
+        except (RuntimeError, OSError) as exc:
+            raise CliError(f"--save {args.save}: cannot write: {_first_line(exc)}") from None
+    else:
+        _open_viewer(rr, rec)
     rec.send_blueprint(blueprint())
     view = FlightView(rec)
     try:
@@ -80,6 +85,73 @@ def run_view(args: argparse.Namespace) -> int:
         print(f"activemocap view: {view.logged} messages, {len(view.frames)} frames from {source}")
         print(f"wrote {args.save}")
     return 0
+
+
+def _open_viewer(rr, rec) -> None:
+    """Stream ``rec`` to the Rerun viewer on VIEWER_PORT: the one running there, else a new one.
+
+    Refused at once where no viewer can come up (no display, no ``rerun`` executable): rerun's own
+    spawn waits 6 s for a viewer that died without a window, then its connection retries for longer.
+    """
+    from core.arguments import CliError
+
+    where = f"{VIEWER_HOST}:{VIEWER_PORT}"
+    if not _listening(VIEWER_HOST, VIEWER_PORT):
+        if not _has_display():
+            raise CliError(f"no Rerun viewer is listening on {where} and there is no display to open one "
+                           f"(DISPLAY and WAYLAND_DISPLAY are unset); {HEADLESS_HINT}")
+        executable = _viewer_executable()
+        if executable is None:
+            raise CliError(f"no Rerun viewer is listening on {where} and the `rerun` executable is not on PATH "
+                           f"(pip install rerun-sdk); {HEADLESS_HINT}")
+        try:
+            rr.spawn(port=VIEWER_PORT, connect=False, executable_path=executable, recording=rec)
+        except Exception as exc:  # noqa: BLE001 - whatever the viewer binary does wrong
+            raise CliError(f"cannot start the Rerun viewer {executable} ({_first_line(exc)}); {HEADLESS_HINT}") from None
+        if not _listening(VIEWER_HOST, VIEWER_PORT):
+            raise CliError(f"the Rerun viewer {executable} started but is not listening on {where} "
+                           f"(it could not open a window?); {HEADLESS_HINT}")
+    rec.connect_grpc(f"rerun+http://{where}/relay")
+
+
+def _listening(host: str, port: int, timeout_s: float = 0.5) -> bool:
+    """Something accepts TCP connections on ``host:port`` (a quick connect, closed at once)."""
+    import socket
+
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def _has_display() -> bool:
+    """A window can open: always on macOS and Windows, elsewhere where X11 or Wayland is named in the environment."""
+    import os
+    import sys
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return any(os.environ.get(name) for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+
+
+def _viewer_executable() -> str | None:
+    """The ``rerun`` viewer: on PATH, else beside this Python (a virtual environment that is not activated)."""
+    import os
+    import shutil
+    import sys
+    from pathlib import Path
+
+    found = shutil.which("rerun")
+    if found:
+        return found
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _replay(path: str, view) -> None:

@@ -33,6 +33,8 @@ def check_output_file(option: str, path) -> None:
         raise CliError(f"{option} {p}: is a folder; name a file to write")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
+        if parent.exists():
+            raise CliError(f"{option} {p}: {parent} is not a folder")
         raise CliError(f"{option} {p}: folder does not exist: {parent}")
     if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise CliError(f"{option} {p}: not writable")

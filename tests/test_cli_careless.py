@@ -45,6 +45,12 @@ def _a_file(tmp_path):
     return path
 
 
+def _a_recording(tmp_path):
+    from service.recording.mcap_file import McapRecorder
+
+    return McapRecorder(tmp_path / "flight.mcap", "activemocap/drone1").close()
+
+
 CASES = [
     # (name, argv(tmp_path), work that must not start, words the line must contain)
     ("demo-motion-typo", lambda d: ["demo", "--motion", "wlak"], "activemocap.demo.run_demo", ["--motion wlak"]),
@@ -72,6 +78,10 @@ CASES = [
      "activemocap.experiments.flight.run_experiment", ["--out", "is not a folder"]),
     ("flightmodel-fit-a-folder", lambda d: ["flightmodel", "fit", str(d), "--out", str(d / "p.toml")],
      "flightmodel.fit.fit_logs", ["is a folder, not a flight log"]),
+    ("view-save-under-a-file", lambda d: ["view", str(_a_recording(d)), "--save", str(_a_file(d) / "flight.rrd")],
+     "activemocap.view_cli._replay", ["--save", "is not a folder"]),
+    ("view-save-missing-dir", lambda d: ["view", str(_a_recording(d)), "--save", str(d / "nonexistent" / "flight.rrd")],
+     "activemocap.view_cli._replay", ["--save", "does not exist"]),
 ]
 
 
@@ -88,6 +98,25 @@ def test_careless_input_is_one_line_exit_2_before_any_work(name, argv, work, wor
     for word in words:
         assert word in lines[0], lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing half-written
+
+
+def test_view_save_into_a_read_only_folder_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    import os
+
+    recording = _a_recording(tmp_path)
+    folder = tmp_path / "read_only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        if os.access(folder, os.W_OK):
+            pytest.skip("a 0o555 folder is still writable here (running as root); the file-as-folder case covers it")
+        _forbid(monkeypatch, "activemocap.view_cli._replay")
+        assert main(["view", str(recording), "--save", str(folder / "flight.rrd")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("activemocap view: error: --save") and "not writable" in err and len(err.splitlines()) == 1
+        assert not list(folder.iterdir())
+    finally:
+        folder.chmod(0o755)
 
 
 def test_a_config_with_a_negative_seed_names_the_key(tmp_path, capsys):

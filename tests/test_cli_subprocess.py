@@ -1,0 +1,89 @@
+"""The ``activemocap`` command as a user runs it: ``python -m activemocap`` in a subprocess, with real files, no
+display, a viewer that does not come up. Each failure is one line on stderr, no traceback, nothing left behind."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+
+def _command(args, *, env=None, cwd=None, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "activemocap", *args], capture_output=True, text=True,
+                          env=env, cwd=cwd, timeout=timeout_s)
+
+
+def _one_error_line(proc: subprocess.CompletedProcess, command: str) -> str:
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"activemocap {command}: error: "), lines[0]
+    return lines[0]
+
+
+# ---------------------------------------------------------------- view: no display, no viewer
+
+
+def _viewer_port_taken() -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", 9876)) == 0  # rerun's default port, the one `view` uses
+
+
+@pytest.fixture
+def recording(tmp_path) -> Path:
+    from service.recording.mcap_file import McapRecorder
+
+    return McapRecorder(tmp_path / "flight.mcap", "activemocap/drone1").close()
+
+
+@pytest.fixture
+def fake_viewer(tmp_path):
+    """A ``rerun`` first on PATH that notes that it ran and exits at once, as a viewer without a window does;
+    the environment to run the command in (no display unless the test sets one)."""
+    pytest.importorskip("rerun")
+    if _viewer_port_taken():
+        pytest.skip("a Rerun viewer (or something else) listens on its port 9876 here")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    ran = tmp_path / "viewer_ran"
+    viewer = bin_dir / "rerun"
+    viewer.write_text(f"#!/bin/sh\necho \"$@\" > {ran}\nexit 1\n")
+    viewer.chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env.get('PATH', '')}"
+    return env, ran
+
+
+@pytest.mark.optional
+def test_view_without_a_display_says_so_at_once_and_starts_no_viewer(recording, fake_viewer, tmp_path):
+    """Before: rerun spawned a viewer that died without a window, waited 6 s for it, then a gRPC traceback (23 s)."""
+    env, ran = fake_viewer
+    started = time.monotonic()
+    proc = _command(["view", str(recording)], env=env, cwd=tmp_path)
+    elapsed = time.monotonic() - started
+    line = _one_error_line(proc, "view")
+    assert proc.returncode == 2
+    assert "no Rerun viewer is listening on 127.0.0.1:9876" in line and "no display" in line and "--save FILE.rrd" in line
+    assert not ran.exists(), "a viewer was started on a machine without a display"
+    assert elapsed < 15.0, elapsed  # the command's own start-up; no wait for a viewer
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bin", "flight.mcap"]
+
+
+@pytest.mark.optional
+@pytest.mark.slow
+def test_view_whose_viewer_does_not_come_up_is_one_line(recording, fake_viewer, tmp_path):
+    """A display is named but the viewer exits (a dead X server): rerun waits for it, then one line, no traceback."""
+    env, ran = fake_viewer
+    env["DISPLAY"] = ":97"
+    proc = _command(["view", str(recording)], env=env, cwd=tmp_path)
+    assert ran.exists()
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and "re_sdk::spawn" not in line]
+    assert "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
+    assert proc.returncode == 2
+    assert "is not listening on 127.0.0.1:9876" in lines[0] and "--save FILE.rrd" in lines[0]
