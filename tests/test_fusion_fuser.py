@@ -33,10 +33,11 @@ def _lift_error(joints, obs, bones):
 @pytest.mark.shared_data
 @pytest.mark.slow
 def test_cmu_walk_from_an_orbiting_camera_beats_the_lift(cmu_dir):
-    """True bone lengths; three noise seeds. Measured: fused 0.130 / 0.084 / 0.162 m (mean 0.125),
-    lift 0.60 / 0.49 / 0.59 m, pelvis-aligned fused 0.045-0.046 m. The issue's 0.10 m bound holds
-    for one seed of three: docs/fusion.md ("Known limits") says why (the depth along the camera ray
-    is information-limited at 7 m and wanders slowly) and lists the variants measured against it."""
+    """True bone lengths; three noise seeds. Measured with the defaults (the ground term, smoothness 0.01):
+    fused 0.115 / 0.095 / 0.102 m (mean 0.104), lift 0.60 / 0.49 / 0.59 m, pelvis-aligned fused
+    0.046-0.048 m; with the paper's settings 0.130 / 0.084 / 0.162 m. The issue's 0.10 m bound holds
+    for one seed of three (docs/fusion.md "Known limits"; the variants measured against it with the
+    paper's settings are in docs/results.md, 2026-12-14)."""
     settings = FuserSettings.from_config(config.load())
     fused, aligned = [], []
     for seed in range(3):

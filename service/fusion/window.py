@@ -416,8 +416,8 @@ def lift_scale(
     denominator only. The numerator is inflated too (``E|l_b| ~ L_b + k_b s^2 / (3 L_b)``, so by
     ``k_b s^2 / 3`` per bone), so the scale comes out about ``sum_b k_b s^2 / (3 sum_b L_b^2)``
     large: 5 % predicted, 3-7 % measured (CMU 07_05, 0.05 m); it pushes the subject away from the camera,
-    which offsets the 2D noise's pull towards it; docs/fusion.md ("Where the depth error comes
-    from") measures both and why the default keeps this form. The denominator is kept >= a
+    which offsets the 2D noise's pull towards it; docs/results.md (2026-12-14, "where the depth error
+    comes from") measures both and why the default keeps this form. The denominator is kept >= a
     quarter of the plain one. ``lift_m`` is (..., 15, 3) pelvis-relative; ``lift_confidence`` (..., 15).
     """
     lift_m = np.asarray(lift_m, dtype=float)

@@ -3,8 +3,8 @@
 The candidates' visibility check covers their own forecast (``candidates.steps`` control steps,
 0.6 s). A drone can be stopped for longer than that: a link loss freezes it for a few seconds, a
 failsafe hovers it. A fixed-pitch camera high above a subject who walks towards it then loses the
-subject under the image's lower edge, and nothing brings it back (docs/planning.md, "A score that
-predicts the error"). :func:`framed_for_s` asks, for each candidate's last predicted position,
+subject under the image's lower edge, and nothing brings it back (docs/planning.md "Framing that
+survives a stop"; the lost-subject case is in docs/results.md, 2026-12-20). :func:`framed_for_s` asks, for each candidate's last predicted position,
 for how long a drone stopped there and turned to face the subject (as the setpoint streamer does while
 hovering) would keep every joint in the image while the subject walks on at its forecast
 horizontal velocity, up to ``hold_s`` seconds. Pure numpy, vectorised over candidates and times.

@@ -115,7 +115,7 @@ class UncertaintySettings:
     """A candidate whose predicted path (its segments from now) comes closer than this to the forecast
     pelvis at the same times is not chosen while another keeps clear, metres; 0 = not checked. The
     safety envelope holds the distance to the *current* estimate; a runner closes in faster than
-    that reacts (docs/flight_experiment.md, run_circle)."""
+    that reacts (docs/planning.md "Clearance from the forecast subject")."""
     contact_d_m: float | None = None
     """The down coordinate of an ankle on the ground (``GroundSettings.ankle_d_m``), NED metres: with
     ``weights.ground`` > 0 every frame of the window, observed and forecast, carries the
