@@ -15,6 +15,7 @@ import sys
 
 from activemocap import __version__
 from core.arguments import CliError, check_output_dir, check_output_file, check_seed  # noqa: F401 (re-exported)
+from core.arguments import EXIT_STDOUT_CLOSED, stdout_closed, stdout_to_devnull
 
 COMMAND_MODULES = (
     "activemocap.fuse_cli",
@@ -49,6 +50,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; its exit status. A reader that closes the output early (``| head``) ends it quietly
+    with :data:`~core.arguments.EXIT_STDOUT_CLOSED`, its ``finally`` clean-ups run, no traceback."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # here, not at exit: a closed pipe raises inside this try
+    except BrokenPipeError:
+        if not stdout_closed():
+            raise  # a socket's, not the output's
+        stdout_to_devnull()
+        return EXIT_STDOUT_CLOSED
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -11,6 +11,37 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+EXIT_STDOUT_CLOSED = 141
+"""Exit status of a command whose standard output was closed before it had written it all
+(``activemocap fuse | head -3``): 128 + SIGPIPE, as the shell reports a tool the closed pipe ended."""
+
+
+def stdout_closed() -> bool:
+    """Standard output is a pipe whose reader has gone (poll says POLLERR/POLLHUP), or cannot be polled."""
+    import select
+    import sys
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+    except (AttributeError, OSError, ValueError):
+        return True
+
+
+def stdout_to_devnull() -> None:
+    """No more output: point the standard output's file descriptor at /dev/null, so that the writes still
+    buffered and the flush at exit do not raise BrokenPipeError again (Python's docs, "Note on SIGPIPE")."""
+    import os
+    import sys
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
+
+
 # Checks of the arguments a command writes to or seeds with, run before any work starts: a mistake
 # must not cost a whole mission or experiment and then lose its result.
 

@@ -87,3 +87,71 @@ def test_view_whose_viewer_does_not_come_up_is_one_line(recording, fake_viewer, 
     assert "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
     assert proc.returncode == 2
     assert "is not listening on 127.0.0.1:9876" in lines[0] and "--save FILE.rrd" in lines[0]
+
+
+# ---------------------------------------------------------------- output closed early (| head)
+
+
+def _no_traceback(stderr: str) -> None:
+    for word in ("Traceback", "BrokenPipeError", "Exception ignored", "Logging error"):
+        assert word not in stderr, stderr
+
+
+def test_a_closed_output_ends_the_command_quietly(tmp_path):
+    """``activemocap fuse | head -3`` where head has gone before fuse prints: exit 141 (128 + SIGPIPE), nothing
+    on stderr. Before: a BrokenPipeError traceback, exit 1."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before the first write
+    try:
+        proc = subprocess.run([sys.executable, "-m", "activemocap", "fuse", "--frames", "4"], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, cwd=tmp_path, timeout=120)
+    finally:
+        os.close(write_end)
+    _no_traceback(proc.stderr)
+    assert proc.returncode == 141
+    assert proc.stderr.strip() == ""
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.network
+def test_a_reader_that_closes_after_one_line_ends_sim_quietly(tmp_path):
+    """``activemocap sim | head -1``: the next line after the reader left ends it, emulator and bridge stopped, exit 141."""
+    from tests.support.env import free_tcp_port, free_udp_port
+
+    cmd = [sys.executable, "-m", "activemocap", "sim", "--motion", "stand", "--frames", "10", "--rate-hz", "10",
+           "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}", "--mavlink", f"udpout://127.0.0.1:{free_udp_port()}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        first = proc.stdout.readline()
+        proc.stdout.close()
+        stderr = proc.stderr.read()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert first.startswith("activemocap sim: ")
+    _no_traceback(stderr)
+    assert proc.returncode == 141
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.network
+def test_the_daemon_whose_log_reader_closes_drops_its_log_lines_not_a_traceback_each(tmp_path):
+    """``activemocap run | head``: the daemon logs on stdout; with the reader gone it goes on (here: finds no
+    vehicle, exit 1) with its log lines dropped. Before: a 'Logging error' traceback on stderr per line."""
+    from tests.support.env import free_tcp_port, free_udp_port
+
+    config = tmp_path / "run.toml"
+    config.write_text(f'[vehicle]\nconnect_timeout_s = 1.0\n[daemon]\nflight_log_dir = "{tmp_path / "logs"}"\n')
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "activemocap", "run", "--config", str(config),
+                               "--vehicle", f"udpin://127.0.0.1:{free_udp_port()}", "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}"],
+                              stdout=write_end, stderr=subprocess.PIPE, text=True, cwd=tmp_path, timeout=120)
+    finally:
+        os.close(write_end)
+    _no_traceback(proc.stderr)
+    assert proc.returncode == 1  # no autopilot within connect_timeout_s: the daemon's own status, unchanged
+    assert proc.stderr.strip() == ""

@@ -21,13 +21,26 @@ def register(subparsers) -> None:
     run.set_defaults(func=_run)
 
 
+class _StdoutLogHandler(logging.StreamHandler):
+    """Log lines on stdout; when their reader has gone (``activemocap run | head``) the daemon flies on and
+    the later lines go to /dev/null (the flight log still records), instead of a traceback per line."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        from core.arguments import stdout_closed, stdout_to_devnull
+
+        if isinstance(sys.exc_info()[1], BrokenPipeError) and stdout_closed():
+            stdout_to_devnull()
+            return
+        super().handleError(record)
+
+
 def _configure_stdout_logging() -> None:
     """Structured log lines (time, level, logger, message) on stdout, as a daemon under systemd wants."""
     root = logging.getLogger()
     level = root.level if root.handlers else logging.INFO
     for handler in list(root.handlers):
         root.removeHandler(handler)
-    handler = logging.StreamHandler(sys.stdout)
+    handler = _StdoutLogHandler(sys.stdout)
     handler.setFormatter(logging.Formatter("%(asctime)s level=%(levelname)s logger=%(name)s msg=%(message)s"))
     root.addHandler(handler)
     root.setLevel(level)
