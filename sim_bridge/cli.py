@@ -63,7 +63,7 @@ def run_sim(args: argparse.Namespace) -> int:
     import time
 
     import config
-    from core.arguments import CliError, check_seed
+    from core.arguments import CliError, check_output_dir, check_seed
     from core.messages import Keys
     from core.zenoh_io import ZenohError, close_quietly, open_session
     from sim_bridge.bridge import Bridge, run_bridges
@@ -75,6 +75,8 @@ def run_sim(args: argparse.Namespace) -> int:
         raise CliError("--still-s: a fixed still time needs --still fixed (until-capture waits for the daemon's capture)")
     if args.frames < 0:
         raise CliError(f"--frames {args.frames}: must be >= 0")
+    if args.write_configs:
+        check_output_dir("--write-configs", args.write_configs)  # before the emulators and the bridge start
     try:
         cfg = config.load(args.config)
         vehicle_kind = cfg.resolve("sim.vehicle", args.vehicle)

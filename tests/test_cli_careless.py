@@ -78,6 +78,8 @@ CASES = [
      "activemocap.experiments.flight.run_experiment", ["--out", "is not a folder"]),
     ("flightmodel-fit-a-folder", lambda d: ["flightmodel", "fit", str(d), "--out", str(d / "p.toml")],
      "flightmodel.fit.fit_logs", ["is a folder, not a flight log"]),
+    ("sim-write-configs-under-a-file", lambda d: ["sim", "--drones", "2", "--write-configs", str(_a_file(d) / "configs")],
+     "core.zenoh_io.open_session", ["--write-configs", "is not a folder"]),
     ("view-save-under-a-file", lambda d: ["view", str(_a_recording(d)), "--save", str(_a_file(d) / "flight.rrd")],
      "activemocap.view_cli._replay", ["--save", "is not a folder"]),
     ("view-save-missing-dir", lambda d: ["view", str(_a_recording(d)), "--save", str(d / "nonexistent" / "flight.rrd")],
@@ -100,21 +102,31 @@ def test_careless_input_is_one_line_exit_2_before_any_work(name, argv, work, wor
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing half-written
 
 
-def test_view_save_into_a_read_only_folder_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+READ_ONLY_CASES = [
+    # (name, argv(tmp_path, read-only folder), work that must not start, option)
+    ("view-save", lambda d, ro: ["view", str(_a_recording(d)), "--save", str(ro / "flight.rrd")],
+     "activemocap.view_cli._replay", "--save"),
+    ("sim-write-configs", lambda d, ro: ["sim", "--drones", "2", "--write-configs", str(ro)],
+     "core.zenoh_io.open_session", "--write-configs"),
+]
+
+
+@pytest.mark.parametrize("name,argv,work,option", READ_ONLY_CASES, ids=[c[0] for c in READ_ONLY_CASES])
+def test_a_read_only_folder_is_refused_before_any_work(name, argv, work, option, tmp_path, monkeypatch, capsys):
     import os
 
-    recording = _a_recording(tmp_path)
     folder = tmp_path / "read_only"
     folder.mkdir()
+    args = argv(tmp_path, folder)
     folder.chmod(0o555)
     try:
         if os.access(folder, os.W_OK):
-            pytest.skip("a 0o555 folder is still writable here (running as root); the file-as-folder case covers it")
-        _forbid(monkeypatch, "activemocap.view_cli._replay")
-        assert main(["view", str(recording), "--save", str(folder / "flight.rrd")]) == 2
+            pytest.skip("a 0o555 folder is still writable here (running as root); the file-as-folder cases cover it")
+        _forbid(monkeypatch, work)
+        assert main(args) == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith("activemocap view: error: --save") and "not writable" in err and len(err.splitlines()) == 1
-        assert not list(folder.iterdir())
+        assert err.startswith(f"activemocap {args[0]}: error: {option}") and "not writable" in err, err
+        assert len(err.splitlines()) == 1 and not list(folder.iterdir())
     finally:
         folder.chmod(0o755)
 
