@@ -184,3 +184,51 @@ def test_the_loopback_child_failing_at_start_is_reported_at_once():
 
     with pytest.raises(RuntimeError, match="exited with status 1 before it was ready"):
         SimProcess(SimSpec(mavlink_port=1, zenoh_port=1, motion="wlak")).start()
+
+
+def _motion_refused(spec: str, monkeypatch, capsys) -> str:
+    """``fuse --motion SPEC`` refused in one line before the capture is simulated."""
+    _forbid(monkeypatch, "service.fusion.calibration.calibrate")
+    assert main(["fuse", "--motion", spec, "--frames", "2"]) == 2
+    captured = capsys.readouterr()
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    assert lines[0].startswith("activemocap fuse: error: ")
+    return lines[0]
+
+
+def test_an_amc_on_a_skeleton_with_other_dofs_names_both_files_and_the_bone(tmp_path, monkeypatch, capsys):
+    """A skeleton whose right femur turns about one axis, a motion that gives it three angles."""
+    import re
+
+    from tests.support.motion import asf_text, write_asf_amc
+
+    amc = write_asf_amc(tmp_path, [{}, {}])
+    other = tmp_path / "other_skeleton.asf"
+    other.write_text(re.sub(r"(name rfemur\n(?:.*\n)*?)    dof rx ry rz", r"\1    dof rx", asf_text(), count=1))
+    line = _motion_refused(f"{amc}:{other}", monkeypatch, capsys)
+    assert str(amc) in line and str(other) in line and "bone rfemur needs 1 value (dof rx" in line and "got 3" in line
+
+
+def test_a_cmu_trial_on_another_subjects_skeleton_is_refused(tmp_path, monkeypatch, capsys):
+    """CMU skeletons share their bones and dofs, so 42_01.amc reads on 43.asf: the subject numbers tell them apart."""
+    from tests.support.motion import asf_text, write_asf_amc
+
+    amc = write_asf_amc(tmp_path, [{}, {}], subject="42")
+    other = tmp_path / "43.asf"
+    other.write_text(asf_text(rtibia_axis="0 90 0"))
+    line = _motion_refused(f"{amc}:{other}", monkeypatch, capsys)
+    assert str(amc) in line and str(other) in line and "subject 42" in line and "subject 43's" in line and "42.asf" in line
+
+
+@pytest.mark.shared_data
+def test_the_walk_on_the_runners_skeleton_is_refused(cmu_dir, monkeypatch, capsys):
+    """07_05.amc (subject 7's walk) with 09.asf (subject 9): before, it animated subject 9's body silently."""
+    from sim_bridge.motion import MotionError, read_articulated
+
+    amc, asf = cmu_dir / "07_05.amc", cmu_dir / "09.asf"
+    with pytest.raises(MotionError, match="subject 07, but the skeleton .*09.asf is subject 09's"):
+        read_articulated(f"{amc}:{asf}")
+    line = _motion_refused(f"{amc}:{asf}", monkeypatch, capsys)
+    assert str(amc) in line and str(asf) in line
+    assert read_articulated(f"{amc}:{cmu_dir / '07.asf'}").name == "07_05.amc"  # its own skeleton, given explicitly

@@ -53,6 +53,23 @@ def default_asf_path(amc_path: Path) -> Path:
     return amc_path.with_name(f"{subject}.asf")
 
 
+_CMU_TRIAL = re.compile(r"^(\d+)_\d+$")  # 07_05.amc: subject 07, trial 05
+_CMU_SKELETON = re.compile(r"^(\d+)$")  # 07.asf
+
+
+def check_same_subject(amc_path: Path, asf_path: Path) -> None:
+    """CMU names a trial ``SS_TT.amc`` and its subject's skeleton ``SS.asf``: refuse another subject's.
+
+    Every CMU skeleton has the same bones with the same degrees of freedom (only lengths and axes
+    differ), so a trial reads on any subject's skeleton and animates a body it was not captured on.
+    """
+    trial, skeleton = _CMU_TRIAL.match(amc_path.stem), _CMU_SKELETON.match(asf_path.stem)
+    if trial and skeleton and int(trial[1]) != int(skeleton[1]):
+        raise MotionError(f"{amc_path}: a CMU trial of subject {trial[1]}, but the skeleton {asf_path} is subject "
+                          f"{skeleton[1]}'s (its bone lengths and axes would animate another body); "
+                          f"give the subject's own, {default_asf_path(amc_path).name}")
+
+
 @dataclass
 class _Bone:
     name: str
@@ -243,10 +260,14 @@ def read_amc(path: Path, skel: AsfSkeleton) -> tuple[np.ndarray, np.ndarray]:
             raise MotionError(f"{path}:{lineno}: data before the first frame number: {raw.strip()[:40]!r}")
         name = tokens[0]
         if name not in names:
-            raise MotionError(f"{path}:{lineno}: unknown bone {name!r} (not in {skel.path.name})")
+            raise MotionError(f"{path}:{lineno}: unknown bone {name!r}: the skeleton {skel.path} has no such bone "
+                              "(is it this motion's skeleton?)")
         i = names[name]
         if len(tokens) - 1 != ndof[i + 1]:
-            raise MotionError(f"{path}:{lineno}: bone {name} needs {ndof[i + 1]} values, got {len(tokens) - 1}")
+            dofs = " ".join(skel.root_order) if i < 0 else " ".join(skel.dofs[i]) or "none"
+            raise MotionError(f"{path}:{lineno}: bone {name} needs {ndof[i + 1]} value{'s' if ndof[i + 1] != 1 else ''} "
+                              f"(dof {dofs} in the skeleton {skel.path}), got {len(tokens) - 1} "
+                              "(is it this motion's skeleton?)")
         try:
             current[i] = [float(v) for v in tokens[1:]]
         except ValueError:
@@ -258,7 +279,8 @@ def read_amc(path: Path, skel: AsfSkeleton) -> tuple[np.ndarray, np.ndarray]:
     for f, (frame, lineno) in enumerate(zip(frames, frame_lines)):
         if len(frame) != len(needed):
             absent = sorted(n for n in needed if names[n] not in frame)
-            raise MotionError(f"{path}:{lineno}: frame {f + 1} lacks bone(s) {', '.join(absent)}")
+            raise MotionError(f"{path}:{lineno}: frame {f + 1} lacks bone(s) {', '.join(absent)}, "
+                              f"which the skeleton {skel.path} moves")
 
     num_frames = len(frames)
     root = np.array([frame[-1] for frame in frames])
@@ -307,6 +329,7 @@ def read_asf_amc(amc_path: Path, asf_path: Path, rate_hz: float = AMC_RATE_HZ) -
         raise MotionError(f"{amc_path}: AMC file not found")
     if not asf_path.is_file():
         raise MotionError(f"{asf_path}: ASF skeleton for {amc_path.name} not found (give it as 'file.amc:skeleton.asf')")
+    check_same_subject(amc_path, asf_path)
     skel = read_asf(asf_path)
     tree = asf_tree(skel)
     root_pos, rotations = read_amc(amc_path, skel)
