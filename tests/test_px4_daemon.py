@@ -9,6 +9,8 @@ Each test flies PX4 as few times as it can: starting PX4 and taking off is most 
 from __future__ import annotations
 
 import asyncio
+import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,12 +20,14 @@ import time
 import numpy as np
 import pytest
 
+import config
 from service.daemon.offboard import OFFBOARD_CONFIRM_S
 from activemocap.lockstep import make_episode, run_episode
 from activemocap.loopback import SimProcess, SimSpec
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from core.skeleton import bone_lengths
+from sim_bridge.world import world_from_config
 from tests.support.env import free_tcp_port, free_udp_port
 from tests.support.daemon import fly, wait_until
 from tests.support.px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)
@@ -69,6 +73,14 @@ def _true_bones(sim: SimProcess) -> np.ndarray:
     return bone_lengths(np.asarray(truth[first][1])[None])[0]
 
 
+def _bones_near(bones, bones_true) -> bool:
+    """Every calibrated bone within 10 % of the subject's, or 2 cm for the short ones: the walk's hips are
+    0.10 m, and their std over a 20 s orbit is about 0.7 cm (in lockstep, 8 seeds: -0.9 to +1.5 cm, one
+    of them 15 % off), so 10 % of them would be a coin the noise tosses, not a check of the flight."""
+    bones, bones_true = np.asarray(bones), np.asarray(bones_true)
+    return bool(np.all(np.abs(bones - bones_true) < np.maximum(0.1 * bones_true, 0.02)))
+
+
 def _gap_report(daemon, result) -> str:
     sent = list(daemon.streamer.sent)
     gaps = [(b.time_s - a.time_s, a.time_s) for a, b in zip(sent, sent[1:]) if a.segment == b.segment]
@@ -92,7 +104,7 @@ def _emulator_reference(tmp_path, overrides: dict) -> float:
 
 def test_mission_on_px4_matches_the_emulator(px4_factory, tmp_path):  # noqa: F811
     """Connect, armable, arm, take-off, start viewpoint, calibration, capture, land, disarm: on PX4 as on the emulator."""
-    overrides = {"mission.capture_frames": FRAMES}
+    overrides = {"mission.capture_frames": FRAMES, "mission.calibration_duration_s": 20.0}
     emulator_error = _emulator_reference(tmp_path, overrides)
 
     sitl = px4_factory()
@@ -111,10 +123,12 @@ def test_mission_on_px4_matches_the_emulator(px4_factory, tmp_path):  # noqa: F8
               State.CAPTURING, State.FINISHING, State.DONE):
         assert s in states, _report(result)
     assert result.frames_captured >= FRAMES
-    # Calibrated bones: human-sized, and near the subject's own.
+    # The calibration passed its checks at the first orbit (a refused one falls back to the average bones,
+    # which for the procedural walk are the subject's own: only the counters tell them apart), and the
+    # calibrated bones are near the subject's.
+    assert daemon.counters["calibration.attempts"] == 1 and daemon.counters["calibration.refused"] == 0, daemon.counters
     bones = np.asarray(daemon.bone_lengths_m)
-    assert np.all(np.isfinite(bones)) and np.all((bones > 0.05) & (bones < 0.7)), bones
-    assert abs(bones.sum() - bones_true.sum()) < 0.2 * bones_true.sum(), (bones, bones_true)
+    assert _bones_near(bones, bones_true), (bones, bones_true)
     assert envelope_violations(daemon) == 0
     gaps = daemon.streamer.gaps_s()
     assert gaps.size > 200 and gaps.max() < 0.150, _gap_report(daemon, result)
@@ -133,6 +147,43 @@ def test_mission_on_px4_matches_the_emulator(px4_factory, tmp_path):  # noqa: F8
     assert not [s for s in daemon.streamer.sent if s.time_s > finishing + 0.06]
     assert ground["armed"] is False, ground
     assert "Disarmed by landing" in sitl.log_text() or "disarmed by landing" in sitl.log_text().lower()
+
+
+def test_the_docs_commands_calibrate_and_capture_on_px4(px4_factory, tmp_path):  # noqa: F811
+    """docs/px4.md "PX4 SITL with SIH" as a new user runs it: `activemocap sim --vehicle external` and
+    `activemocap run`, two processes, the defaults (the procedural walk, the 20 s orbit).
+
+    The bridge is the `sim` command here, not the loopback child: its camera comes from the config's
+    defaults, which once aimed the pitch at the subject while the daemon assumed the fixed one (the
+    calibration refused at 13.9 and 15.3 px, a 2.1 m fused error; docs/px4.md "Frame and pose times").
+    """
+    sitl = px4_factory()
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    path = tmp_path / "my.toml"
+    path.write_text(f'[vehicle]\nconnection_url = "{sitl.api_url}"\nconnect_timeout_s = 30.0\narmable_timeout_s = 60.0\n'
+                    f'[zenoh]\nconnect = ["{endpoint}"]\n'
+                    f'[daemon]\nflight_log_dir = "{tmp_path}"\nonline_refit = false\n'
+                    f'[mission]\ncapture_frames = 10\n')
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    sim = subprocess.Popen([sys.executable, "-m", "activemocap", "sim", "--vehicle", "external", "--mavlink", sitl.gcs_url,
+                            "--zenoh", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        run = subprocess.run([sys.executable, "-m", "activemocap", "run", "--config", str(path)],
+                             capture_output=True, text=True, env=env, timeout=240)
+    finally:
+        sim.send_signal(signal.SIGTERM)
+        sim_out, _ = sim.communicate(timeout=30)
+    log = run.stdout + run.stderr
+    assert run.returncode == 0 and "outcome completed" in log, log[-3000:] + sim_out[-1000:]
+    checks = re.search(r"calibration checks over \d+ frames: reprojection residual ([\d.]+) px", log)
+    found = re.search(r"calibration: bone lengths from (\d+) frames: \[([^\]]+)\] m", log)
+    assert checks and found and "refused" not in log, log[-3000:]
+    assert float(checks.group(1)) < 6.0, checks.group(0)  # 3 px noise per coordinate gives 4.2-4.4 px
+    bones = np.array(found.group(2).split(), dtype=float)
+    truth = world_from_config(config.load(), still_s=0.0, num_frames=2).subject_at(0.0)
+    bones_true = bone_lengths(truth[None])[0]
+    assert _bones_near(bones, bones_true), (bones, bones_true)
+    assert "isarmed by landing" in sitl.log_text()
 
 
 class _DaemonProcess:
