@@ -16,7 +16,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from config.bounds import BOUNDS, CHOICES, OPEN_TABLES
+from config.bounds import BOUNDS, CHOICES, OPEN_TABLES, RELATIVE_TO_CONFIG_FILE
 
 DEFAULT_PATH = Path(__file__).with_name("default.toml")
 
@@ -86,7 +86,11 @@ class Config(Mapping[str, Any]):
 
 
 def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
-    """The defaults, with the TOML file at ``path`` (if any) and dotted ``overrides`` over them."""
+    """The defaults, with the TOML file at ``path`` (if any) and dotted ``overrides`` over them.
+
+    A relative path the file gives to a key of :data:`~config.bounds.RELATIVE_TO_CONFIG_FILE` is taken
+    relative to the file's folder; ``overrides`` (the command line's) stay relative to the working directory.
+    """
     data = defaults()
     source = "<defaults>"
     if path is not None:
@@ -106,12 +110,25 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read the config file: {exc.strerror or exc}") from None
         _check_known(user, _defaults(), "", source)
-        data = _merge(data, user)
+        data = _merge(data, _relative_to_file(user, path.parent))
     cfg = Config(data, source)
     _validate(data, _defaults(), "", source)
     if overrides:
         cfg = cfg.with_overrides(overrides)
     return cfg
+
+
+def _relative_to_file(user: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``user`` with the relative paths of :data:`~config.bounds.RELATIVE_TO_CONFIG_FILE` joined onto ``folder``."""
+    for dotted in RELATIVE_TO_CONFIG_FILE:
+        *tables, key = dotted.split(".")
+        node: Any = user
+        for table in tables:
+            node = node.get(table) if isinstance(node, dict) else None
+        value = node.get(key) if isinstance(node, dict) else None
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            node[key] = str(folder / value)
+    return user
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:

@@ -219,3 +219,8 @@ CHOICES: dict[str, tuple[object, ...]] = {
 
 # Tables whose keys are free-form (for example per-joint overrides); only their presence is checked.
 OPEN_TABLES: frozenset[str] = frozenset()
+
+# Path keys whose relative value in a config file names a file beside that config file (as a config file
+# means it, wherever the command runs); from the command line or code (overrides) they stay relative to the
+# working directory.
+RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params"})

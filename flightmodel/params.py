@@ -16,6 +16,7 @@ parameters are the joint fit to the PX4 SITL (SIH quadrotor) logs (docs/flightmo
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import tempfile
@@ -25,6 +26,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 KINDS = ("gain", "magnitude")
+
+log = logging.getLogger("activemocap.flightmodel")
 
 FILE_VERSION = 1
 """Version of the parameter file layout (``[flightmodel]`` table, plus optional ``[fit]``)."""
@@ -104,20 +107,61 @@ class FlightModelParams:
 _IGNORED_KEYS = frozenset({"params_path"})
 
 
+FILE_TABLES = ("flightmodel", "fit")
+"""The tables of a parameter file: the parameters, and the fit's provenance."""
+
+FITTED_KEYS = ("kind", "alpha_xy", "alpha_z", "input_xy", "input_z")
+"""What a fit estimates: a parameter file lacking one of them was not written by a fit."""
+
+
 def load_params(path: str | Path) -> FlightModelParams:
-    """Read the ``[flightmodel]`` table of a parameter file written by :func:`save_params`."""
-    path = Path(path)
+    """Read the ``[flightmodel]`` table of a parameter file written by :func:`save_params`; logs what and from where.
+
+    Anything else is refused, naming the file and what is missing or unexpected: a whole config file
+    (its ``[flightmodel]`` table is the built-in parameters, not a fit), a table without the fitted keys.
+    """
+    params, data = _read_params_file(Path(path))
+    fit = data.get("fit", {})
+    logs = fit.get("logs") if isinstance(fit, dict) else None
+    log.info("flight-model parameters from %s%s: kind %s, alpha_xy %.4g, alpha_z %.4g, input_xy %.4g %s, input_z %.4g %s, dt %g s",
+             Path(path).resolve(), f" (fitted on {len(logs)} log(s))" if isinstance(logs, list) else "", params.kind,
+             params.alpha_xy, params.alpha_z, params.input_xy, params.input_unit, params.input_z, params.input_unit, params.dt_s)
+    return params
+
+
+def check_params_file(path: str | Path) -> None:
+    """Raise :class:`FlightModelParamsError` where :func:`load_params` would (a config's check, before any work)."""
+    _read_params_file(Path(path))
+
+
+def _read_params_file(path: Path) -> tuple[FlightModelParams, dict[str, Any]]:
     try:
         with path.open("rb") as fh:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise FlightModelParamsError(f"{path}: flight-model parameter file not found") from None
+    except IsADirectoryError:
+        raise FlightModelParamsError(f"{path}: is a folder, not a flight-model parameter file") from None
+    except UnicodeDecodeError:
+        raise FlightModelParamsError(f"{path}: not UTF-8 text; a flight-model parameter file is TOML") from None
     except tomllib.TOMLDecodeError as exc:
         raise FlightModelParamsError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise FlightModelParamsError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    unexpected = [name for name in data if name not in FILE_TABLES]
+    if unexpected:
+        shown = ", ".join(f"[{name}]" for name in unexpected[:4]) + (f" and {len(unexpected) - 4} more" if len(unexpected) > 4 else "")
+        raise FlightModelParamsError(
+            f"{path}: not a flight-model parameter file (`activemocap flightmodel fit --out` writes one): "
+            f"unexpected {shown} besides [flightmodel] and [fit]" + (" (a whole config file?)" if len(unexpected) > 1 else ""))
     table = data.get("flightmodel")
     if not isinstance(table, dict):
         raise FlightModelParamsError(f"{path}: no [flightmodel] table")
-    return FlightModelParams.from_mapping(table, str(path))
+    params = FlightModelParams.from_mapping(table, str(path))
+    missing = [key for key in FITTED_KEYS if key not in table]
+    if missing:
+        raise FlightModelParamsError(f"{path}: not a fitted flight-model parameter file: [flightmodel] lacks {', '.join(missing)}")
+    return params, data
 
 
 def load_fit_metadata(path: str | Path) -> dict[str, Any]:

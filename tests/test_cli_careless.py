@@ -9,6 +9,7 @@ import logging
 import pytest
 
 from activemocap.cli import main
+from config import DEFAULT_PATH
 
 
 
@@ -51,6 +52,24 @@ def _a_recording(tmp_path):
     return McapRecorder(tmp_path / "flight.mcap", "activemocap/drone1").close()
 
 
+def _a_log(tmp_path):
+    from tests.support.flightmodel import write_synthetic_log
+
+    return write_synthetic_log(tmp_path / "flight.csv", n_steps=120)
+
+
+def _config_naming_params(tmp_path, params):
+    path = tmp_path / "my.toml"
+    path.write_text(f'[daemon]\nflightmodel_params = "{params}"\n')
+    return path
+
+
+def _unfitted_params(tmp_path):
+    path = tmp_path / "params.toml"
+    path.write_text('[flightmodel]\nkind = "gain"\ninput_xy = 1.0\n')
+    return path
+
+
 CASES = [
     # (name, argv(tmp_path), work that must not start, words the line must contain)
     ("demo-motion-typo", lambda d: ["demo", "--motion", "wlak"], "activemocap.demo.run_demo", ["--motion wlak"]),
@@ -78,6 +97,12 @@ CASES = [
      "activemocap.experiments.flight.run_experiment", ["--out", "is not a folder"]),
     ("flightmodel-fit-a-folder", lambda d: ["flightmodel", "fit", str(d), "--out", str(d / "p.toml")],
      "flightmodel.fit.fit_logs", ["is a folder, not a flight log"]),
+    ("flightmodel-eval-a-whole-config", lambda d: ["flightmodel", "eval", "--params", str(DEFAULT_PATH), str(_a_log(d))],
+     "flightmodel.fit.evaluate_logs", [f"{DEFAULT_PATH}: not a flight-model parameter file", "unexpected [camera]"]),
+    ("flightmodel-eval-params-not-fitted", lambda d: ["flightmodel", "eval", "--params", str(_unfitted_params(d)), str(_a_log(d))],
+     "flightmodel.fit.evaluate_logs", ["params.toml: not a fitted", "lacks alpha_xy, alpha_z, input_z"]),
+    ("run-flightmodel-params-a-whole-config", lambda d: ["run", "--config", str(_config_naming_params(d, DEFAULT_PATH))],
+     "service.daemon.runner.run_daemon", ["'daemon.flightmodel_params'", f"{DEFAULT_PATH}: not a flight-model parameter file"]),
     ("sim-write-configs-under-a-file", lambda d: ["sim", "--drones", "2", "--write-configs", str(_a_file(d) / "configs")],
      "core.zenoh_io.open_session", ["--write-configs", "is not a folder"]),
     ("view-save-under-a-file", lambda d: ["view", str(_a_recording(d)), "--save", str(_a_file(d) / "flight.rrd")],
@@ -232,3 +257,42 @@ def test_the_walk_on_the_runners_skeleton_is_refused(cmu_dir, monkeypatch, capsy
     line = _motion_refused(f"{amc}:{asf}", monkeypatch, capsys)
     assert str(amc) in line and str(asf) in line
     assert read_articulated(f"{amc}:{cmu_dir / '07.asf'}").name == "07_05.amc"  # its own skeleton, given explicitly
+
+
+def test_flightmodel_eval_logs_which_parameters_it_loaded_and_from_where(tmp_path, caplog, capsys):
+    from flightmodel.params import FlightModelParams, save_params
+
+    params = tmp_path / "fitted.toml"
+    save_params(params, FlightModelParams(alpha_xy=0.3), {"logs": ["a.csv", "b.csv"]})
+    with caplog.at_level(logging.INFO, logger="activemocap.flightmodel"):
+        assert main(["flightmodel", "eval", "--params", str(params), str(_a_log(tmp_path))]) == 0
+    loaded = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO and "flight-model parameters from" in r.getMessage()]
+    assert len(loaded) == 1 and str(params.resolve()) in loaded[0], loaded
+    assert "fitted on 2 log(s)" in loaded[0] and "kind gain" in loaded[0] and "alpha_xy 0.3" in loaded[0]
+
+
+def test_a_config_files_flightmodel_params_is_relative_to_the_config_files_folder(tmp_path, monkeypatch, capsys):
+    """``daemon.flightmodel_params = "params.toml"`` in site/my.toml names site/params.toml, wherever the command
+    runs (here: the repository root); a dotted override (the command line's) stays relative to the working directory."""
+    import config
+    from flightmodel.params import FlightModelParams, save_params
+    from service.daemon.runner import flight_params
+    from service.daemon.settings import DaemonSettings
+
+    site = tmp_path / "site"
+    site.mkdir()
+    cfg_path = site / "my.toml"
+    cfg_path.write_text('[daemon]\nflightmodel_params = "params.toml"\n')
+    _forbid(monkeypatch, "service.daemon.runner.run_daemon")
+    assert main(["run", "--config", str(cfg_path)]) == 2  # not there yet: the error names where it looked
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{site / 'params.toml'} not found" in err, err
+
+    save_params(site / "params.toml", FlightModelParams(alpha_xy=0.3))
+    settings = DaemonSettings.from_config(config.load(cfg_path))
+    assert settings.loop.flightmodel_params == str(site / "params.toml")
+    assert flight_params(settings).alpha_xy == 0.3
+    assert config.load(overrides={"daemon.flightmodel_params": "params.toml"}).get_key("daemon.flightmodel_params") == "params.toml"
+    absolute = tmp_path / "abs.toml"
+    absolute.write_text(f'[daemon]\nflightmodel_params = "{site / "params.toml"}"\n')
+    assert config.load(absolute).get_key("daemon.flightmodel_params") == str(site / "params.toml")

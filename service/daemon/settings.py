@@ -298,6 +298,13 @@ class DaemonSettings:
             raise ConfigError(f"{src}: config key 'mission.calibration_file': {m.calibration_file} not found")
         if loop.flightmodel_params and not Path(loop.flightmodel_params).is_file():
             raise ConfigError(f"{src}: config key 'daemon.flightmodel_params': {loop.flightmodel_params} not found")
+        if loop.flightmodel_params:
+            from flightmodel.params import FlightModelParamsError, check_params_file
+
+            try:
+                check_params_file(loop.flightmodel_params)
+            except FlightModelParamsError as exc:
+                raise ConfigError(f"{src}: config key 'daemon.flightmodel_params': {exc}") from None
 
     @property
     def team_keys(self) -> dict[str, Keys]:
