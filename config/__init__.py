@@ -159,11 +159,50 @@ def _check_known(user: Mapping[str, Any], ref: Mapping[str, Any], prefix: str, s
         if prefix.rstrip(".") in OPEN_TABLES:
             continue
         if key not in ref:
-            raise ConfigError(f"{source}: unknown config key '{dotted}'")
+            raise ConfigError(f"{source}: unknown config key '{dotted}'{_did_you_mean(dotted, prefix, ref)}")
         if isinstance(ref[key], dict):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{source}: config key '{dotted}' must be a table")
             _check_known(value, ref[key], dotted + ".", source)
+
+
+@lru_cache(maxsize=1)
+def _known_keys() -> tuple[str, ...]:
+    """Every dotted key of the defaults, tables included (``mission``, ``mission.capture_frames``)."""
+    out: list[str] = []
+
+    def walk(table: Mapping[str, Any], prefix: str) -> None:
+        for key, value in table.items():
+            out.append(prefix + key)
+            if isinstance(value, dict) and prefix + key not in OPEN_TABLES:
+                walk(value, f"{prefix}{key}.")
+
+    walk(_defaults(), "")
+    return tuple(out)
+
+
+def _did_you_mean(dotted: str, prefix: str, ref: Mapping[str, Any]) -> str:
+    """``"; did you mean 'mission.capture_frames'?"`` for ``mission.capture_frame``: difflib's ratio of the
+    unknown key against the keys of its own table and the last part of every dotted key (``start_radius``
+    in ``[candidates]`` finds ``mission.start_radius_m``); the best, and those within 0.15 of it (at most 3),
+    at or above difflib.get_close_matches' cutoff of 0.6; "" when none is that close."""
+    import difflib
+
+    leaf = dotted[len(prefix):]
+
+    def ratio(a: str, b: str) -> float:
+        return difflib.SequenceMatcher(None, a, b).ratio()
+
+    scores = {prefix + key: ratio(leaf, key) for key in ref}
+    for known in _known_keys():
+        scores[known] = max(scores.get(known, 0.0), ratio(leaf, known.rpartition(".")[2]))
+    own = {prefix + key for key in ref}
+    ranked = sorted(((score, key) for key, score in scores.items() if score >= 0.6),
+                    key=lambda sk: (-sk[0], sk[1] not in own, sk[1]))  # a tie: its own table's key first
+    if not ranked:
+        return ""
+    near = [f"'{key}'" for score, key in ranked if score >= ranked[0][0] - 0.15][:3]
+    return f"; did you mean {near[0] if len(near) == 1 else ', '.join(near[:-1]) + ' or ' + near[-1]}?"
 
 
 def _validate(data: Mapping[str, Any], ref: Mapping[str, Any], prefix: str, source: str) -> None:
@@ -201,7 +240,9 @@ def _check_value(dotted: str, value: Any, default: Any, source: str) -> None:
         items = value if isinstance(value, list) else [value]
         for item in items:
             if (lo is not None and item < lo) or (hi is not None and item > hi):
-                raise ConfigError(f"{source}: config key '{dotted}' = {value!r} is outside [{lo}, {hi}]")
+                bounds = f"within [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
+                each = " (each value)" if isinstance(value, list) else ""
+                raise ConfigError(f"{source}: config key '{dotted}' = {value!r} is outside its bounds: must be {bounds}{each}")
     if dotted in CHOICES and value not in CHOICES[dotted]:
         raise ConfigError(
             f"{source}: config key '{dotted}' = {value!r} is not one of {', '.join(map(repr, CHOICES[dotted]))}"

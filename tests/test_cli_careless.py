@@ -64,6 +64,12 @@ def _config_naming_params(tmp_path, params):
     return path
 
 
+def _config(tmp_path, text):
+    path = tmp_path / "my.toml"
+    path.write_text(text)
+    return path
+
+
 def _unfitted_params(tmp_path):
     path = tmp_path / "params.toml"
     path.write_text('[flightmodel]\nkind = "gain"\ninput_xy = 1.0\n')
@@ -103,6 +109,17 @@ CASES = [
      "flightmodel.fit.evaluate_logs", ["params.toml: not a fitted", "lacks alpha_xy, alpha_z, input_z"]),
     ("run-flightmodel-params-a-whole-config", lambda d: ["run", "--config", str(_config_naming_params(d, DEFAULT_PATH))],
      "service.daemon.runner.run_daemon", ["'daemon.flightmodel_params'", f"{DEFAULT_PATH}: not a flight-model parameter file"]),
+    ("config-key-typo", lambda d: ["run", "--config", str(_config(d, "[mission]\ncapture_frame = 5\n"))],
+     "service.daemon.runner.run_daemon", ["unknown config key 'mission.capture_frame'; did you mean 'mission.capture_frames'?"]),
+    ("config-key-in-the-wrong-table", lambda d: ["run", "--config", str(_config(d, "[candidates]\nstart_radius = 5.0\n"))],
+     "service.daemon.runner.run_daemon", ["unknown config key 'candidates.start_radius'; did you mean 'mission.start_radius_m'?"]),
+    ("config-table-typo", lambda d: ["fuse", "--config", str(_config(d, "[misson]\ncapture_frames = 5\n"))],
+     "activemocap.fuse_cli.run_fuse", ["unknown config key 'misson'; did you mean 'mission'?"]),
+    ("config-value-out-of-bounds", lambda d: ["run", "--config", str(_config(d, "[mission]\nstart_radius_m = 200.0\n"))],
+     "service.daemon.runner.run_daemon", ["'mission.start_radius_m' = 200.0", "must be within [0.5, 100.0]"]),
+    ("config-value-outside-the-safety-band", lambda d: ["run", "--config", str(_config(d, "[mission]\nstart_radius_m = 1.0\n"))],
+     "service.daemon.runner.run_daemon", ["'mission.start_radius_m' = 1.0", "safety.min_subject_distance_m = 3.0",
+                                          "safety.max_subject_distance_m = 12.0"]),
     ("sim-write-configs-under-a-file", lambda d: ["sim", "--drones", "2", "--write-configs", str(_a_file(d) / "configs")],
      "core.zenoh_io.open_session", ["--write-configs", "is not a folder"]),
     ("view-save-under-a-file", lambda d: ["view", str(_a_recording(d)), "--save", str(_a_file(d) / "flight.rrd")],
@@ -296,3 +313,22 @@ def test_a_config_files_flightmodel_params_is_relative_to_the_config_files_folde
     absolute = tmp_path / "abs.toml"
     absolute.write_text(f'[daemon]\nflightmodel_params = "{site / "params.toml"}"\n')
     assert config.load(absolute).get_key("daemon.flightmodel_params") == str(site / "params.toml")
+
+
+def test_config_errors_suggest_only_near_keys_and_name_one_sided_bounds(tmp_path, monkeypatch):
+    import config
+    import config.bounds
+
+    path = tmp_path / "my.toml"
+    path.write_text("[mission]\nxyzzy = 1\n")
+    with pytest.raises(config.ConfigError) as unknown:
+        config.load(path)
+    assert str(unknown.value).endswith("unknown config key 'mission.xyzzy'")  # nothing near: no guess
+    path.write_text("[fusion.reconstruction_weights]\nprojecton = 1.0\n")
+    with pytest.raises(config.ConfigError, match=r"did you mean 'fusion\.reconstruction_weights\.projection' or "
+                                                 r"'fusion\.decision_weights\.projection'\?$"):
+        config.load(path)  # a tie: the key of its own table first
+    monkeypatch.setitem(config.bounds.BOUNDS, "mission.start_radius_m", (0.5, None))
+    path.write_text("[mission]\nstart_radius_m = 0.1\n")
+    with pytest.raises(config.ConfigError, match=r"'mission\.start_radius_m' = 0\.1 is outside its bounds: must be >= 0\.5$"):
+        config.load(path)

@@ -282,7 +282,8 @@ class DaemonSettings:
                                   f"[{s.min_altitude_m}, {s.ceiling_m}] (safety.min_altitude_m / max_altitude_m)")
         if not s.min_subject_distance_m < m.start_radius_m < s.max_subject_distance_m:
             raise ConfigError(f"{src}: config key 'mission.start_radius_m' = {m.start_radius_m} must lie between "
-                              "safety.min_subject_distance_m and safety.max_subject_distance_m")
+                              f"safety.min_subject_distance_m = {s.min_subject_distance_m} and "
+                              f"safety.max_subject_distance_m = {s.max_subject_distance_m}")
         if m.top_speed_m_s > s.max_horizontal_speed_m_s + 1e-9:
             raise ConfigError(f"{src}: config key 'mission.top_speed_m_s' = {m.top_speed_m_s} exceeds "
                               f"safety.max_horizontal_speed_m_s = {s.max_horizontal_speed_m_s}")
