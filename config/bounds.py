@@ -42,6 +42,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "fusion.reconstruction_weights.lift_huber_m": (0.0, 10.0),
     "fusion.ground.ground_d_m": (-1e4, 1e4),
     "fusion.ground.ankle_height_m": (0.0, 0.5),
+    "fusion.ground.max_calibration_offset_m": (0.0, 5.0),
     "fusion.decision_weights.projection": (0.0, 1e6),
     "fusion.decision_weights.lift": (0.0, 1e6),
     "fusion.decision_weights.smoothness": (0.0, 1e6),

@@ -262,8 +262,9 @@ def test_handoff_collects_calibration_frames_and_the_subject_while_calibrating(t
 
 def test_handoff_commands_a_planned_decision_at_once_and_only_fuses_the_frames_between(tmp_path):
     class Planner:
-        async def start_capture(self, bones):
+        async def start_capture(self, bones, still_pose_m=None):
             self.bones = bones
+            return ""
 
         async def step(self, obs, kin, params):
             assert kin.position_m.shape == (3,)
@@ -290,8 +291,8 @@ def test_handoff_commands_a_planned_decision_at_once_and_only_fuses_the_frames_b
 
 def test_handoff_hovers_when_the_planner_fails(tmp_path):
     class Planner:
-        async def start_capture(self, bones):
-            pass
+        async def start_capture(self, bones, still_pose_m=None):
+            return ""
 
         async def step(self, obs, kin, params):
             raise ValueError("singular")
@@ -565,7 +566,7 @@ class _Capture:
         self.clock, self.capture_ready, self.bones, self.started_s = clock, False, None, None
         self.last_plan_s, self.planner_failed, self.calibration_observations = None, False, []
 
-    async def start_capture(self, bones):
+    async def start_capture(self, bones, still_pose_m=None):
         self.capture_ready, self.bones, self.started_s = True, bones, self.clock.now_s()
 
     @property

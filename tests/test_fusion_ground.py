@@ -229,3 +229,30 @@ def test_the_decision_energy_refuses_robust_terms():
 
     with pytest.raises(ValueError, match="robust"):
         UncertaintySettings(weights=EnergyWeights(projection_huber_px=10.0))
+
+
+def test_a_calibrations_still_pose_sets_the_ground_contact_within_its_bound():
+    from service.daemon.capture import PipelineSettings
+    from service.fusion.ground import GroundSettings
+
+    pose = np.zeros((15, 3))
+    pose[10, 2], pose[13, 2] = -0.35, -0.07  # right ankle lifted, left foot on the ground
+    ground = GroundSettings(ground_d_m=0.0, ankle_height_m=0.1)
+    measured, note = ground.calibrated(pose)
+    assert measured.ankle_d_m == -0.07 and measured.configured_ankle_d_m == pytest.approx(-0.1)
+    assert note.startswith("ground contact from the calibration") and "+0.030 m" in note
+    far = pose.copy()
+    far[[10, 13], 2] = -0.6  # on a box, or a calibration that is off: 0.5 m from the configured contact
+    kept, note = ground.calibrated(far)
+    assert kept is ground and "kept the configured one" in note
+    nan = pose.copy()
+    nan[13, 2] = np.nan
+    assert ground.calibrated(nan)[0] is ground
+    for off in (GroundSettings(enabled=False), GroundSettings(from_calibration=False)):
+        assert off.calibrated(pose) == (off, "")
+    settings = PipelineSettings()
+    settings = type(settings)(fuser=settings.fuser, uncertainty=type(settings.uncertainty)(contact_d_m=ground.ankle_d_m))
+    calibrated, _ = settings.with_calibrated_ground(pose)
+    assert calibrated.fuser.ground.ankle_d_m == -0.07 and calibrated.uncertainty.contact_d_m == -0.07
+    with pytest.raises(ValueError, match="max_calibration_offset_m"):
+        GroundSettings(max_calibration_offset_m=-1.0)

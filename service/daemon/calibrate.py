@@ -27,6 +27,8 @@ class BoneCalibration:
         self.checks = checks
         self.planner = planner
         self.counters = counters
+        self.still_pose_m: np.ndarray | None = None
+        """(15, 3) NED m: the still pose of the last accepted orbit (None without one): where the subject stands."""
 
     async def by_orbit(self, orbit, frames: list) -> np.ndarray:
         """Fly ``await orbit()`` (which fills ``frames`` with the calibration observations) and fit, until a
@@ -42,6 +44,7 @@ class BoneCalibration:
                          np.array2string(bones, precision=3, max_line_width=10**6))
                 if self.m.calibration_file:
                     self.save(Path(self.m.calibration_file), calibration)
+                self.still_pose_m = np.asarray(calibration.pose_m, dtype=float)
                 return bones
             self.counters["calibration.refused"] += 1
             if attempt < attempts:

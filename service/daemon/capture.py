@@ -133,6 +133,16 @@ class PipelineSettings:
     min_separation_m: float = 3.0
     """From the other team members' predicted paths (config ``team.min_separation_m``); used only when given members."""
 
+    def with_calibrated_ground(self, still_pose_m) -> tuple["PipelineSettings", str]:
+        """The fusion's and the decision's ground contact from a calibration's still pose
+        (:meth:`service.fusion.ground.GroundSettings.calibrated`), and the sentence that says what was done."""
+        ground, note = self.fuser.ground.calibrated(still_pose_m)
+        if ground is self.fuser.ground:
+            return self, note
+        fuser = dataclasses.replace(self.fuser, ground=ground)
+        uncertainty = dataclasses.replace(self.uncertainty, contact_d_m=ground.ankle_d_m)
+        return dataclasses.replace(self, fuser=fuser, uncertainty=uncertainty), note
+
 
 def observed_window(result: FusionResult, stride: int = 1) -> tuple[WindowData, np.ndarray]:
     """The observed frames of a fusion window and their MAP poses (n, 15, 3): every ``stride``-th frame

@@ -9,6 +9,7 @@ published. A frame between two control steps is fused and published only: the co
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,8 @@ import numpy as np
 from service.daemon.capture import Decision, Kinematics
 from service.daemon.mission import State
 from service.daemon.setpoints import Command
+
+log = logging.getLogger("activemocap.daemon")
 
 FRAMES_REMEMBERED = 10000
 """Planner timings kept for the latency figures, frames (the oldest are forgotten first)."""
@@ -77,9 +80,12 @@ class PlannerHandoff:
         """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
         self._prev_velocity: tuple[float, np.ndarray] | None = None
 
-    async def start_capture(self, bone_lengths_m) -> None:
-        """Build the capture pipeline on the calibrated bones; observations go to it from now on."""
-        await self.planner.start_capture(bone_lengths_m)
+    async def start_capture(self, bone_lengths_m, still_pose_m=None) -> None:
+        """Build the capture pipeline on the calibrated bones (and with an orbit's still pose, its ground
+        contact); observations go to it from now on."""
+        note = await self.planner.start_capture(bone_lengths_m, still_pose_m)
+        if note:
+            log.info("%s", note)
         self.capture_ready = True
 
     def _in_phase(self, phase: State) -> bool:

@@ -165,14 +165,14 @@ class MissionSequence:
             lambda: self.commands.guide(State.CALIBRATING, lambda st: guidance.orbit_velocity(st, self.subject_estimate(), m),
                                         lambda st: False, m.calibration_duration_s),
             self.handoff.calibration_observations)
-        await self.handoff.start_capture(self.bone_lengths_m)
+        await self.handoff.start_capture(self.bone_lengths_m, self.calibration.still_pose_m)
         return State.CAPTURING, "active capture"
 
     async def _capture(self) -> Step:
         if not self.handoff.capture_ready:  # resumed after a link loss that came before the pipeline was built
             if self.bone_lengths_m is None:
                 self.bone_lengths_m = self.calibration.without_orbit()
-            await self.handoff.start_capture(self.bone_lengths_m)
+            await self.handoff.start_capture(self.bone_lengths_m, self.calibration.still_pose_m)
         self.handoff.last_plan_s = self.clock.now_s()
         target = self.s.mission.capture_frames
         while target == 0 or self.handoff.frames_captured < target:

@@ -80,8 +80,13 @@ def _calibrate(observations, checks=None):
     return calibration, check_calibration(calibration, observations, checks, fused_poses_m=fused or None)
 
 
-def _start_capture(bone_lengths_m) -> None:
-    _STATE["pipeline"] = CapturePipeline(bone_lengths_m, _STATE["policy"], _STATE["flight_params"], _STATE["settings"])
+def _start_capture(bone_lengths_m, still_pose_m=None) -> str:
+    """Build the capture pipeline; with a calibration's still pose, its ground contact too. The sentence saying so."""
+    settings, note = _STATE["settings"], ""
+    if still_pose_m is not None:
+        settings, note = settings.with_calibrated_ground(still_pose_m)
+    _STATE["pipeline"] = CapturePipeline(bone_lengths_m, _STATE["policy"], _STATE["flight_params"], settings)
+    return note
 
 
 def _step(obs, kin: Kinematics, flight_params, team: TeamStep | None = None) -> Decision:
@@ -131,8 +136,8 @@ class InlinePlanner:
     async def calibrate(self, observations, checks=None):
         return self._run(_calibrate, observations, checks)
 
-    async def start_capture(self, bone_lengths_m) -> None:
-        self._run(_start_capture, bone_lengths_m)
+    async def start_capture(self, bone_lengths_m, still_pose_m=None) -> str:
+        return self._run(_start_capture, bone_lengths_m, still_pose_m)
 
     async def step(self, obs, kin, flight_params, team: TeamStep | None = None) -> Decision:
         return self._run(_step, obs, kin, flight_params, team)
@@ -259,8 +264,9 @@ class ProcessPlanner:
     async def calibrate(self, observations, checks=None):
         return await self._call(_calibrate, observations, checks)
 
-    async def start_capture(self, bone_lengths_m) -> None:
-        await self._call(_start_capture, bone_lengths_m)
+    async def start_capture(self, bone_lengths_m, still_pose_m=None) -> str:
+        """Build the capture pipeline on the bones (and a calibration's still pose: its ground contact); what it noted."""
+        return await self._call(_start_capture, bone_lengths_m, still_pose_m)
 
     async def step(self, obs, kin, flight_params, team: TeamStep | None = None) -> Decision:
         """One capture step; ``team``: the team's inputs of this step (:class:`~service.daemon.capture.TeamStep`), pickled with it."""
