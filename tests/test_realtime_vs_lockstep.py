@@ -6,27 +6,19 @@ depends on the machine's timing and is the benchmark's to measure, not a test's 
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
+from tests.support.benchmarks import load_benchmark
+
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "realtime_vs_lockstep.py"
 FRAMES = 20
 
 
-def _bench():
-    spec = importlib.util.spec_from_file_location("realtime_vs_lockstep_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_one_seed_in_lockstep_and_real_time_reports_both_errors_frame_by_frame():
-    bench = _bench()
+    bench = load_benchmark("realtime_vs_lockstep")
     report = bench.run(frames=FRAMES, seeds=[0], calibration_s=5.0)
     assert set(report) >= {"summary", "per_seed", "setup", "metric", "cpu_count", "load_average"}
     (seed,) = report["per_seed"]

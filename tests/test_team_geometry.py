@@ -2,26 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 
 import config
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "team_geometry.py"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("team_geometry_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.support.benchmarks import load_benchmark
 
 
 def test_two_cameras_90_degrees_apart_beat_one_and_fuse_every_view():
-    bench = _bench()
+    bench = load_benchmark("team_geometry")
     setup = bench.episode_setup("walk", config.load(), frames=24)
     first = setup["settings"].mission.start_bearing_rad
     one = bench.run_case(setup, 0, [first], 7.0)
@@ -39,7 +29,7 @@ def test_two_cameras_90_degrees_apart_beat_one_and_fuse_every_view():
 def test_the_phase_of_the_frames_in_the_motion_no_longer_changes_the_error():
     """Frames half a camera frame off the clip's samples: the same motion (loaded at 60 Hz), the same error.
     Interpolated between 5 Hz samples, the walk fused 13 % lower there (docs/motion.md)."""
-    bench = _bench()
+    bench = load_benchmark("team_geometry")
     setup = bench.episode_setup("walk", config.load(), frames=40)
     bearings = setup["settings"].mission.start_bearing_rad + math.radians(90.0) * np.arange(2)
     on = bench.run_case(setup, 0, bearings, 7.0)
