@@ -51,6 +51,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -159,7 +160,10 @@ def lockstep_run(config_path, motion, frames, seed, calibration_s) -> dict:
     budget = 300.0 + 3.0 * settings.mission.calibration_duration_s * settings.mission.calibration_attempts \
         + 3.0 * frames_n / settings.loop.frame_rate_hz
     t0 = time.perf_counter()
-    result = asyncio.run(run_episode(ep, max_time_s=budget))
+    try:
+        result = asyncio.run(run_episode(ep, max_time_s=budget))
+    finally:
+        shutil.rmtree(logs, ignore_errors=True)  # the flight log is not read: leave nothing behind
     return {"result": result, "daemon": ep.daemon, "truth": ep.truth, "cameras": cameras, "settings": settings, "cfg": cfg,
             "true_bones_m": np.asarray(ep.sim.world.clip.bone_lengths_m, dtype=float),
             "wall_s": time.perf_counter() - t0, "still": still, "still_s": still_s,
