@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import tempfile
 import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
+
+from core.files import atomic_write_text  # noqa: F401 - re-exported: flightmodel.params.atomic_write_text
 
 KINDS = ("gain", "magnitude")
 
@@ -181,25 +181,6 @@ def save_params(path: str | Path, params: FlightModelParams, fit: Mapping[str, A
     if fit:
         lines += _toml_table("fit", fit)
     atomic_write_text(path, "\n".join(lines) + "\n")
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder and an atomic rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results and parameters are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _toml_table(name: str, table: Mapping[str, Any]) -> list[str]:
