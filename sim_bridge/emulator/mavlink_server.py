@@ -157,6 +157,8 @@ class MavlinkServer:
         self.time_scale = time_scale
         self.tick_s = 1.0 / tick_hz
         self.counters: Counter[str] = Counter()
+        self._unsupported: Counter[tuple[int, str]] = Counter()
+        self._refusals_lock = threading.Lock()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -335,8 +337,31 @@ class MavlinkServer:
 
     def _ack(self, msg, result: CommandResult) -> None:
         if not result.accepted:
-            log.info("command %d -> %s (%s)", msg.command, result.result.name, result.reason)
+            self._log_refusal(int(msg.command), result)
         self._send(self._mav.command_ack_encode(msg.command, int(result.result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _log_refusal(self, command: int, result: CommandResult) -> None:
+        """Log a refused command at INFO. An UNSUPPORTED answer is logged the first time only and its
+        repeats counted (:meth:`unsupported_answers`): a client that probes for what the vehicle lacks
+        (MAVSDK asks for GIMBAL_MANAGER_INFORMATION, message 280, about 25 times in a flight without a
+        gimbal) does not fill the log, while every other command or reason still shows once; a denied
+        or failed command is logged every time."""
+        if result.result is not Result.UNSUPPORTED:
+            log.info("command %d -> %s (%s)", command, result.result.name, result.reason)
+            return
+        key = (command, result.reason)
+        with self._refusals_lock:
+            self._unsupported[key] += 1
+            first = self._unsupported[key] == 1
+        if first:
+            log.info("command %d -> %s (%s); repeats are counted, not logged", command, result.result.name, result.reason)
+        else:
+            log.debug("command %d -> %s (%s), again", command, result.result.name, result.reason)
+
+    def unsupported_answers(self) -> list[tuple[int, str, int]]:
+        """(command, reason, times) of every command answered UNSUPPORTED, in the order first seen."""
+        with self._refusals_lock:
+            return [(command, reason, n) for (command, reason), n in self._unsupported.items()]
 
     def _on_command(self, msg) -> None:
         self.counters["commands"] += 1
