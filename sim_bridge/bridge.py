@@ -8,6 +8,10 @@ Per frame it publishes, under the drone's :class:`~core.messages.Keys`:
 
 and once a second ``{prefix}/health`` (:class:`~core.messages.HealthMsg`, source "sim_bridge").
 
+With ``score`` it also listens to the daemon's ``{prefix}/window`` and ``{prefix}/fused_pose`` and
+scores them against the ground truth it published (:class:`AccuracyListener`,
+:mod:`sim_bridge.accuracy`): the sim is the one process that knows both.
+
 With ``follow_mission`` the subject stands still (the clip's first pose) until the daemon's
 ``{prefix}/mission`` message says ``capturing``, as a person does when told to, and moves from
 then on: the calibration and the capture then see the same subject whatever the speed of the
@@ -28,8 +32,9 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
-from core.messages import FrameMsg, HealthMsg, Keys, MissionMsg, ObservationMsg
+from core.messages import FrameMsg, FusedPoseMsg, GroundTruthMsg, HealthMsg, Keys, MissionMsg, ObservationMsg, WindowMsg
 from core.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received, undeclare_quietly
+from sim_bridge.accuracy import PoseAccuracy
 from sim_bridge.lockstep import Clock, RealClock
 from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
 
@@ -106,6 +111,99 @@ class MissionFollower:
         self._subscriber = None
 
 
+ACCURACY_REPORT_PERIOD_S = 5.0
+"""The running accuracy is logged at most this often, seconds (and only when new frames were scored)."""
+
+
+class AccuracyListener:
+    """Scores the daemon's published poses against the bridge's ground truth (thread-safe).
+
+    Subscribes to ``{prefix}/window`` (:class:`~core.messages.WindowMsg`, one per planned decision: its
+    middle frame is the demo's metric) and ``{prefix}/fused_pose`` (:class:`~core.messages.FusedPoseMsg`,
+    one per captured frame: the newest frame); :meth:`add_truth` takes each ground truth the bridge
+    publishes. The figures: :attr:`accuracy` (:class:`~sim_bridge.accuracy.PoseAccuracy`), :meth:`summary`.
+    """
+
+    def __init__(self, session, keys: Keys, report_period_s: float = ACCURACY_REPORT_PERIOD_S) -> None:
+        self.keys = keys
+        self.accuracy = PoseAccuracy()
+        self.report_period_s = float(report_period_s)
+        self.windows = IntakeCounts(keys.window)
+        self.fused_poses = IntakeCounts(keys.fused_pose)
+        self._lock = threading.Lock()
+        self._decode_window = message_decoder(WindowMsg)
+        self._decode_fused = message_decoder(FusedPoseMsg)
+        self._last_report_s = -math.inf
+        self._reported_frames = 0
+        self._subscribers = [session.declare_subscriber(keys.window, self._on_window),
+                             session.declare_subscriber(keys.fused_pose, self._on_fused)]
+
+    def add_truth(self, truth: GroundTruthMsg) -> None:
+        with self._lock:
+            self.accuracy.add_truth(truth.frame_id, truth.timestamp_s, truth.joints_m)
+
+    def _receive(self, sample, intake: IntakeCounts, decode):
+        item = to_received(sample)
+        intake.arrived()
+        try:
+            return decode(item)
+        except ValueError as exc:
+            intake.reject(item.source, str(exc))
+            return None
+
+    def _on_window(self, sample) -> None:
+        try:
+            msg = self._receive(sample, self.windows, self._decode_window)
+            if msg is not None:
+                with self._lock:
+                    self.accuracy.add_window(msg.frame_id, msg.times_s, msg.joints_m, msg.current_index)
+        except Exception:  # noqa: BLE001 - a Zenoh callback must not raise
+            log.exception("sim bridge: window handler failed")
+
+    def _on_fused(self, sample) -> None:
+        try:
+            msg = self._receive(sample, self.fused_poses, self._decode_fused)
+            if msg is not None:
+                with self._lock:
+                    self.accuracy.add_current(msg.frame_id, msg.timestamp_s, msg.joints_m)
+        except Exception:  # noqa: BLE001 - a Zenoh callback must not raise
+            log.exception("sim bridge: fused pose handler failed")
+
+    def summary(self) -> dict:
+        """:meth:`PoseAccuracy.summary` with what arrived on the two keys (``*_received``, ``*_malformed``)."""
+        with self._lock:
+            out = self.accuracy.summary()
+        out.update(windows_received=self.windows.received, windows_malformed=self.windows.malformed,
+                   fused_poses_received=self.fused_poses.received, fused_poses_malformed=self.fused_poses.malformed)
+        return out
+
+    def report(self, now_s: float) -> None:
+        """Log the running figure, at most once per ``report_period_s`` and only when frames were scored since."""
+        if now_s - self._last_report_s < self.report_period_s:
+            return
+        with self._lock:
+            frames, mean = self.accuracy.middle.frames, self.accuracy.middle.mean_m
+            current = self.accuracy.current.mean_m
+        if frames == self._reported_frames:
+            return
+        self._last_report_s, self._reported_frames = now_s, frames
+        log.info("sim bridge %s: %s", self.keys.prefix, describe_accuracy(frames, mean, current))
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            undeclare_quietly(subscriber)
+        self._subscribers = []
+
+
+def describe_accuracy(frames: int, mean_m: float | None, current_m: float | None) -> str:
+    """One line: the running mean per-joint error at the middle frame over ``frames`` decisions (and at the newest)."""
+    if not frames or mean_m is None:
+        return "no decision of the daemon scored against the ground truth yet"
+    newest = "" if current_m is None else f", {current_m:.3f} m at the newest frame"
+    return (f"{frames} decision{'' if frames == 1 else 's'} scored: mean per-joint error {mean_m:.3f} m "
+            f"at the window's middle frame{newest}")
+
+
 def extrapolate(pose: VehiclePose, t_s: float) -> VehiclePose:
     """The pose moved along its velocity to ``t_s`` (by at most :data:`MAX_EXTRAPOLATION_S`; never backwards)."""
     dt = min(max(t_s - pose.time_s, 0.0), MAX_EXTRAPOLATION_S)
@@ -128,6 +226,7 @@ class Bridge:
         health_period_s: float = 1.0,
         publish_observations: bool = True,
         follow_mission: bool = False,
+        score: bool = False,
     ) -> None:
         if not 1 <= int(jpeg_quality) <= 100:
             raise WorldError(f"sim.jpeg_quality: must be in [1, 100], got {jpeg_quality}")
@@ -143,6 +242,8 @@ class Bridge:
         self._health = Publisher(session, keys.health)
         self._last_health_s = -math.inf
         self.mission = MissionFollower(session, keys) if follow_mission else None
+        self.scorer = AccuracyListener(session, keys) if score else None
+        """With ``score``: the daemon's published poses against this bridge's ground truth."""
         self.motion_started_s: float | None = None
         """Clock time at which the subject started moving (None: still standing)."""
 
@@ -157,6 +258,8 @@ class Bridge:
         if self._observation is not None:
             self._observation.publish(ObservationMsg.from_observation(capture.observation, source=self.world.source))
             self.counters.observations += 1
+        if self.scorer is not None:  # before the daemon can have a decision on it
+            self.scorer.add_truth(capture.ground_truth)
         self._ground_truth.publish(capture.ground_truth)
         self.counters.ground_truths += 1
         if self._frame is not None:
@@ -205,7 +308,7 @@ class Bridge:
                                   max_pose_age_s=max_pose_age_s))[0]
 
     def close(self) -> None:
-        close_quietly(self.mission, self._observation, self._ground_truth, self._frame, self._health)
+        close_quietly(self.mission, self.scorer, self._observation, self._ground_truth, self._frame, self._health)
 
 
 async def run_bridges(
@@ -270,6 +373,8 @@ async def run_bridges(
                 bridge.publish_capture(capture)
                 frame_ids[i] += 1
             bridge.publish_health(now)
+            if bridge.scorer is not None:
+                bridge.scorer.report(now)
         next_slot = slot + 1
         behind = int((clock.now_s() - start) // period) + 1
         if behind > next_slot:
@@ -282,4 +387,4 @@ async def run_bridges(
     return [bridge.counters for bridge, _ in members]
 
 
-__all__ = ["Bridge", "run_bridges", "BridgeCounters", "MissionFollower", "CAPTURING_STATE", "extrapolate", "MAX_EXTRAPOLATION_S"]
+__all__ = ["Bridge", "run_bridges", "BridgeCounters", "MissionFollower", "AccuracyListener", "describe_accuracy", "CAPTURING_STATE", "extrapolate", "MAX_EXTRAPOLATION_S"]

@@ -1,7 +1,9 @@
 """``activemocap sim``: the SITL loopback world, i.e. the vehicle emulator (or an external PX4 link) and the Zenoh bridge.
 
 Runs until SIGINT or SIGTERM (or ``--frames`` frames), then stops everything and prints what it
-published. Heavy imports happen in the handler so ``activemocap --help`` stays fast.
+published and how accurate the daemon's published poses were against the ground truth (the
+demo's metric, :mod:`sim_bridge.accuracy`; ``--json FILE`` for scripts). Heavy imports happen in
+the handler so ``activemocap --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-observations", dest="observations", action="store_false", default=None,
                    help="do not publish the simulated detections (a detector node makes them from the rendered frames)")
     p.add_argument("--frames", type=int, default=0, metavar="N", help="stop after N frames (default 0: until stopped)")
+    p.add_argument("--json", metavar="FILE",
+                   help="at exit, write what was published and the accuracy of the daemon's published poses against "
+                        "the ground truth as JSON to FILE (atomically; '-': standard output)")
     p.set_defaults(func=run_sim)
 
 
@@ -63,7 +68,7 @@ def run_sim(args: argparse.Namespace) -> int:
     import time
 
     import config
-    from core.arguments import CliError, check_output_dir, check_seed
+    from core.arguments import CliError, check_output_dir, check_output_file, check_seed
     from core.messages import Keys
     from core.zenoh_io import ZenohError, close_quietly, open_session
     from sim_bridge.bridge import Bridge, run_bridges
@@ -77,6 +82,7 @@ def run_sim(args: argparse.Namespace) -> int:
         raise CliError(f"--frames {args.frames}: must be >= 0")
     if args.write_configs:
         check_output_dir("--write-configs", args.write_configs)  # before the emulators and the bridge start
+    check_output_file("--json", args.json)  # written at exit: refused now, before anything starts
     try:
         cfg = config.load(args.config)
         vehicle_kind = cfg.resolve("sim.vehicle", args.vehicle)
@@ -112,7 +118,8 @@ def run_sim(args: argparse.Namespace) -> int:
             pose_sources, client_urls = _start_external(members, mavlink_urls, args.system_id, links, single)
         for member, w in zip(members, worlds):
             bridges.append(Bridge(session, Keys(member.prefix), w, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
-                                  publish_observations=publish_observations, follow_mission=follow_mission))
+                                  publish_observations=publish_observations, follow_mission=follow_mission,
+                                  score=True))
         keys = bridges[0].keys
         if single:
             still_text = f"still until {keys.mission} says capturing" if follow_mission else f"still {world.still_s:g} s"
@@ -158,14 +165,29 @@ def run_sim(args: argparse.Namespace) -> int:
             asyncio.run(main())
         except KeyboardInterrupt:  # Ctrl-C before the signal handlers were installed
             pass
-        for member, bridge in zip(members, bridges):
+        elapsed_s = time.monotonic() - started
+        for server in servers:  # no more commands: the counts below are final
+            server.stop()
+        reports = []
+        for member, bridge, server in zip(members, bridges, servers or [None] * len(members)):
             c = bridge.counters
+            name = "" if single else member.id + " "
             print(
-                f"activemocap sim: {'' if single else member.id + ' '}stopped after {time.monotonic() - started:.1f} s: "
+                f"activemocap sim: {name}stopped after {elapsed_s:.1f} s: "
                 f"{c.frames} frames published, "
                 f"{c.skipped_no_pose + c.skipped_stale_pose} skipped without a fresh vehicle pose, {c.late_frames} late",
                 flush=True,
             )
+            report = _member_report(member, bridge, server, elapsed_s)
+            print(f"activemocap sim: {name}accuracy of the daemon's poses on {bridge.keys.window}: "
+                  f"{_accuracy_line(report)}", flush=True)
+            for answer in report["emulator_unsupported_commands"]:
+                print(f"activemocap sim: {name}emulator answered command {answer['command']} UNSUPPORTED "
+                      f"({answer['reason']}) {answer['times']} time{'' if answer['times'] == 1 else 's'} (logged once)",
+                      flush=True)
+            reports.append(report)
+        if args.json:
+            _write_json(args.json, reports[0] if single else {"drones": reports})
     finally:
         close_quietly(*bridges)
         for server in servers:
@@ -174,6 +196,54 @@ def run_sim(args: argparse.Namespace) -> int:
             link.stop()
         close_quietly(session)
     return 0
+
+
+def _member_report(member, bridge, server, elapsed_s: float) -> dict:
+    """One drone's ``--json`` object: what the bridge published and the accuracy of its daemon's poses."""
+    c = bridge.counters
+    out = {
+        "key_prefix": bridge.keys.prefix,
+        "duration_s": round(elapsed_s, 3),
+        "frames_published": c.frames,
+        "frames_skipped": c.skipped_no_pose + c.skipped_stale_pose,
+        "frames_late": c.late_frames,
+    }
+    out.update(bridge.scorer.summary())
+    out["emulator_unsupported_commands"] = [] if server is None else [
+        {"command": command, "reason": reason, "times": n} for command, reason, n in server.unsupported_answers()]
+    return out
+
+
+def _accuracy_line(report: dict) -> str:
+    """The exit line's figure: the mean middle-frame error over the decisions scored, or why there is none."""
+    err, n = report["mean_joint_error_m"], report["frames_evaluated"]
+    missing = report["windows_without_truth"]
+    skipped = f"; {missing} without ground truth" if missing else ""
+    if err is None:
+        heard = report["windows_received"]
+        return (f"no decision scored ({heard} window message{'' if heard == 1 else 's'} heard{skipped})")
+    now = report["mean_joint_error_current_frame_m"]
+    newest = "" if now is None else f", {now:.3f} m at the newest frame over {report['frames_evaluated_current_frame']}"
+    return f"mean per-joint error {err:.3f} m at the window's middle frame over {n} decisions{newest}{skipped}"
+
+
+def _write_json(target: str, out: dict) -> None:
+    """``--json FILE``: ``out`` as JSON on standard output ("-") or written atomically to FILE."""
+    import json
+
+    from core.files import atomic_write_text
+
+    text = json.dumps(out, indent=2)
+    if target == "-":
+        print(text, flush=True)
+        return
+    try:
+        atomic_write_text(target, text + "\n")
+    except OSError as exc:
+        from core.arguments import CliError
+
+        raise CliError(f"--json {target}: cannot write: {exc}") from None
+    print(f"activemocap sim: wrote {target}", flush=True)
 
 
 def _mavlink_urls(args, default: str, vehicle_kind: str, n: int) -> list[str]:

@@ -261,3 +261,65 @@ def test_with_follow_mission_the_subject_stands_until_the_daemon_captures(sessio
     assert all(np.array_equal(t.joints_m, standing[0].joints_m) for t in standing)
     assert np.abs(moving[-1].joints_m - standing[0].joints_m).max() > 0.05
     assert bridge.motion_started_s is not None and bridge.mission.intake.malformed == 1
+
+
+def test_with_score_the_bridge_scores_the_daemons_published_poses_against_its_truth(sessions):
+    """A stand-in daemon answers the truths with windows and fused poses a known distance off: the bridge's
+    scorer hears them on {prefix}/window and {prefix}/fused_pose and finds that distance; a window whose
+    middle frame the bridge never filmed and a malformed sample are counted, not scored."""
+    from core.messages import FusedPoseMsg, WindowMsg
+    from core.zenoh_io import Publisher
+
+    bridge_session, client = sessions
+    keys = Keys("test/score")
+    bridge = Bridge(bridge_session, keys, small_world(still_s=0.0, rate_hz=20.0), score=True)
+    windows, fused = Publisher(client, keys.window), Publisher(client, keys.fused_pose)
+    offset = np.array([0.0, 0.0, 0.25])  # every joint 0.25 m low
+
+    def window(frame_id, times, joints, current):
+        return WindowMsg(frame_id=frame_id, timestamp_s=float(times[current]), times_s=np.asarray(times),
+                         joints_m=np.asarray(joints), current_index=current, velocity_m_s=np.zeros(3), yaw_rad=0.0)
+
+    async def main():
+        gt_sub = subscribe_messages(client, keys.ground_truth, GroundTruthMsg)
+        obs_sub = subscribe_messages(client, keys.observation, ObservationMsg)
+        truths = []
+
+        async def collect():
+            async for msg in gt_sub:
+                truths.append(msg)
+
+        task = asyncio.create_task(collect())
+        await _until_subscribed(bridge)
+        while not (windows.has_subscribers and fused.has_subscribers):
+            await asyncio.sleep(0.01)
+        await bridge.run(HoverVehicle((0.0, 0.0, -3.0), yaw_rad=0.0), rate_hz=20.0, max_frames=8)
+        await asyncio.sleep(0.3)
+        close_quietly(gt_sub, obs_sub)
+        await task
+        for a, b, c in zip(truths, truths[1:], truths[2:]):  # windows of 3 observed frames + 1 forecast: middle = b
+            joints = np.stack([a.joints_m, b.joints_m + offset, c.joints_m, c.joints_m])
+            windows.publish(window(c.frame_id, [a.timestamp_s, b.timestamp_s, c.timestamp_s, c.timestamp_s + 0.05], joints, 2))
+            fused.publish(FusedPoseMsg(frame_id=c.frame_id, timestamp_s=c.timestamp_s, joints_m=c.joints_m + 2 * offset))
+        windows.publish(window(999, [1.0, 2.0, 3.0], np.zeros((3, 15, 3)), 2))
+        windows.put(b"{not a window")
+        for _ in range(300):
+            heard = bridge.scorer.summary()
+            if heard["windows_received"] >= len(truths) and heard["fused_poses_received"] >= len(truths) - 2:
+                break
+            await asyncio.sleep(0.01)
+        return truths
+
+    try:
+        truths = asyncio.run(main())
+        summary = bridge.scorer.summary()
+    finally:
+        close_quietly(windows, fused)
+        bridge.close()
+    scored = len(truths) - 2
+    assert scored >= 3  # the newest-only mailbox may drop a truth on a stalled machine: then fewer windows
+    assert summary["frames_evaluated"] == scored and summary["mean_joint_error_m"] == pytest.approx(0.25)
+    assert summary["frames_evaluated_current_frame"] == scored
+    assert summary["mean_joint_error_current_frame_m"] == pytest.approx(0.5)
+    assert summary["windows_without_truth"] == 1 and summary["windows_malformed"] == 1
+    assert summary["windows_received"] == scored + 2 and summary["fused_poses_received"] == scored
