@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import json
 import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -35,17 +36,63 @@ def register(subparsers) -> None:
     demo.add_argument("--drones", type=int, default=1, metavar="N",
                       help="N drones: N emulators, one bridge, one Zenoh router, N daemons in their own processes "
                            "(default 1: the one-drone demo)")
+    demo.add_argument("--out", metavar="DIR",
+                      help="folder for the flight's outputs: its flight log (and, with --drones N, each daemon's config, "
+                           "log and result; with a bare --record, the recording) "
+                           f"(default: a new {DEFAULT_OUT_ROOT}/<UTC time>/ in the current folder)")
     demo.add_argument("--json", metavar="FILE", help="also write the result as JSON ('-' for stdout)")
-    demo.add_argument("--record", metavar="FILE.mcap",
-                      help="also record the flight (every Zenoh key, rendered frames) as MCAP for Foxglove or `activemocap view`")
+    demo.add_argument("--record", metavar="FILE.mcap", nargs="?", const="",
+                      help="also record the flight (every Zenoh key, rendered frames) as MCAP for Foxglove or "
+                           "`activemocap view`: into FILE.mcap, or without it into recording.mcap in the --out folder")
     demo.set_defaults(func=_demo)
 
 
+DEFAULT_OUT_ROOT = "activemocap-demo"
+"""Where ``demo`` puts a flight's outputs without ``--out``: a new ``<UTC time>`` folder under this, in the current folder."""
+
+
+def default_out_dir(root: str | Path = DEFAULT_OUT_ROOT) -> Path:
+    """A new folder name under ``root``: the UTC time to the second (``20261224T105946Z``), ``-2``, ``-3`` ... when taken."""
+    from datetime import datetime, timezone
+
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    path, k = Path(root) / stamp, 1
+    while path.exists():
+        k += 1
+        path = Path(root) / f"{stamp}-{k}"
+    return path
+
+
+@contextlib.contextmanager
+def output_folder(out):
+    """The folder a flight writes into: ``out`` (created with its missing parents; those left empty by a flight that
+    wrote nothing are removed again), or with ``out=None`` a temporary one, removed with everything in it."""
+    if out is None:
+        with tempfile.TemporaryDirectory(prefix="activemocap-demo-") as tmp:
+            yield Path(tmp)
+        return
+    path = Path(out)
+    created = [p for p in (path, *path.parents) if not p.exists()]
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        yield path
+    finally:
+        for p in created:  # deepest first; stops at the first folder that holds something
+            try:
+                p.rmdir()
+            except OSError:
+                break
+
+
 def _demo(args) -> int:
-    from core.arguments import CliError, check_output_file, check_seed
+    from core.arguments import CliError, check_output_dir, check_output_file, check_seed
 
     check_seed("--seed", args.seed)
     check_output_file("--json", args.json)
+    if args.out is not None:
+        check_output_dir("--out", args.out)
+    if args.record:
+        check_output_file("--record", args.record)
     if args.frames is not None and args.frames < 1:
         raise CliError(f"--frames {args.frames}: must be >= 1")
     if args.calibration_s is not None and not args.calibration_s >= 0:
@@ -57,11 +104,17 @@ def _demo(args) -> int:
             load_clip(args.motion, rate_hz=5.0, still_s=0.0, num_frames=2)
         except ValueError as exc:
             raise CliError(f"--motion {args.motion}: {exc}") from None
+    out_dir = Path(args.out) if args.out is not None else default_out_dir()
+    if args.out is None:
+        check_output_dir("--out", out_dir)  # the default's folder: the current one must be writable
     if args.drones != 1:
-        return _team_demo(args)
+        return _team_demo(args, out_dir)
+    record = args.record
+    if record == "":
+        record = out_dir / "recording.mcap"
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
-                       seed=args.seed, record_path=args.record)
+                       seed=args.seed, record_path=record, out=out_dir)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     print(f"mission outcome: {out['outcome']}")
@@ -72,10 +125,12 @@ def _demo(args) -> int:
           f"{'n/a' if now is None else f'{now:.3f} m'} at the newest frame, over {out['frames_evaluated']} frames")
     print(f"setpoints: {out['setpoints_sent']} sent, largest gap {out['max_setpoint_gap_s'] * 1e3:.0f} ms, "
           f"{out['setpoints_outside_envelope']} outside the envelope")
+    if out.get("flight_log"):
+        print(f"wrote flight log to {out['flight_log']}")
+    if out.get("recording"):
+        print(f"wrote recording to {out['recording']}")
     if args.json:
         _write_json(args.json, out)
-    if out.get("recording"):
-        print(f"wrote {out['recording']}")
     return 0 if out["outcome"] == "completed" else 1
 
 
@@ -91,7 +146,7 @@ def _write_json(target: str, out: dict) -> None:
         print(f"wrote {target}")
 
 
-def _team_demo(args) -> int:
+def _team_demo(args, out_dir: Path) -> int:
     """``--drones N``: per-drone outcome and error, then the team's outcome."""
     from core.arguments import CliError
     from sim_bridge.team import check_drones
@@ -106,7 +161,7 @@ def _team_demo(args) -> int:
 
     try:
         out = run_team_demo(args.drones, config_path=args.config, motion=args.motion, frames=args.frames,
-                            calibration_s=args.calibration_s, seed=args.seed)
+                            calibration_s=args.calibration_s, seed=args.seed, out=out_dir)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     for d in out["drones"]:
@@ -121,7 +176,9 @@ def _team_demo(args) -> int:
         print(line)
         if "log_tail" in d:
             print(d["log_tail"])
-    print(f"team outcome: {out['outcome']} ({len(out['drones'])} drones; configs and logs in {out['work_dir']})")
+    print(f"team outcome: {out['outcome']} ({len(out['drones'])} drones)")
+    if out.get("work_dir"):
+        print(f"wrote flight logs, daemon configs and logs to {out['work_dir']}")
     if args.json:
         _write_json(args.json, out)
     return 0 if out["outcome"] == "completed" else 1
@@ -162,8 +219,12 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
 
 
 def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None, watch=None, keep: dict | None = None) -> dict:
+             record_path=None, watch=None, keep: dict | None = None, out=None) -> dict:
     """The loopback demo; returns the result as a JSON-ready dict.
+
+    ``out``: the folder the flight log goes to (created; see :func:`output_folder`); None: a temporary
+    folder, removed before this returns (for a caller that reads only the result: the benchmarks), and the
+    result's ``flight_log`` is then None.
 
     ``watch(cfg, settings)``: a context manager entered while the daemon flies (a tool that listens
     on the loopback's Zenoh router beside it). ``keep``: filled with the flight's ``cfg``,
@@ -173,8 +234,6 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
     then renders frames too), as ``activemocap record`` would.
     """
-    from activemocap.loopback import SimProcess, SimSpec
-
     from sim_bridge.world import load_clip
 
     mav_port, z_port = _free_port(2), _free_port(1)
@@ -183,9 +242,20 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
     load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
               seed=int(cfg.get_key("sim.seed")))
-    log_dir = tempfile.mkdtemp(prefix="activemocap-demo-")
-    cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=log_dir)
+    with output_folder(out) as log_dir:
+        cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
+                                    mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=str(log_dir))
+        summary = _fly(cfg, settings, mav_port, z_port, policy=policy, record_path=record_path, watch=watch, keep=keep)
+        if out is None:
+            summary["flight_log"] = None  # removed with the temporary folder
+        summary["out_dir"] = None if out is None else str(log_dir)
+    return summary
+
+
+def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep) -> dict:
+    """The loopback's flight: the child, the daemon against it, the recording; the summary."""
+    from activemocap.loopback import SimProcess, SimSpec
+
     still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
     spec = SimSpec(mavlink_port=mav_port, zenoh_port=z_port, motion=cfg.get_key("sim.motion"), still_s=still_s,
                    still=cfg.get_key("sim.still"),

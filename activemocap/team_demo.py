@@ -73,12 +73,13 @@ def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_t
     return out
 
 
-def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None) -> dict:
-    """The N-drone loopback demo; returns {"outcome", "drones": [per-drone result]} as JSON-ready data."""
-    import tempfile
+def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, out=None) -> dict:
+    """The N-drone loopback demo; returns {"outcome", "drones": [per-drone result], "work_dir"} as JSON-ready data.
 
-    from activemocap.demo import _free_port, demo_config
-    from activemocap.loopback import SimProcess
+    ``out``: the folder of each daemon's config, log, result and flight log (``droneK/``); None: a temporary
+    one, removed before this returns ("work_dir" None).
+    """
+    from activemocap.demo import _free_port, output_folder
 
     ports = []
     while len(ports) < n:
@@ -86,7 +87,17 @@ def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibra
         if port not in ports:
             ports.append(port)
     z_port = _free_port(1)
-    work = Path(tempfile.mkdtemp(prefix="activemocap-team-demo-"))
+    with output_folder(out) as work:
+        result = _fly_team_demo(n, config_path, ports, z_port, work, motion=motion, frames=frames,
+                                calibration_s=calibration_s, seed=seed)
+        result["work_dir"] = None if out is None else str(work)
+    return result
+
+
+def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motion, frames, calibration_s, seed) -> dict:
+    from activemocap.demo import demo_config
+    from activemocap.loopback import SimProcess
+
     cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                 mavlink_port=ports[0], zenoh_port=z_port, flight_log_dir=str(work))
     base = {}
@@ -104,4 +115,4 @@ def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibra
         drones = fly_team(sim, members, work, mavlink_urls=sim.mavlink_urls, base_tables=base,
                           subject_position_m=cfg.get_key("sim.subject_position_m"))
     outcome = "completed" if all(d.get("outcome") == "completed" for d in drones) else "failed"
-    return {"outcome": outcome, "drones": drones, "motion": spec.motion, "seed": spec.seed, "work_dir": str(work)}
+    return {"outcome": outcome, "drones": drones, "motion": spec.motion, "seed": spec.seed}

@@ -156,7 +156,13 @@ def main() -> None:
 
 
 def flight_report(args, record: bool) -> dict:
-    """One real-time loopback flight; its latency, memory and (with ``record``) recording figures."""
+    """One real-time loopback flight; its latency, memory and (with ``record``) recording figures. Its flight log
+    (and recording) go to a temporary folder, removed once the figures are read: nothing is left behind."""
+    with tempfile.TemporaryDirectory(prefix="activemocap-bench-") as logs:
+        return _flight_report(args, record, logs)
+
+
+def _flight_report(args, record: bool, logs: str) -> dict:
     import numpy as np
 
     import config
@@ -166,7 +172,6 @@ def flight_report(args, record: bool) -> dict:
 
     load_at_start = os.getloadavg()[0]
     mav, zen = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
-    logs = tempfile.mkdtemp(prefix="activemocap-bench-")
     cfg = config.load(overrides={
         "vehicle.connection_url": f"udpin://127.0.0.1:{mav}", "zenoh.connect": [f"tcp/127.0.0.1:{zen}"],
         "daemon.flight_log_dir": logs, "mission.capture_frames": args.frames, "mission.calibration": args.calibration,

@@ -212,7 +212,8 @@ def realtime_run(config_path, motion, frames, seed, calibration_s, burn_cores: i
     t0 = time.perf_counter()
     with burners(burn_cores) as pids:
         out = run_demo(config_path=config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                       watch=lambda cfg, settings: _true_camera_listener(holder["cameras"], cfg, settings), keep=holder)
+                       watch=lambda cfg, settings: _true_camera_listener(holder["cameras"], cfg, settings), keep=holder,
+                       out=None)  # the flight log in a temporary folder, removed: the figures come from `keep`
     holder.update(out=out, wall_s=time.perf_counter() - t0, load_at_start=load, load_at_end=os.getloadavg()[0],
                   burner_pids=pids)
     return holder

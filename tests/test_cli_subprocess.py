@@ -155,3 +155,35 @@ def test_the_daemon_whose_log_reader_closes_drops_its_log_lines_not_a_traceback_
     _no_traceback(proc.stderr)
     assert proc.returncode == 1  # no autopilot within connect_timeout_s: the daemon's own status, unchanged
     assert proc.stderr.strip() == ""
+
+
+# ---------------------------------------------------------------- demo: where its outputs go
+
+
+def _demo_env(tmp_path) -> dict:
+    """The environment of a demo run whose temporary files go to tmp_path/tmp, where the test can look for leftovers."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    return dict(os.environ, TMPDIR=str(tmp))
+
+
+def _leftovers(tmp_path) -> list[str]:
+    return sorted(p.name for p in (tmp_path / "tmp").iterdir() if p.name.startswith("activemocap"))
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_demo_writes_its_flight_log_to_a_folder_the_summary_names_and_nothing_to_tmp(tmp_path):
+    """Without --out the flight log goes to a new ./activemocap-demo/<UTC time>/ and the summary says so.
+    Before: every run left an unnamed /tmp/activemocap-demo-* folder with the flight log behind."""
+    work = tmp_path / "work"
+    work.mkdir()
+    proc = _command(["demo", "--frames", "5", "--calibration-s", "2"], env=_demo_env(tmp_path), cwd=work, timeout_s=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    (line,) = [line for line in proc.stdout.splitlines() if line.startswith("wrote flight log to ")]
+    log = work / line.removeprefix("wrote flight log to ")
+    assert log.is_file() and log.parent.parent == work / "activemocap-demo", line
+    assert [p.name for p in (work / "activemocap-demo").iterdir()] == [log.parent.name]
+    assert [p.name for p in log.parent.iterdir()] == [log.name]
+    assert _leftovers(tmp_path) == []
