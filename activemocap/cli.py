@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import logging
 import sys
 
 from activemocap import __version__
@@ -38,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"activemocap {__version__}")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-                        help="log level of the structured log lines on stderr (default INFO)")
+                        help="log level of the log lines (time level=... logger=... msg=...; on stderr, for run "
+                             "on stdout) (default INFO)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         if importlib.util.find_spec(name.rpartition(".")[0]) is None:
@@ -70,11 +70,9 @@ def _main(argv: list[str] | None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    logging.basicConfig(
-        level=getattr(logging, args.log_level),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    from core import logs
+
+    logs.configure(sys.stderr, args.log_level)  # run puts them on stdout instead, in the same format
     from service.threads import limit_numeric_threads
 
     limit_numeric_threads(1)  # small-matrix numerics only lose from threads (service/threads.py)

@@ -121,8 +121,9 @@ def _child(spec: SimSpec) -> None:
     from sim_bridge.team import member_seed, member_vehicle_config, member_world
     from sim_bridge.world import World, load_clip
 
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s sim-child %(name)s: %(message)s")
+    from core import logs
+
+    logs.configure(sys.stderr, logging.WARNING)
     out = sys.stdout
 
     def send(obj) -> None:

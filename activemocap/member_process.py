@@ -50,6 +50,9 @@ def _child(config_path: str, result_path: str) -> int:
     from service.daemon.settings import DaemonSettings
     from service.threads import limit_numeric_threads
 
+    from core import logs
+
+    logs.configure(sys.stderr)  # into the member's log file, as `activemocap run` logs (core/logs.py)
     limit_numeric_threads(1)
     cfg = config.load(config_path)
     settings = DaemonSettings.from_config(cfg)

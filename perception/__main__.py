@@ -7,7 +7,6 @@ casadi; the detector's venv has neither, so it runs this entry instead.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from core.arguments import CliError
@@ -22,8 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-                        stream=sys.stderr)
+    from core import logs
+
+    logs.configure(sys.stderr, args.log_level)
     try:
         return int(args.func(args) or 0)
     except CliError as exc:

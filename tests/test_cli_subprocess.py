@@ -187,3 +187,42 @@ def test_demo_writes_its_flight_log_to_a_folder_the_summary_names_and_nothing_to
     assert [p.name for p in (work / "activemocap-demo").iterdir()] == [log.parent.name]
     assert [p.name for p in log.parent.iterdir()] == [log.name]
     assert _leftovers(tmp_path) == []
+
+
+# ---------------------------------------------------------------- one log format
+
+
+_LOGS_AND_FAILS = """
+import logging, sys
+import activemocap.demo, service.daemon.runner
+from activemocap.cli import main
+from service.daemon.app import DaemonResult
+
+def demo(*args, **kwargs):
+    logging.getLogger("activemocap.daemon").info("flying")
+    raise RuntimeError("no vehicle")
+
+def run(*args, **kwargs):
+    logging.getLogger("activemocap.daemon").info("flying")
+    return DaemonResult("aborted", 0, [], {})
+
+activemocap.demo.run_demo, service.daemon.runner.run_daemon = demo, run
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_demo_and_run_log_in_one_format(tmp_path):
+    """``demo`` (on stderr) and ``run`` (on stdout) write the same structured lines, ``time level=... logger=...
+    msg=...`` (core/logs.py). Before: demo wrote ``time INFO name: message``, run ``time level=INFO logger=...``."""
+    import re
+
+    line = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} level=INFO logger=activemocap\.daemon msg=flying$")
+    demo = subprocess.run([sys.executable, "-c", _LOGS_AND_FAILS, "demo"], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    run = subprocess.run([sys.executable, "-c", _LOGS_AND_FAILS, "run"], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=120)
+    assert demo.returncode == 2 and run.returncode == 1, (demo.stderr, run.stderr)
+    demo_lines = [s for s in demo.stderr.splitlines() if "flying" in s]
+    run_lines = [s for s in run.stdout.splitlines() if "flying" in s]
+    assert len(demo_lines) == 1 and line.match(demo_lines[0]), demo.stderr
+    assert len(run_lines) == 1 and line.match(run_lines[0]), run.stdout

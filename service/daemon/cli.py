@@ -35,15 +35,10 @@ class _StdoutLogHandler(logging.StreamHandler):
 
 
 def _configure_stdout_logging() -> None:
-    """Structured log lines (time, level, logger, message) on stdout, as a daemon under systemd wants."""
-    root = logging.getLogger()
-    level = root.level if root.handlers else logging.INFO
-    for handler in list(root.handlers):
-        root.removeHandler(handler)
-    handler = _StdoutLogHandler(sys.stdout)
-    handler.setFormatter(logging.Formatter("%(asctime)s level=%(levelname)s logger=%(name)s msg=%(message)s"))
-    root.addHandler(handler)
-    root.setLevel(level)
+    """The log lines (:data:`core.logs.LOG_FORMAT`, every command's) on stdout, as a daemon under systemd wants."""
+    from core import logs
+
+    logs.replace_handlers(_StdoutLogHandler(sys.stdout))
 
 
 def _load_settings(path, overrides=None):
