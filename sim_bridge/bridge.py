@@ -280,6 +280,10 @@ class Bridge:
         self.counters.frames += 1
 
     def publish_health(self, now_s: float, force: bool = False) -> None:
+        """Publish the health message once per ``health_period_s`` (or now, with ``force``); with ``score``,
+        log the running accuracy when due (:meth:`AccuracyListener.report`)."""
+        if self.scorer is not None:
+            self.scorer.report(now_s)
         if force or now_s - self._last_health_s >= self.health_period_s:
             if self.mission is not None:
                 self.counters.extra.update(self.mission.intake.counters("mission"))
@@ -373,8 +377,6 @@ async def run_bridges(
                 bridge.publish_capture(capture)
                 frame_ids[i] += 1
             bridge.publish_health(now)
-            if bridge.scorer is not None:
-                bridge.scorer.report(now)
         next_slot = slot + 1
         behind = int((clock.now_s() - start) // period) + 1
         if behind > next_slot:
