@@ -117,6 +117,18 @@ def _demo(args) -> int:
                        seed=args.seed, record_path=record, out=out_dir)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
+    except KeyboardInterrupt:  # Ctrl-C outside the flight (the daemon handles it in flight): nothing flew
+        return _interrupted(out_dir)
+    stopped = stop_status(out)
+    if stopped is not None:
+        code, by = stopped
+        line = f"stopped by {by} after {out['frames_captured']} frames"
+        if out.get("flight_log"):
+            line += f"; wrote flight log to {out['flight_log']}"
+        print(line)
+        if args.json:
+            _write_json(args.json, out)
+        return code
     print(f"mission outcome: {out['outcome']}")
     print(f"frames captured: {out['frames_captured']}")
     err = out["mean_joint_error_m"]
@@ -132,6 +144,28 @@ def _demo(args) -> int:
     if args.json:
         _write_json(args.json, out)
     return 0 if out["outcome"] == "completed" else 1
+
+
+EXIT_STOPPED = {"SIGINT": (130, "the user"), "SIGTERM": (143, "SIGTERM")}
+"""A flight stopped by a signal: the exit status (128 + the signal, as the shell reports it) and who stopped it."""
+
+
+def stop_status(out: dict) -> tuple[int, str] | None:
+    """(exit status, "the user" or the signal) of a flight a signal stopped (outcome "stopped", stop reason
+    "signal SIGINT"/"signal SIGTERM"), or None."""
+    if out.get("outcome") != "stopped":
+        return None
+    reason = str(out.get("stop_reason", ""))
+    return EXIT_STOPPED.get(reason.removeprefix("signal "), (1, reason or "a stop request"))
+
+
+def _interrupted(out_dir: Path) -> int:
+    """A Ctrl-C outside the daemon's flight (the loopback's start, or after the landing)."""
+    line = "stopped by the user outside the flight"
+    if out_dir.is_dir():
+        line += f"; its outputs are in {out_dir}"
+    print(line)
+    return EXIT_STOPPED["SIGINT"][0]
 
 
 def _write_json(target: str, out: dict) -> None:
@@ -164,6 +198,17 @@ def _team_demo(args, out_dir: Path) -> int:
                             calibration_s=args.calibration_s, seed=args.seed, out=out_dir)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
+    except KeyboardInterrupt:  # a second Ctrl-C while the daemons landed, or one outside the flight
+        return _interrupted(out_dir)
+    if out["outcome"] == "stopped":
+        frames = ", ".join(f"{d['drone']} {d.get('frames_captured', 0)}" for d in out["drones"])
+        line = f"stopped by the user after {frames} frames"
+        if out.get("work_dir"):
+            line += f"; wrote flight logs, daemon configs and logs to {out['work_dir']}"
+        print(line)
+        if args.json:
+            _write_json(args.json, out)
+        return EXIT_STOPPED["SIGINT"][0]
     for d in out["drones"]:
         err, now = d.get("mean_joint_error_m"), d.get("mean_joint_error_current_frame_m")
         line = f"{d['drone']}: mission outcome {d['outcome']}"
@@ -280,6 +325,7 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
     gaps = daemon.streamer.gaps_s()
     return {
         "outcome": result.outcome,
+        "stop_reason": result.stop_reason,
         "frames_captured": result.frames_captured,
         "frames_evaluated": n,
         "mean_joint_error_m": err,

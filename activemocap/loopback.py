@@ -105,7 +105,12 @@ class SimSpec:
 def _child(spec: SimSpec) -> None:
     import asyncio
     import logging
+    import signal
     import time
+
+    # A Ctrl-C reaches the whole process group: the parent's daemon then lands the vehicle, which must
+    # still be here, and the parent stops this process through its control pipe (or its end of stdin).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     import config
     from core.camera import Intrinsics
@@ -318,6 +323,9 @@ class SimProcess:
             first = self._replies.get(timeout=self.start_timeout_s)
         except queue.Empty:
             first = None
+        except BaseException:  # a Ctrl-C while it starts: no child left behind
+            self.stop()
+            raise
         if first != "ready":
             code = self._proc.poll() if first is None else None
             if code is None and first is None:

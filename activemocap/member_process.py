@@ -63,6 +63,7 @@ def _child(config_path: str, result_path: str) -> int:
     out = {
         "prefix": settings.zenoh.key_prefix,
         "outcome": result.outcome,
+        "stop_reason": result.stop_reason,
         "frames_captured": result.frames_captured,
         "setpoints_sent": len(daemon.streamer.sent),
         "max_setpoint_gap_s": float(gaps.max()) if gaps.size else 0.0,
@@ -102,6 +103,13 @@ class MemberProcess:
             return self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             return None
+
+    def interrupt(self) -> None:
+        """SIGINT, as a Ctrl-C gives it: the daemon stops offboard and lands or holds (it may have had it already)."""
+        import signal
+
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
 
     def stop(self) -> None:
         """SIGTERM (the daemon stops offboard and lands or holds, as on a user's Ctrl-C), then SIGKILL."""

@@ -16,6 +16,10 @@ import tomllib
 from pathlib import Path
 
 
+STOP_WAIT_S = 90.0
+"""After a Ctrl-C, how long each member's daemon may take to land and write its result, seconds."""
+
+
 def team_spec(n: int, cfg, settings, *, mavlink_ports, zenoh_port: int, external_mavlink=None, still_s: float = 20.0):
     """The loopback's spec for ``n`` drones (their ports, prefixes under ``zenoh.key_prefix``'s root, homes on the circle)."""
     from activemocap.loopback import MemberSpec, SimSpec
@@ -52,7 +56,12 @@ def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_t
         for proc in processes:
             proc.start()
         deadline = time.monotonic() + timeout_s
-        codes = [proc.wait(max(1.0, deadline - time.monotonic())) for proc in processes]
+        try:
+            codes = [proc.wait(max(1.0, deadline - time.monotonic())) for proc in processes]
+        except KeyboardInterrupt:  # Ctrl-C: every daemon stops and lands (or holds), as `run` does; wait for that
+            for proc in processes:
+                proc.interrupt()
+            codes = [proc.wait(STOP_WAIT_S) for proc in processes]
     finally:
         for proc in processes:
             proc.stop()
@@ -114,5 +123,7 @@ def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motio
     with SimProcess(spec) as sim:
         drones = fly_team(sim, members, work, mavlink_urls=sim.mavlink_urls, base_tables=base,
                           subject_position_m=cfg.get_key("sim.subject_position_m"))
-    outcome = "completed" if all(d.get("outcome") == "completed" for d in drones) else "failed"
+    outcomes = [d.get("outcome") for d in drones]
+    outcome = ("completed" if all(o == "completed" for o in outcomes)
+               else "stopped" if "stopped" in outcomes else "failed")
     return {"outcome": outcome, "drones": drones, "motion": spec.motion, "seed": spec.seed}

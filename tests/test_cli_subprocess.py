@@ -226,3 +226,75 @@ def test_demo_and_run_log_in_one_format(tmp_path):
     run_lines = [s for s in run.stdout.splitlines() if "flying" in s]
     assert len(demo_lines) == 1 and line.match(demo_lines[0]), demo.stderr
     assert len(run_lines) == 1 and line.match(run_lines[0]), run.stdout
+
+
+# ---------------------------------------------------------------- demo: Ctrl-C
+
+
+def _demo_until_capturing(args, cwd, env, after_s: float):
+    """Start ``demo`` in its own process group; once the capture has run ``after_s``: its children, the group's
+    SIGINT (a Ctrl-C in a terminal), then (exit status, stdout, stderr)."""
+    import signal
+    import threading
+
+    import psutil
+
+    proc = subprocess.Popen([sys.executable, "-m", "activemocap", "demo", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd, env=env, start_new_session=True)
+    lines, capturing = [], threading.Event()
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if "-> capturing" in line:
+                capturing.set()
+        capturing.set()  # it ended before
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert capturing.wait(180) and proc.poll() is None, "".join(lines)
+        time.sleep(after_s)
+        children = psutil.Process(proc.pid).children(recursive=True)
+        os.killpg(proc.pid, signal.SIGINT)
+        out = proc.stdout.read()
+        proc.wait(timeout=150)
+        reader.join(10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, out, "".join(lines), children
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_ctrl_c_on_demo_lands_says_so_in_one_line_and_exits_130(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group) mid-capture: the daemon lands without chasing the subject,
+    counts the frames captured before the stop, and demo ends with one "stopped by the user after N frames"
+    line, exit 130, no traceback, no process or temporary folder left. Before: the loopback child died of the
+    SIGINT (a traceback), the daemon flew to re-acquire the subject while landing, waited 60 s for a vehicle
+    that was gone, counted the frames after the stop and ended with exit status 2."""
+    import re
+
+    import psutil
+
+    work = tmp_path / "work"
+    work.mkdir()
+    code, out, err, children = _demo_until_capturing(["--frames", "500", "--calibration-s", "2", "--out", "flight"],
+                                                     work, _demo_env(tmp_path), after_s=3.0)
+    assert code == 130, out + err
+    _no_traceback(err)
+    (line,) = [s for s in out.splitlines() if s.strip()]
+    m = re.fullmatch(r"stopped by the user after (\d+) frames; wrote flight log to (flight/flight_\S+\.csv)", line)
+    assert m, line
+    (stop,) = [s for s in err.splitlines() if "stop requested: signal SIGINT" in s]
+    assert stop.endswith(f"; {m.group(1)} frames captured"), stop  # nothing counted after the stop
+    assert 0 < int(m.group(1)) < 500
+    after = err[err.index(stop):]
+    assert "subject lost" not in after and "-> hover" not in after and "-> link_lost" not in after, after
+    assert re.search(r"mission (capturing|hover) -> done: signal SIGINT: landed", after), after
+    gone, alive = psutil.wait_procs(children, timeout=15)
+    assert not alive, [(p.pid, p.cmdline()) for p in alive]
+    assert sorted(p.name for p in work.iterdir()) == ["flight"] and (work / m.group(2)).is_file()
+    assert _leftovers(tmp_path) == []

@@ -252,3 +252,28 @@ def test_a_subject_lost_under_the_fixed_camera_after_a_hold_is_found_again(tmp_p
     lost_s = hovers[0].time_s
     sent = [s for s in ep.daemon.streamer.sent if s.source == "reacquire"]
     assert sent and sent[0].time_s >= lost_s and envelope_violations(ep.daemon) == 0
+
+
+def test_a_stop_request_lands_without_chasing_the_subject_and_counts_the_frames_before_it(tmp_path):
+    """A stop means land (or hold), never fly towards the subject: the landing drone loses the subject from its
+    fixed camera, and that must start no hover and no re-acquisition; the frames captured are those before the
+    stop. Before: "subject lost: flying to ... to see it again" during the landing, and frames counted after."""
+    ep, settings = _episode(tmp_path, frames=1000)
+    marks = {}
+
+    async def during(ep):
+        await _when_capturing(10)(ep)
+        marks["frames"], marks["time_s"] = ep.daemon.frames_captured, ep.clock.now_s()
+        ep.daemon.request_stop("signal SIGINT")
+        await sleep(ep.clock, 1.0)  # frames still come for a while: not counted
+        ep.feed["on"] = False  # then the descending drone's fixed camera loses the subject
+
+    result = asyncio.run(run_episode(ep, max_time_s=200.0, during=during))
+    assert result.outcome == "stopped" and result.stop_reason == "signal SIGINT"
+    after = [(t.target.value, t.reason) for t in result.transitions if t.time_s > marks["time_s"]]
+    assert [state for state, _ in after] == ["done"], after
+    assert not [s for s in ep.daemon.streamer.sent if s.time_s > marks["time_s"]]  # PX4 lands it, nobody steers
+    assert result.counters.get("failsafe.reacquire", 0) == 0 and result.counters.get("failsafe.hover", 0) == 0
+    assert result.frames_captured == marks["frames"] == len(result.decisions)
+    snap = ep.sim.vehicle.snapshot()
+    assert not snap.armed and int(snap.landed_state) == 1

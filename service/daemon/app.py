@@ -80,6 +80,8 @@ class DaemonResult:
     counters: dict
     decisions: list = field(default_factory=list, repr=False)
     error: str = ""
+    stop_reason: str = ""
+    """Why a stop was requested ("signal SIGINT", a harness's limit), or "" when none was."""
 
 
 class Daemon:
@@ -197,11 +199,19 @@ class Daemon:
                                                    reason=reason[:250]))
 
     def request_stop(self, reason: str = "stop requested") -> None:
-        """Ask the daemon to stop offboard into Hold (or land) and finish; safe from a signal handler."""
-        if not self._stop.is_set():
-            log.info("stop requested: %s", reason)
-            self._stop_reason = reason
-            self._stop.set()
+        """Ask the daemon to stop offboard into Hold (or land) and finish; safe from a signal handler.
+
+        From here on no frame is captured or counted and no failsafe response starts (no hover, no
+        re-acquisition towards the subject): a stop means land or hold, and the stop's own path
+        (:meth:`~service.daemon.responses.Responses.shut_down`) does that."""
+        if self._stop.is_set():
+            log.info("stop requested again (%s): already stopping", reason)
+            return
+        self.handoff.stop()
+        self.responses.stop()
+        log.info("stop requested: %s; %d frames captured", reason, self.frames_captured)
+        self._stop_reason = reason
+        self._stop.set()
 
     # --- run -----------------------------------------------------------------------------
     async def run(self) -> DaemonResult:
@@ -250,7 +260,8 @@ class Daemon:
                 gc.unfreeze()
                 self._heap_frozen = False
         return DaemonResult(self.mission.outcome, self.frames_captured, list(self.mission.history),
-                            self.health_counters(), self.decisions if self.keep_decisions else [], self.error)
+                            self.health_counters(), self.decisions if self.keep_decisions else [], self.error,
+                            self._stop_reason)
 
     async def _connect(self) -> None:
         v = self.s.vehicle

@@ -79,6 +79,12 @@ class PlannerHandoff:
         self.frame_planner_s: dict[int, tuple[float, float, float]] = {}
         """Per captured frame: (handed to the planner, its decision back, the pipeline's own compute), seconds."""
         self._prev_velocity: tuple[float, np.ndarray] | None = None
+        self.stopped = False
+        """A stop was requested: observations are no longer fused, counted or flown on."""
+
+    def stop(self) -> None:
+        """No more frames: the capture ends at the stop request (a decision still in the worker is dropped)."""
+        self.stopped = True
 
     async def start_capture(self, bone_lengths_m, still_pose_m=None) -> None:
         """Build the capture pipeline on the calibrated bones (and with an orbit's still pose, its ground
@@ -93,6 +99,8 @@ class PlannerHandoff:
         return state is phase or (state is State.HOVER and self.mission.resume_state is phase)
 
     async def handle(self, obs) -> None:
+        if self.stopped:
+            return
         if self._in_phase(State.CALIBRATING):
             self.calibration_observations.append(obs)
             try:
@@ -116,6 +124,8 @@ class PlannerHandoff:
             self.planner_failed = True
             self._warn("planner.failed", "planner failed on frame %d: %s; hovering", obs.frame_id, exc)
             self.streamer.hover_now()
+            return
+        if self.stopped:  # the stop came while the worker computed: the frame is after it
             return
         self.planner_failed = False
         if not decision.planned:  # a frame between two control steps: fused only, the command stands

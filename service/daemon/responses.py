@@ -14,7 +14,8 @@ and carries out its step:
   (:class:`~service.daemon.reacquire.Reacquisition`).
 
 :meth:`Responses.shut_down` is a stop request's path (SIGINT/SIGTERM): offboard stop into Hold,
-and land if configured, unless a pilot has control.
+and land if configured, unless a pilot has control. From the request on (:meth:`Responses.stop`) no
+response starts: a stop means land or hold, never a hover or a flight back towards the subject.
 """
 
 from __future__ import annotations
@@ -66,7 +67,15 @@ class Responses:
         """The running response (the failsafe action, or the offboard restart after the link came back)."""
         self.reacquisition = Reacquisition(settings, mission, vehicle, clock, self.streamer, handoff)
         self.reacquiring: asyncio.Task | None = None
+        self.stopping = False
+        """A stop was requested: no response starts any more (:meth:`stop`)."""
         self._link_lost_since = self._link_log_s = 0.0
+
+    def stop(self) -> None:
+        """A stop request: cancel the running responses; from now on :meth:`assess` starts none (no hover, no
+        re-acquisition towards the subject, no failsafe action): :meth:`shut_down` lands or holds."""
+        self.stopping = True
+        self.cancel()
 
     def cancel(self) -> None:
         for task in (self.task, self.reacquiring):
@@ -92,7 +101,7 @@ class Responses:
 
     def assess(self, now: float) -> None:
         """The failsafe inputs now -> :func:`~service.daemon.supervisor.decide` -> carry out its step."""
-        if self.mission.finished:
+        if self.mission.finished or self.stopping:
             return
         x = self.inputs(now)
         step = decide(self.mission, self.vehicle.state(), x, self.commands.offboard, self.monitor, self.streamer.enabled)
@@ -193,6 +202,7 @@ class Responses:
 
     async def shut_down(self, reason: str) -> None:
         """A stop request: offboard stop into Hold (and land with ``daemon.stop_action = "land"``), then DONE."""
+        self.stopping = True
         self.sequence.cancel()
         self.cancel()
         st = self.vehicle.state()
