@@ -300,7 +300,11 @@ class NewestMailbox(_IterateUntilClosed[T]):
             if timeout_s is None:
                 await self._event.wait()
             else:
-                await asyncio.wait_for(self._event.wait(), timeout_s)
+                # Not asyncio.wait_for: on Python 3.11 a cancel that comes as the item arrives is lost there (the
+                # wait returns the item and the task runs on as if never cancelled: the daemon's shutdown then
+                # waited forever for its observation loop). asyncio.timeout keeps the cancel.
+                async with asyncio.timeout(timeout_s):
+                    await self._event.wait()
         item = self.get_nowait()
         return item  # type: ignore[return-value]
 

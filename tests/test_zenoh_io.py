@@ -248,3 +248,31 @@ def test_junk_never_replaces_the_newest_good_message_and_is_counted_per_sender(z
     warnings = [r.getMessage() for r in caplog.records if "malformed" in r.getMessage()]
     assert len(warnings) == 1 and keys.observation in warnings[0]
     close_quietly(attacker)
+
+
+@pytest.mark.parametrize("turns", [0, 1, 2, 3])
+def test_a_cancel_that_comes_with_the_item_is_not_lost(turns):
+    """A loop of ``get(timeout)`` cancelled just as an item arrives stops. Before (asyncio.wait_for on Python 3.11)
+    the cancel was swallowed and the loop ran on: the daemon's shutdown waited forever for its observation task."""
+    from core.zenoh_io import NewestMailbox
+
+    async def main() -> bool:
+        box = NewestMailbox()
+
+        async def consumer():
+            while True:
+                await box.get(5.0)
+
+        task = asyncio.create_task(consumer())
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        box.put(1)
+        for _ in range(turns):
+            await asyncio.sleep(0)
+        task.cancel()
+        done, _ = await asyncio.wait({task}, timeout=1.0)
+        if not done:
+            task.cancel()
+        return bool(done) and task.cancelled()
+
+    assert asyncio.run(main())
