@@ -114,7 +114,7 @@ def _demo(args) -> int:
         record = out_dir / "recording.mcap"
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
-                       seed=args.seed, record_path=record, out=out_dir)
+                       seed=args.seed, record_path=record, out=out_dir, progress=True)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:  # Ctrl-C outside the flight (the daemon handles it in flight): nothing flew
@@ -195,7 +195,7 @@ def _team_demo(args, out_dir: Path) -> int:
 
     try:
         out = run_team_demo(args.drones, config_path=args.config, motion=args.motion, frames=args.frames,
-                            calibration_s=args.calibration_s, seed=args.seed, out=out_dir)
+                            calibration_s=args.calibration_s, seed=args.seed, out=out_dir, progress=True)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:  # a second Ctrl-C while the daemons landed, or one outside the flight
@@ -264,7 +264,7 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
 
 
 def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None, watch=None, keep: dict | None = None, out=None) -> dict:
+             record_path=None, watch=None, keep: dict | None = None, out=None, progress: bool = False) -> dict:
     """The loopback demo; returns the result as a JSON-ready dict.
 
     ``out``: the folder the flight log goes to (created; see :func:`output_folder`); None: a temporary
@@ -277,7 +277,8 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     for a caller that needs more than the summary.
 
     ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
-    then renders frames too), as ``activemocap record`` would.
+    then renders frames too), as ``activemocap record`` would. ``progress``: report the mission state and
+    the frames captured while it flies (``demo`` does; :mod:`service.daemon.progress`).
     """
     from sim_bridge.world import load_clip
 
@@ -290,14 +291,15 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
     with output_folder(out) as log_dir:
         cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                     mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=str(log_dir))
-        summary = _fly(cfg, settings, mav_port, z_port, policy=policy, record_path=record_path, watch=watch, keep=keep)
+        summary = _fly(cfg, settings, mav_port, z_port, policy=policy, record_path=record_path, watch=watch, keep=keep,
+                       progress=progress)
         if out is None:
             summary["flight_log"] = None  # removed with the temporary folder
         summary["out_dir"] = None if out is None else str(log_dir)
     return summary
 
 
-def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep) -> dict:
+def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep, progress) -> dict:
     """The loopback's flight: the child, the daemon against it, the recording; the summary."""
     from activemocap.loopback import SimProcess, SimSpec
 
@@ -312,7 +314,7 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
         recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
         try:
             with watch(cfg, settings) if watch is not None else contextlib.nullcontext():
-                result = asyncio.run(run_async(cfg, settings, keep_decisions=True,
+                result = asyncio.run(run_async(cfg, settings, keep_decisions=True, progress=progress,
                                                on_daemon=lambda d: holder.setdefault("d", d), policy=policy))
         finally:
             recorded = _stop_recording(recording)

@@ -34,10 +34,71 @@ def team_spec(n: int, cfg, settings, *, mavlink_ports, zenoh_port: int, external
                                  rate_hz=settings.loop.frame_rate_hz, gimbal_pitch_rad=settings.gimbal_pitch_rad)
 
 
+class TeamWatch:
+    """Each member's mission state and frames captured, from its ``{prefix}/mission`` and ``{prefix}/health``
+    messages on the loopback's router (the daemons fly in other processes); :meth:`report` gives them to a
+    :class:`~service.daemon.progress.Progress`."""
+
+    def __init__(self, zenoh_endpoint: str, members, progress, frames_each: int | None = None):
+        import threading
+
+        from core.messages import Keys
+        from core.zenoh_io import open_session
+
+        self.progress = progress
+        self.of = f"/{frames_each}" if frames_each else ""
+        self._lock = threading.Lock()
+        self.status = {m.id: ["starting", 0] for m in members}
+        self.session = open_session(connect=[zenoh_endpoint], mode="client")
+        self._subscribers = []
+        for m in members:
+            keys = Keys(m.prefix)
+            self._subscribers.append(self.session.declare_subscriber(keys.mission, self._on(m.id, "mission")))
+            self._subscribers.append(self.session.declare_subscriber(keys.health, self._on(m.id, "health")))
+
+    def _on(self, drone: str, kind: str):
+        from core.messages import HealthMsg, MissionMsg
+
+        def callback(sample) -> None:
+            try:  # a Zenoh callback must not raise; a bad message only leaves the progress as it was
+                payload = sample.payload.to_bytes()
+                if kind == "mission":
+                    state = MissionMsg.from_sample(payload).state
+                    with self._lock:
+                        self.status[drone][0] = state
+                else:
+                    frames = HealthMsg.from_sample(payload).counters.get("frames.captured")
+                    if frames is not None:
+                        with self._lock:
+                            self.status[drone][1] = int(frames)
+            except Exception:  # noqa: BLE001
+                pass
+
+        return callback
+
+    def report(self) -> None:
+        with self._lock:
+            status = {k: tuple(v) for k, v in self.status.items()}
+        self.progress.update(sum(f for _, f in status.values()),
+                             ", ".join(f"{drone} {state} {frames}{self.of}" for drone, (state, frames) in status.items()))
+
+    def close(self) -> None:
+        from core.zenoh_io import close_quietly
+
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        close_quietly(self.session)
+        self.progress.close()
+
+
 def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_tables: dict | None = None,
-             timeout_s: float = 300.0) -> list[dict]:
+             timeout_s: float = 300.0, on_wait=None) -> list[dict]:
     """Write each member's config into ``work_dir``, fly every daemon in its own process until all end
-    (or ``timeout_s``: then each is stopped with SIGTERM), and return each one's result with its error."""
+    (or ``timeout_s``: then each is stopped with SIGTERM), and return each one's result with its error.
+    ``on_wait()``: called every half second while they fly (the progress)."""
     from activemocap.member_process import MemberProcess, member_error
     from sim_bridge.daemon_configs import member_config, to_toml
 
@@ -57,7 +118,7 @@ def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_t
             proc.start()
         deadline = time.monotonic() + timeout_s
         try:
-            codes = [proc.wait(max(1.0, deadline - time.monotonic())) for proc in processes]
+            codes = _wait_all(processes, deadline, on_wait)
         except KeyboardInterrupt:  # Ctrl-C: every daemon stops and lands (or holds), as `run` does; wait for that
             for proc in processes:
                 proc.interrupt()
@@ -82,11 +143,27 @@ def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_t
     return out
 
 
-def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, out=None) -> dict:
+def _wait_all(processes, deadline: float, on_wait=None, poll_s: float = 0.5) -> list[int | None]:
+    """Each process's exit status once all have ended, None for those still running at ``deadline``."""
+    codes: list[int | None] = [None] * len(processes)
+    while True:
+        for k, proc in enumerate(processes):
+            if codes[k] is None:
+                codes[k] = proc.wait(0.0)
+        if all(code is not None for code in codes) or time.monotonic() >= deadline:
+            return codes
+        if on_wait is not None:
+            on_wait()
+        time.sleep(poll_s)
+
+
+def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, out=None,
+                  progress: bool = False) -> dict:
     """The N-drone loopback demo; returns {"outcome", "drones": [per-drone result], "work_dir"} as JSON-ready data.
 
     ``out``: the folder of each daemon's config, log, result and flight log (``droneK/``); None: a temporary
-    one, removed before this returns ("work_dir" None).
+    one, removed before this returns ("work_dir" None). ``progress``: report each drone's mission state and
+    frames captured while they fly (:class:`TeamWatch`).
     """
     from activemocap.demo import _free_port, output_folder
 
@@ -98,12 +175,13 @@ def run_team_demo(n: int, config_path=None, *, motion=None, frames=None, calibra
     z_port = _free_port(1)
     with output_folder(out) as work:
         result = _fly_team_demo(n, config_path, ports, z_port, work, motion=motion, frames=frames,
-                                calibration_s=calibration_s, seed=seed)
+                                calibration_s=calibration_s, seed=seed, progress=progress)
         result["work_dir"] = None if out is None else str(work)
     return result
 
 
-def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motion, frames, calibration_s, seed) -> dict:
+def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motion, frames, calibration_s, seed,
+                   progress: bool) -> dict:
     from activemocap.demo import demo_config
     from activemocap.loopback import SimProcess
 
@@ -121,8 +199,19 @@ def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motio
     members, spec = team_spec(n, cfg, settings, mavlink_ports=ports, zenoh_port=z_port,
                               still_s=settings.mission.calibration_duration_s + 25.0)
     with SimProcess(spec) as sim:
-        drones = fly_team(sim, members, work, mavlink_urls=sim.mavlink_urls, base_tables=base,
-                          subject_position_m=cfg.get_key("sim.subject_position_m"))
+        watch = None
+        if progress:
+            from service.daemon.progress import Progress
+
+            frames_each = settings.mission.capture_frames
+            watch = TeamWatch(sim.zenoh_endpoint, members, Progress(n * frames_each), frames_each)
+        try:
+            drones = fly_team(sim, members, work, mavlink_urls=sim.mavlink_urls, base_tables=base,
+                              subject_position_m=cfg.get_key("sim.subject_position_m"),
+                              on_wait=watch.report if watch is not None else None)
+        finally:
+            if watch is not None:
+                watch.close()
     outcomes = [d.get("outcome") for d in drones]
     outcome = ("completed" if all(o == "completed" for o in outcomes)
                else "stopped" if "stopped" in outcomes else "failed")

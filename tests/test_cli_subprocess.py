@@ -187,6 +187,10 @@ def test_demo_writes_its_flight_log_to_a_folder_the_summary_names_and_nothing_to
     assert [p.name for p in (work / "activemocap-demo").iterdir()] == [log.parent.name]
     assert [p.name for p in log.parent.iterdir()] == [log.name]
     assert _leftovers(tmp_path) == []
+    # stderr is not a terminal here: the progress comes as a log line every 10 s (before: nothing between the
+    # mission's transitions, so `demo --drones 2` printed nothing for 96 s).
+    progress = [s for s in proc.stderr.splitlines() if " level=INFO logger=activemocap.progress msg=progress: " in s]
+    assert progress and all(" of 5 frames captured, " in s for s in progress), proc.stderr
 
 
 # ---------------------------------------------------------------- one log format

@@ -140,6 +140,7 @@ def test_sigterm_mid_capture_lands_and_exits_0(loopback, tmp_path):
     assert proc.returncode == 0, out[-3000:]
     assert "level=INFO" in out and ("mission capturing -> " in out or "mission hover -> " in out)
     assert "signal SIGTERM" in out
+    assert "logger=activemocap.progress msg=progress: " in out and " of 1000 frames captured, " in out  # every 10 s
     snap = loopback.command("snapshot")
     assert not snap["armed"] and snap["landed_state"] == 1, snap
 

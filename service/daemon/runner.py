@@ -122,8 +122,11 @@ def build_daemon(cfg: Config, settings: DaemonSettings, vehicle, clock, inputs, 
 
 
 async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=None, keep_decisions: bool = False,
-                    install_signals: bool = True, on_daemon=None, policy=None) -> DaemonResult:
-    """Run one flight in real time over MAVSDK and Zenoh until DONE (or a signal); StartupError on a failed start."""
+                    install_signals: bool = True, on_daemon=None, policy=None, progress: bool = False) -> DaemonResult:
+    """Run one flight in real time over MAVSDK and Zenoh until DONE (or a signal); StartupError on a failed start.
+
+    ``progress``: report the mission state and the frames captured while it flies (:mod:`service.daemon.progress`:
+    a bar where stderr is a terminal, else a log line every 10 s)."""
     from service.daemon.io import ZenohPorts
     from service.daemon.vehicle import MavsdkVehicle
     from core.zenoh_io import ZenohError
@@ -158,9 +161,18 @@ async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=No
             except (NotImplementedError, RuntimeError):
                 pass
     ports.start()
+    reporter = watcher = None
+    if progress:
+        from service.daemon import progress as progress_
+
+        reporter = progress_.Progress(settings.mission.capture_frames)
+        watcher = asyncio.create_task(progress_.watch(daemon, reporter), name="progress")
     try:
         return await daemon.run()
     finally:
+        if watcher is not None:
+            watcher.cancel()
+            reporter.close()
         for sig in installed:
             loop.remove_signal_handler(sig)
         ports.close()
@@ -173,7 +185,7 @@ def run_daemon(cfg: Config, settings: DaemonSettings, flight_log_path=None) -> D
     log.info("activemocap daemon starting (config %s, vehicle %s, zenoh %s)", settings.source,
              settings.vehicle.connection_url, ", ".join(settings.zenoh.connect) or "-")
     try:
-        result = asyncio.run(run_async(cfg, settings, flight_log_path=flight_log_path))
+        result = asyncio.run(run_async(cfg, settings, flight_log_path=flight_log_path, progress=True))
     except StartupError as exc:
         log.error("cannot start: %s", exc)
         return DaemonResult("aborted", 0, [], {}, error=str(exc))

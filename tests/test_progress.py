@@ -1,0 +1,106 @@
+"""service/daemon/progress.py: a flight's progress, a bar on a terminal, log lines elsewhere; the team's from its messages."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import logging
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from service.daemon.progress import Progress, watch
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_without_a_terminal_a_line_every_10_s_while_it_changes_and_every_60_s_while_it_does_not(caplog):
+    clock = _Clock()
+    progress = Progress(120, file=io.StringIO(), now=clock)
+    assert not progress.bar
+    caplog.set_level(logging.INFO, logger="activemocap.progress")
+    for t, frames, state in [(1, 0, "taking_off"), (9.9, 0, "to_start"), (10.0, 0, "calibrating"), (15, 3, "capturing"),
+                             (20, 30, "capturing"), (31, 30, "capturing"), (79.9, 30, "capturing"), (80, 30, "capturing")]:
+        clock.t = t
+        progress.update(frames, state)
+    lines = [r.getMessage() for r in caplog.records if r.name == "activemocap.progress"]
+    assert lines == ["progress: calibrating, 0 of 120 frames captured, 10 s in",
+                     "progress: capturing, 30 of 120 frames captured, 20 s in",
+                     "progress: capturing, 30 of 120 frames captured, 80 s in"]
+
+
+def test_on_a_terminal_a_bar_with_the_state_and_the_frames_and_whole_log_lines_above_it():
+    term = _Terminal()
+    handler = logging.StreamHandler(term)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        with Progress(120, file=term) as progress:
+            assert progress.bar
+            progress.update(45, "capturing")
+            logging.getLogger("activemocap.daemon").warning("a log line")
+            progress.update(46, "capturing")
+        assert "emit" not in vars(handler)  # the handler is itself again
+    finally:
+        root.removeHandler(handler)
+    text = term.getvalue()
+    assert "capturing: 45/120 frames" in text and "capturing: 46/120 frames" in text
+    assert "\na log line\n" in text.replace("\r", "\n")
+
+
+def test_watch_reports_the_daemons_state_and_frames():
+    seen = []
+    progress = SimpleNamespace(update=lambda done, status: seen.append((done, status)))
+    daemon = SimpleNamespace(frames_captured=0, mission=SimpleNamespace(state=SimpleNamespace(value="capturing")))
+
+    async def main():
+        task = asyncio.create_task(watch(daemon, progress, poll_s=0.01))
+        await asyncio.sleep(0.05)
+        daemon.frames_captured = 7
+        await asyncio.sleep(0.05)
+        task.cancel()
+
+    asyncio.run(main())
+    assert seen[0] == (0, "capturing") and seen[-1] == (7, "capturing")
+
+
+@pytest.mark.network
+def test_the_team_demo_reads_each_members_state_and_frames_from_its_messages(tcp_port):
+    """demo --drones N: the daemons fly in other processes; the parent reads their mission and health messages."""
+    from activemocap.team_demo import TeamWatch
+    from core.messages import HealthMsg, Keys, MissionMsg
+    from core.zenoh_io import Publisher, close_quietly, open_session
+
+    endpoint = f"tcp/127.0.0.1:{tcp_port}"
+    router = open_session(listen=[endpoint], mode="router")
+    seen = []
+    members = [SimpleNamespace(id="drone1", prefix="activemocap/drone1"), SimpleNamespace(id="drone2", prefix="activemocap/drone2")]
+    progress = SimpleNamespace(update=lambda done, status: seen.append((done, status)), close=lambda: None)
+    team = TeamWatch(endpoint, members, progress, frames_each=120)
+    pubs = []
+    try:
+        pubs = [Publisher(router, Keys(m.prefix).mission) for m in members] + [Publisher(router, Keys("activemocap/drone1").health)]
+        want = (12, "drone1 capturing 12/120, drone2 calibrating 0/120")
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and (not seen or seen[-1] != want):
+            pubs[0].publish(MissionMsg(timestamp_s=1.0, state="capturing"))
+            pubs[1].publish(MissionMsg(timestamp_s=1.0, state="calibrating"))
+            pubs[2].publish(HealthMsg(timestamp_s=1.0, source="daemon", counters={"frames.captured": 12}))
+            time.sleep(0.1)
+            team.report()
+        assert seen[-1] == want, seen[-3:]
+    finally:
+        team.close()
+        close_quietly(*pubs, router)
