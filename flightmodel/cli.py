@@ -71,7 +71,7 @@ def _fit(args) -> int:
         from flightmodel.plot import plot_predictions
 
         _, test = train_test_horizons(logs, args.block_steps)
-        plot_predictions(args.plot, result.params, test, title="held-out 3-step predictions")
+        plot_predictions(args.plot, result.params, test, title="Predictions on the held-out steps (not used by the fit)")
         print(f"wrote {args.plot}")
     fit_meta = {
         "logs": [str(p) for p in args.logs],
@@ -111,7 +111,7 @@ def _eval(args) -> int:
     if args.plot:
         from flightmodel.plot import plot_predictions
 
-        plot_predictions(args.plot, params, Horizons.concatenate([make_horizons(s) for s in logs]), title="3-step predictions")
+        plot_predictions(args.plot, params, Horizons.concatenate([make_horizons(s) for s in logs]), title="Predictions of the flight model")
         print(f"wrote {args.plot}")
     if args.json:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")

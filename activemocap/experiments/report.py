@@ -106,39 +106,50 @@ def _save_figure(fig, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def plot_trajectories(result: ExperimentResult, clip: str, path: Path, seed: int | None = None) -> None:
-    """Top-down (east right, north up) subject and camera trajectories, one panel per policy, for one seed.
-
-    The subject's pelvis is the black line; the camera's ring viewpoints are dots coloured by frame
-    (colour bar), joined in order by a thin blue line.
-    """
+def trajectory_figure(result: ExperimentResult, clip: str, seed: int | None = None):
+    """The figure of :func:`plot_trajectories` (None without episodes of ``clip`` and ``seed``); the caller closes it."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+    from activemocap.experiments import figures
 
     seed = result.seeds[0] if seed is None else seed
     episodes = [e for e in result.episodes if e.clip == clip and e.seed == seed]
     if not episodes:
-        return
-    fig, axes = plt.subplots(1, len(episodes), figsize=(3.3 * len(episodes) + 1.2, 3.9), squeeze=False, sharey=True,
-                             layout="constrained")
-    sc = None
-    for ax, e in zip(axes[0], episodes):
+        return None
+    fig, axes = figures.panel_grid(len(episodes))
+    sc, walks = None, False
+    for ax, e in zip(axes, episodes):
         ax.plot(e.pelvis_m[:, 1], e.pelvis_m[:, 0], "k-", lw=1.5, label="subject (true pelvis)")
+        figures.mark_subject(ax, e.pelvis_m)
+        walks = walks or any(t.get_gid() == figures.SUBJECT_DIRECTION_GID for t in ax.texts)
         ax.plot(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], "-", color="tab:blue", lw=0.6, alpha=0.6,
                 label="camera path (teleports)")
         sc = ax.scatter(e.camera_positions_m[:, 1], e.camera_positions_m[:, 0], c=np.arange(len(e.camera_positions_m)),
-                        cmap="viridis", s=8, label="camera viewpoint")
-        ax.set_title(f"{POLICY_LABELS.get(e.policy, e.policy)}\n{e.mean_error_m:.3f} m", fontsize=9)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("east (m)")
-        ax.grid(True, lw=0.3)
-    axes[0][0].set_ylabel("north (m)")
-    axes[0][0].legend(fontsize=7, loc="best")
-    fig.colorbar(sc, ax=axes[0].tolist(), shrink=0.8, label="frame")
-    fig.suptitle(f"Teleport experiment, {Path(clip).name}, seed {seed}: top-down trajectories "
-                 f"(title: mean middle-frame error)", fontsize=10)
+                        cmap="viridis", s=10, label="camera viewpoint (colour: frame)")
+        ax.set_title(f"{POLICY_LABELS.get(e.policy, e.policy)}: {e.mean_error_m:.3f} m", fontsize=9)
+    figures.share_limits(axes, [e.pelvis_m for e in episodes] + [e.camera_positions_m for e in episodes])
+    figures.legend_below(fig, axes, extra=[figures.direction_handle()] if walks else [])
+    fig.colorbar(sc, ax=axes, shrink=0.8, label="frame")
+    fig.suptitle(f"Teleport experiment, {Path(clip).name}, seed {seed}: the camera's viewpoints seen from above, "
+                 f"one panel per policy (title: its mean middle-frame error)", fontsize=10)
+    return fig
+
+
+def plot_trajectories(result: ExperimentResult, clip: str, path: Path, seed: int | None = None) -> None:
+    """Top-down (east right, north up) subject and camera trajectories, one panel per policy (at most three a row,
+    all on the same axes), for one seed.
+
+    The subject's pelvis is the black line, its start a white circle and its walking direction an
+    arrow; the camera's ring viewpoints are dots coloured by frame (colour bar), joined in order by
+    a thin blue line; the legend is below the panels.
+    """
+    import matplotlib.pyplot as plt
+
+    fig = trajectory_figure(result, clip, seed)
+    if fig is None:
+        return
     _save_figure(fig, path)
     plt.close(fig)
 
