@@ -10,7 +10,7 @@ and once a second ``{prefix}/health`` (:class:`~core.messages.HealthMsg`, source
 
 With ``score`` it also listens to the daemon's ``{prefix}/window`` and ``{prefix}/fused_pose`` and
 scores them against the ground truth it published (:class:`AccuracyListener`,
-:mod:`sim_bridge.accuracy`): the sim is the one process that knows both.
+:mod:`core.accuracy`): the sim is the one process that knows both.
 
 With ``follow_mission`` the subject stands still (the clip's first pose) until the daemon's
 ``{prefix}/mission`` message says ``capturing``, as a person does when told to, and moves from
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 
 from core.messages import FrameMsg, FusedPoseMsg, GroundTruthMsg, HealthMsg, Keys, MissionMsg, ObservationMsg, WindowMsg
 from core.zenoh_io import IntakeCounts, Publisher, close_quietly, message_decoder, to_received, undeclare_quietly
-from sim_bridge.accuracy import PoseAccuracy
+from core.accuracy import PoseAccuracy
 from sim_bridge.lockstep import Clock, RealClock
 from sim_bridge.world import Capture, PoseSource, VehiclePose, World, WorldError
 
@@ -121,7 +121,7 @@ class AccuracyListener:
     Subscribes to ``{prefix}/window`` (:class:`~core.messages.WindowMsg`, one per planned decision: its
     middle frame is the demo's metric) and ``{prefix}/fused_pose`` (:class:`~core.messages.FusedPoseMsg`,
     one per captured frame: the newest frame); :meth:`add_truth` takes each ground truth the bridge
-    publishes. The figures: :attr:`accuracy` (:class:`~sim_bridge.accuracy.PoseAccuracy`), :meth:`summary`.
+    publishes. The figures: :attr:`accuracy` (:class:`~core.accuracy.PoseAccuracy`), :meth:`summary`.
     """
 
     def __init__(self, session, keys: Keys, report_period_s: float = ACCURACY_REPORT_PERIOD_S) -> None:

@@ -2,7 +2,7 @@
 
 Runs until SIGINT or SIGTERM (or ``--frames`` frames), then stops everything and prints what it
 published and how accurate the daemon's published poses were against the ground truth (the
-demo's metric, :mod:`sim_bridge.accuracy`; ``--json FILE`` for scripts). Heavy imports happen in
+demo's metric, :mod:`core.accuracy`; ``--json FILE`` for scripts). Heavy imports happen in
 the handler so ``activemocap --help`` stays fast.
 """
 

@@ -28,7 +28,7 @@ import config
 from core.messages import FusedPoseMsg, GroundTruthMsg, Keys, WindowMsg
 from core.skeleton import AVERAGE_BONE_LENGTHS_M
 from core.zenoh_io import close_quietly, open_session, undeclare_quietly
-from service.daemon.runner import mean_joint_error
+from tests.support.daemon import mean_joint_error_by_hand
 from tests.support.env import free_tcp_port, free_udp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
@@ -118,7 +118,8 @@ def test_sim_and_run_as_two_processes_calibrate_a_still_subject_and_capture(flig
 
 def test_the_sim_reports_the_demos_error_of_what_the_daemon_published(flight):
     """The sim's exit line and --json: a finite middle-frame error over the frames the daemon captured,
-    equal to ``mean_joint_error`` over the same flight's truth and windows as a third session heard them."""
+    equal to the demo's metric written out by hand over the same flight's truth and windows as a third
+    session heard them (``mean_joint_error`` itself is scored by the sim's own code, ``core.accuracy``)."""
     assert flight.run.returncode == 0 and flight.sim_status == 0, flight.sim_out[-3000:]
     report = flight.sim_json
     assert report is not None, flight.sim_out[-3000:]
@@ -138,13 +139,10 @@ def test_the_sim_reports_the_demos_error_of_what_the_daemon_published(flight):
 
     truths, windows = flight.heard[GroundTruthMsg], flight.heard[WindowMsg]
     truth = {t.frame_id: (t.timestamp_s, t.joints_m) for t in truths}
-    decisions = [SimpleNamespace(fused=SimpleNamespace(times_s=w.times_s, poses_m=w.joints_m, current_index=w.current_index,
-                                                       middle_index=(len(w.times_s) - 1) // 2)) for w in windows]
-    expected, counted = mean_joint_error(decisions, truth)
+    expected, counted = mean_joint_error_by_hand([(w.times_s, w.joints_m, w.current_index) for w in windows], truth)
     assert counted == n and err == pytest.approx(expected, abs=1e-9)
-    fused = [SimpleNamespace(fused=SimpleNamespace(times_s=[f.timestamp_s], poses_m=[f.joints_m], current_index=0,
-                                                   middle_index=0)) for f in flight.heard[FusedPoseMsg]]
-    expected_now, counted_now = mean_joint_error(fused, truth, frame="current")
+    fused = [([f.timestamp_s], [f.joints_m], 0) for f in flight.heard[FusedPoseMsg]]
+    expected_now, counted_now = mean_joint_error_by_hand(fused, truth, frame="current")
     assert counted_now == CAPTURE_FRAMES
     assert report["mean_joint_error_current_frame_m"] == pytest.approx(expected_now, abs=1e-9)
 

@@ -1,4 +1,4 @@
-"""``sim_bridge.accuracy``: the sim's score of the daemon's poses, by hand and against the demo's metric."""
+"""``core.accuracy``: the sim's score of the daemon's poses, by hand and against the demo's metric."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from service.daemon.runner import mean_joint_error
-from sim_bridge.accuracy import PoseAccuracy, joint_error_m, middle_index
+from tests.support.daemon import mean_joint_error_by_hand
+from core.accuracy import PoseAccuracy, joint_error_m, middle_index
 
 
 def _truth(k: int) -> np.ndarray:
@@ -87,8 +88,8 @@ def test_old_truth_is_forgotten_beyond_its_capacity():
         acc.add_truth(5, 1.0, np.zeros((15, 2)))
 
 
-def test_the_same_figures_as_the_demos_mean_joint_error():
-    """From the decisions the demo holds: ``add_window`` per decision gives ``mean_joint_error``, to the last digit."""
+def test_the_demos_mean_joint_error_is_the_metric_written_out_by_hand():
+    """``mean_joint_error`` (the demo's figure, scored by this module) against the metric written out without it."""
     rng = np.random.default_rng(3)
     truth = {k: (1000.0 + 0.2 * k, rng.normal(size=(15, 3))) for k in range(30)}
     decisions = []
@@ -98,12 +99,10 @@ def test_the_same_figures_as_the_demos_mean_joint_error():
         poses = rng.normal(size=(len(times), 15, 3))
         fused = SimpleNamespace(times_s=times, poses_m=poses, current_index=n_obs - 1, middle_index=(len(times) - 1) // 2)
         decisions.append(SimpleNamespace(frame_id=k, timestamp_s=truth[k][0], fused=fused, pose_m=poses[n_obs - 1]))
-    acc = PoseAccuracy.from_truth(truth)
-    for d in decisions:
-        acc.add_window(d.frame_id, d.fused.times_s, d.fused.poses_m, d.fused.current_index)
-        acc.add_current(d.frame_id, d.timestamp_s, d.pose_m)
+    windows = [(d.fused.times_s, d.fused.poses_m, d.fused.current_index) for d in decisions]
     err, n = mean_joint_error(decisions, truth)
-    err_now, _ = mean_joint_error(decisions, truth, frame="current")
-    assert (acc.middle.frames, acc.current.frames) == (n, n) == (22, 22)
-    assert acc.middle.mean_m == pytest.approx(err, rel=1e-12)
-    assert acc.current.mean_m == pytest.approx(err_now, rel=1e-12)
+    err_now, n_now = mean_joint_error(decisions, truth, frame="current")
+    by_hand, counted = mean_joint_error_by_hand(windows, truth)
+    by_hand_now, counted_now = mean_joint_error_by_hand(windows, truth, frame="current")
+    assert (n, n_now) == (counted, counted_now) == (22, 22)
+    assert err == pytest.approx(by_hand, rel=1e-12) and err_now == pytest.approx(by_hand_now, rel=1e-12)

@@ -222,16 +222,18 @@ def mean_joint_error(decisions, truth: dict, frame: str = "middle") -> tuple[flo
 
     ``truth``: {frame_id: (timestamp_s, joints (15, 3))}. ``frame="middle"``: the paper's protocol, the
     middle frame of each decision's window (when it is an observed frame; else the current one);
-    ``"current"``: the newest fused frame, the estimate the planner flies on.
+    ``"current"``: the newest fused frame, the estimate the planner flies on. Scored by
+    :class:`core.accuracy.PoseAccuracy`, as ``activemocap sim`` scores the daemon's published poses.
     """
-    by_time = {round(float(t), 6): np.asarray(j) for t, j in truth.values()}
-    errors = []
+    from core.accuracy import PoseAccuracy
+
+    if frame not in ("middle", "current"):
+        raise ValueError(f"mean_joint_error: frame must be 'middle' or 'current', got {frame!r}")
+    accuracy = PoseAccuracy.from_truth(truth)
     for d in decisions:
-        fused = d.fused
-        index = fused.current_index
-        if frame == "middle" and fused.middle_index <= fused.current_index:
-            index = fused.middle_index
-        joints = by_time.get(round(float(fused.times_s[index]), 6))
-        if joints is not None:
-            errors.append(float(np.mean(np.linalg.norm(fused.poses_m[index] - joints, axis=-1))))
-    return (float(np.mean(errors)) if errors else None), len(errors)
+        if frame == "middle":
+            accuracy.add_window(d.frame_id, d.fused.times_s, d.fused.poses_m, d.fused.current_index)
+        else:
+            accuracy.add_current(d.frame_id, d.timestamp_s, d.pose_m)
+    errors = accuracy.middle if frame == "middle" else accuracy.current
+    return errors.mean_m, errors.frames

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 
 import mavsdk.asyncio  # noqa: F401  (sets LD_LIBRARY_PATH on import: import it before any test runs)
+import numpy as np
 import pytest
 
 import config
@@ -105,3 +106,20 @@ async def wait_until(predicate, timeout_s: float, what: str, period_s: float = 0
         if loop.time() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         await asyncio.sleep(period_s)
+
+
+def mean_joint_error_by_hand(windows, truth: dict, frame: str = "middle") -> tuple[float | None, int]:
+    """The demo's metric written out without :mod:`core.accuracy`, to check it and the sim against:
+    ``windows``: (times_s (F,), joints_m (F, 15, 3), current_index) per decision; ``truth``:
+    {frame_id: (timestamp_s, joints (15, 3))}. The middle window frame (or the current one while the
+    middle is a forecast) matched to the truth by its time to the microsecond; mean over the joints of
+    the distance, mean over the decisions; with ``frame="current"`` the current frame."""
+    by_time = {round(float(t), 6): np.asarray(j, dtype=float) for t, j in truth.values()}
+    errors = []
+    for times, joints, current in windows:
+        middle = (len(times) - 1) // 2
+        index = current if frame == "current" or middle > current else middle
+        true = by_time.get(round(float(times[index]), 6))
+        if true is not None:
+            errors.append(float(np.mean(np.linalg.norm(np.asarray(joints, dtype=float)[index] - true, axis=-1))))
+    return (float(np.mean(errors)) if errors else None), len(errors)

@@ -1,17 +1,18 @@
 """How accurate the daemon's published poses are, against the simulator's ground truth.
 
-Pure code (numpy only, no Zenoh), shared by ``activemocap sim`` (which feeds it the daemon's Zenoh
-messages, :class:`sim_bridge.bridge.AccuracyListener`) and by any caller holding the daemon's
-decisions (the demo). Units and shapes: joints (15, 3) NED metres, times seconds on the frames'
+Pure code (numpy only, no Zenoh), in the core so that every layer scores the same way: ``activemocap
+sim`` feeds it the daemon's Zenoh messages (:class:`sim_bridge.bridge.AccuracyListener`), and
+:func:`service.daemon.runner.mean_joint_error` (the demo's, the tests' and the benchmarks' figure)
+the decisions it holds. Units and shapes: joints (15, 3) NED metres, times seconds on the frames'
 clock (the bridge's ``timestamp_s``), errors metres.
 
-The metric is :func:`service.daemon.runner.mean_joint_error`'s (the paper's protocol): per decision,
+The metric (the paper's protocol): per decision,
 the mean over the 15 joints of the Euclidean distance between the fused and the true joint at the
 **middle frame** of the decision's fusion window (index ``(F - 1) // 2`` of its F frames, when that
 frame is an observed one, i.e. at most ``current_index``; else the newest observed frame), averaged
 over the decisions. The window's frames carry times, not frame ids, so the middle frame is matched
-to the truth by its time (rounded to the microsecond, as ``mean_joint_error`` does). Alongside it,
-the newest frame's error (``mean_joint_error(..., frame="current")``), matched by frame id.
+to the truth by its time (rounded to the microsecond). Alongside it, the newest frame's error
+(``mean_joint_error(..., frame="current")``), matched by frame id.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 NUM_JOINTS = 15
 
 TIME_DECIMALS = 6
-"""Frame times are matched after rounding to this many decimals (1 us), as ``mean_joint_error`` does."""
+"""Frame times are matched after rounding to this many decimals (1 us)."""
 
 MAX_TRUTH_FRAMES = 20_000
 """Ground-truth frames kept (the oldest are forgotten): over an hour at 5 Hz, about 10 MB."""
