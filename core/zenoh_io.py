@@ -300,11 +300,15 @@ class NewestMailbox(_IterateUntilClosed[T]):
             if timeout_s is None:
                 await self._event.wait()
             else:
-                # Not asyncio.wait_for: on Python 3.11 a cancel that comes as the item arrives is lost there (the
-                # wait returns the item and the task runs on as if never cancelled: the daemon's shutdown then
-                # waited forever for its observation loop). asyncio.timeout keeps the cancel.
-                async with asyncio.timeout(timeout_s):
-                    await self._event.wait()
+                await asyncio.wait_for(self._event.wait(), timeout_s)
+                # On Python 3.11 a cancel that comes as the item arrives is lost inside wait_for (it returns the
+                # item and the task runs on as if never cancelled: the daemon's shutdown then waited forever for
+                # its observation loop). The task still says it is being cancelled: honour it here. Not
+                # asyncio.timeout instead: it schedules the wait differently, and the lockstep episodes, whose
+                # order of events within a simulated instant follows the event loop's, would change.
+                task = asyncio.current_task()
+                if task is not None and task.cancelling():
+                    raise asyncio.CancelledError
         item = self.get_nowait()
         return item  # type: ignore[return-value]
 
