@@ -222,18 +222,20 @@ def mean_joint_error(decisions, truth: dict, frame: str = "middle") -> tuple[flo
 
     ``truth``: {frame_id: (timestamp_s, joints (15, 3))}. ``frame="middle"``: the paper's protocol, the
     middle frame of each decision's window (when it is an observed frame; else the current one);
-    ``"current"``: the newest fused frame, the estimate the planner flies on. Scored by
-    :class:`core.accuracy.PoseAccuracy`, as ``activemocap sim`` scores the daemon's published poses.
-    """
-    from core.accuracy import PoseAccuracy
+    ``"current"``: the newest fused frame, the estimate the planner flies on. The frame, the
+    match to the truth by time and the error are :mod:`core.accuracy`'s, with which ``activemocap sim``
+    scores the daemon's published poses. ``decisions`` need only their ``fused`` window (``times_s``,
+    ``poses_m``, ``current_index``)."""
+    from core.accuracy import PoseAccuracy, joint_error_m, middle_index
 
     if frame not in ("middle", "current"):
         raise ValueError(f"mean_joint_error: frame must be 'middle' or 'current', got {frame!r}")
     accuracy = PoseAccuracy.from_truth(truth)
+    errors = []
     for d in decisions:
-        if frame == "middle":
-            accuracy.add_window(d.frame_id, d.fused.times_s, d.fused.poses_m, d.fused.current_index)
-        else:
-            accuracy.add_current(d.frame_id, d.timestamp_s, d.pose_m)
-    errors = accuracy.middle if frame == "middle" else accuracy.current
-    return errors.mean_m, errors.frames
+        fused = d.fused
+        index = middle_index(len(fused.times_s), fused.current_index) if frame == "middle" else fused.current_index
+        found = accuracy.truth_at_time(fused.times_s[index])
+        if found is not None:
+            errors.append(joint_error_m(np.asarray(fused.poses_m)[index], found[1]))
+    return (float(np.mean(errors)) if errors else None), len(errors)
