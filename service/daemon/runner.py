@@ -226,16 +226,16 @@ def mean_joint_error(decisions, truth: dict, frame: str = "middle") -> tuple[flo
     match to the truth by time and the error are :mod:`core.accuracy`'s, with which ``activemocap sim``
     scores the daemon's published poses. ``decisions`` need only their ``fused`` window (``times_s``,
     ``poses_m``, ``current_index``)."""
-    from core.accuracy import PoseAccuracy, joint_error_m, middle_index
+    from core.accuracy import joint_error_m, middle_index, time_key
 
     if frame not in ("middle", "current"):
         raise ValueError(f"mean_joint_error: frame must be 'middle' or 'current', got {frame!r}")
-    accuracy = PoseAccuracy.from_truth(truth)
+    by_time = {time_key(t): joints for t, joints in truth.values()}  # every frame: no accumulator's capacity
     errors = []
     for d in decisions:
         fused = d.fused
         index = middle_index(len(fused.times_s), fused.current_index) if frame == "middle" else fused.current_index
-        found = accuracy.truth_at_time(fused.times_s[index])
-        if found is not None:
-            errors.append(joint_error_m(np.asarray(fused.poses_m)[index], found[1]))
+        joints = by_time.get(time_key(fused.times_s[index]))
+        if joints is not None:
+            errors.append(joint_error_m(np.asarray(fused.poses_m)[index], joints))
     return (float(np.mean(errors)) if errors else None), len(errors)
