@@ -37,7 +37,7 @@ def team_spec(n: int, cfg, settings, *, mavlink_ports, zenoh_port: int, external
 class TeamWatch:
     """Each member's mission state and frames captured, from its ``{prefix}/mission`` and ``{prefix}/health``
     messages on the loopback's router (the daemons fly in other processes); :meth:`report` gives them to a
-    :class:`~service.daemon.progress.Progress`."""
+    :class:`~core.progress.Progress`."""
 
     def __init__(self, zenoh_endpoint: str, members, progress, frames_each: int | None = None):
         import threading
@@ -201,7 +201,7 @@ def _fly_team_demo(n: int, config_path, ports, z_port: int, work: Path, *, motio
     with SimProcess(spec) as sim:
         watch = None
         if progress:
-            from service.daemon.progress import Progress
+            from core.progress import Progress
 
             frames_each = settings.mission.capture_frames
             watch = TeamWatch(sim.zenoh_endpoint, members, Progress(n * frames_each), frames_each)

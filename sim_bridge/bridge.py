@@ -78,13 +78,15 @@ CAPTURING_STATE = "capturing"
 
 
 class MissionFollower:
-    """Listens to ``{prefix}/mission`` and remembers whether the daemon's capture has started (thread-safe)."""
+    """Listens to ``{prefix}/mission`` and remembers whether the daemon's capture has started, and the state it last
+    said (thread-safe)."""
 
     def __init__(self, session, keys: Keys) -> None:
         self.key = keys.mission
         self.intake = IntakeCounts(self.key)
         self._decode = message_decoder(MissionMsg)
         self._capturing = threading.Event()
+        self._state: str | None = None
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
@@ -96,6 +98,7 @@ class MissionFollower:
             except ValueError as exc:
                 self.intake.reject(item.source, str(exc))
                 return
+            self._state = msg.state
             if msg.state == CAPTURING_STATE and not self._capturing.is_set():
                 log.info("sim bridge: the daemon's mission says %s (%s): the subject starts moving", msg.state, msg.reason)
                 self._capturing.set()
@@ -105,6 +108,11 @@ class MissionFollower:
     @property
     def capturing(self) -> bool:
         return self._capturing.is_set()
+
+    @property
+    def state(self) -> str | None:
+        """The mission state the daemon last said (None: nothing heard yet)."""
+        return self._state
 
     def close(self) -> None:
         undeclare_quietly(self._subscriber)

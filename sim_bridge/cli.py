@@ -1,6 +1,7 @@
 """``activemocap sim``: the SITL loopback world, i.e. the vehicle emulator (or an external PX4 link) and the Zenoh bridge.
 
-Runs until SIGINT or SIGTERM (or ``--frames`` frames), then stops everything and prints what it
+Runs until SIGINT or SIGTERM (or ``--frames`` frames), showing its progress (:mod:`core.progress`: the
+frames published, whether the subject moves, what each daemon's mission says), then stops everything and prints what it
 published and how accurate the daemon's published poses were against the ground truth (the
 demo's metric, :mod:`core.accuracy`; ``--json FILE`` for scripts). Heavy imports happen in
 the handler so ``activemocap --help`` stays fast.
@@ -70,6 +71,7 @@ def run_sim(args: argparse.Namespace) -> int:
     import config
     from core.arguments import CliError, check_output_dir, check_output_file, check_seed
     from core.messages import Keys
+    from core.progress import Progress
     from core.zenoh_io import ZenohError, close_quietly, open_session
     from sim_bridge.bridge import Bridge, run_bridges
     from sim_bridge.team import member_seed, member_world, team_members
@@ -153,10 +155,14 @@ def run_sim(args: argparse.Namespace) -> int:
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
+            progress = Progress(args.frames * len(bridges), counted="frames published")
+            watcher = asyncio.create_task(_watch(bridges, [m.id for m in members], progress), name="progress")
             try:
                 await run_bridges(list(zip(bridges, pose_sources)), rate_hz=rate_hz, stop=stop, max_frames=args.frames or None,
                                   max_pose_age_s=cfg.get_key("sim.external_timeout_s"))
             finally:
+                watcher.cancel()
+                progress.close()
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
 
@@ -196,6 +202,31 @@ def run_sim(args: argparse.Namespace) -> int:
             link.stop()
         close_quietly(session)
     return 0
+
+
+PROGRESS_POLL_S = 0.5
+"""How often the sim's progress reads its bridges, seconds."""
+
+
+def progress_status(bridges, member_ids: list[str]) -> str:
+    """The sim's state in words: is the subject still or moving, and what did each daemon's mission last say."""
+    moving = any(b.motion_started_s is not None for b in bridges)
+    subject = "subject moving" if moving else "subject still"
+    said = [(i, b.mission.state or "not heard yet") for i, b in zip(member_ids, bridges) if b.mission is not None]
+    if not said:
+        return subject
+    if len(bridges) == 1:
+        return f"{subject}, daemon {said[0][1]}"
+    return f"{subject}; " + ", ".join(f"{i} {state}" for i, state in said)
+
+
+async def _watch(bridges, member_ids: list[str], progress, poll_s: float = PROGRESS_POLL_S) -> None:
+    """Report the frames the bridges published and :func:`progress_status` every ``poll_s`` until cancelled."""
+    import asyncio
+
+    while True:
+        progress.update(sum(b.counters.frames for b in bridges), progress_status(bridges, member_ids))
+        await asyncio.sleep(poll_s)
 
 
 def _member_report(member, bridge, server, elapsed_s: float) -> dict:

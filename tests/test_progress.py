@@ -1,4 +1,5 @@
-"""service/daemon/progress.py: a flight's progress, a bar on a terminal, log lines elsewhere; the team's from its messages."""
+"""core/progress.py: a long command's progress, a bar on a terminal, log lines elsewhere; the daemon's, the team's from
+its messages and the sim's."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from service.daemon.progress import Progress, watch
+from core.progress import Progress
+from service.daemon.progress import watch
 
 
 class _Clock:
@@ -104,3 +106,46 @@ def test_the_team_demo_reads_each_members_state_and_frames_from_its_messages(tcp
     finally:
         team.close()
         close_quietly(*pubs, router)
+
+
+def test_a_progress_line_says_what_it_counts(caplog):
+    clock = _Clock()
+    progress = Progress(0, counted="frames published", file=io.StringIO(), now=clock)
+    caplog.set_level(logging.INFO, logger="activemocap.progress")
+    clock.t = 10.0
+    progress.update(50, "subject moving, daemon capturing")
+    assert [r.getMessage() for r in caplog.records if r.name == "activemocap.progress"] == [
+        "progress: subject moving, daemon capturing, 50 frames published, 10 s in"]
+
+
+def _bridge(frames: int, moving: bool, state: str | None, follows: bool = True):
+    return SimpleNamespace(counters=SimpleNamespace(frames=frames), motion_started_s=3.0 if moving else None,
+                           mission=SimpleNamespace(state=state) if follows else None)
+
+
+def test_the_sim_says_whether_the_subject_moves_and_what_each_daemon_said():
+    from sim_bridge.cli import progress_status
+
+    assert progress_status([_bridge(0, False, None)], ["drone1"]) == "subject still, daemon not heard yet"
+    assert progress_status([_bridge(9, True, "capturing")], ["drone1"]) == "subject moving, daemon capturing"
+    assert progress_status([_bridge(9, True, None, follows=False)], ["drone1"]) == "subject moving"
+    two = [_bridge(4, False, "capturing"), _bridge(4, False, "calibrating")]
+    assert progress_status(two, ["drone1", "drone2"]) == "subject still; drone1 capturing, drone2 calibrating"
+
+
+def test_the_sim_reports_the_frames_all_its_bridges_published():
+    from sim_bridge.cli import _watch
+
+    seen = []
+    progress = SimpleNamespace(update=lambda done, status: seen.append((done, status)))
+    bridges = [_bridge(3, True, "capturing"), _bridge(4, True, "capturing")]
+
+    async def main():
+        task = asyncio.create_task(_watch(bridges, ["drone1", "drone2"], progress, poll_s=0.01))
+        await asyncio.sleep(0.05)
+        bridges[1].counters.frames = 5
+        await asyncio.sleep(0.05)
+        task.cancel()
+
+    asyncio.run(main())
+    assert seen[0] == (7, "subject moving; drone1 capturing, drone2 capturing") and seen[-1][0] == 8

@@ -163,10 +163,11 @@ async def run_async(cfg: Config, settings: DaemonSettings, *, flight_log_path=No
     ports.start()
     reporter = watcher = None
     if progress:
-        from service.daemon import progress as progress_
+        from core.progress import Progress
+        from service.daemon.progress import watch
 
-        reporter = progress_.Progress(settings.mission.capture_frames)
-        watcher = asyncio.create_task(progress_.watch(daemon, reporter), name="progress")
+        reporter = Progress(settings.mission.capture_frames)
+        watcher = asyncio.create_task(watch(daemon, reporter), name="progress")
     try:
         return await daemon.run()
     finally:
