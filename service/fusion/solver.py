@@ -1,5 +1,9 @@
 """MAP solve of the fusion energy: Levenberg-Marquardt on the sparse normal equations.
 
+Each damped step is solved by banded Cholesky over frames (:mod:`service.fusion.banded`, the
+default, ``linear_solver = "banded"``), or by the hub-and-chain elimination below
+(``"reference"``, kept for the side-by-side benchmark and the agreement tests).
+
 The Gauss-Newton matrix J^T J of a window is sparse in a known way: inside a frame a joint
 couples only to its bone neighbours and (through the lift) to the pelvis; across frames only to
 itself, through the smoothness term (``frame_coupling * I``, within the smoothness order).
@@ -24,9 +28,14 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from service.fusion.banded import solve_banded
 from service.fusion.energy import EnergyWeights, SkeletonNormalEquations, WindowEnergy, check_poses
 from service.fusion.window import WindowData
 from core.skeleton import BONES, NUM_JOINTS, PELVIS
+
+
+LINEAR_SOLVERS = ("banded", "reference")
+"""The choices of :attr:`SolverOptions.linear_solver` (config ``fusion.linear_solver``)."""
 
 
 @dataclass(frozen=True)
@@ -38,10 +47,17 @@ class SolverOptions:
     step_tolerance_m: float = 1e-3
     initial_damping: float = 1e-5
     """Initial damping, relative to the largest diagonal entry of J^T J."""
+    linear_solver: str = "banded"
+    """How each damped step is solved: ``"banded"``, banded Cholesky over frames
+    (:func:`service.fusion.banded.solve_banded`, linear in the window's frames), or ``"reference"``,
+    the hub-and-chain elimination :func:`solve_skeleton_system` (dense per-limb blocks, cubic in
+    the frames). The same system: the iterates agree to rounding."""
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ValueError("solver options: max_iterations must be >= 1")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"solver options: linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}")
         for name in ("rel_tolerance", "step_tolerance_m", "initial_damping"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -54,6 +70,7 @@ class SolverOptions:
             rel_tolerance=float(section["rel_tolerance"]),
             step_tolerance_m=float(section["step_tolerance_m"]),
             initial_damping=float(section["initial_damping"]),
+            linear_solver=str(section["linear_solver"]),
         )
 
 
@@ -344,7 +361,8 @@ def solve_map(
     tolerance of 3e-3, against 6.5 from 1e-2, with the same error; 2.3 at the default 0.3, which
     docs/fusion.md shows costs no accuracy, since the next windows solve each frame again); a bad
     step only raises the damping. Each step is solved by
-    :func:`solve_skeleton_system`; the energy and its linearisation come from one
+    :func:`~service.fusion.banded.solve_banded` (or, with ``linear_solver = "reference"``,
+    :func:`solve_skeleton_system`: the same system); the energy and its linearisation come from one
     :class:`~service.fusion.energy.WindowEnergy` built for the window.
     """
     x = check_poses(initial_poses_m, data.num_frames, "initial_poses_m").copy()
@@ -354,7 +372,7 @@ def solve_map(
     if not np.isfinite(initial_cost):
         return SolveResult(_frozen(x), initial_cost, initial_cost, 0, False, "energy is not finite at the initial poses")
     ne = model.linearise(point, bone_curvature=True)
-    factoriser = _factoriser(ne.frame_coupling)
+    solve = solve_banded if options.linear_solver == "banded" else _factoriser(ne.frame_coupling).solve
     cost_now = initial_cost
     diagonal = np.diagonal(ne.joint_blocks, axis1=-2, axis2=-1) + np.diag(ne.frame_coupling)[:, None, None]
     scale = max(float(np.max(diagonal)), 1e-300)
@@ -363,7 +381,7 @@ def solve_map(
     iterations = 0
     while iterations < options.max_iterations:
         iterations += 1
-        step = _damped_step(factoriser, ne, lam)
+        step = _damped_step(solve, ne, lam)
         if step is None:
             lam, nu = lam * nu, nu * 2.0
             continue
@@ -390,9 +408,9 @@ def solve_map(
     return SolveResult(_frozen(x), cost_now, initial_cost, iterations, False, f"not converged after {options.max_iterations} iterations")
 
 
-def _damped_step(factoriser: _SkeletonFactoriser, ne: SkeletonNormalEquations, lam: float) -> np.ndarray | None:
+def _damped_step(solve, ne: SkeletonNormalEquations, lam: float) -> np.ndarray | None:
     try:
-        step = factoriser.solve(ne, lam)
+        step = solve(ne, lam)
     except np.linalg.LinAlgError:
         return None
     return step if np.all(np.isfinite(step)) else None
