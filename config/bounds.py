@@ -199,6 +199,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "sim.zenoh_mode": ("peer", "client", "router"),
     "sim.still": ("until-capture", "fixed"),
     "sim.gimbal": ("aim", "fixed", "vehicle"),
+    "sim.render_style": ("capsule", "human"),
     "sim.vehicle": ("emulator", "external"),
     "detector.backend": ("mediapipe", "onnx"),
     "detector.source": ("frame", "ros2"),

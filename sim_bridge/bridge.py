@@ -230,6 +230,7 @@ class Bridge:
         world: World,
         *,
         render: bool = False,
+        scene=None,
         jpeg_quality: int = 85,
         health_period_s: float = 1.0,
         publish_observations: bool = True,
@@ -241,6 +242,8 @@ class Bridge:
         self.keys = keys
         self.world = world
         self.render = bool(render)
+        self.scene = scene
+        """With ``render``: a :class:`~sim_bridge.render_human.HumanScene` draws the frames (None: the capsule figure)."""
         self.jpeg_quality = int(jpeg_quality)
         self.health_period_s = float(health_period_s)
         self.counters = BridgeCounters()
@@ -274,7 +277,8 @@ class Bridge:
             try:
                 from sim_bridge.render import encode_jpeg, render_frame
 
-                image = encode_jpeg(render_frame(capture.joints_m, capture.camera, self.world.intrinsics), self.jpeg_quality)
+                draw = render_frame if self.scene is None else self.scene.render
+                image = encode_jpeg(draw(capture.joints_m, capture.camera, self.world.intrinsics), self.jpeg_quality)
                 k = self.world.intrinsics
                 self._frame.publish(FrameMsg(
                     frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s, encoding="jpeg",

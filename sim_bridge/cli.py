@@ -53,7 +53,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
     p.add_argument("--gimbal", choices=("aim", "fixed", "vehicle"),
                    help="aim the camera pitch at the subject, keep it fixed, or give the emulator a gimbal the daemon aims")
-    p.add_argument("--render", action="store_true", default=None, help="also publish rendered JPEG frames")
+    p.add_argument("--render", nargs="?", const="", default=None, metavar="STYLE",
+                   help="also publish rendered JPEG frames: 'capsule' (a shaded stick figure, for viewing) or 'human' "
+                        "(a skinned human mesh a detector finds, docs/rendering.md); bare --render: sim.render_style")
     p.add_argument("--no-observations", dest="observations", action="store_false", default=None,
                    help="do not publish the simulated detections (a detector node makes them from the rendered frames)")
     p.add_argument("--frames", type=int, default=0, metavar="N", help="stop after N frames (default 0: until stopped)")
@@ -63,7 +65,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_sim)
 
 
+RENDER_STYLES = ("capsule", "human")
+"""``--render STYLE`` / ``sim.render_style``: the capsule figure (for viewing) or the skinned human (docs/rendering.md)."""
+
+
 def run_sim(args: argparse.Namespace) -> int:
+    if args.render not in (None, "", *RENDER_STYLES):
+        from core.arguments import CliError
+
+        raise CliError(f"--render {args.render}: must be one of {', '.join(RENDER_STYLES)} (or bare --render)")
     import asyncio
     import signal
     import time
@@ -91,7 +101,8 @@ def run_sim(args: argparse.Namespace) -> int:
         rate_hz = float(cfg.resolve("sim.rate_hz", args.rate_hz))
         listen = cfg.resolve("sim.zenoh_listen", args.zenoh)
         prefix = cfg.resolve("zenoh.key_prefix", args.key_prefix)
-        render = bool(cfg.resolve("sim.render", args.render))
+        render = bool(cfg.resolve("sim.render", None if args.render is None else True))
+        render_style = cfg.resolve("sim.render_style", args.render or None)
         publish_observations = bool(cfg.resolve("sim.observations", args.observations))
         members = team_members(args.drones, prefix, cfg.get_key("sim.subject_position_m"))
         mavlink_urls = _mavlink_urls(args, cfg.get_key("sim.mavlink" if vehicle_kind == "emulator" else "sim.external_mavlink"),
@@ -112,6 +123,16 @@ def run_sim(args: argparse.Namespace) -> int:
     except ZenohError as exc:
         raise CliError(str(exc).replace("zenoh.config_file", "sim.zenoh_config_file")) from None
 
+    scene = None
+    if render and render_style == "human":
+        from sim_bridge.render_human import scene_for_world
+
+        try:
+            scene = scene_for_world(world)  # one subject for every drone: the first world's clip and seed
+        except ValueError as exc:  # BodyAssetError, RetargetError: name the file or the clip
+            close_quietly(session)
+            raise CliError(f"--render human: {exc}") from None
+
     servers, links, bridges = [], [], []
     try:
         if vehicle_kind == "emulator":
@@ -119,7 +140,7 @@ def run_sim(args: argparse.Namespace) -> int:
         else:
             pose_sources, client_urls = _start_external(members, mavlink_urls, args.system_id, links, single)
         for member, w in zip(members, worlds):
-            bridges.append(Bridge(session, Keys(member.prefix), w, render=render, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
+            bridges.append(Bridge(session, Keys(member.prefix), w, render=render, scene=scene, jpeg_quality=cfg.get_key("sim.jpeg_quality"),
                                   publish_observations=publish_observations, follow_mission=follow_mission,
                                   score=True))
         keys = bridges[0].keys
@@ -128,8 +149,9 @@ def run_sim(args: argparse.Namespace) -> int:
         else:
             still_text = ("still until every drone's {prefix}/mission says capturing" if follow_mission
                           else f"still {world.still_s:g} s")
+        frames = f", {keys.frame} ({render_style})" if render else ""
         published = (f"{keys.observation + ', ' if publish_observations else ''}{keys.ground_truth}"
-                     f"{', ' + keys.frame if render else ''} and {keys.health}")
+                     f"{frames} and {keys.health}")
         if not single:
             published = (f"{'observation, ' if publish_observations else ''}ground_truth{', frame' if render else ''} "
                          f"and health under {', '.join(m.prefix for m in members)}")

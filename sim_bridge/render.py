@@ -34,7 +34,7 @@ def _bone_colour(a: int, b: int) -> tuple[int, int, int]:
     return _CENTRE
 
 
-def _background(camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
+def background(camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
     """Sky above the horizon, ground below. The gimbal is stabilised (no roll), so it varies by row only."""
     h, w = intrinsics.height_px, intrinsics.width_px
     v = np.arange(h, dtype=float)
@@ -50,7 +50,7 @@ def _background(camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(rows[:, None, :], (h, w, 3)))
 
 
-def _draw_grid(img: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, centre_ne) -> None:
+def draw_grid(img: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, centre_ne) -> None:
     import cv2
 
     c_n = round(float(centre_ne[0]) / _GRID_STEP_M) * _GRID_STEP_M
@@ -81,9 +81,9 @@ def render_frame(joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsic
     joints = np.asarray(joints_m, dtype=float)
     if joints.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(joints)):
         raise ValueError(f"render_frame: joints_m must be finite with shape (15, 3), got {joints.shape}")
-    img = _background(camera, intrinsics)
+    img = background(camera, intrinsics)
     if grid:
-        _draw_grid(img, camera, intrinsics, joints[-1, :2])
+        draw_grid(img, camera, intrinsics, joints[-1, :2])
     pc = world_to_camera(joints, camera)
     depth = pc[:, 2]
     px = project(joints, camera, intrinsics)
