@@ -66,6 +66,8 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "sim.subject_heading_rad": (-6.2832, 6.2832),
     "sim.external_timeout_s": (0.01, 60.0),
     "sim.jpeg_quality": (1, 100),
+    "sim.render_exposure_s": (0.0, 0.1),
+    "sim.render_noise_std": (0.0, 64.0),
     "sim.lockstep_physics_dt_s": (0.001, 0.02),
     "detector.health_period_s": (0.05, 3600.0),
     "detector.mediapipe.min_detection_confidence": (0.0, 1.0),

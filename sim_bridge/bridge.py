@@ -277,8 +277,11 @@ class Bridge:
             try:
                 from sim_bridge.render import encode_jpeg, render_frame
 
-                draw = render_frame if self.scene is None else self.scene.render
-                image = encode_jpeg(draw(capture.joints_m, capture.camera, self.world.intrinsics), self.jpeg_quality)
+                if self.scene is None:
+                    frame = render_frame(capture.joints_m, capture.camera, self.world.intrinsics)
+                else:
+                    frame = self.scene.render_capture(capture, self.world)
+                image = encode_jpeg(frame, self.jpeg_quality)
                 k = self.world.intrinsics
                 self._frame.publish(FrameMsg(
                     frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s, encoding="jpeg",

@@ -128,7 +128,9 @@ def run_sim(args: argparse.Namespace) -> int:
         from sim_bridge.render_human import scene_for_world
 
         try:
-            scene = scene_for_world(world)  # one subject for every drone: the first world's clip and seed
+            # One subject for every drone: the first world's clip and seed.
+            scene = scene_for_world(world, exposure_s=cfg.get_key("sim.render_exposure_s"),
+                                    noise_std=cfg.get_key("sim.render_noise_std"))
         except ValueError as exc:  # BodyAssetError, RetargetError: name the file or the clip
             close_quietly(session)
             raise CliError(f"--render human: {exc}") from None

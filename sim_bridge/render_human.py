@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.camera import CameraPose, Intrinsics, world_to_camera
+from core.camera import CameraPose, Intrinsics, project, world_to_camera
 from core.skeleton import NUM_JOINTS, PELVIS
 from sim_bridge.body import FittedBody, fit_body, load_body_asset
 from sim_bridge.body.lod import coarse_mesh
 from sim_bridge.body.appearance import Appearance, choose_appearance, face_colours
+from sim_bridge.degrade import motion_blur, sensor_noise
 from sim_bridge.render import background, draw_grid
 
 SUN_NED = np.array([-0.35, 0.45, -0.82]) / np.linalg.norm([-0.35, 0.45, -0.82])
@@ -40,7 +41,14 @@ class HumanScene:
     """
 
     def __init__(self, clip_joints_m: np.ndarray, seed: int, *, name: str = "clip", appearance: Appearance | None = None,
-                 grid: bool = True, lod_cell_m: float = LOD_CELL_M) -> None:
+                 grid: bool = True, lod_cell_m: float = LOD_CELL_M, exposure_s: float = 0.0, noise_std: float = 0.0) -> None:
+        if not (np.isfinite(exposure_s) and exposure_s >= 0.0):
+            raise ValueError(f"sim.render_exposure_s: must be >= 0, got {exposure_s}")
+        if not (np.isfinite(noise_std) and noise_std >= 0.0):
+            raise ValueError(f"sim.render_noise_std: must be >= 0, got {noise_std}")
+        self.seed = int(seed)
+        self.exposure_s = float(exposure_s)
+        self.noise_std = float(noise_std)
         asset = load_body_asset()
         self.appearance = appearance if appearance is not None else choose_appearance(asset, seed)
         self.body: FittedBody = fit_body(asset, self.appearance.shape, clip_joints_m, name)
@@ -51,6 +59,19 @@ class HumanScene:
     def render(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
         """The camera's view (H, W, 3) uint8 BGR of the subject posed on ``joints_m`` (15, 3) NED (camera batch ())."""
         return self.render_posed(joints_m, camera, intrinsics)[0]
+
+    def render_capture(self, capture, world) -> np.ndarray:
+        """The frame of a :class:`~sim_bridge.world.Capture` of ``world``, with the degradations configured:
+        motion blur over ``exposure_s`` (the vehicle's velocity and the subject's motion), then sensor noise."""
+        image = self.render(capture.joints_m, capture.camera, world.intrinsics)
+        if self.exposure_s > 0.0:
+            earlier = world.subject_at(capture.episode_time_s - self.exposure_s)[PELVIS]
+            moved = capture.camera.position_m - self.exposure_s * np.asarray(capture.vehicle.velocity_m_s)
+            camera_then = CameraPose(moved, capture.camera.rotation)
+            now = project(capture.joints_m[PELVIS][None], capture.camera, world.intrinsics)[0]
+            then = project(earlier[None], camera_then, world.intrinsics)[0]
+            image = motion_blur(image, now - then)
+        return sensor_noise(image, self.noise_std, self.seed, capture.frame_id)
 
     def render_posed(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics):
         """(image, posed body): the frame and the :class:`~sim_bridge.body.PosedBody` drawn in it."""
@@ -127,6 +148,6 @@ def draw_shadow(img: np.ndarray, vertices_m: np.ndarray, camera: CameraPose, int
     img[y0:y1, x0:x1] = (patch * (1.0 - alpha) + _SHADOW_BGR * 0.6 * alpha).astype(np.uint8)
 
 
-def scene_for_world(world) -> HumanScene:
-    """The :class:`HumanScene` of a :class:`~sim_bridge.world.World`: its clip, its seed."""
-    return HumanScene(world.clip.joints_m, world.seed, name=world.clip.name)
+def scene_for_world(world, *, exposure_s: float = 0.0, noise_std: float = 0.0) -> HumanScene:
+    """The :class:`HumanScene` of a :class:`~sim_bridge.world.World`: its clip, its seed (and the degradations)."""
+    return HumanScene(world.clip.joints_m, world.seed, name=world.clip.name, exposure_s=exposure_s, noise_std=noise_std)

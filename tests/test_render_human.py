@@ -202,3 +202,59 @@ def test_sim_render_human_publishes_frames_with_the_subject_where_the_truth_proj
     u, v = project(truth.joints_m, truth.camera, frame.intrinsics)[PELVIS].astype(int)
     assert body[v - 2:v + 3, u - 2:u + 3].any()
     assert 20 < body.sum() < 0.2 * body.size
+
+
+def test_motion_blur_spreads_along_the_streak_only():
+    from sim_bridge.degrade import motion_blur
+
+    img = np.zeros((41, 41, 3), dtype=np.uint8)
+    img[20, 20] = 255
+    assert motion_blur(img, np.array([0.4, 0.3])) is img  # under a pixel: unchanged
+    out = motion_blur(img, np.array([10.0, 0.0]))
+    lit = np.argwhere(out[..., 0] > 0)
+    assert set(lit[:, 0]) == {20} and lit[:, 1].min() <= 16 and lit[:, 1].max() >= 24
+    assert int(out[..., 0].sum()) == pytest.approx(255, abs=12)  # the light is kept, spread
+    down = motion_blur(img, np.array([0.0, -8.0]))
+    assert set(np.argwhere(down[..., 0] > 0)[:, 1]) == {20}
+    with pytest.raises(ValueError, match="streak_px"):
+        motion_blur(img, np.array([np.nan, 1.0]))
+
+
+def test_sensor_noise_is_seeded_by_frame():
+    from sim_bridge.degrade import sensor_noise
+
+    img = np.full((60, 80, 3), 128, dtype=np.uint8)
+    assert sensor_noise(img, 0.0, 1, 2) is img
+    a, b, c = sensor_noise(img, 5.0, 1, 2), sensor_noise(img, 5.0, 1, 2), sensor_noise(img, 5.0, 1, 3)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    diff = a.astype(float) - 128.0
+    assert abs(diff.mean()) < 0.3 and 4.5 < diff.std() < 5.5
+    with pytest.raises(ValueError, match="render_noise_std"):
+        sensor_noise(img, -1.0, 1, 2)
+
+
+def test_render_capture_blurs_a_fast_flight_and_is_sharp_by_default():
+    from sim_bridge.world import VehiclePose
+
+    world = small_world(still_s=0.0, rate_hz=5.0)
+    vehicle = VehiclePose(time_s=1.0, position_m=np.array([1.0, 0.0, -2.0]), yaw_rad=0.0,
+                          velocity_m_s=np.array([0.0, 8.0, 0.0]))
+    capture = world.capture(3, 1.0, vehicle)
+    sharp = scene_for_world(world)
+    assert np.array_equal(sharp.render_capture(capture, world), sharp.render(capture.joints_m, capture.camera, world.intrinsics))
+    blurred = scene_for_world(world, exposure_s=0.02).render_capture(capture, world)
+    plain = sharp.render(capture.joints_m, capture.camera, world.intrinsics)
+    assert np.mean(np.abs(blurred.astype(int) - plain.astype(int))) > 0.2
+    noisy = scene_for_world(world, noise_std=4.0).render_capture(capture, world)
+    assert 3.0 < np.std(noisy.astype(float) - plain.astype(float)) < 5.0
+    with pytest.raises(ValueError, match="render_exposure_s"):
+        scene_for_world(world, exposure_s=-0.1)
+
+
+def test_render_keys_are_checked():
+    import config
+
+    with pytest.raises(ValueError, match="sim.render_noise_std"):
+        config.load(overrides={"sim.render_noise_std": -1.0})
+    with pytest.raises(ValueError, match="sim.render_style"):
+        config.load(overrides={"sim.render_style": "cartoon"})
