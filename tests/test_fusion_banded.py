@@ -105,8 +105,9 @@ def test_the_banded_matrix_is_the_normal_matrix_in_lapack_band_storage():
     np.testing.assert_allclose(rebuilt, dense, rtol=1e-14, atol=1e-14 * np.abs(dense).max())
 
 
-def test_the_solve_without_lapack_is_the_same(monkeypatch):
-    data, poses = _window(15.0, seed=5)
+@pytest.mark.parametrize("rate_hz", [5.0, 15.0])  # the chain solver's window size, the block LDL^T's
+def test_the_solve_without_lapack_is_the_same(monkeypatch, rate_hz):
+    data, poses = _window(rate_hz, seed=5)
     model = WindowEnergy(data, ALL_TERMS)
     ne = model.linearise(model.evaluate(poses), bone_curvature=True)
     expected = np.linalg.solve(_dense(ne) + 1e-3 * np.eye(ne.jtr.size), -ne.jtr.reshape(-1))

@@ -6,8 +6,9 @@ within the smoothness order (``frame_coupling * I_45``), so J^T J + lam I is a b
 half-bandwidth ``45 * order`` (90 at the default order 2). LAPACK's banded Cholesky (``dpbtrf``,
 through scipy) factors it in about ``N * kd^2`` flops, N = 45 F, linear in the window's frames,
 where :func:`service.fusion.solver.solve_skeleton_system`'s dense per-limb blocks grow as F^3
-(docs/fusion.md "Speed"). Without scipy the same band is solved by
-:func:`service.fusion.solver.solve_block_banded` (the same system, a frame-by-frame block LDL^T).
+(docs/fusion.md "Speed"). Without scipy the same system is solved by
+:func:`service.fusion.solver.solve_block_banded` (a frame-by-frame block LDL^T), or for short
+windows by the chain solver.
 
 :class:`BandedLayout` holds, per window size and order, where each value of
 :class:`~service.fusion.energy.SkeletonNormalEquations` lands in LAPACK's upper band storage
@@ -31,7 +32,12 @@ except ImportError:  # pragma: no cover - depends on the environment
     _dpbtrf = _dpbtrs = None
 
 HAVE_LAPACK_BANDED = _dpbtrf is not None
-"""Whether LAPACK's banded Cholesky (scipy) is available; otherwise :func:`solve_banded` uses the torch block LDL^T."""
+"""Whether LAPACK's banded Cholesky (scipy) is available; otherwise :func:`solve_banded` solves the same
+system by the reference chain solver (short windows) or the torch block LDL^T (longer ones)."""
+
+FALLBACK_CHAIN_MAX_FRAMES = 12
+"""Without scipy, windows of at most this many frames go to the chain solver, which is faster there
+than the frame-by-frame block LDL^T (one Python step per frame); longer ones to the block LDL^T."""
 
 
 @dataclass(frozen=True)
@@ -135,8 +141,10 @@ def solve_banded(ne: SkeletonNormalEquations, damping: float = 0.0) -> np.ndarra
     """
     n_frames = ne.jtr.shape[0]
     if not HAVE_LAPACK_BANDED:
-        from service.fusion.solver import solve_block_banded
+        from service.fusion.solver import solve_block_banded, solve_skeleton_system
 
+        if n_frames <= FALLBACK_CHAIN_MAX_FRAMES:
+            return solve_skeleton_system(ne, damping)
         banded = ne.block_banded()
         diag = banded.jtj_diag.copy()
         diag[:, np.arange(FRAME_VARS), np.arange(FRAME_VARS)] += damping
