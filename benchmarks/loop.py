@@ -10,10 +10,10 @@ its planner worker (the loopback child is the simulator, not the daemon, and is 
 
     python benchmarks/loop.py [--frames N] [--rate-hz R] [--calibration orbit|skip] [--no-recording-flight]
 
-``--rate-hz`` sets the camera rate of the bridge and ``daemon.frame_rate_hz`` (default 5); above
-5 Hz the fusion window is 0.6 s + 0.2 s (9 + 3 frames at 15 Hz, docs/fusion.md) and
-the daemon fuses every frame and plans once per 0.2 s control step; the latency is over the
-frames that produced a command.
+``--rate-hz`` sets the camera rate of the bridge and ``daemon.frame_rate_hz`` (default 5); the
+fusion window is the config's 1.2 s + 0.6 s at every rate (54 frames at 30 Hz, docs/fusion.md);
+above 5 Hz the daemon fuses every frame and plans once per 0.2 s control step; the latency is
+over the frames that produced a command.
 
 Two flights in one run: without and with ``daemon.record_mcap`` (the daemon records its own flight
 to MCAP, docs/viewer.md). For the second, ``recording`` reports what the recorder costs the daemon's
@@ -177,7 +177,6 @@ def _flight_report(args, record: bool, logs: str) -> dict:
         "daemon.flight_log_dir": logs, "mission.capture_frames": args.frames, "mission.calibration": args.calibration,
         "mission.calibration_duration_s": 5.0, "daemon.record_mcap": record,
         "daemon.frame_rate_hz": args.rate_hz,
-        **({"fusion.past_window_s": 0.6, "fusion.future_window_s": 0.2} if args.rate_hz > 5.0 else {}),
     })
     timer = RecorderTimer() if record else None
     settings = DaemonSettings.from_config(cfg)
