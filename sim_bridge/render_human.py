@@ -38,6 +38,8 @@ class HumanScene:
 
     ``clip_joints_m`` (T, 15, 3) NED: the clip the subject performs (its joint conventions are
     fitted once, :func:`sim_bridge.body.fit_body`); ``seed`` picks the body shape and colours.
+    ``lod_cell_m``: the render mesh's clustering grid (0: the full mesh). ``exposure_s`` and
+    ``noise_std``: the degradations :meth:`render_capture` applies (:mod:`sim_bridge.degrade`).
     """
 
     def __init__(self, clip_joints_m: np.ndarray, seed: int, *, name: str = "clip", appearance: Appearance | None = None,
