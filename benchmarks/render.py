@@ -27,7 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("LP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
@@ -165,6 +164,7 @@ def run(frames: int = 60, warmup: int = 5, seed: int = 0) -> dict:
 
 
 def main() -> int:
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # before moderngl opens llvmpipe: one core
     parser = argparse.ArgumentParser(description="ms per 640x480 frame of the human renderer")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--warmup", type=int, default=5)

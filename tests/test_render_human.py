@@ -156,6 +156,7 @@ def test_sim_refuses_an_unknown_render_style():
 
 
 @pytest.mark.network
+@pytest.mark.slow
 def test_sim_render_human_publishes_frames_with_the_subject_where_the_truth_projects():
     import os
     import signal
@@ -258,3 +259,13 @@ def test_render_keys_are_checked():
         config.load(overrides={"sim.render_noise_std": -1.0})
     with pytest.raises(ValueError, match="sim.render_style"):
         config.load(overrides={"sim.render_style": "cartoon"})
+
+
+def test_render_benchmark_reports_every_renderer():
+    from tests.support.benchmarks import load_benchmark
+
+    out = load_benchmark("render").run(frames=2, warmup=0)
+    for key in ("human", "human_full_mesh", "capsule"):
+        assert out[key]["cpu_ms"]["median"] > 0 and out[key]["wall_ms"]["p90"] >= out[key]["wall_ms"]["median"]
+    assert set(out["human_stages"]) == {"pose", "background", "mesh"}
+    assert 0 < out["triangles_drawn"] <= out["subject"]["render_triangles"]
