@@ -45,95 +45,159 @@ def add_eval_command(subparsers, name: str, **kwargs) -> argparse.ArgumentParser
     return eval_group(subparsers).add_parser(name, **kwargs)
 
 
+
+MOTION_HELP = ("procedural motions (walk, run_circle, dance, stand) or CMU .amc/.bvh files: comma-separated, space-separated "
+               "or --motion repeated (default walk)")
+
+
+def add_sweep_arguments(p: argparse.ArgumentParser, *, out_files: str) -> None:
+    """The flags both evals share, spelt and parsed the same way: --motion, --jobs, --out, --resume, --config,
+    --no-plots, --no-progress."""
+    p.add_argument("--motion", action="extend", nargs="+", default=None, metavar="NAME|PATH", help=MOTION_HELP)
+    p.add_argument("--jobs", type=int, default=1, help="episodes run at once, one worker process each (default 1)")
+    p.add_argument("--out", required=True, metavar="DIR", help=f"output folder (created): {out_files}")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the episodes whose results already sit in --out/results.json (same clip content, policy, "
+                        "seed and effective config) and run only the others")
+    p.add_argument("--config", default=None, metavar="FILE", help="a TOML config file over the built-in defaults")
+    p.add_argument("--no-plots", action="store_true", help="skip the trajectory PNGs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or progress log lines")
+
+
+def motion_names(values) -> list[str]:
+    """The motions of ``--motion`` (None: walk): each value split at commas, blanks dropped; one parser for both evals."""
+    from core.arguments import CliError
+
+    names = [m.strip() for v in (values or ["walk"]) for m in str(v).split(",") if m.strip()]
+    if not names:
+        raise CliError("--motion: name at least one motion")
+    return names
+
+
+RENAMED_POLICIES = {"rotation": ("rotation-cw", "rotation-ccw")}
+"""Old names refused with what to write instead: teleport's "rotation" is "rotation-cw" or "rotation-ccw" in both evals."""
+
+
+def policy_names(text, known) -> list[str]:
+    """The policies of ``--policies`` (a comma-separated string, or a config list) checked against ``known``: an
+    unknown or old name is a one-line error saying what was meant."""
+    import difflib
+
+    from core.arguments import CliError
+
+    names = [str(p).strip() for p in (text.split(",") if isinstance(text, str) else list(text)) if str(p).strip()]
+    if not names:
+        raise CliError(f"--policies: name at least one of {', '.join(known)}")
+    for name in names:
+        if name in known:
+            continue
+        if name in RENAMED_POLICIES:
+            raise CliError(f"--policies {name}: the policy is now named {' or '.join(RENAMED_POLICIES[name])} (by its "
+                           f"direction, in both evals)")
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise CliError(f"--policies: unknown {name}{hint}; choose from {', '.join(known)}")
+    return names
+
+
+def stopped(stop, state, written) -> int:
+    """A signal stopped the sweep: one line (who, the episodes kept of those planned, where), its exit status."""
+    from activemocap.experiments.sweep import stopped_line
+
+    print(stopped_line(stop, state, written), flush=True)
+    return stop.exit_status
+
+
 def register(subparsers) -> None:
+    from activemocap.experiments.teleport import POLICIES
+
     p = add_eval_command(
         subparsers, "teleport",
         help="the teleportation experiment (paper Table 1): policies on an 18-view ring",
         description="Run the teleportation experiment on motions and write results.json, tables.md and plots to --out.",
     )
-    p.add_argument("--motion", nargs="+", default=None, metavar="NAME|PATH",
-                   help="procedural motions (walk, run_circle, dance, stand) or CMU .amc/.bvh files (default: walk)")
-    p.add_argument("--policies", default=None, help="comma-separated: active,random,rotation,angle,oracle,oracle-expected (default: [teleport] policies)")
+    add_sweep_arguments(p, out_files="results.json, tables.md, trajectories_*.png, uncertainty_*.png")
+    p.add_argument("--policies", default=None, help=f"comma-separated: {','.join(POLICIES)} (default: teleport.policies)")
     p.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: teleport.seeds)")
     p.add_argument("--frames", type=int, default=None, help="frames per episode (default: teleport.frames)")
     p.add_argument("--block", default=None, help="covariance block: window, first_future, middle (default: planning.block)")
     p.add_argument("--score", default=None, help="score: trace, max_eigenvalue, logdet (default: planning.score)")
-    p.add_argument("--jobs", type=int, default=1, help="episodes run in parallel processes (default 1)")
-    p.add_argument("--config", default=None, help="a TOML config file over the defaults")
-    p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap) to open in Foxglove or `activemocap view`")
     p.set_defaults(func=_teleport)
 
 
 def _teleport(args) -> int:
-    from concurrent.futures import ProcessPoolExecutor
-
-    from tqdm import tqdm
-
     import config as config_mod
     from core.arguments import CliError, check_output_dir
-    from service.planning.policy import POLICY_NAMES
-    from activemocap.experiments.report import write_outputs
-    from activemocap.experiments.teleport import ExperimentResult, run_episode
+    from activemocap.experiments import report, teleport
+    from activemocap.experiments.sweep import (LocalExecutor, SweepProgress, SweepStopped, finished_episodes, run_sweep,
+                                               stop_on_signals)
 
-    try:
-        cfg = config_mod.load(args.config)
-        frames = int(cfg.resolve("teleport.frames", args.frames))
-        n_seeds = int(cfg.resolve("teleport.seeds", args.seeds))
-        block = cfg.resolve("planning.block", args.block)
-        score = cfg.resolve("planning.score", args.score)
-    except (config_mod.ConfigError, ValueError) as exc:
-        raise CliError(str(exc)) from None
-    policies = [p.strip() for p in args.policies.split(",")] if args.policies else list(cfg.get_key("teleport.policies"))
-    unknown = [p for p in policies if p not in POLICY_NAMES]
-    if unknown or not policies:
-        raise CliError(f"--policies: unknown {', '.join(unknown) or '(empty)'}; choose from {', '.join(POLICY_NAMES)}")
-    if args.jobs < 1:
-        raise CliError("--jobs: must be >= 1")
-    check_output_dir("--out", args.out)
-    cfg = cfg.with_overrides({"planning.block": block, "planning.score": score})
-    settings = teleport_settings(cfg)
-    clips = [_load_clip(spec, cfg, frames) for spec in (args.motion or ["walk"])]
-    seeds = list(range(n_seeds))
-    snapshot = int(cfg.get_key("teleport.snapshot_decision"))
-    def record_path(clip, policy, seed):
-        return None if args.record is None else str(Path(args.record) / f"{clip.name}_{policy}_seed{seed}.mcap")
+    state, written, write = None, [], None
+    with stop_on_signals():
+        try:
+            try:
+                cfg = config_mod.load(args.config)
+                frames = int(cfg.resolve("teleport.frames", args.frames))
+                n_seeds = int(cfg.resolve("teleport.seeds", args.seeds))
+                block = cfg.resolve("planning.block", args.block)
+                score = cfg.resolve("planning.score", args.score)
+            except (config_mod.ConfigError, ValueError) as exc:
+                raise CliError(str(exc)) from None
+            policies = policy_names(args.policies if args.policies else cfg.get_key("teleport.policies"), teleport.POLICIES)
+            if args.jobs < 1:
+                raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+            check_output_dir("--out", args.out)
+            cfg = cfg.with_overrides({"planning.block": block, "planning.score": score})
+            settings = teleport_settings(cfg)
+            clips = [_load_clip(spec, cfg, frames) for spec in motion_names(args.motion)]
+            seeds = list(range(n_seeds))
+            try:
+                resume = finished_episodes(args.out) if args.resume else {}
+            except ValueError as exc:
+                raise CliError(str(exc)) from None
+            planned = teleport.plan_episodes(clips, policies, seeds, settings, int(cfg.get_key("teleport.snapshot_decision")),
+                                             cfg, args.record)
+            described = {
+                "motions": [c.name for c in clips], "policies": policies, "seeds": seeds, "frames": frames,
+                "rate_hz": float(cfg.get_key("teleport.rate_hz")), "radius_m": settings.radius_m,
+                "num_candidates": settings.num_candidates, "past_frames": settings.planner.past_frames,
+                "future_frames": settings.planner.future_frames, "block": block, "score": score,
+                "ring_centre": settings.ring_centre, "anchor_frames": settings.anchor_frames,
+                "decision_weights": settings.planner.uncertainty.weights.__dict__,
+                "reconstruction_weights": settings.reconstruction_weights.__dict__,
+            }
 
-    jobs = [(clip, policy, seed, snapshot if (seed == 0 and policy == "oracle") else None, record_path(clip, policy, seed))
-            for clip in clips for policy in policies for seed in seeds]
-    episodes = []
-    with tqdm(total=len(jobs), desc="teleport episodes", unit="episode") as bar:
-        if args.jobs == 1:
-            for clip, policy, seed, snap, rec in jobs:
-                episodes.append(run_episode(clip, policy, seed, settings, snap, rec))
-                bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                futures = [pool.submit(run_episode, clip, policy, seed, settings, snap, rec) for clip, policy, seed, snap, rec in jobs]
-                for fut in futures:
-                    episodes.append(fut.result())
-                    bar.update()
-    result = ExperimentResult(tuple(episodes), tuple(c.name for c in clips), tuple(policies), tuple(seeds))
-    described = {
-        "motions": [c.name for c in clips], "policies": policies, "seeds": seeds, "frames": frames,
-        "rate_hz": float(cfg.get_key("teleport.rate_hz")), "radius_m": settings.radius_m,
-        "num_candidates": settings.num_candidates, "past_frames": settings.planner.past_frames,
-        "future_frames": settings.planner.future_frames, "block": block, "score": score,
-        "ring_centre": settings.ring_centre, "anchor_frames": settings.anchor_frames,
-        "decision_weights": settings.planner.uncertainty.weights.__dict__,
-        "reconstruction_weights": settings.reconstruction_weights.__dict__,
-    }
-    written = write_outputs(result, Path(args.out), described)
-    from activemocap.experiments.report import markdown_table
+            def result_of(s) -> "teleport.ExperimentResult":
+                return teleport.ExperimentResult(tuple(s.finished()), tuple(c.name for c in clips), tuple(policies), tuple(seeds))
 
-    print(markdown_table(result))
-    for path in written:
-        print(f"wrote {path}")
-    for _, _, _, _, rec in jobs:
-        if rec is not None:
-            print(f"wrote {rec}")
-    return 0
+            def write(s, plots: bool = False) -> list:
+                return report.write_outputs(result_of(s), Path(args.out), described, plots=plots, docs=s.finished_docs(),
+                                            completeness=s.completeness(), failures=s.failure_docs())
+
+            def on_change(s) -> None:  # results.json and tables.md after every episode: a stopped run keeps what it has
+                nonlocal state, written
+                state, written = s, write(s)
+
+            state = run_sweep(planned, teleport.episode_job, LocalExecutor(args.jobs, processes=args.jobs > 1),
+                              to_doc=report.episode_document, from_doc=report.episode_from_document, on_change=on_change,
+                              resume=resume, progress=SweepProgress("teleport", enabled=not args.no_progress))
+            written = write(state, plots=not args.no_plots)
+            print(report.markdown_table(result_of(state), state.completeness()))
+            for path in written:
+                print(f"wrote {path}")
+            for i, p in enumerate(planned):
+                if p.job[-1] is not None and state.results[i] is not None and i not in state.resumed:
+                    print(f"wrote {p.job[-1]}")
+            for f in state.failure_docs():
+                print(f"failed: {f['episode']}: {f['error']}")
+            return 1 if state.failures else 0
+        except SweepStopped as stop:
+            state = getattr(stop, "state", state)
+            if state is not None and write is not None:
+                written = write(state)
+            return stopped(stop, state, written)
 
 
 def teleport_settings(cfg):
@@ -157,7 +221,6 @@ def teleport_settings(cfg):
         lift_noise_std_m=float(fusion["lift_noise_std_m"]),
         noise=ObservationNoise.from_config(cfg.section("observation")),
         intrinsics=Intrinsics.from_config(cfg.section("camera")),
-        rotation_direction=str(tp["rotation_direction"]),
         ring_centre=str(tp["ring_centre"]),
         anchor_frames=int(tp["anchor_frames"]),
         ground=GroundSettings.from_config(fusion["ground"]),

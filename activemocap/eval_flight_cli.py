@@ -1,35 +1,22 @@
 """``activemocap eval flight``: the paper's flight experiment (Table 2) through the daemon's loop in lockstep.
 
-Registers ``flight`` under the ``eval`` command: it joins an ``eval`` parser another module
-registered (its sub-commands) or creates one. Heavy imports happen in the handler.
+Registers ``flight`` under the ``eval`` command (:func:`activemocap.eval_cli.add_eval_command`), with the flags
+both evals share (:func:`activemocap.eval_cli.add_sweep_arguments`). Heavy imports happen in the handler.
 """
 
 from __future__ import annotations
 
-import argparse
-
 DEFAULT_POLICIES = "active,rotation-cw,rotation-ccw,random,angle"
 
 
-def _eval_subparsers(subparsers):
-    """The sub-command group of the ``eval`` parser (created when no module registered ``eval`` yet)."""
-    existing = subparsers.choices.get("eval")
-    if existing is None:
-        existing = subparsers.add_parser("eval", help="evaluation experiments (see `activemocap eval -h`)")
-    for action in existing._actions:  # argparse keeps sub-command groups only here
-        if isinstance(action, argparse._SubParsersAction):
-            return action
-    return existing.add_subparsers(dest="eval_command", metavar="EXPERIMENT")
-
-
 def register(subparsers) -> None:
-    group = _eval_subparsers(subparsers)
-    p = group.add_parser(
-        "flight", help="the flight experiment (paper Table 2): policies flown through the daemon in lockstep",
+    from activemocap.eval_cli import add_eval_command, add_sweep_arguments
+
+    p = add_eval_command(
+        subparsers, "flight", help="the flight experiment (paper Table 2): policies flown through the daemon in lockstep",
         description="For each motion, policy and seed, fly a full episode through the daemon's own loop in lockstep "
                     "(in-process PX4 emulator, noisy ground-truth observations) and report the middle-frame MPJPE.")
-    p.add_argument("--motion", action="append", required=True, metavar="NAME|PATH",
-                   help="procedural motion (walk, run_circle, dance, stand) or a .amc/.bvh file; repeat or comma-separate")
+    add_sweep_arguments(p, out_files="results.json, tables.md, trajectories_*.png")
     p.add_argument("--policies", default=DEFAULT_POLICIES,
                    help=f"comma-separated: active, rotation-cw, rotation-ccw, random, angle, active-uniform; with --drones >= 2 "
                         f"also formation-opposite, formation-90, independent, coordinated (default {DEFAULT_POLICIES})")
@@ -38,8 +25,6 @@ def register(subparsers) -> None:
                         "(formation-opposite, formation-90, independent, coordinated) with each size >= 2")
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="N seeds per motion and policy (default 1)")
     p.add_argument("--first-seed", type=int, default=0, metavar="S", help="the seeds are S..S+N-1 (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder: results.json, tables.md, trajectories_*.png")
-    p.add_argument("--config", default=None, metavar="FILE", help="config TOML over the built-in defaults")
     p.add_argument("--frames", type=int, default=None, help="captured frames per episode (config flight_experiment.frames, 120)")
     p.add_argument("--radius-m", type=float, default=None, help="target distance to the subject, m (flight_experiment.radius_m, 7)")
     p.add_argument("--top-speed-m-s", type=float, default=None, help="candidates' speed, m/s (flight_experiment.top_speed_m_s, 4)")
@@ -48,86 +33,117 @@ def register(subparsers) -> None:
     p.add_argument("--calibration", choices=("true", "orbit"), default=None,
                    help="true: the daemon loads the subject's true bone lengths (the paper's pre-calibrated subject); "
                         "orbit: the daemon's calibration orbit (flight_experiment.calibration, true)")
-    p.add_argument("--jobs", type=int, default=1, help="episodes run at once, one worker process each (default 1)")
-    p.add_argument("--no-plots", action="store_true", help="skip the trajectory PNGs")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap, its flight log beside it) "
                         "to open in Foxglove or `activemocap view`")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=handler)
 
 
 def handler(args) -> int:
-    import logging
-    from pathlib import Path
+    from activemocap.experiments.sweep import SweepStopped, stop_on_signals
 
-    import config
-    from core.arguments import CliError, check_output_dir
-    from activemocap.experiments import flight
-
-    motions = [m.strip() for spec in args.motion for m in spec.split(",") if m.strip()]
-    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
-    from activemocap.experiments.team_flight import TEAM_POLICIES
-
-    known = flight.POLICIES + TEAM_POLICIES
-    unknown = [p for p in policies if p not in known]
-    if unknown:
-        raise CliError(f"--policies: unknown {', '.join(unknown)}; choose from {', '.join(known)}")
-    try:
-        drones = [int(n) for n in args.drones.split(",") if n.strip()]
-    except ValueError:
-        raise CliError(f"--drones: expected comma-separated team sizes, got {args.drones!r}") from None
-    if not drones or any(not 1 <= n <= 5 for n in drones):
-        raise CliError(f"--drones: every team size must be 1 to 5, got {args.drones!r}")
-    if not flight.team_combinations(policies, drones):
-        raise CliError(f"--policies {args.policies} and --drones {args.drones}: no policy fits a team size "
-                       f"(single-drone policies fly with 1 drone, {', '.join(TEAM_POLICIES)} with 2 or more)")
-    if args.record and any(n > 1 for n in drones):
-        raise CliError("--record: recording team episodes is not supported yet; record single-drone runs (--drones 1)")
-    if not motions or not policies:
-        raise CliError("--motion and --policies must name at least one motion and one policy")
-    if args.jobs < 1:
-        raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
-    if args.seeds < 1:
-        raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
-    check_output_dir("--out", args.out)
-    try:
-        cfg = config.load(args.config)
-        exp = flight.FlightExperimentSettings.from_config(
-            cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
-            past_frames=args.past_frames, future_frames=args.future_frames,
-            calibration=args.calibration)
-    except (config.ConfigError, flight.FlightExperimentError) as exc:
-        raise CliError(str(exc)) from None
-    for m in motions:  # fail before the first episode on a motion that cannot load
+    with stop_on_signals():
+        run = _Run()
         try:
-            flight.load_episode_clip(m, num_frames=2, rate_hz=exp.rate_hz, subject_position_m=(7.0, 0.0), heading_rad=0.0)
+            return run(args)
+        except SweepStopped as stop:
+            from activemocap.eval_cli import stopped
+
+            return stopped(stop, run.stopped(stop), run.written)
+
+
+class _Run:
+    """One ``eval flight``: what it has written so far, so that a stop keeps it."""
+
+    def __init__(self) -> None:
+        self.state = None
+        self.written: list = []
+        self.write = None
+
+    def stopped(self, stop):
+        state = getattr(stop, "state", self.state)
+        if state is not None and self.write is not None:
+            self.written = self.write(state)
+        return state
+
+    def __call__(self, args) -> int:
+        import logging
+        from pathlib import Path
+
+        import config
+        from core.arguments import CliError, check_output_dir
+        from activemocap.eval_cli import motion_names, policy_names
+        from activemocap.experiments import flight
+        from activemocap.experiments.sweep import finished_episodes
+        from activemocap.experiments.team_flight import TEAM_POLICIES
+
+        motions = motion_names(args.motion)
+        policies = policy_names(args.policies, flight.POLICIES + TEAM_POLICIES)
+        try:
+            drones = [int(n) for n in args.drones.split(",") if n.strip()]
+        except ValueError:
+            raise CliError(f"--drones: expected comma-separated team sizes, got {args.drones!r}") from None
+        if not drones or any(not 1 <= n <= 5 for n in drones):
+            raise CliError(f"--drones: every team size must be 1 to 5, got {args.drones!r}")
+        if not flight.team_combinations(policies, drones):
+            raise CliError(f"--policies {args.policies} and --drones {args.drones}: no policy fits a team size "
+                           f"(single-drone policies fly with 1 drone, {', '.join(TEAM_POLICIES)} with 2 or more)")
+        if args.record and any(n > 1 for n in drones):
+            raise CliError("--record: recording team episodes is not supported yet; record single-drone runs (--drones 1)")
+        if args.jobs < 1:
+            raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+        if args.seeds < 1:
+            raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
+        check_output_dir("--out", args.out)
+        try:
+            cfg = config.load(args.config)
+            exp = flight.FlightExperimentSettings.from_config(
+                cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
+                past_frames=args.past_frames, future_frames=args.future_frames,
+                calibration=args.calibration)
+        except (config.ConfigError, flight.FlightExperimentError) as exc:
+            raise CliError(str(exc)) from None
+        for m in motions:  # fail before the first episode on a motion that cannot load
+            try:
+                flight.load_episode_clip(m, num_frames=2, rate_hz=exp.rate_hz, subject_position_m=(7.0, 0.0), heading_rad=0.0)
+            except flight.FlightExperimentError as exc:
+                raise CliError(str(exc)) from None
+        if args.first_seed < 0:
+            raise CliError(f"--first-seed: must be >= 0, got {args.first_seed}")
+        try:
+            resume = finished_episodes(args.out) if args.resume else {}
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+        record = flight.settings_record(exp, motions, policies, seeds, cfg.source, drones)
+        for name in ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel"):
+            logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
+
+        def write(state, plots: bool = False) -> list:
+            paths = flight.write_outputs(args.out, state.finished(), record, plots=plots, docs=state.finished_docs(),
+                                         completeness=state.completeness(), failures=state.failure_docs())
+            return list(paths.values())
+
+        def on_change(state) -> None:  # results.json and the tables after every episode: a stopped run keeps what it has
+            self.state, self.written = state, write(state)
+
+        self.write = write
+        try:
+            state = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
+                                          on_change=on_change, jobs=args.jobs, record_dir=args.record, drones=drones,
+                                          resume=resume)
         except flight.FlightExperimentError as exc:
             raise CliError(str(exc)) from None
-    if args.first_seed < 0:
-        raise CliError(f"--first-seed: must be >= 0, got {args.first_seed}")
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    record = flight.settings_record(exp, motions, policies, seeds, cfg.source, drones)
-    for name in ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel"):
-        logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
-    done: list = []
-
-    def keep(result) -> None:  # results.json and the tables after every episode: an interrupted run keeps what it has
-        done.append(result)
-        flight.write_outputs(args.out, done, record, plots=False)
-
-    try:
-        results = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
-                                        on_episode=keep, jobs=args.jobs, record_dir=args.record, drones=drones)
-    except flight.FlightExperimentError as exc:
-        raise CliError(str(exc)) from None
-    paths = flight.write_outputs(args.out, results, record, plots=not args.no_plots)
-    print(flight.tables_markdown(results, record))
-    for path in paths.values():
-        print(f"wrote {path}")
-    if args.record:
-        for r in results:
-            if r.drones > 1:
-                continue
-            print(f"wrote {Path(args.record) / (flight.recording_name(r.motion, r.policy, r.seed) + '.mcap')}")
-    return 0
+        self.state = state
+        self.written = write(state, plots=not args.no_plots)
+        print(flight.tables_markdown(state.finished(), {**record, **state.completeness()}))
+        for path in self.written:
+            print(f"wrote {path}")
+        if args.record:
+            for i, r in enumerate(state.results):
+                if r is None or r.drones > 1 or i in state.resumed:
+                    continue
+                print(f"wrote {Path(args.record) / (flight.recording_name(r.motion, r.policy, r.seed) + '.mcap')}")
+        for f in state.failure_docs():
+            print(f"failed: {f['episode']}: {f['error']}")
+        return 1 if state.failures else 0

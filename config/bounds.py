@@ -191,7 +191,6 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "planning.block": ("window", "first_future", "middle"),
     "planning.score": ("trace", "max_eigenvalue", "logdet"),
     "planning.decision_smoothness_order": (1, 2),
-    "teleport.rotation_direction": ("cw", "ccw"),
     "teleport.ring_centre": ("subject", "forecast"),
     "fusion.normalisation": ("mean", "coordinate", "sum"),
     "fusion.linear_solver": ("banded", "reference"),

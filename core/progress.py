@@ -28,11 +28,11 @@ QUIET_INTERVAL_S = 60.0
 
 class Progress:
     """``total``: the count to reach (None or 0: until stopped); ``counted``: what is counted, as the log line says it
-    ("frames captured"). ``bar``: a tqdm bar on ``file`` (default: when stderr is a terminal), else log lines.
-    ``now``: the clock (monotonic seconds)."""
+    ("frames captured"), ``unit`` what the bar counts in ("frame"). ``bar``: a tqdm bar on ``file`` (default: when
+    stderr is a terminal), else log lines. ``now``: the clock (monotonic seconds)."""
 
-    def __init__(self, total: int | None, *, counted: str = "frames captured", bar: bool | None = None, file=None,
-                 now=time.monotonic, interval_s: float = LOG_INTERVAL_S, quiet_interval_s: float = QUIET_INTERVAL_S):
+    def __init__(self, total: int | None, *, counted: str = "frames captured", unit: str = "frame", bar: bool | None = None,
+                 file=None, now=time.monotonic, interval_s: float = LOG_INTERVAL_S, quiet_interval_s: float = QUIET_INTERVAL_S):
         self.total = total or None
         self.counted = counted
         self.file = file if file is not None else sys.stderr
@@ -50,8 +50,8 @@ class Progress:
         if bar:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=self.total, desc="starting", unit="frame", file=self.file, dynamic_ncols=True, leave=False,
-                             bar_format="{desc}: {n_fmt}/{total_fmt} frames |{bar}| {elapsed}" if self.total else None)
+            self._bar = tqdm(total=self.total, desc="starting", unit=unit, file=self.file, dynamic_ncols=True, leave=False,
+                             bar_format=f"{{desc}}: {{n_fmt}}/{{total_fmt}} {unit}s |{{bar}}| {{elapsed}}" if self.total else None)
             self._route_logs_around_the_bar()
 
     @property

@@ -103,19 +103,39 @@ def test_settings_precedence_argument_over_config_over_default(tmp_path):
         flight.FlightExperimentSettings.from_config(cfg, calibration="guess")
 
 
-def test_tables_pool_both_rotation_directions_and_total_is_over_motions():
+def _row(text, label):
+    return next(line for line in text.splitlines() if line.startswith(f"| {label} |"))
+
+
+def test_tables_pool_both_rotation_directions_and_total_is_over_motions_and_seeds():
     results = [_result("walk", "active", 0, 0.2), _result("walk", "active", 1, 0.4),
-               _result("walk", "rotation-cw", 0, 0.1), _result("walk", "rotation-ccw", 0, 0.3),
-               _result("run", "active", 0, 0.6)]
+               _result("run", "active", 0, 0.6), _result("run", "active", 1, 0.8),
+               _result("walk", "rotation-cw", 0, 0.1), _result("walk", "rotation-ccw", 0, 0.3)]
     summary = flight.summarise(results)
     assert summary["active"]["walk"].mean_m == pytest.approx(0.3) and summary["active"]["walk"].std_m == pytest.approx(0.1)
     assert summary["rotation"]["walk"].mean_m == pytest.approx(0.2) and summary["rotation"]["walk"].n == 2
     text = flight.markdown_table(summary, ["walk", "run"], ["active", "rotation", "random"], "t")
-    active_row = next(line for line in text.splitlines() if line.startswith("| Ours (Active)"))
-    assert "0.300 ± 0.100" in active_row and "0.600 ± 0.000" in active_row and active_row.endswith("0.450 ± 0.150 |")
+    # Total: the mean over the motions (0.3, 0.7), ± the std over seeds of each seed's mean over them (0.4, 0.6)
+    assert _row(text, "Ours (Active)") == "| Ours (Active) | 0.300 ± 0.100 | 0.700 ± 0.100 | 0.500 ± 0.100 |"
+    assert "Total: the mean over the 2 motions" in text
     assert "Random" not in text  # no data, no row
-    rotation_row = next(line for line in text.splitlines() if line.startswith("| Constant rotation"))
-    assert "–" in rotation_row  # no run episodes for rotation
+    # one seed of two directions, no run: its cell is "–" and it has no Total (a motion missing)
+    assert _row(text, "Constant rotation (CW + CCW)") == "| Constant rotation (CW + CCW) | 0.200 ± 0.100 | – | – |"
+
+
+def test_tables_show_only_the_rows_columns_and_tables_that_ran():
+    results = [_result("walk", "active", 0, 0.2), _result("walk", "rotation-cw", 0, 0.1)]
+    text = flight.tables_markdown(results, {"frames": 20})
+    assert "CW + CCW" not in text and _row(text, "Constant rotation (CW)") == "| Constant rotation (CW) | 0.100 |"
+    assert "by direction" not in text and "Ablation" not in text
+    assert "Total" not in text and "± 0.000" not in text  # one motion, one seed: no spread nobody measured
+    assert "Incomplete" not in text
+    both = results + [_result("walk", "rotation-ccw", 0, 0.3), _result("walk", "active-uniform", 0, 0.5)]
+    text = flight.tables_markdown(both, {"frames": 20})
+    assert "Constant rotation (CW + CCW)" in text and "by direction" in text
+    assert _row(text, "Active w/o flight model (uniform)") == "| Active w/o flight model (uniform) | 0.500 |"
+    cut = flight.tables_markdown(results, {"episodes_finished": 2, "episodes_planned": 5, "episodes_failed": 1})
+    assert "**Incomplete: 2 of 5 episodes** (1 failed; 2 not run: the run was stopped)" in cut
 
 
 def test_middle_frame_error_skips_partial_windows_and_uses_the_truth_at_the_middle_frame():

@@ -22,8 +22,8 @@ def test_spearman():
 
 def test_episode_is_deterministic_and_shaped():
     clip = load_motion("walk", rate_hz=5.0, num_frames=6)
-    a = run_episode(clip, "rotation", 1)
-    b = run_episode(clip, "rotation", 1)
+    a = run_episode(clip, "rotation-cw", 1)
+    b = run_episode(clip, "rotation-cw", 1)
     assert np.array_equal(a.frame_errors_m, b.frame_errors_m)
     assert a.frame_errors_m.shape == (4,) and np.all(np.isfinite(a.frame_errors_m))
     assert np.array_equal(a.evaluated_frames, [1, 2, 3, 4])

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from activemocap.experiments.tables import Cell, completeness_line
+from activemocap.experiments.tables import markdown_table as _markdown_table
 from core.skeleton import PELVIS
 
 log = logging.getLogger("activemocap.eval.flight")
@@ -495,91 +497,93 @@ def team_combinations(policies, drones) -> list[tuple[int, str]]:
             if (int(n) == 1 and p in POLICIES) or (int(n) > 1 and p in TEAM_POLICIES)]
 
 
-def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=None, progress: bool = True,
-                   on_episode=None, jobs: int = 1, record_dir: str | Path | None = None,
-                   drones=(1,)) -> list[EpisodeResult]:
-    """Every (motion, policy, seed) episode, seed by seed, in ``jobs`` worker processes; ``on_episode(result)``
-    after each (in completion order). Workers are fresh interpreters (spawn) with single-threaded BLAS.
-    ``record_dir``: one MCAP recording per episode there (:func:`run_episode`; single drones only).
-    ``drones``: team sizes; the single-drone policies fly with 1, the team ones
-    (:data:`~activemocap.experiments.team_flight.TEAM_POLICIES`) with each size of 2 or more."""
+def episode_clip_hash(motion: str, user_cfg, exp: FlightExperimentSettings) -> str:
+    """The content hash of the clip an episode of ``motion`` plays (:func:`episode_clip_and_config`'s), for ``--resume``."""
+    from activemocap.experiments.sweep import clip_hash
+
+    clip = load_episode_clip(motion, num_frames=int(exp.frames) + 2 * (exp.past_frames + exp.future_frames) + 10,
+                             rate_hz=exp.rate_hz, subject_position_m=tuple(user_cfg.get_key("mission.subject_position_m")),
+                             heading_rad=float(user_cfg.get_key("sim.subject_heading_rad")))
+    return clip_hash(clip.joints_m, clip.times_s)
+
+
+def plan_episodes(motions, policies, seeds, exp: FlightExperimentSettings, cfg, record_dir=None, drones=(1,)) -> list:
+    """The experiment's episodes (:class:`~activemocap.experiments.sweep.Planned`), seed by seed (a cut run has whole
+    tables), each keyed by its clip's content, policy, seed, team size and the effective config (``cfg`` and ``exp``)."""
+    from dataclasses import asdict
+
+    from activemocap.experiments.sweep import Planned, content_hash, episode_key
     from activemocap.experiments.team_flight import TEAM_POLICIES
 
-    import concurrent.futures
-    import multiprocessing
-    import os
-
-    import config as config_mod
-    from tqdm import tqdm
-
-    cfg = cfg if cfg is not None else config_mod.load()
     for p in policies:
         if p not in POLICIES + TEAM_POLICIES:
             raise FlightExperimentError(f"--policies: unknown policy {p!r}; choose from {', '.join(POLICIES + TEAM_POLICIES)}")
-    if int(jobs) < 1:
-        raise FlightExperimentError(f"--jobs: must be >= 1, got {jobs}")
     if any(int(n) < 1 for n in drones):
         raise FlightExperimentError(f"--drones: every team size must be >= 1, got {list(drones)}")
     pairs = team_combinations(policies, drones)
     if not pairs:
         raise FlightExperimentError("--policies and --drones: no policy fits a team size (single-drone policies fly "
                                     f"with 1 drone; {', '.join(TEAM_POLICIES)} with 2 or more)")
-    order = [(m, p, int(s), n) for s in seeds for m in motions for n, p in pairs]  # seed by seed: a cut run has whole tables
+    config_hash = content_hash({"experiment": "flight", "config": cfg.as_dict(), "settings": asdict(exp)})
+    clips = {m: episode_clip_hash(m, cfg, exp) for m in dict.fromkeys(motions)}
+    record = None if record_dir is None else str(record_dir)
+    return [Planned(episode_key(clips[m], p, int(s), config_hash, int(n)),
+                    f"{motion_label(m)}/{p}{f'/{n} drones' if n > 1 else ''}/seed {int(s)}",
+                    (m, p, int(s), exp, cfg, record, int(n)))
+            for s in seeds for m in motions for n, p in pairs]
+
+
+def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=None, progress: bool = True,
+                   on_change=None, jobs: int = 1, record_dir: str | Path | None = None,
+                   drones=(1,), resume: dict | None = None, executor=None):
+    """Every (motion, policy, seed) episode (:func:`plan_episodes`) but those ``resume`` holds (``{key: document}``),
+    on ``executor`` (default: ``jobs`` worker processes, fresh interpreters with single-threaded BLAS);
+    ``on_change(state)`` after each. Returns the :class:`~activemocap.experiments.sweep.SweepState`; a signal
+    raises :class:`~activemocap.experiments.sweep.SweepStopped` with every finished episode kept in ``on_change``.
+    ``record_dir``: one MCAP recording per episode there (:func:`run_episode`; single drones only).
+    ``drones``: team sizes; the single-drone policies fly with 1, the team ones
+    (:data:`~activemocap.experiments.team_flight.TEAM_POLICIES`) with each size of 2 or more."""
+    import os
+
+    import config as config_mod
+    from activemocap.experiments.sweep import LocalExecutor, SweepProgress, run_sweep
+
+    cfg = cfg if cfg is not None else config_mod.load()
+    if int(jobs) < 1:
+        raise FlightExperimentError(f"--jobs: must be >= 1, got {jobs}")
+    planned = plan_episodes(motions, policies, seeds, exp, cfg, record_dir, drones)
     saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
     for k in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(k, "1")
-    results: dict[int, EpisodeResult] = {}
     try:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool, \
-                tqdm(total=len(order), desc="flight episodes", unit="ep", disable=not progress) as bar:
-            futures = {pool.submit(_episode_job, (m, p, s, exp, cfg, None if record_dir is None else str(record_dir), n)): i
-                       for i, (m, p, s, n) in enumerate(order)}
-            for fut in concurrent.futures.as_completed(futures):
-                i = futures[fut]
-                try:
-                    r = fut.result()
-                except BaseException:
-                    for other in futures:
-                        other.cancel()
-                    raise
-                results[i] = r
-                bar.set_postfix_str(f"{r.motion}/{r.policy}/{r.drones}/{r.seed}: {r.mean_error_m:.3f} m")
-                bar.update(1)
-                if on_episode is not None:
-                    on_episode(r)
+        return run_sweep(planned, _episode_job, executor or LocalExecutor(int(jobs)), to_doc=episode_document,
+                         from_doc=lambda doc: results_from_json({"episodes": [doc]})[0], on_change=on_change,
+                         resume=resume, progress=SweepProgress("flight", enabled=progress))
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    return [results[i] for i in range(len(order))]
+
+
+def episode_document(result: EpisodeResult, key: str) -> dict:
+    """An episode's entry in results.json: its key (``--resume``) and :meth:`EpisodeResult.as_json`."""
+    return {"key": key, **result.as_json()}
 
 
 # --- tables --------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Cell:
-    """mean +/- std (population, over seeds) of the episode errors, metres; n episodes."""
-
-    mean_m: float
-    std_m: float
-    n: int
-
-    def text(self) -> str:
-        return f"{self.mean_m:.3f} ± {self.std_m:.3f}" if self.n else "–"
-
-
 def summarise(results: list[EpisodeResult]) -> dict[str, dict[str, Cell]]:
-    """{policy: {motion: Cell}} plus a ``rotation`` row pooling rotation-cw and rotation-ccw (the paper's Table 2)."""
-    table: dict[str, dict[str, list[float]]] = {}
-    for r in results:
-        if r.drones > 1:
-            continue
-        table.setdefault(r.policy, {}).setdefault(r.motion, []).append(r.mean_error_m)
-        if r.policy in ("rotation-cw", "rotation-ccw"):
-            table.setdefault("rotation", {}).setdefault(r.motion, []).append(r.mean_error_m)
-    return {p: {m: Cell(float(np.mean(v)), float(np.std(v)), len(v)) for m, v in row.items()} for p, row in table.items()}
+    """{policy: {motion: Cell}} of the single-drone episodes, plus a ``rotation`` row pooling rotation-cw and
+    rotation-ccw (the paper's Table 2) where both ran."""
+    from activemocap.experiments.tables import summary_table
+
+    singles = [r for r in results if r.drones == 1]
+    both = {"rotation-cw", "rotation-ccw"} <= {r.policy for r in singles}
+    entries = [(r.policy, r.motion, r.seed, r.mean_error_m) for r in singles]
+    entries += [("rotation", r.motion, r.seed, r.mean_error_m) for r in singles if both and r.policy.startswith("rotation-")]
+    return summary_table(entries)
 
 
 ROW_NAMES = {"active": "Ours (Active)", "rotation": "Constant rotation (CW + CCW)", "rotation-cw": "Constant rotation (CW)",
@@ -588,26 +592,17 @@ ROW_NAMES = {"active": "Ours (Active)", "rotation": "Constant rotation (CW + CCW
 
 
 def markdown_table(summary: dict[str, dict[str, Cell]], motions: list[str], rows: list[str], title: str) -> str:
-    """A markdown table: one row per policy in ``rows`` (those present), one column per motion, and Total
-    (mean +/- population std over the motions' means, as the paper's)."""
-    present = [r for r in rows if r in summary]
-    lines = [f"### {title}", "", "| Policy | " + " | ".join(motions) + " | Total |",
-             "|---|" + "---|" * (len(motions) + 1)]
-    for r in present:
-        cells = [summary[r].get(m, Cell(float("nan"), 0.0, 0)) for m in motions]
-        means = [c.mean_m for c in cells if c.n]
-        total = Cell(float(np.mean(means)), float(np.std(means)), len(means)) if means else Cell(float("nan"), 0.0, 0)
-        lines.append(f"| {ROW_NAMES.get(r, r)} | " + " | ".join(c.text() for c in cells) + f" | {total.text()} |")
-    return "\n".join(lines) + "\n"
+    """A markdown table (:func:`activemocap.experiments.tables.markdown_table`): the rows of ``rows`` that ran, the
+    motions that ran, a Total over the motions with two or more; "" when none of ``rows`` ran."""
+    return _markdown_table(summary, motions, rows, title, ROW_NAMES)
 
 
 def team_summary(results: list[EpisodeResult]) -> dict[str, dict[str, Cell]]:
     """{row: {motion: Cell}} for the team table: ``active x1`` (the single drone) and ``<team policy> xN``."""
-    table: dict[str, dict[str, list[float]]] = {}
-    for r in results:
-        if r.drones > 1 or r.policy == "active":
-            table.setdefault(f"{r.policy} x{r.drones}", {}).setdefault(r.motion, []).append(r.mean_error_m)
-    return {p: {m: Cell(float(np.mean(v)), float(np.std(v)), len(v)) for m, v in row.items()} for p, row in table.items()}
+    from activemocap.experiments.tables import summary_table
+
+    return summary_table((f"{r.policy} x{r.drones}", r.motion, r.seed, r.mean_error_m)
+                         for r in results if r.drones > 1 or r.policy == "active")
 
 
 def team_markdown(results: list[EpisodeResult]) -> str:
@@ -633,24 +628,35 @@ def team_markdown(results: list[EpisodeResult]) -> str:
 
 
 def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
-    """The markdown report: Table 2, the CW/CCW table and the flight-model ablation (those with data)."""
+    """The markdown report: Table 2, the CW/CCW table (both directions ran) and the flight-model ablation
+    (active-uniform ran), each with the rows and motions that ran; ``settings["episodes_planned"]`` and friends
+    (:meth:`~activemocap.experiments.sweep.SweepState.completeness`) say how many of the planned episodes it holds."""
     summary = summarise(results)
     motions = list(dict.fromkeys(r.motion for r in results))
     seeds = sorted({r.seed for r in results})
+    ran = {r.policy for r in results if r.drones == 1}
+    rotation = ["rotation"] if {"rotation-cw", "rotation-ccw"} <= ran else ["rotation-cw", "rotation-ccw"]
+    done = int(settings.get("episodes_finished", len(results)))
+    note = completeness_line(done, int(settings.get("episodes_planned", done)), int(settings.get("episodes_failed", 0)),
+                             int(settings.get("episodes_resumed", 0)))
     parts = [
         "# Flight experiment (paper Table 2 and supplementary tables)", "",
-        f"Middle-frame MPJPE, metres, mean ± std over {len(seeds)} seed(s) ({', '.join(map(str, seeds))}). "
+        *([note, ""] if note else []),
+        (f"Middle-frame MPJPE, metres, mean ± std over {len(seeds)} seed(s) ({', '.join(map(str, seeds))}; one seed: "
+         f"the mean alone), {len(results)} episodes. " if results else "No episode finished. ") +
         f"{settings.get('frames')} frames at {settings.get('rate_hz')} Hz, radius {settings.get('radius_m')} m, "
         f"top speed {settings.get('top_speed_m_s')} m/s, window k={settings.get('past_frames')} + M={settings.get('future_frames')}; "
         f"code {settings.get('code_version', 'unknown')}.", "",
-        markdown_table(summary, motions, ["active", "rotation", "random", "angle"], "Table 2: policies"),
-        markdown_table(summary, motions, ["active", "rotation-cw", "rotation-ccw"], "Constant rotation by direction"),
-        markdown_table(summary, motions, ["active", "active-uniform"], "Ablation: active with and without the flight model"),
+        markdown_table(summary, motions, ["active", *rotation, "random", "angle"], "Table 2: policies") or None,
+        markdown_table(summary, motions, ["active", "rotation-cw", "rotation-ccw"], "Constant rotation by direction")
+        if {"rotation-cw", "rotation-ccw"} <= ran else None,
+        markdown_table(summary, motions, ["active", "active-uniform"], "Ablation: active with and without the flight model")
+        if "active-uniform" in ran else None,
         *([team_markdown(results)] if any(r.drones > 1 for r in results) else []),
         "Paper (AirSim, noisy ground truth), walk/dance/run: active 0.26/0.22/0.44, constant rotation 0.28/0.21/0.41, "
         "random 0.60/0.44/0.81, constant angle 0.41/0.63/1.26 m; ablation total 0.18 (with) vs 0.45 (without).", "",
     ]
-    return "\n".join(parts)
+    return "\n".join(p for p in parts if p is not None)
 
 
 # --- outputs -------------------------------------------------------------------------------------
@@ -669,18 +675,29 @@ def settings_record(exp: FlightExperimentSettings, motions, policies, seeds, cfg
     return out
 
 
-def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: dict, plots: bool = True) -> dict[str, Path]:
-    """results.json, tables.md and (``plots``) the trajectory PNGs under ``out_dir``, each written atomically."""
+def write_outputs(out_dir: str | Path, results: list[EpisodeResult], settings: dict, plots: bool = True, *,
+                  docs: list[dict] | None = None, completeness: dict | None = None, failures=()) -> dict[str, Path]:
+    """results.json, tables.md and (``plots``) the trajectory PNGs under ``out_dir``, each written atomically.
+
+    ``docs``: the episodes' results.json entries (default :meth:`EpisodeResult.as_json`; those of resumed episodes are
+    kept as read); ``completeness``: ``complete`` and the episode counts
+    (:meth:`~activemocap.experiments.sweep.SweepState.completeness`; default: complete); ``failures``: the episodes that failed.
+    """
     import json
 
     from flightmodel.params import atomic_write_text
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    completeness = completeness or {"complete": True, "episodes_finished": len(results), "episodes_planned": len(results),
+                                    "episodes_failed": 0, "episodes_resumed": 0}
+    settings = {**settings, **completeness}
     summary = summarise(results)
     doc = {
+        "complete": bool(completeness["complete"]),
         "settings": settings,
-        "episodes": [r.as_json() for r in results],
+        "episodes": docs if docs is not None else [r.as_json() for r in results],
+        "failed": list(failures),
         "summary": {p: {m: {"mean_m": c.mean_m, "std_m": c.std_m, "n": c.n} for m, c in row.items()} for p, row in summary.items()},
     }
     if any(r.drones > 1 for r in results):

@@ -14,14 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from activemocap.experiments.teleport import ExperimentResult
+from activemocap.experiments.teleport import EpisodeResult, ExperimentResult
 
 POLICY_LABELS = {
     "oracle": "Oracle",
     "oracle-expected": "Oracle (expected error)",
     "active": "Ours (Active)",
     "random": "Random",
-    "rotation": "Constant Rotation",
+    "rotation-cw": "Constant Rotation (CW)",
+    "rotation-ccw": "Constant Rotation (CCW)",
     "angle": "Constant Angle",
 }
 
@@ -51,50 +52,93 @@ def _json_safe(value):
     return value
 
 
-def results_document(result: ExperimentResult, settings: dict) -> dict:
-    """The results.json content: settings, every episode, the summary and the rank correlations."""
-    episodes = [
-        {
-            "clip": e.clip,
-            "policy": e.policy,
-            "seed": e.seed,
-            "mean_error_m": e.mean_error_m,
-            "frame_errors_m": e.frame_errors_m.tolist(),
-            "evaluated_frames": e.evaluated_frames.tolist(),
-            "chosen": e.chosen.tolist(),
-            "rank_correlation_mean": float(e.rank_correlations.mean()) if e.rank_correlations.size else None,
-        }
-        for e in result.episodes
-    ]
+def episode_document(e: EpisodeResult, key: str) -> dict:
+    """An episode's entry in results.json: its key (``--resume``) and everything :func:`episode_from_document` needs
+    to give the episode back (its tables and plots); NaN as null."""
     return _json_safe({
-        "settings": settings,
-        "episodes": episodes,
+        "key": key,
+        "clip": e.clip,
+        "policy": e.policy,
+        "seed": e.seed,
+        "mean_error_m": e.mean_error_m,
+        "frame_errors_m": e.frame_errors_m.tolist(),
+        "evaluated_frames": e.evaluated_frames.tolist(),
+        "chosen": e.chosen.tolist(),
+        "rank_correlation_mean": float(e.rank_correlations.mean()) if e.rank_correlations.size else None,
+        "rank_correlations": e.rank_correlations.tolist(),
+        "camera_positions_m": e.camera_positions_m.tolist(),
+        "pelvis_m": e.pelvis_m.tolist(),
+        "candidate_scores": e.candidate_scores.tolist(),
+        "candidate_errors_m": e.candidate_errors_m.tolist(),
+        "snapshot": e.snapshot,
+    })
+
+
+def episode_from_document(doc: dict) -> EpisodeResult:
+    """The episode of a results.json entry (:func:`episode_document`)."""
+    def array(name, dtype=float, width=0):
+        a = np.array(_nan_for_none(doc.get(name, [])), dtype=dtype)
+        return a.reshape(0, width) if a.size == 0 and width else a
+
+    return EpisodeResult(
+        clip=doc["clip"], policy=doc["policy"], seed=int(doc["seed"]), frame_errors_m=array("frame_errors_m"),
+        evaluated_frames=array("evaluated_frames", int), chosen=array("chosen", int),
+        camera_positions_m=array("camera_positions_m", width=3), pelvis_m=array("pelvis_m", width=3),
+        rank_correlations=array("rank_correlations"), snapshot=doc.get("snapshot"),
+        candidate_scores=array("candidate_scores"), candidate_errors_m=array("candidate_errors_m"))
+
+
+def _nan_for_none(value):
+    if isinstance(value, (list, tuple)):
+        return [_nan_for_none(v) for v in value]
+    return np.nan if value is None else value
+
+
+def results_document(result: ExperimentResult, settings: dict, docs: list[dict] | None = None,
+                     completeness: dict | None = None, failures=()) -> dict:
+    """The results.json content: ``complete``, the settings, every episode (``docs``: their entries as written
+    or read back, default :func:`episode_document` without a key), the failures, the summary and the rank correlations."""
+    completeness = completeness or {"complete": True, "episodes_finished": len(result.episodes),
+                                    "episodes_planned": len(result.episodes), "episodes_failed": 0, "episodes_resumed": 0}
+    return _json_safe({
+        "complete": bool(completeness["complete"]),
+        "settings": {**settings, **completeness},
+        "episodes": docs if docs is not None else [episode_document(e, "") for e in result.episodes],
+        "failed": list(failures),
         "summary": result.summary(),
         "rank_correlation": result.rank_correlation(),
     })
 
 
-def markdown_table(result: ExperimentResult) -> str:
-    """Mean +/- std (metres, over seeds) per policy (rows) and clip (columns), like the paper's Table 1."""
-    summary = result.summary()
+def markdown_table(result: ExperimentResult, completeness: dict | None = None) -> str:
+    """Mean +/- std (metres, over seeds) per policy (rows) and clip (columns) that ran, like the paper's Table 1;
+    a cell of one seed shows the mean alone; an incomplete run says how many episodes of how many it holds."""
+    from activemocap.experiments.tables import completeness_line, summary_table
+
+    summary = summary_table((e.policy, e.clip, e.seed, e.mean_error_m) for e in result.episodes)
     corr = result.rank_correlation()
-    clips = list(result.clips)
-    header = "| policy | " + " | ".join(Path(c).name for c in clips) + " |"
-    lines = [header, "|---|" + "---|" * len(clips)]
-    order = [p for p in ("oracle", "oracle-expected", "active", "random", "rotation", "angle") if p in result.policies]
+    clips = [c for c in result.clips if any(c in row for row in summary.values())]
+    lines = []
+    if completeness is not None:
+        note = completeness_line(completeness["episodes_finished"], completeness["episodes_planned"],
+                                 completeness["episodes_failed"], completeness["episodes_resumed"])
+        lines += [note, ""] if note else []
+    if not clips:
+        return "\n".join(lines + ["No episode finished."]) + "\n"
+    lines += ["| policy | " + " | ".join(Path(c).name for c in clips) + " |", "|---|" + "---|" * len(clips)]
+    order = [p for p in ("oracle", "oracle-expected", "active", "random", "rotation-cw", "rotation-ccw", "angle")
+             if p in result.policies]
     order += [p for p in result.policies if p not in order]
-    for policy in order:
-        cells = []
-        for clip in clips:
-            s = summary.get(clip, {}).get(policy)
-            cells.append(f"{s['mean_m']:.3f} ± {s['std_m']:.3f}" if s else "n/a")
+    for policy in (p for p in order if p in summary):
+        cells = [summary[policy][c].text() if c in summary[policy] else "–" for c in clips]
         lines.append(f"| {POLICY_LABELS.get(policy, policy)} | " + " | ".join(cells) + " |")
     if corr:
-        cells = [f"{corr[c]['mean']:+.2f}" if c in corr else "n/a" for c in clips]
+        cells = [f"{corr[c]['mean']:+.2f}" if c in corr else "–" for c in clips]
         lines.append("| Spearman(uncertainty, error) | " + " | ".join(cells) + " |")
-    seeds = len(result.seeds)
+    seeds = sorted({e.seed for e in result.episodes})
     lines.append("")
-    lines.append(f"Mean per-joint position error (m) at the middle frame of the window, mean ± std over {seeds} seed(s).")
+    lines.append(f"Mean per-joint position error (m) at the middle frame of the window, mean ± std over {len(seeds)} "
+                 f"seed(s) ({', '.join(map(str, seeds))}; one seed: the mean alone).")
     return "\n".join(lines) + "\n"
 
 
@@ -188,24 +232,29 @@ def plot_uncertainty_vs_error(snapshot: dict, clip: str, path: Path) -> None:
     plt.close(fig)
 
 
-def write_outputs(result: ExperimentResult, out_dir: Path, settings: dict) -> list[Path]:
-    """results.json, tables.md, trajectories_<clip>.png, uncertainty_<clip>.png in ``out_dir`` (the flight
-    experiment's names); returns the paths. Two clips of one name get a numeric suffix."""
+def write_outputs(result: ExperimentResult, out_dir: Path, settings: dict, plots: bool = True, *,
+                  docs: list[dict] | None = None, completeness: dict | None = None, failures=()) -> list[Path]:
+    """results.json, tables.md and (``plots``) trajectories_<clip>.png, uncertainty_<clip>.png in ``out_dir`` (the
+    flight experiment's names); returns the paths. Two clips of one name get a numeric suffix. ``docs``,
+    ``completeness``, ``failures``: as :func:`results_document`."""
     out_dir = Path(out_dir)
     written = []
-    doc = results_document(result, settings)
+    doc = results_document(result, settings, docs, completeness, failures)
     atomic_write_bytes(out_dir / "results.json", (json.dumps(doc, indent=1) + "\n").encode())
     written.append(out_dir / "results.json")
-    atomic_write_bytes(out_dir / "tables.md", markdown_table(result).encode())
+    atomic_write_bytes(out_dir / "tables.md", markdown_table(result, doc["settings"]).encode())
     written.append(out_dir / "tables.md")
+    if not plots:
+        return written
     stems: list[str] = []
     for clip in result.clips:
         stem = Path(clip).stem
         stem = stem if stem not in stems else f"{stem}_{stems.count(stem) + 1}"
         stems.append(Path(clip).stem)
         p = out_dir / f"trajectories_{stem}.png"
-        plot_trajectories(result, clip, p)
-        written.append(p)
+        if any(e.clip == clip and e.seed == result.seeds[0] for e in result.episodes):
+            plot_trajectories(result, clip, p)
+            written.append(p)
         snaps = [e.snapshot for e in result.episodes if e.clip == clip and e.snapshot is not None]
         if snaps:
             p = out_dir / f"uncertainty_{stem}.png"

@@ -53,6 +53,18 @@ from sim_bridge.observe import ObservationNoise, simulate_observation
 
 
 RING_CENTRES = ("subject", "forecast")
+POLICIES = ("active", "random", "rotation-cw", "rotation-ccw", "angle", "oracle", "oracle-expected")
+"""The experiment's policy names: the flight experiment's for those both have (constant rotation by its direction)."""
+
+
+def teleport_policy(name: str, seed: int):
+    """The policy ``name`` (one of :data:`POLICIES`) of an episode with ``seed``."""
+    if name not in POLICIES:
+        hint = " (the policy is now named rotation-cw or rotation-ccw)" if name == "rotation" else ""
+        raise ValueError(f"teleport: unknown policy {name!r}{hint}; choose from {', '.join(POLICIES)}")
+    if name.startswith("rotation-"):
+        return make_policy("rotation", seed=seed, rotation_direction=name.removeprefix("rotation-"))
+    return make_policy(name, seed=seed)
 
 
 @dataclass(frozen=True)
@@ -67,7 +79,6 @@ class TeleportSettings:
     lift_noise_std_m: float = 0.05
     noise: ObservationNoise = field(default_factory=ObservationNoise)
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
-    rotation_direction: str = "cw"
     ring_centre: str = "subject"
     anchor_frames: int = 0
     ground: GroundSettings = GroundSettings()
@@ -235,7 +246,7 @@ def _run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepo
                       solver=settings.solver, lift_noise_std_m=settings.lift_noise_std_m, anchor_frames=settings.anchor_frames,
                       ground=settings.ground),
     )
-    policy = make_policy(policy_name, seed=seed, rotation_direction=settings.rotation_direction)
+    policy = teleport_policy(policy_name, seed)
     start = int(np.random.default_rng([seed, 1]).integers(settings.num_candidates))
     bearings = ring_bearings(settings.num_candidates)
     policy.reset(float(bearings[start]))
@@ -349,6 +360,35 @@ class ExperimentResult:
             if values.size:
                 out[clip] = {"mean": float(values.mean()), "std": float(values.std()), "decisions": int(values.size)}
         return out
+
+
+def episode_job(job) -> EpisodeResult:
+    """An executor's job of :func:`plan_episodes`: ``(clip, policy, seed, settings, snapshot_decision, record_path)``."""
+    clip, policy, seed, settings, snapshot, record_path = job
+    return run_episode(clip, policy, seed, settings, snapshot, record_path)
+
+
+def plan_episodes(clips: Sequence[MotionClip], policies: Sequence[str], seeds: Sequence[int], settings: TeleportSettings,
+                  snapshot_decision: int | None, cfg, record_dir=None) -> list:
+    """Every (clip, policy, seed) episode as a :class:`~activemocap.experiments.sweep.Planned`, keyed by the clip's
+    content, the policy, the seed and the effective config ``cfg`` (the oracle's first seed takes the snapshot;
+    ``record_dir``: each episode's recording there, ``{clip}_{policy}_seed{N}.mcap``)."""
+    from pathlib import Path
+
+    from activemocap.experiments.sweep import Planned, clip_hash, content_hash, episode_key
+
+    config_hash = content_hash({"experiment": "teleport", "config": cfg.as_dict(), "snapshot_decision": snapshot_decision})
+    out = []
+    for clip in clips:
+        content = clip_hash(clip.joints_m, clip.times_s)
+        for policy in policies:
+            teleport_policy(policy, 0)  # a wrong name fails here, before any episode
+            for seed in seeds:
+                snap = snapshot_decision if (seed == seeds[0] and policy == "oracle") else None
+                record = None if record_dir is None else str(Path(record_dir) / f"{clip.name}_{policy}_seed{int(seed)}.mcap")
+                out.append(Planned(episode_key(content, policy, int(seed), config_hash), f"{clip.name}/{policy}/seed {int(seed)}",
+                                   (clip, policy, int(seed), settings, snap, record)))
+    return out
 
 
 def run_experiment(
