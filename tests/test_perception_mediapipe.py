@@ -208,3 +208,32 @@ def test_node_over_zenoh_loopback_with_mediapipe(tcp_port, astronaut_bgr):
     assert (obs.frame_id, obs.timestamp_s, obs.source) == (11, 3.5, "mediapipe")
     assert np.hypot(*(obs.keypoints_px[HEAD] - EXPECTED_PX[HEAD])) <= TOLERANCE_PX[HEAD]
     assert obs.lift_confidence[NECK] > 0.5 and obs.lift_m[NECK, 1] < 0
+
+
+def test_mediapipe_finds_the_rendered_human():
+    """sim --render human's frames (docs/rendering.md): an orbit at 4 m, 2 m up, in tracking mode; every
+    frame found, the limb joints and the pelvis near the body's own joints projected."""
+    import math
+
+    from core.camera import Intrinsics, camera_looking_at, project
+    from sim_bridge.motion import load_motion
+    from sim_bridge.render_human import HumanScene
+
+    k = Intrinsics(640, 480, 500.0)
+    clip = load_motion("walk", rate_hz=5.0, seed=1)
+    scene = HumanScene(clip.joints_m, seed=1)
+    b = create_backend("mediapipe", {"static_image_mode": False})
+    errors = []
+    try:
+        for frame in range(8):
+            joints = clip.joints_m[frame]
+            a = 2.0 * math.pi * frame / 8
+            camera = camera_looking_at(joints[PELVIS] + [4.0 * math.cos(a), 4.0 * math.sin(a), -2.0], joints[PELVIS])
+            image, posed = scene.render_posed(joints, camera, k)
+            est = b.estimate(image)
+            assert np.all(est.confidence[2:] > 0), f"frame {frame}: no person found"
+            truth = project(posed.joints_m, camera, k)
+            errors.append(np.linalg.norm(est.keypoints_px - truth, axis=1)[2:])
+    finally:
+        b.close()
+    assert np.median(errors) < 6.0, np.round(np.median(errors, axis=0), 1)
