@@ -64,7 +64,8 @@ class HumanScene:
 
     def render_capture(self, capture, world) -> np.ndarray:
         """The frame of a :class:`~sim_bridge.world.Capture` of ``world``, with the degradations configured:
-        motion blur over ``exposure_s`` (the vehicle's velocity and the subject's motion), then sensor noise."""
+        motion blur over ``exposure_s`` (the vehicle's velocity and the subject's motion; the camera's
+        turn during the exposure is left out), then sensor noise."""
         image = self.render(capture.joints_m, capture.camera, world.intrinsics)
         if self.exposure_s > 0.0:
             earlier = world.subject_at(capture.episode_time_s - self.exposure_s)[PELVIS]
@@ -101,10 +102,7 @@ def draw_mesh(img: np.ndarray, vertices_m: np.ndarray, faces: np.ndarray, face_b
     keep = (np.einsum("fi,fi->f", normal, tri[:, 0]) < 0.0) & np.all(depth > MIN_DEPTH_M, axis=1)
     if not np.any(keep):
         return 0
-    # Pixels as core.camera.project counts them, shifted to OpenCV's integer pixel centres.
-    z = np.maximum(pc[:, 2], MIN_DEPTH_M)
-    uv = np.stack([intrinsics.focal_px * pc[:, 0] / z + intrinsics.cx_px - 0.5,
-                   intrinsics.focal_px * pc[:, 1] / z + intrinsics.cy_px - 0.5], axis=-1)
+    uv = project(vertices_m, camera, intrinsics) - 0.5  # to OpenCV's integer pixel centres
     limit = 4.0 * max(intrinsics.width_px, intrinsics.height_px)
     tri_uv = uv[faces]
     keep &= np.all(np.abs(tri_uv) < limit, axis=(1, 2))
@@ -130,11 +128,9 @@ def draw_shadow(img: np.ndarray, vertices_m: np.ndarray, camera: CameraPose, int
     centre, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 0.15) + 0.05
     a = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
     ring = np.stack([centre[0] + half[0] * np.cos(a), centre[1] + half[1] * np.sin(a), np.zeros_like(a)], axis=-1)
-    pc = world_to_camera(ring, camera)
-    if np.any(pc[:, 2] < MIN_DEPTH_M):
+    if np.any(world_to_camera(ring, camera)[:, 2] < MIN_DEPTH_M):
         return
-    uv = np.stack([intrinsics.focal_px * pc[:, 0] / pc[:, 2] + intrinsics.cx_px - 0.5,
-                   intrinsics.focal_px * pc[:, 1] / pc[:, 2] + intrinsics.cy_px - 0.5], axis=-1)
+    uv = project(ring, camera, intrinsics) - 0.5
     if np.any(np.abs(uv) > 4.0 * max(intrinsics.width_px, intrinsics.height_px)):
         return
     x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1
