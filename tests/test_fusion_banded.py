@@ -161,3 +161,22 @@ def test_the_linear_solver_is_a_checked_choice():
     section = {"max_iterations": 30, "rel_tolerance": 0.3, "step_tolerance_m": 1e-3, "initial_damping": 1e-5, "linear_solver": "reference"}
     assert SolverOptions.from_config(section).linear_solver == "reference"
     assert SolverOptions().linear_solver == "banded"
+
+
+def test_a_fuser_at_30_hz_fuses_the_same_poses_with_either_solver():
+    """The full window at 30 Hz (36 + 18 frames), warm start after warm start: the two solvers' fusers
+    stay together (errors would compound over the updates if the steps differed)."""
+    from service.fusion.fuser import FuserSettings, PoseFuser
+
+    clip = load_motion("walk", rate_hz=30.0, num_frames=38, seed=2)
+    obs = _observations(clip, seed=2)
+    base = FuserSettings(past_frames=36, future_frames=18, weights=ALL_TERMS)
+    fusers = [PoseFuser(bone_lengths(clip.joints_m[0]), dataclasses.replace(
+        base, solver=SolverOptions(linear_solver=name))) for name in ("banded", "reference")]
+    worst = 0.0
+    for o in obs:
+        fast, reference = (f.update(o) for f in fusers)
+        assert fast.iterations == reference.iterations
+        worst = max(worst, float(np.max(np.abs(fast.poses_m - reference.poses_m))))
+    assert fast.window.num_frames == 54
+    assert worst < 1e-6
