@@ -7,6 +7,8 @@ observation's arrival at the daemon (Zenoh sample handed to the loop; no detecto
 to the worker process, fusion + forecast + candidates + scoring + policy (also reported alone as
 ``pipeline_ms_in_worker``), and the send of the new setpoint (at once, not at the next tick). Memory: resident set of the daemon process plus
 its planner worker (the loopback child is the simulator, not the daemon, and is excluded).
+``pipeline_ms_in_worker.cpu_p50_p99`` is the worker thread's CPU time for the same work: what
+the pipeline costs without the waits a loaded machine adds.
 
     python benchmarks/loop.py [--frames N] [--rate-hz R] [--calibration orbit|skip] [--no-recording-flight]
 
@@ -215,6 +217,7 @@ def _flight_report(args, record: bool, logs: str) -> dict:
     lat = daemon.frame_to_setpoint_latencies_s() * 1e3
     gaps = daemon.streamer.gaps_s() * 1e3
     pipeline = np.array([d.timings_ms["total"] for d in result.decisions])
+    pipeline_cpu = np.array([d.timings_ms.get("cpu", np.nan) for d in result.decisions])
     stages = {stage: np.array([d.timings_ms[stage] for d in result.decisions])
               for stage in ("fuse", "forecast", "score", "choose")} if result.decisions else {}
     received = list(daemon.frame_received_s.values())
@@ -247,7 +250,9 @@ def _flight_report(args, record: bool, logs: str) -> dict:
         "pipeline_ms_in_worker": {"p50": float(np.percentile(pipeline, 50)) if pipeline.size else None,
                                   "p99": float(np.percentile(pipeline, 99)) if pipeline.size else None,
                                   "stages_p50_p99": {stage: [float(np.percentile(v, 50)), float(np.percentile(v, 99))]
-                                                     for stage, v in stages.items()}},
+                                                     for stage, v in stages.items()},
+                                  "cpu_p50_p99": [float(np.nanpercentile(pipeline_cpu, 50)), float(np.nanpercentile(pipeline_cpu, 99))]
+                                  if pipeline_cpu.size and not np.all(np.isnan(pipeline_cpu)) else None},
         "setpoint_gap_ms": {"p50": float(np.percentile(gaps, 50)) if gaps.size else None,
                             "max": float(gaps.max()) if gaps.size else None},
         "daemon_gc_pauses_during_capture": {"count_by_generation": [sum(1 for g, _ in capture_gc if g == k) for k in range(3)],
