@@ -277,3 +277,39 @@ def test_a_stop_request_lands_without_chasing_the_subject_and_counts_the_frames_
     assert result.frames_captured == marks["frames"] == len(result.decisions)
     snap = ep.sim.vehicle.snapshot()
     assert not snap.armed and int(snap.landed_state) == 1
+
+
+def test_the_planner_starts_while_the_vehicle_takes_off_and_offboard_waits_for_it(tmp_path):
+    """A worker's start takes seconds (a process, its imports, the warm-up): the vehicle arms and takes off meanwhile,
+    and offboard starts only once the planner is ready."""
+    ep, _ = _episode(tmp_path, frames=5)
+    marks = {}
+
+    async def slow_start():
+        marks["start"] = (ep.clock.now_s(), ep.daemon.mission.state)
+        await sleep(ep.clock, 12.0)
+        marks["ready"] = ep.clock.now_s()
+
+    ep.daemon.planner.start = slow_start
+    result = asyncio.run(run_episode(ep, max_time_s=200.0))
+    assert result.outcome == "completed" and result.frames_captured >= 5
+    started_s, state = marks["start"]
+    assert state in (State.CONNECTING, State.WAITING_ARMABLE)
+    assert started_s < _times(result, State.TAKING_OFF)[0] < marks["ready"]  # the take-off did not wait
+    assert _times(result, State.TO_START)[0] >= marks["ready"]  # offboard did
+
+
+def test_a_planner_that_cannot_start_lands_the_vehicle_and_aborts(tmp_path):
+    ep, _ = _episode(tmp_path, frames=5)
+
+    async def broken_start():
+        await sleep(ep.clock, 1.0)
+        raise RuntimeError("the worker process exited (exit code 1)")
+
+    ep.daemon.planner.start = broken_start
+    result = asyncio.run(run_episode(ep, max_time_s=200.0))
+    states = [t.target for t in result.transitions]
+    assert result.outcome == "aborted" and State.TO_START not in states, states
+    assert "planner worker did not start: the worker process exited" in result.transitions[-1].reason
+    assert not ep.daemon.streamer.sent, "no offboard setpoint without a planner"
+    assert ep.sim.vehicle.mode.name == "AUTO.LAND", ep.sim.vehicle.mode.name

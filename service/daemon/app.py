@@ -240,7 +240,7 @@ class Daemon:
                 self._to(State.ABORTED, str(exc))
             raise
         finally:
-            every = [self.sequence.task, self.responses.task, self.responses.reacquiring, *tasks]
+            every = [self.sequence.task, self.responses.task, self.responses.reacquiring, self.handoff.planner_start, *tasks]
             for task in every:
                 if task is not None and not task.done():
                     task.cancel()
@@ -290,9 +290,7 @@ class Daemon:
         if self.s.loop.detector == "none":
             log.info("no detector configured: raw frames are recorded and counted, not detected; "
                      "the daemon flies on observation messages")
-        await self.planner.start()
-        if getattr(self.planner, "warm_up_s", 0.0):
-            log.info("planner worker ready (warmed up in %.1f s)", self.planner.warm_up_s)
+        self.handoff.start_planner()  # ready by the end of the take-off (MissionSequence._take_off waits for it)
         if self.freeze_heap and not self._heap_frozen:
             gc.collect()
             gc.freeze()

@@ -9,6 +9,7 @@ published. A frame between two control steps is fused and published only: the co
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass
 
@@ -22,6 +23,10 @@ log = logging.getLogger("activemocap.daemon")
 
 FRAMES_REMEMBERED = 10000
 """Planner timings kept for the latency figures, frames (the oldest are forgotten first)."""
+
+
+class PlannerUnavailable(RuntimeError):
+    """The planner's worker could not start: the flight cannot go on past its take-off."""
 
 
 @dataclass(frozen=True)
@@ -81,6 +86,30 @@ class PlannerHandoff:
         self._prev_velocity: tuple[float, np.ndarray] | None = None
         self.stopped = False
         """A stop was requested: observations are no longer fused, counted or flown on."""
+        self.planner_start: asyncio.Task | None = None
+        """:meth:`start_planner`'s task."""
+
+    def start_planner(self) -> None:
+        """Start the planner (a worker process: its imports and warm-up take seconds) in the background, so that
+        waiting for armable, the arming and PX4's take-off fly meanwhile; :meth:`planner_started` waits for it."""
+        self.planner_start = asyncio.create_task(self._start_planner(), name="planner-start")
+
+    async def _start_planner(self) -> None:
+        await self.planner.start()
+        if getattr(self.planner, "warm_up_s", 0.0):
+            log.info("planner worker ready (warmed up in %.1f s)", self.planner.warm_up_s)
+
+    async def planner_started(self) -> None:
+        """Wait until :meth:`start_planner`'s planner is ready (a cancelled caller leaves it starting);
+        :class:`PlannerUnavailable` when it could not start."""
+        if self.planner_start is None:
+            self.start_planner()
+        try:
+            await asyncio.shield(self.planner_start)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever stopped the worker, the flight cannot plan
+            raise PlannerUnavailable(f"planner worker did not start: {exc}") from exc
 
     def stop(self) -> None:
         """No more frames: the capture ends at the stop request (a decision still in the worker is dropped)."""

@@ -107,7 +107,7 @@ def build_daemon(cfg: Config, settings: DaemonSettings, vehicle, clock, inputs, 
     """A daemon for this config over the given vehicle, clock and ports.
 
     ``lockstep``: the planner runs inline (time moves only in the clock's sleeps); otherwise in a
-    worker process, warmed up first. ``policy``: a policy object instead of ``daemon.policy``.
+    worker process, warmed up while the vehicle arms and takes off. ``policy``: a policy object instead of ``daemon.policy``.
     """
     params = flight_params(settings)
     if policy is None:  # the policy decides once per control step of the flight model (capture.py, "Rates")

@@ -23,7 +23,7 @@ from service.daemon import guidance
 from service.daemon.calibrate import BoneCalibration
 from service.daemon.clock import Clock, sleep
 from service.daemon.commands import POLL_S, VehicleCommands
-from service.daemon.handoff import PlannerHandoff
+from service.daemon.handoff import PlannerHandoff, PlannerUnavailable
 from service.daemon.mission import IllegalTransition, Mission, State
 from service.daemon.settings import DaemonSettings
 from service.daemon.vehicle import VehicleError
@@ -108,7 +108,7 @@ class MissionSequence:
                 self.commands.streamer.hover_now()
         except IllegalTransition as exc:
             log.info("mission sequence superseded: %s", exc)  # a failsafe moved the mission on; it owns it now
-        except TimeoutError as exc:
+        except (TimeoutError, PlannerUnavailable) as exc:
             await self._abort(exc)
         except Exception:  # noqa: BLE001 - a bug in a step must not leave the drone flying the last command
             log.exception("mission step failed unexpectedly; hovering (the failsafes stay armed)")
@@ -141,6 +141,7 @@ class MissionSequence:
         await self.vehicle.takeoff(m.takeoff_altitude_m)
         await self.commands.wait_for(lambda st: st.altitude_m >= 0.9 * m.takeoff_altitude_m, m.takeoff_timeout_s,
                                      f"the take-off to reach {0.9 * m.takeoff_altitude_m:.1f} m")
+        await self.handoff.planner_started()  # PX4 holds at the take-off altitude meanwhile
         await self.commands.start_offboard()
         return State.TO_START, "take-off done; offboard started"
 
