@@ -111,12 +111,17 @@ class MemberProcess:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
 
-    def stop(self) -> None:
-        """SIGTERM (the daemon stops offboard and lands or holds, as on a user's Ctrl-C), then SIGKILL."""
+    def terminate(self) -> None:
+        """SIGTERM, if it still runs: the daemon stops offboard and lands or holds, as on a user's Ctrl-C."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+
+    def stop(self, wait_s: float = 30.0) -> None:
+        """SIGTERM (the daemon stops offboard and lands or holds, as on a user's Ctrl-C), then SIGKILL after ``wait_s``."""
         if self.proc is None or self.proc.poll() is not None:
             return
         self.proc.terminate()
-        if self.wait(30.0) is None:
+        if self.wait(wait_s) is None:
             self.proc.kill()
             self.proc.wait()
 

@@ -95,10 +95,11 @@ class TeamWatch:
 
 
 def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_tables: dict | None = None,
-             timeout_s: float = 300.0, on_wait=None) -> list[dict]:
+             timeout_s: float = 300.0, on_wait=None, stop_wait_s: float = 30.0) -> list[dict]:
     """Write each member's config into ``work_dir``, fly every daemon in its own process until all end
     (or ``timeout_s``: then each is stopped with SIGTERM), and return each one's result with its error.
-    ``on_wait()``: called every half second while they fly (the progress)."""
+    ``on_wait()``: called every half second while they fly (the progress). Whatever ends it (an exception
+    too), every daemon still running then gets SIGTERM, and SIGKILL ``stop_wait_s`` later."""
     from activemocap.member_process import MemberProcess, member_error
     from sim_bridge.daemon_configs import member_config, to_toml
 
@@ -124,8 +125,11 @@ def fly_team(sim, members, work_dir, *, mavlink_urls, subject_position_m, base_t
                 proc.interrupt()
             codes = [proc.wait(STOP_WAIT_S) for proc in processes]
     finally:
+        for proc in processes:  # all at once: each one's wait runs alongside the others'
+            proc.terminate()
+        deadline = time.monotonic() + stop_wait_s
         for proc in processes:
-            proc.stop()
+            proc.stop(max(0.0, deadline - time.monotonic()))
     out = []
     for k, (m, proc, code) in enumerate(zip(members, processes, codes)):
         result = proc.result()

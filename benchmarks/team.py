@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -52,9 +53,9 @@ def run_members(n: int, frames: int, calibration_s: float, work: Path) -> dict:
         if port not in ports:
             ports.append(port)
     members, spec = team_spec(n, cfg, settings, mavlink_ports=ports, zenoh_port=_free_port(1), still_s=30.0)
-    with SimProcess(spec) as sim:
+    with SimProcess(spec) as sim:  # a stop (SIGINT, SIGTERM) kills the daemons after 1 s: a benchmark need not land
         drones = fly_team(sim, members, work / f"n{n}", mavlink_urls=sim.mavlink_urls, base_tables=base,
-                          subject_position_m=cfg.get_key("sim.subject_position_m"), timeout_s=600.0)
+                          subject_position_m=cfg.get_key("sim.subject_position_m"), timeout_s=600.0, stop_wait_s=1.0)
     return {"members": n, "daemons": [{
         "drone": d["drone"], "outcome": d.get("outcome"), "frames_captured": d.get("frames_captured"),
         "mean_joint_error_m": d.get("mean_joint_error_m"),
@@ -63,7 +64,20 @@ def run_members(n: int, frames: int, calibration_s: float, work: Path) -> dict:
     } for d in drones]}
 
 
-def main() -> None:
+def main() -> int:
+    """The JSON on stdout; a SIGINT or SIGTERM stops it within seconds, every member daemon and the simulation
+    ended, one line on stderr, exit status 130 or 143."""
+    from activemocap.experiments.sweep import SweepStopped, stop_on_signals
+
+    with stop_on_signals():
+        try:
+            return _main()
+        except SweepStopped as stop:
+            print(f"benchmarks/team.py: stopped by {stop.by}; no figures", file=sys.stderr, flush=True)
+            return stop.exit_status
+
+
+def _main() -> int:
     import config
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -83,7 +97,8 @@ def main() -> None:
     print(json.dumps({"cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()), "frames": args.frames,
                       "team_mode": config.load().get_key("team.mode"),
                       "targets": {"decision_ms_at_3_members": 20.0}, "runs": runs, "work_dir": str(work)}, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

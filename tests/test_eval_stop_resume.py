@@ -228,3 +228,41 @@ def test_sweep_progress_says_done_failed_and_time_left():
     assert progress.done == 3
     assert progress.status() == "1 failed, about 3 min left, last walk/random/seed 0 failed"  # 30 s each, 6 left
     progress.close()
+
+
+def _member_daemons(sid: int) -> int:
+    count = 0
+    for pid in _session_processes(sid):
+        try:
+            count += b"activemocap.member_process" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            pass
+    return count
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_team_benchmark_and_its_member_daemons(tmp_path):
+    proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "team.py"), "--members", "2", "--frames", "30",
+                             "--calibration-s", "3"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120.0
+    while _member_daemons(proc.pid) < 2:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail(f"the member daemons did not start: {proc.communicate()}")
+        time.sleep(0.2)
+    time.sleep(2.0)  # flying
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        stdout, stderr = proc.communicate(timeout=HANG_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail(f"still running {HANG_S:.0f} s after SIGTERM: {proc.communicate()}")
+    print(f"exited {time.monotonic() - t0:.2f} s after the signal")
+    assert proc.returncode == 143 and stdout == ""
+    assert stderr.strip().splitlines()[-1] == "benchmarks/team.py: stopped by SIGTERM; no figures"
+    deadline = time.monotonic() + 5.0  # a killed daemon's planner worker ends on its closed pipe
+    while _session_processes(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _session_processes(proc.pid) == []
