@@ -33,6 +33,9 @@ def register(subparsers) -> None:
     p.add_argument("--calibration", choices=("true", "orbit"), default=None,
                    help="true: the daemon loads the subject's true bone lengths (the paper's pre-calibrated subject); "
                         "orbit: the daemon's calibration orbit (flight_experiment.calibration, true)")
+    p.add_argument("--observations", choices=("simulated", "detector"), default=None,
+                   help="the daemon's input: simulated noisy ground truth, or the rendered human through the detector node "
+                        "in venv-detect (make setup-detect; docs/perception.md) (flight_experiment.observations, simulated)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap, its flight log beside it) "
                         "to open in Foxglove or `activemocap view`")
@@ -100,9 +103,11 @@ class _Run:
             exp = flight.FlightExperimentSettings.from_config(
                 cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
                 past_frames=args.past_frames, future_frames=args.future_frames,
-                calibration=args.calibration)
+                calibration=args.calibration, observations=args.observations)
         except (config.ConfigError, flight.FlightExperimentError) as exc:
             raise CliError(str(exc)) from None
+        if exp.observations == "detector":
+            _check_detector(drones)
         for m in motions:  # fail before the first episode on a motion that cannot load
             try:
                 flight.load_episode_clip(m, num_frames=2, rate_hz=exp.rate_hz, subject_position_m=(7.0, 0.0), heading_rad=0.0)
@@ -147,3 +152,15 @@ class _Run:
         for f in state.failure_docs():
             print(f"failed: {f['episode']}: {f['error']}")
         return 1 if state.failures else 0
+
+
+def _check_detector(drones) -> None:
+    """``--observations detector`` needs the detector's environment and flies single drones only."""
+    from activemocap.detector_link import PYTHON_VARIABLE, detector_python
+    from core.arguments import CliError
+
+    if any(n > 1 for n in drones):
+        raise CliError("--observations detector: team episodes are not supported; fly single drones (--drones 1)")
+    if not detector_python().is_file():
+        raise CliError(f"--observations detector: no detector environment at {detector_python()} "
+                       f"(run `make setup-detect`, or set {PYTHON_VARIABLE} to its python)")

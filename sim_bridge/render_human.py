@@ -149,3 +149,15 @@ def draw_shadow(img: np.ndarray, vertices_m: np.ndarray, camera: CameraPose, int
 def scene_for_world(world, *, exposure_s: float = 0.0, noise_std: float = 0.0) -> HumanScene:
     """The :class:`HumanScene` of a :class:`~sim_bridge.world.World`: its clip, its seed (and the degradations)."""
     return HumanScene(world.clip.joints_m, world.seed, name=world.clip.name, exposure_s=exposure_s, noise_std=noise_std)
+
+
+def frame_message(scene: HumanScene, capture, world, jpeg_quality: int = 85):
+    """The :class:`~core.messages.FrameMsg` of a capture as the bridge publishes it: :meth:`HumanScene.render_capture`
+    as a JPEG, with the frame's id, time, the world's intrinsics and the capture's camera pose."""
+    from core.messages import FrameMsg
+    from sim_bridge.render import encode_jpeg
+
+    k = world.intrinsics
+    return FrameMsg(frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s, encoding="jpeg",
+                    width_px=k.width_px, height_px=k.height_px, image=encode_jpeg(scene.render_capture(capture, world), jpeg_quality),
+                    intrinsics=k, camera=capture.camera, source=world.source)

@@ -54,6 +54,7 @@ POLICIES = ("active", "rotation-cw", "rotation-ccw", "random", "angle", "active-
 
 PROCEDURAL_MOTIONS = ("walk", "run_circle", "dance", "stand")
 CALIBRATIONS = ("orbit", "true")
+OBSERVATION_SOURCES = ("simulated", "detector")
 
 
 class FlightExperimentError(ValueError):
@@ -70,7 +71,10 @@ class FlightExperimentSettings:
     ``calibration``: "orbit" (the daemon's calibration orbit of ``calibration_s`` while the subject
     stands still) or "true" (the daemon loads a saved calibration holding the subject's true bone
     lengths); ``online_refit``: the daemon's flight-model refit;
-    ``max_episode_s``: simulated time after which an episode is stopped (a stuck mission).
+    ``max_episode_s``: simulated time after which an episode is stopped (a stuck mission);
+    ``observations``: the daemon's input, "simulated" (the world's noisy ground truth) or "detector"
+    (every frame rendered with the skinned human and run through the detector node,
+    :class:`activemocap.detector_link.DetectorLink`).
     """
 
     frames: int = 120
@@ -83,6 +87,7 @@ class FlightExperimentSettings:
     calibration_s: float = 4.0
     online_refit: bool = False
     max_episode_s: float = 300.0
+    observations: str = "simulated"
 
     def __post_init__(self) -> None:
         if int(self.frames) < 1:
@@ -95,6 +100,9 @@ class FlightExperimentSettings:
                 raise FlightExperimentError(f"flight_experiment.{name}: must be finite and > 0, got {value!r}")
         if self.calibration not in CALIBRATIONS:
             raise FlightExperimentError(f"flight_experiment.calibration: {self.calibration!r} is not one of {', '.join(CALIBRATIONS)}")
+        if self.observations not in OBSERVATION_SOURCES:
+            raise FlightExperimentError(f"flight_experiment.observations: {self.observations!r} is not one of "
+                                        f"{', '.join(OBSERVATION_SOURCES)}")
         if not (math.isfinite(self.calibration_s) and self.calibration_s >= 0):
             raise FlightExperimentError(f"flight_experiment.calibration_s: must be >= 0, got {self.calibration_s!r}")
 
@@ -365,6 +373,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         link = InProcessVehicle(vehicle, clock, history_s=settings.vehicle.history_s)
         inputs = MemoryInputs()
         outputs = _MissionWatch(deferred, clock)
+        detector = None
 
         truth: dict[int, np.ndarray] = {}
         true_cameras: dict = {}
@@ -379,13 +388,17 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             if outputs.capturing:
                 drone_track.append(np.asarray(capture.vehicle.position_m, dtype=float))
                 pelvis_track.append(np.asarray(capture.joints_m[PELVIS], dtype=float))
-            inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
+            if detector is None:
+                inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
+            else:
+                inputs.put(detector.observe(capture, world))
 
         sim.on_capture(on_capture)
         # The daemon's own policy from daemon.policy and daemon.seed (runner.make_policy), as in a real flight.
         daemon = build_daemon(cfg, settings, link, clock, inputs, outputs, lockstep=True,
                               flight_log_path=flight_log_path, keep_decisions=True)
         try:
+            detector = _episode_detector(exp, clip, seed, user_cfg)
             task = asyncio.create_task(daemon.run(), name="daemon")
             await clock.drive(task.done, exp.max_episode_s)
             if not task.done():
@@ -402,6 +415,8 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         finally:
             inputs.close()
             daemon.planner.close()
+            if detector is not None:
+                detector.close()
 
     errors = middle_frame_errors(daemon.decisions, truth, exp.rate_hz, exp.past_frames)
     if errors.size == 0:
@@ -416,9 +431,54 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         motion=motion_label(motion), policy=policy_name, seed=seed, mean_error_m=float(errors.mean()), errors_m=errors,
         frames_captured=int(result.frames_captured), frames_evaluated=int(errors.size), outcome=str(result.outcome),
         drone_m=np.array(drone_track).reshape(-1, 3), pelvis_m=np.array(pelvis_track).reshape(-1, 3), chosen=chosen,
-        sim_time_s=float(sim.now_s), wall_time_s=time.perf_counter() - wall0, counters=dict(result.counters),
+        sim_time_s=float(sim.now_s), wall_time_s=time.perf_counter() - wall0,
+        counters={**result.counters, **(detector.counters() if detector is not None else {})},
         scores=scores, candidate_names=names, camera_errors=camera_errors,
     )
+
+
+class _EpisodeDetector:
+    """The detector in the loop of one episode: each capture rendered (:class:`~sim_bridge.render_human.HumanScene`
+    of the episode's clip and seed) and its observation asked of a fresh detector node, so the tracker starts
+    from nothing in every episode and sees its frames once, in order."""
+
+    def __init__(self, clip, seed: int, cfg) -> None:
+        from activemocap.detector_link import DetectorLink
+        from sim_bridge.render_human import HumanScene
+
+        self.scene = HumanScene(clip.joints_m, seed, name=clip.name, exposure_s=cfg.get_key("sim.render_exposure_s"),
+                                noise_std=cfg.get_key("sim.render_noise_std"))
+        self.jpeg_quality = int(cfg.get_key("sim.jpeg_quality"))
+        self.link = DetectorLink(detector_table=cfg.section("detector"))
+        self.frames = 0
+        self.found = 0
+
+    def observe(self, capture, world):
+        from sim_bridge.render_human import frame_message
+
+        msg = self.link.observe(frame_message(self.scene, capture, world, self.jpeg_quality))
+        self.frames += 1
+        self.found += int(np.any(msg.confidence > 0))
+        return msg
+
+    def counters(self) -> dict[str, int]:
+        """``detector.frames``: frames rendered and detected; ``detector.found``: those in which it found the person."""
+        return {"detector.frames": self.frames, "detector.found": self.found}
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def _episode_detector(exp: FlightExperimentSettings, clip, seed: int, cfg):
+    """The episode's :class:`_EpisodeDetector` with ``observations = "detector"``, else None."""
+    if exp.observations != "detector":
+        return None
+    from activemocap.detector_link import DetectorLinkError
+
+    try:
+        return _EpisodeDetector(clip, seed, cfg)
+    except DetectorLinkError as exc:
+        raise FlightExperimentError(f"--observations detector: {exc}") from None
 
 
 def middle_frame_errors(decisions, truth: dict[int, np.ndarray], rate_hz: float, past_frames: int) -> np.ndarray:
