@@ -49,10 +49,12 @@ def _start(argv: list[str], out: Path) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def _stop(proc: subprocess.Popen, out: Path, sig: int, group: bool, times: int = 1) -> tuple[int, str, str, float]:
-    """Wait for its first finished episode, send ``sig`` (``times`` times), return (status, stdout, stderr, seconds)."""
+def _stop(proc: subprocess.Popen, out: Path, sig: int, group: bool, times: int = 1,
+          episodes: int = 1) -> tuple[int, str, str, float]:
+    """Once results.json holds ``episodes`` (0: once the sweep has started), send ``sig`` (``times`` times);
+    (status, stdout, stderr, seconds from the signal to the exit)."""
     deadline = time.monotonic() + 120.0
-    while _episodes(out / "results.json") < 1:
+    while not (out / "results.json").exists() or _episodes(out / "results.json") < episodes:
         if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
             pytest.fail(f"no episode finished: {proc.communicate()}")
@@ -82,21 +84,21 @@ TEAM = ["eval", "flight", "--motion", "walk", "--drones", "2", "--policies", "fo
         "--seeds", "20"]
 
 
-SLOW = pytest.mark.slow  # each waits for two fresh worker interpreters (torch) on a shared machine: 10-25 s
+SLOW = pytest.mark.slow  # the same ways in, each a few seconds more of the suite
 
 
-@pytest.mark.parametrize("argv, sig, group, times", [
-    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, True, 2, id="flight-jobs2-ctrl-c-twice-group"),
-    pytest.param(TELEPORT, signal.SIGINT, True, 1, id="teleport-ctrl-c-group"),
-    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, False, 1, id="flight-jobs2-sigint-process", marks=SLOW),
-    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGTERM, True, 1, id="flight-jobs2-sigterm-group", marks=SLOW),
-    pytest.param(TELEPORT + ["--jobs", "2"], signal.SIGTERM, False, 1, id="teleport-jobs2-sigterm-process", marks=SLOW),
-    pytest.param(TEAM + ["--jobs", "2"], signal.SIGINT, True, 1, id="team-jobs2-ctrl-c-group", marks=SLOW),
-    pytest.param(TEAM, signal.SIGTERM, False, 1, id="team-sigterm-process", marks=SLOW),
+@pytest.mark.parametrize("argv, sig, group, times, episodes", [
+    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, True, 2, 1, id="flight-jobs2-ctrl-c-twice-group-after-1"),
+    pytest.param(TELEPORT, signal.SIGINT, True, 1, 1, id="teleport-ctrl-c-group-after-1"),
+    pytest.param(TEAM, signal.SIGTERM, False, 1, 0, id="team-sigterm-process"),
+    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, False, 1, 0, id="flight-jobs2-sigint-process", marks=SLOW),
+    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGTERM, True, 1, 0, id="flight-jobs2-sigterm-group", marks=SLOW),
+    pytest.param(TELEPORT + ["--jobs", "2"], signal.SIGTERM, False, 1, 0, id="teleport-jobs2-sigterm-process", marks=SLOW),
+    pytest.param(TEAM + ["--jobs", "2"], signal.SIGINT, True, 1, 0, id="team-jobs2-ctrl-c-group", marks=SLOW),
 ])
-def test_a_signal_stops_the_eval_keeps_what_finished_and_leaves_no_process(tmp_path, argv, sig, group, times):
+def test_a_signal_stops_the_eval_keeps_what_finished_and_leaves_no_process(tmp_path, argv, sig, group, times, episodes):
     out = tmp_path / "out"
-    code, stdout, stderr, took = _stop(_start(argv, out), out, sig, group, times)
+    code, stdout, stderr, took = _stop(_start(argv, out), out, sig, group, times, episodes)
     assert took < HANG_S
     assert code == 128 + sig, (stdout, stderr)
     assert "Traceback" not in stderr and "Traceback" not in stdout
@@ -104,7 +106,7 @@ def test_a_signal_stops_the_eval_keeps_what_finished_and_leaves_no_process(tmp_p
     assert len(lines) == 1 and lines[0].startswith("stopped by the user" if sig == signal.SIGINT else "stopped by SIGTERM")
     doc = json.loads((out / "results.json").read_text())
     planned = doc["settings"]["episodes_planned"]
-    assert doc["complete"] is False and 1 <= len(doc["episodes"]) == doc["settings"]["episodes_finished"] < planned
+    assert doc["complete"] is False and episodes <= len(doc["episodes"]) == doc["settings"]["episodes_finished"] < planned
     assert doc["failed"] == []  # the workers the stop killed are not failures
     assert f"after {len(doc['episodes'])} of {planned} episodes" in lines[0]  # a second Ctrl-C too: it only hurries the stop
     assert f"**Incomplete: {len(doc['episodes'])} of {planned} episodes**" in (out / "tables.md").read_text()
@@ -211,7 +213,7 @@ def test_a_failed_episode_is_counted_and_the_sweep_goes_on(processes):
     if processes:
         assert state.failures[4] == "its worker process died (exit status 7)"
     assert not state.complete and state.completeness()["episodes_failed"] == len(state.failures)
-    assert len(changes) == len(jobs) - 1  # after every episode run, none for the resumed one
+    assert changes[0] == 1 and len(changes) == len(jobs)  # at the start, then after every episode run
 
 
 def test_sweep_progress_says_done_failed_and_time_left():

@@ -66,6 +66,9 @@ def stop_on_signals():
     stopping = {"by": None, "count": 0}
 
     def handler(signum, frame):  # noqa: ARG001 - the signal module's signature
+        if _CRITICAL["depth"] and stopping["count"] == 0:
+            _CRITICAL["pending"] = signum  # raised where the section ends (:func:`_critical`)
+            return
         stopping["count"] += 1
         if stopping["count"] == 2:
             for stop in list(_HARD_STOPS):
@@ -81,11 +84,33 @@ def stop_on_signals():
         raise SweepStopped(stopping["by"])
 
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    _CRITICAL["handler"] = handler
     try:
         yield
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old if stopping["by"] is None else signal.SIG_IGN)
+        _CRITICAL["handler"] = None
+
+
+_CRITICAL: dict = {"depth": 0, "pending": None, "handler": None}
+
+
+@contextlib.contextmanager
+def _critical():
+    """A stop that comes in here is raised where it ends: a worker half started is not left outside the list of
+    those :meth:`LocalExecutor.close` kills (Python runs a handler in the main thread, whichever thread the
+    kernel gave the signal to, so blocking it in this thread alone is not enough)."""
+    _CRITICAL["depth"] += 1
+    try:
+        yield
+    finally:
+        _CRITICAL["depth"] -= 1
+        pending, handler = _CRITICAL["pending"], _CRITICAL["handler"]
+        if not _CRITICAL["depth"] and pending is not None:
+            _CRITICAL["pending"] = None
+            if handler is not None:
+                handler(pending, None)
 
 
 @dataclass(frozen=True)
@@ -124,8 +149,9 @@ def _die_with_parent() -> None:
 
 def _worker(conn, scratch: str) -> None:
     """A worker process: run ``(index, fn, job)`` requests until the pipe closes; reply ``(index, result, error)``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a pending one is dropped with it
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})  # blocked by the parent for the start
     _die_with_parent()
     tempfile.tempdir = scratch  # what a killed episode leaves, its parent removes
     while True:
@@ -174,14 +200,17 @@ class LocalExecutor:
         ctx = multiprocessing.get_context("spawn")
         ours, theirs = ctx.Pipe()
         process = ctx.Process(target=_worker, args=(theirs, self._scratch), name="activemocap-episode")
-        old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited: a Ctrl-C while it starts up prints nothing there
-        try:
-            process.start()
-        finally:
-            signal.signal(signal.SIGINT, old)
-        theirs.close()
         worker = {"process": process, "conn": ours, "job": None}
-        self._workers.append(worker)
+        # Blocked while it starts: here a stop waits until the worker is on the list it kills; there (the mask is
+        # inherited) a Ctrl-C stays pending until the worker ignores it, instead of a traceback from its start-up.
+        with _critical():
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:
+                process.start()
+                self._workers.append(worker)
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+                theirs.close()
         return worker
 
     def _map_in_workers(self, fn, jobs):
@@ -257,17 +286,36 @@ class LocalExecutor:
         if self.close in _HARD_STOPS:
             _HARD_STOPS.remove(self.close)
         if self.processes:
-            from multiprocessing import resource_tracker
-
-            stop = getattr(getattr(resource_tracker, "_resource_tracker", None), "_stop", None)
-            if stop is not None:
-                with contextlib.suppress(Exception):
-                    stop()  # else it outlives a killed parent for as long as a child holds its pipe
+            _stop_resource_tracker()
         if self._scratch is not None:
             import shutil
 
             shutil.rmtree(self._scratch, ignore_errors=True)
             self._scratch = None
+
+
+def _stop_resource_tracker(wait_s: float = 1.0) -> None:
+    """End multiprocessing's resource tracker (else it outlives a killed parent while a child holds its pipe): close
+    its pipe, wait ``wait_s`` for it to exit, then kill it (its own ``_stop`` waits for ever)."""
+    from multiprocessing import resource_tracker
+
+    tracker = getattr(resource_tracker, "_resource_tracker", None)
+    fd, pid = getattr(tracker, "_fd", None), getattr(tracker, "_pid", None)
+    if fd is None or pid is None:
+        return
+    tracker._fd = tracker._pid = None  # the next spawn starts a new one
+    with contextlib.suppress(OSError):
+        os.close(fd)
+    deadline = time.monotonic() + wait_s
+    try:
+        while os.waitpid(pid, os.WNOHANG) == (0, 0):
+            if time.monotonic() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                return
+            time.sleep(0.02)
+    except (ChildProcessError, ProcessLookupError):
+        pass
 
 
 # --- resuming -------------------------------------------------------------------------------------
@@ -365,7 +413,7 @@ def run_sweep(planned: Sequence[Planned], fn, executor: Executor, *, to_doc, fro
     """Run the planned episodes that ``resume`` (``{key: document}``) does not hold on ``executor``.
 
     ``to_doc(record, key)``: an episode's results.json document; ``from_doc(doc)``: its record again;
-    ``on_change(state)``: after every finished or failed episode (write the outputs there). A
+    ``on_change(state)``: before the first episode and after every finished or failed one (write the outputs there). A
     :class:`SweepStopped` closes the executor and goes up, the state so far in its ``state``.
     """
     state = SweepState(list(planned))
@@ -378,6 +426,8 @@ def run_sweep(planned: Sequence[Planned], fn, executor: Executor, *, to_doc, fro
     if progress is not None:
         progress.start(len(state.planned), state.done)
     try:
+        if on_change is not None:
+            on_change(state)  # the plan on disk from the start: a run killed before its first episode says so
         for outcome in executor.map(fn, [state.planned[i].job for i in todo]):
             if outcome is None:
                 if progress is not None:
