@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -268,3 +269,39 @@ def test_sigterm_stops_the_team_benchmark_and_its_member_daemons(tmp_path):
     while _session_processes(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _session_processes(proc.pid) == []
+
+
+def test_flight_resume_hands_the_executor_only_the_missing_episodes(tmp_path):
+    """The flight sweep with a stand-in executor (the Executor protocol): the resumed episodes are not run again,
+    and the results come back in the planned order whatever order they finish in."""
+    import config
+    from activemocap.experiments import flight
+    from activemocap.experiments.sweep import Outcome
+
+    class Recording:
+        def __init__(self):
+            self.jobs = []
+
+        def map(self, fn, jobs):
+            self.jobs = list(jobs)
+            for i in reversed(range(len(jobs))):  # finish in reverse order
+                m, p, s = jobs[i][:3]
+                yield Outcome(i, flight.EpisodeResult(
+                    motion=m, policy=p, seed=s, mean_error_m=0.1 + s, errors_m=np.array([0.1]), frames_captured=1,
+                    frames_evaluated=1, outcome="completed", drone_m=np.zeros((2, 3)), pelvis_m=np.ones((2, 3)),
+                    chosen=("right",), sim_time_s=1.0, wall_time_s=1.0))
+
+        def close(self):
+            pass
+
+    cfg, exp = config.load(), flight.FlightExperimentSettings(frames=10)
+    first = Recording()
+    state = flight.run_experiment(["walk"], ["active", "random"], [0, 1], exp, cfg, progress=False, executor=first)
+    assert len(first.jobs) == 4 and state.complete
+    assert [(r.policy, r.seed) for r in state.finished()] == [("active", 0), ("random", 0), ("active", 1), ("random", 1)]
+    docs = {d["key"]: d for d in state.finished_docs()[:3]}  # the run was killed before its last episode
+    again = Recording()
+    state = flight.run_experiment(["walk"], ["active", "random"], [0, 1], exp, cfg, progress=False, executor=again,
+                                  resume=docs)
+    assert [job[:3] for job in again.jobs] == [("walk", "random", 1)] and state.resumed == [0, 1, 2]
+    assert state.complete and [r.seed for r in state.finished()] == [0, 0, 1, 1]
