@@ -113,6 +113,10 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "mission.top_speed_m_s": (0.1, 20.0),
     "mission.min_confident_joints": (1, 15),
     "safety.max_horizontal_speed_m_s": (0.1, 20.0),
+    "safety.obstacle_margin_m": (0.0, 10.0),
+    "scene.ground_d_m": (-1000.0, 1000.0),
+    "scene.seed": (0, None),
+    "scene.body_radius_m": (0.01, 5.0),
     "safety.max_climb_speed_m_s": (0.1, 10.0),
     "safety.max_descent_speed_m_s": (0.1, 10.0),
     "safety.min_altitude_m": (0.0, 100.0),
@@ -209,6 +213,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "detector.onnx.output": ("simcc", "heatmap"),
     "detector.onnx.layout": ("coco17", "halpe26"),
     "detector.lift": ("backend", "onnx", "none"),
+    "detector.zenoh_mode": ("peer", "client"),
     "detector.lift_onnx.normalisation": ("rays", "screen"),
     "daemon.policy": ("active", "random", "rotation-cw", "rotation-ccw", "angle"),
     "daemon.detector": ("none",),
@@ -219,6 +224,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "flight_experiment.observations": ("simulated", "detector"),
     "mission.finish_action": ("hold", "land", "return"),
     "failsafe.action": ("hold", "land", "return"),
+    "scene.procedural": ("", "park", "street"),
     "failsafe.stop_action": ("hold", "land"),
 }
 
@@ -228,4 +234,4 @@ OPEN_TABLES: frozenset[str] = frozenset()
 # Path keys whose relative value in a config file names a file beside that config file (as a config file
 # means it, wherever the command runs); from the command line or code (overrides) they stay relative to the
 # working directory.
-RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params"})
+RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file"})

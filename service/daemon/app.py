@@ -106,7 +106,7 @@ class Daemon:
         self.flight_params = flight_params
         self.keep_decisions = keep_decisions
 
-        self.envelope = SafetyEnvelope(settings.safety)
+        self.envelope = SafetyEnvelope(settings.safety, settings.scene)
         self.mission = Mission(clock.now_s())
         self.team = TeamLink(settings) if settings.team.enabled else None
         """A team's link (service.daemon.teamlink): None for a single drone, which then runs exactly as before."""

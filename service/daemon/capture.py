@@ -16,7 +16,8 @@ Stages:
 5. The policy picks one valid candidate (kinematically valid, the forecast subject in view, and
    for a fixed camera with ``framing_hold_s`` the framing kept if the drone stopped after it:
    :mod:`service.planning.framing`; in a team, clear of the other members' predicted paths by
-   ``min_separation_m``: :mod:`service.planning.separation`); its commanded velocity and the yaw
+   ``min_separation_m``: :mod:`service.planning.separation`; with a scene, its whole predicted path
+   ``obstacle_margin_m`` from every obstacle: :mod:`service.planning.obstacles`); its commanded velocity and the yaw
    towards the predicted pelvis are the decision.
 
 Rates: the fuser takes every frame (a detector runs at up to 30 Hz); stages 2-5 run once per
@@ -41,8 +42,10 @@ from core.camera import camera_pose_from_drone
 from service.fusion.fuser import FuserSettings, FusionResult, PoseFuser
 from service.fusion.window import WindowData
 from core.observation import Observation
+from core.scene import Scene
 from service.planning.forecast import ForecastSettings, forecast_poses
 from service.planning.framing import framed_for_s
+from service.planning.obstacles import clear_candidates
 from service.planning.separation import MemberTracks, path_min_distance, separated_candidates
 from service.planning.uncertainty import PlannedViews, UncertaintySettings, planning_window, score_candidates
 from core.skeleton import PELVIS
@@ -132,6 +135,10 @@ class PipelineSettings:
     """Camera pitch of the candidate cameras when there is no gimbal; None: each candidate's aimed pitch."""
     min_separation_m: float = 3.0
     """From the other team members' predicted paths (config ``team.min_separation_m``); used only when given members."""
+    scene: Scene | None = None
+    """The obstacles (config ``[scene]``); None or empty: an open field."""
+    obstacle_margin_m: float = 1.0
+    """From every obstacle along a candidate's path (config ``safety.obstacle_margin_m``); used only with a scene."""
 
     def with_calibrated_ground(self, still_pose_m) -> tuple["PipelineSettings", str]:
         """The fusion's and the decision's ground contact from a calibration's still pose
@@ -297,6 +304,8 @@ class CapturePipeline:
             times = observation.timestamp_s + self.flight_params.dt_s * np.arange(1, steps + 1)
             now = others.at([observation.timestamp_s])[:, 0]
             valid &= separated_candidates(cands.positions_m, others.at(times), s.min_separation_m, kin.position_m, now)
+        if s.scene is not None and not s.scene.empty:
+            valid &= clear_candidates(cands.positions_m, s.scene, s.obstacle_margin_m, kin.position_m)
         t3 = time.perf_counter()
         chosen = self._choose(cands, cameras, valid, np.asarray(scored.scores, float), kin.position_m, pelvis)
         if chosen >= 0:

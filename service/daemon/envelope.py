@@ -13,6 +13,14 @@ setpoint that
   boundaries' inward normals at ``return_speed_m_s`` (and still within the speed limits);
 * turns a NaN or infinite request into a hover (zero velocity, keep the current yaw).
 
+With a scene (:class:`core.scene.Scene`, config ``[scene]``), every obstacle within reach is one more boundary,
+``obstacle_margin_m`` from it (its normal the way into the obstacle at the nearest point): the velocity towards it
+is braked, from inside a margin the setpoint leads out of it, and the whole straight path ``p + v t`` for t in
+[0, horizon_s], not only its end, keeps the margin (segment-to-cylinder, -box and -polygon distance): a request
+whose path would enter a margin is slowed to the fastest of 3/4, 1/2 and 1/4 of it whose path does not, else
+refused (hover), as a predicted position outside the geofence is. A hover, the failsafe's included, therefore never
+holds inside a margin. An empty scene changes nothing.
+
 The envelope is the intersection of: an altitude band above the ground (home's down
 coordinate is the ground), a geofence around home (vertical cylinder: radius + ceiling
 above home), and a shell around the subject's pelvis (minimum and maximum 3D distance).
@@ -42,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.scene import Scene
 from service.planning.separation import path_min_distance
 
 _EPS = 1e-9
@@ -66,6 +75,8 @@ class EnvelopeLimits:
     return_speed_m_s: float = 0.5
     min_separation_m: float = 3.0
     """From every other team member (config ``team.min_separation_m``); used only when members are given."""
+    obstacle_margin_m: float = 1.0
+    """From every obstacle of the scene (config ``safety.obstacle_margin_m``); used only with a non-empty scene."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -80,6 +91,8 @@ class EnvelopeLimits:
             raise ValueError("safety: need 0 <= min_altitude_m < min(max_altitude_m, geofence_ceiling_m)")
         if not 0 <= self.min_subject_distance_m < self.max_subject_distance_m:
             raise ValueError("safety: need 0 <= min_subject_distance_m < max_subject_distance_m")
+        if self.obstacle_margin_m < 0:
+            raise ValueError(f"safety: obstacle_margin_m must be >= 0, got {self.obstacle_margin_m}")
         if self.min_separation_m < 0:
             raise ValueError(f"team: min_separation_m must be >= 0, got {self.min_separation_m}")
 
@@ -121,8 +134,9 @@ def wrap_angle(angle_rad: float) -> float:
 class SafetyEnvelope:
     """Applies :class:`EnvelopeLimits` to setpoints; see the module docstring for the guarantees."""
 
-    def __init__(self, limits: EnvelopeLimits):
+    def __init__(self, limits: EnvelopeLimits, scene: Scene | None = None):
         self.limits = limits
+        self.scene = scene if scene is not None and not scene.empty else None
 
     # --- geometry -------------------------------------------------------------------------
     def _constraints(self, position_m: np.ndarray, home_m: np.ndarray, subject_m: np.ndarray | None):
@@ -144,7 +158,26 @@ class SafetyEnvelope:
             away = rel / d if d > _EPS else np.array([1.0, 0.0, 0.0])
             out.append(("min_subject_distance", d - lim.min_subject_distance_m, -away))
             out.append(("max_subject_distance", lim.max_subject_distance_m - d, away))
+        if self.scene is not None:
+            gaps = self.scene.obstacle_distances(position_m) - lim.obstacle_margin_m
+            near = np.flatnonzero(gaps < self._obstacle_reach_m())
+            if near.size:
+                normals = self.scene.obstacle_normals(position_m)
+                out.extend(("obstacle", float(gaps[i]), -normals[i]) for i in near)
         return out
+
+    def _obstacle_reach_m(self) -> float:
+        """Obstacles further than this beyond their margin cannot bind within one horizon at the top speed, metres."""
+        lim = self.limits
+        top = float(np.hypot(lim.max_horizontal_speed_m_s, max(lim.max_climb_speed_m_s, lim.max_descent_speed_m_s)))
+        return top * lim.horizon_s + 1.0
+
+    def _path_clear(self, p, u) -> bool:
+        """The straight path ``p + u t``, t in [0, horizon_s], keeps the obstacle margin (always, without a scene)."""
+        if self.scene is None:
+            return True
+        end = p + u * self.limits.horizon_s
+        return float(self.scene.segment_distance(p, end)) >= self.limits.obstacle_margin_m - 1e-9
 
     def violations(self, position_m, home_m, subject_m=None, tolerance_m: float = 0.0) -> tuple[str, ...]:
         """Names of the boundaries ``position_m`` (3,) lies beyond by more than ``tolerance_m``."""
@@ -199,6 +232,9 @@ class SafetyEnvelope:
         self._brake(u, bounds + separation, limited)
         if others is None:
             if not self._predicted_inside(p, h, s, u):
+                slower = self._slower_clear(p, h, s, u)
+                if slower is not None:
+                    return Setpoint(slower, yaw, tuple(limited) + (() if "obstacle" in limited else ("obstacle",)))
                 return Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",))
             return Setpoint(u, yaw, tuple(limited))
         return self._keep_separation(p, h, s, u, yaw, limited, bounds, others)
@@ -218,6 +254,14 @@ class SafetyEnvelope:
                 changed = True
             if not changed:
                 break
+        if self.scene is not None:
+            # Coupled obstacle boundaries may not settle in a few passes: scale down to the tightest (each allowed >= 0).
+            outward = np.array([float(u @ n) for _, _, n in bounds])
+            allowed = np.array([a for _, a, _ in bounds])
+            over = outward > allowed + 1e-12
+            if over.any():
+                u *= float(np.min(np.maximum(allowed[over], 0.0) / outward[over]))
+                limited.extend(dict.fromkeys(b[0] for b, o in zip(bounds, over) if o and b[0] not in limited))
 
     def _return_inwards(self, outside, yaw: float, crowded=()) -> Setpoint:
         direction = -sum(n for _, _, n in outside) - sum(n for _, _, n, _ in crowded)
@@ -363,7 +407,16 @@ class SafetyEnvelope:
 
     def _predicted_inside(self, p, h, s, u) -> bool:
         future = p + u * self.limits.horizon_s
-        return all(dist >= -1e-9 for _, dist, _ in self._constraints(future, h, s))
+        return all(dist >= -1e-9 for _, dist, _ in self._constraints(future, h, s)) and self._path_clear(p, u)
+
+    def _slower_clear(self, p, h, s, u):
+        """With a scene, the fastest of 3/4, 1/2 and 1/4 of ``u`` that stays inside with a clear path; else None."""
+        if self.scene is None:
+            return None
+        for a in (0.75, 0.5, 0.25):
+            if self._predicted_inside(p, h, s, a * u):
+                return a * u
+        return None
 
     @staticmethod
     def _inputs(position_m, home_m, subject_m):

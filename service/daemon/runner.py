@@ -71,7 +71,9 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
     )
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
                             offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad,
-                            min_separation_m=settings.team.min_separation_m)
+                            min_separation_m=settings.team.min_separation_m,
+                            scene=None if settings.scene.empty else settings.scene,
+                            obstacle_margin_m=settings.safety.obstacle_margin_m)
 
 
 def make_policy(name: str, seed: int = 0, *, top_speed_m_s: float = 4.0, dt_s: float = 0.2, radius_m: float = 7.0):

@@ -10,6 +10,7 @@ from pathlib import Path
 from config import Config, ConfigError
 from core.camera import Intrinsics
 from core.messages import Keys, member_id_problem
+from core.scene import Scene, SceneError, scene_from_config
 from service.daemon.envelope import EnvelopeLimits
 from service.daemon.failsafe import FailsafeLimits
 from service.fusion.calibration import CalibrationChecks
@@ -227,6 +228,8 @@ class DaemonSettings:
     camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     calibration_checks: CalibrationChecks = field(default_factory=_default_calibration_checks)
     team: TeamSettings = field(default_factory=TeamSettings)
+    scene: Scene = field(default_factory=Scene)
+    """The obstacles of the place (config ``[scene]``): the envelope and the candidates keep ``safety.obstacle_margin_m`` from them."""
     source: str = "<defaults>"
 
     @classmethod
@@ -236,6 +239,14 @@ class DaemonSettings:
         z = cfg.section("zenoh")
         cam = cfg.section("camera")
         stop_action = f.pop("stop_action")
+        try:
+            scene = scene_from_config(cfg)
+        except SceneError as exc:
+            raise ConfigError(str(exc)) from None
+        body_m = float(cfg.get_key("scene.body_radius_m")) if "scene" in cfg else 0.0
+        if not scene.empty and not float(s["obstacle_margin_m"]) > body_m:
+            raise ConfigError(f"{cfg.source}: config key 'safety.obstacle_margin_m' = {s['obstacle_margin_m']} must exceed "
+                              f"scene.body_radius_m = {body_m} with obstacles in [scene] (the vehicle would touch them)")
         try:
             team = TeamSettings.from_config(cfg.section("team"))
             out = cls(
@@ -253,6 +264,7 @@ class DaemonSettings:
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
                 calibration_checks=CalibrationChecks.from_config(cfg.section("calibration")),
                 team=team,
+                scene=scene,
                 source=cfg.source,
             )
         except (TypeError, ValueError) as exc:

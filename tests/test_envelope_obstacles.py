@@ -1,0 +1,104 @@
+"""The safety envelope with obstacles: random states and requests around trees, walls and a no-fly zone (hypothesis)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from core.scene import Scene
+from service.daemon.envelope import EnvelopeLimits, SafetyEnvelope
+
+LIMITS = EnvelopeLimits(obstacle_margin_m=1.0)
+SCENE = Scene(cylinders=[[6.0, 0.0, 0.3, 8.0], [4.0, 4.0, 0.5, 2.0]], boxes=[[-3.0, 6.0, 6.0, 1.0, 0.4, 6.0]],
+              no_fly=[[[-6.0, -6.0], [-2.0, -6.0], [-4.0, -2.0]]])
+ENV = SafetyEnvelope(LIMITS, SCENE)
+OPEN = SafetyEnvelope(LIMITS)
+HOME = np.zeros(3)
+
+position = st.tuples(st.floats(-9, 9), st.floats(-9, 9), st.floats(-4, -0.5)).map(np.array)
+request = st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.floats(-3, 3)).map(np.array)
+subject = st.one_of(st.none(), st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(-1.0, 0.0)).map(np.array))
+
+
+@settings(max_examples=400, deadline=None, derandomize=True, database=None)
+@given(p=position, s=subject, u=request)
+def test_from_inside_the_whole_path_keeps_the_margin(p, s, u):
+    if not ENV.contains(p, HOME, s):
+        return
+    sp = ENV.apply(p, HOME, s, u, 0.0)
+    t = np.linspace(0.0, LIMITS.horizon_s, 201)[:, None]
+    path = p + t * sp.velocity_ned_m_s
+    assert SCENE.signed_distance(path).min() >= LIMITS.obstacle_margin_m - 1e-6
+    assert ENV.contains(path[-1], HOME, s, tolerance_m=1e-6)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(p=position, u=request)
+def test_inside_a_margin_every_request_and_a_hover_lead_out(p, u):
+    gap = float(SCENE.signed_distance(p))
+    if not 0.0 < gap < LIMITS.obstacle_margin_m or not OPEN.contains(p, HOME):
+        return
+    for req in (u, np.zeros(3)):
+        sp = ENV.apply(p, HOME, None, req, 0.0)
+        assert "obstacle" in sp.limited_by and "outside" in sp.limited_by
+        assert float(SCENE.signed_distance(p + 1e-3 * sp.velocity_ned_m_s)) > gap
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@given(p=position, s=subject, u=request)
+def test_the_braking_distance_holds_towards_each_obstacle(p, s, u):
+    if not ENV.contains(p, HOME, s):
+        return
+    sp = ENV.apply(p, HOME, s, u, 0.0)
+    for name, dist, n in ENV._constraints(p, HOME, s):
+        assert sp.velocity_ned_m_s @ n <= math.sqrt(2 * LIMITS.braking_decel_m_s2 * dist) + 1e-9, name
+
+
+def test_far_from_every_obstacle_the_setpoint_is_the_open_fields():
+    p, u = np.array([0.0, -8.0, -2.0]), np.array([1.0, -1.0, 0.0])
+    assert np.array_equal(ENV.apply(p, HOME, None, u, 0.3).velocity_ned_m_s, OPEN.apply(p, HOME, None, u, 0.3).velocity_ned_m_s)
+    assert SafetyEnvelope(LIMITS, Scene()).scene is None
+
+
+def test_a_path_that_cuts_past_a_tree_is_slowed_though_its_end_is_clear():
+    """From beside a tree, a fast request past it: the end of the horizon is clear of the margin, the middle is not."""
+    tree = Scene(cylinders=[[0.0, 0.0, 0.3, 8.0]])
+    limits = EnvelopeLimits(obstacle_margin_m=1.0, braking_decel_m_s2=20.0, horizon_s=1.0)
+    env = SafetyEnvelope(limits, tree)
+    p, u = np.array([-1.5, -1.5, -2.0]), np.array([3.0, 3.0, 0.0])  # heads straight at the tree, ends beyond it
+    assert tree.signed_distance(p + u * limits.horizon_s) > 1.0 and tree.segment_distance(p, p + u) < 1.0
+    sp = env.apply(p, HOME, None, u, 0.0)
+    t = np.linspace(0.0, 1.0, 401)[:, None]
+    assert tree.signed_distance(p + t * sp.velocity_ned_m_s).min() >= 1.0 - 1e-6
+    assert not np.allclose(sp.velocity_ned_m_s, u)
+
+
+def test_candidates_whose_path_passes_a_tree_between_steps_are_not_clear():
+    from service.planning.obstacles import clear_candidates
+
+    tree = Scene(cylinders=[[2.0, 0.0, 0.3, 8.0]])
+    drone = np.array([0.0, 0.0, -2.0])
+    paths = np.array([
+        [[0.0, 2.0, -2.0], [0.0, 4.0, -2.0]],   # sideways, away from the tree
+        [[4.0, 0.4, -2.0], [6.0, 0.4, -2.0]],   # every step clear by > 1 m, but the first segment passes the tree
+        [[1.5, 0.0, -2.0], [1.5, 1.0, -2.0]],   # ends near it
+    ])
+    assert clear_candidates(paths, tree, 1.0, drone).tolist() == [True, False, False]
+    assert clear_candidates(paths, Scene(), 1.0, drone).tolist() == [True, True, True]
+
+
+def test_the_daemon_settings_carry_the_scene_and_check_the_margin():
+    import config
+    import pytest
+    from service.daemon.settings import DaemonSettings
+
+    settings = DaemonSettings.from_config(config.load(overrides={"scene.procedural": "park"}))
+    assert settings.scene.num_obstacles > 10 and settings.safety.obstacle_margin_m == 1.0
+    assert DaemonSettings.from_config(config.load()).scene.empty
+    with pytest.raises(config.ConfigError, match="'safety.obstacle_margin_m' = 0.2 must exceed scene.body_radius_m"):
+        DaemonSettings.from_config(config.load(overrides={"scene.procedural": "park", "safety.obstacle_margin_m": 0.2}))
+    with pytest.raises(config.ConfigError, match=r"scene.boxes\[0\]: 'width_m' must be > 0"):
+        DaemonSettings.from_config(config.load(overrides={"scene.boxes": [
+            {"north_m": 1, "east_m": 1, "length_m": 2, "width_m": -1, "height_m": 3}]}))
