@@ -85,17 +85,14 @@ TEAM = ["eval", "flight", "--motion", "walk", "--drones", "2", "--policies", "fo
         "--seeds", "20"]
 
 
-SLOW = pytest.mark.slow  # the same ways in, each a few seconds more of the suite
-
-
+# Each eval, each signal and each way in (the process, its group) at least once; the three evals share
+# one sweep runner (activemocap/experiments/sweep.py), so the full product of them would test it again.
 @pytest.mark.parametrize("argv, sig, group, times, episodes", [
     pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, True, 2, 1, id="flight-jobs2-ctrl-c-twice-group-after-1"),
     pytest.param(TELEPORT, signal.SIGINT, True, 1, 1, id="teleport-ctrl-c-group-after-1"),
     pytest.param(TEAM, signal.SIGTERM, False, 1, 0, id="team-sigterm-process"),
-    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, False, 1, 0, id="flight-jobs2-sigint-process", marks=SLOW),
-    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGTERM, True, 1, 0, id="flight-jobs2-sigterm-group", marks=SLOW),
-    pytest.param(TELEPORT + ["--jobs", "2"], signal.SIGTERM, False, 1, 0, id="teleport-jobs2-sigterm-process", marks=SLOW),
-    pytest.param(TEAM + ["--jobs", "2"], signal.SIGINT, True, 1, 0, id="team-jobs2-ctrl-c-group", marks=SLOW),
+    pytest.param(FLIGHT + ["--jobs", "2"], signal.SIGINT, False, 1, 0, id="flight-jobs2-sigint-process", marks=pytest.mark.slow),
+    pytest.param(TELEPORT + ["--jobs", "2"], signal.SIGTERM, True, 1, 0, id="teleport-jobs2-sigterm-group", marks=pytest.mark.slow),
 ])
 def test_a_signal_stops_the_eval_keeps_what_finished_and_leaves_no_process(tmp_path, argv, sig, group, times, episodes):
     out = tmp_path / "out"
