@@ -11,6 +11,9 @@ import logging
 
 log = logging.getLogger(__name__)
 
+CONNECT_WAIT_S = 30.0
+"""How long a client node retries its router (the sim bridge may start after it), seconds."""
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -23,7 +26,9 @@ def register(subparsers) -> None:
     p.add_argument("--zenoh", metavar="ENDPOINT", action="append",
                    help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: zenoh.connect)")
     p.add_argument("--listen", metavar="ENDPOINT", action="append", help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh session mode (default: zenoh.mode)")
+    p.add_argument("--mode", choices=["peer", "client"],
+                   help="Zenoh session mode (default: detector.zenoh_mode, client: a router such as the sim bridge's "
+                        "forwards a client's observations to the daemon, not a peer's)")
     p.add_argument("--backend", choices=["mediapipe", "onnx"], help="pose backend (default: detector.backend)")
     p.add_argument("--model", metavar="PATH", help="ONNX model file for --backend onnx (detector.onnx.model_path)")
     p.add_argument("--lift", choices=["backend", "onnx", "none"], help="3D lift source (default: detector.lift)")
@@ -79,6 +84,7 @@ def build_detector(cfg, backend_name: str | None = None, model: str | None = Non
 def _handler(args: argparse.Namespace) -> int:
     import asyncio
     import signal
+    import time
 
     import config
     from core.arguments import CliError
@@ -101,10 +107,16 @@ def _handler(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
 
     async def run() -> None:
-        try:
-            session = open_session_from_config(cfg, listen=args.listen, connect=args.zenoh, mode=args.mode)
-        except ZenohError as exc:
-            raise CliError(str(exc)) from None
+        mode = cfg.resolve("detector.zenoh_mode", args.mode)
+        deadline = time.monotonic() + CONNECT_WAIT_S
+        while True:
+            try:
+                session = open_session_from_config(cfg, listen=args.listen, connect=args.zenoh, mode=mode)
+                break
+            except ZenohError as exc:  # a client does not wait for its router as a peer does: retry a while
+                if mode != "client" or time.monotonic() > deadline:
+                    raise CliError(str(exc)) from None
+                await asyncio.sleep(1.0)
         node = None
         try:
             if source_name == "ros2":

@@ -58,6 +58,9 @@ def register(subparsers) -> None:
                         "(a skinned human mesh a detector finds, docs/rendering.md); bare --render: sim.render_style")
     p.add_argument("--no-observations", dest="observations", action="store_false", default=None,
                    help="do not publish the simulated detections (a detector node makes them from the rendered frames)")
+    p.add_argument("--observations", choices=OBSERVATION_SOURCES, default=None, dest="observation_source",
+                   help="simulated: publish the simulated detections (the default); detector: publish only the rendered "
+                        "human's frames, for a detector node (activemocap detect) to make the daemon's observations")
     p.add_argument("--frames", type=int, default=0, metavar="N", help="stop after N frames (default 0: until stopped)")
     p.add_argument("--json", metavar="FILE",
                    help="at exit, write what was published and the accuracy of the daemon's published poses against "
@@ -67,6 +70,20 @@ def register(subparsers) -> None:
 
 RENDER_STYLES = ("capsule", "human")
 """``--render STYLE`` / ``sim.render_style``: the capsule figure (for viewing) or the skinned human (docs/rendering.md)."""
+OBSERVATION_SOURCES = ("simulated", "detector")
+"""``--observations``: the bridge's simulated detections, or a detector node's from the rendered human's frames."""
+
+
+def observation_settings(source: str | None, render_arg: str | None, observations_arg: bool | None):
+    """(render argument, publish-observations argument) for ``--observations``: "detector" renders the human and
+    publishes no simulated detection, so the daemon gets the detector node's only; CliError on a contradiction."""
+    if source != "detector":
+        return render_arg, observations_arg
+    from core.arguments import CliError
+
+    if render_arg not in (None, "", "human"):
+        raise CliError(f"--observations detector: the detector needs --render human, not --render {render_arg}")
+    return "human", False
 
 
 def run_sim(args: argparse.Namespace) -> int:
@@ -87,6 +104,7 @@ def run_sim(args: argparse.Namespace) -> int:
     from sim_bridge.team import member_seed, member_world, team_members
     from sim_bridge.world import world_from_config
 
+    args.render, args.observations = observation_settings(args.observation_source, args.render, args.observations)
     check_seed("--seed", args.seed)
     if args.still == "until-capture" and args.still_s is not None:
         raise CliError("--still-s: a fixed still time needs --still fixed (until-capture waits for the daemon's capture)")

@@ -68,3 +68,56 @@ def test_the_detector_in_the_loop_is_reproducible_bit_for_bit():
     np.testing.assert_array_equal(first.drone_m, second.drone_m)
     assert first.chosen == second.chosen
     assert first.counters == second.counters
+
+
+def test_sim_observations_detector_renders_the_human_and_publishes_no_simulated_detection():
+    from core.arguments import CliError
+    from sim_bridge.cli import observation_settings
+
+    assert observation_settings("detector", None, None) == ("human", False)
+    assert observation_settings("detector", "", True) == ("human", False)
+    assert observation_settings("simulated", "capsule", None) == ("capsule", None)
+    assert observation_settings(None, None, False) == (None, False)
+    with pytest.raises(CliError, match="--render human"):
+        observation_settings("detector", "capsule", None)
+
+
+@pytest.mark.optional
+@pytest.mark.slow
+@pytest.mark.network
+@needs_detector
+def test_sim_frames_reach_the_daemon_key_only_through_the_detector_node():
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from activemocap.detector_link import REPO_ROOT, free_tcp_port
+    from core.messages import Keys, ObservationMsg
+    from core.zenoh_io import BlockingSubscription, close_quietly, open_session
+
+    endpoint, keys = f"tcp/127.0.0.1:{free_tcp_port()}", Keys("test/simdetect")
+    sim = subprocess.Popen([sys.executable, "-m", "activemocap", "sim", "--observations", "detector", "--motion", "stand",
+                            "--still", "fixed", "--rate-hz", "5", "--zenoh", endpoint, "--mavlink", f"udpout://127.0.0.1:{free_tcp_port()}",
+                            "--key-prefix", keys.prefix], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    node = subprocess.Popen([str(detector_python()), "-m", "perception", "detect", "--zenoh", endpoint, "--key-prefix", keys.prefix],
+                            cwd=REPO_ROOT, env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    session = None
+    try:
+        session = open_session(connect=[endpoint], gossip=False)
+        with BlockingSubscription(session, keys.observation, ObservationMsg) as sub:
+            got = [sub.get(timeout_s=60.0) for _ in range(3)]
+    finally:
+        close_quietly(session)
+        for proc in (node, sim):
+            proc.send_signal(signal.SIGTERM)
+        for proc in (node, sim):
+            try:
+                proc.communicate(timeout=20.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+    assert {m.source for m in got} == {"mediapipe"}  # none of the bridge's own
+    assert all(m.camera is not None and m.intrinsics is not None for m in got)
+    assert [m.frame_id for m in got] == sorted(m.frame_id for m in got)
