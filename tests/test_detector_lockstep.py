@@ -121,3 +121,13 @@ def test_sim_frames_reach_the_daemon_key_only_through_the_detector_node():
     assert {m.source for m in got} == {"mediapipe"}  # none of the bridge's own
     assert all(m.camera is not None and m.intrinsics is not None for m in got)
     assert [m.frame_id for m in got] == sorted(m.frame_id for m in got)
+
+
+def test_the_loop_benchmark_says_when_it_has_no_detector(monkeypatch, tmp_path, capsys):
+    import json
+
+    from tests.support.benchmarks import load_benchmark
+
+    monkeypatch.setenv("ACTIVEMOCAP_DETECT_PYTHON", str(tmp_path / "none" / "python"))
+    assert load_benchmark("detect_loop").main([]) == 0
+    assert "no detector environment" in json.loads(capsys.readouterr().out)["skipped"]
