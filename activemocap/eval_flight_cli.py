@@ -36,6 +36,9 @@ def register(subparsers) -> None:
     p.add_argument("--observations", choices=("simulated", "detector"), default=None,
                    help="the daemon's input: simulated noisy ground truth, or the rendered human through the detector node "
                         "in venv-detect (make setup-detect; docs/perception.md) (flight_experiment.observations, simulated)")
+    p.add_argument("--scene", metavar="NAME|FILE", default=None,
+                   help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
+                        "(config [scene]; docs/scene.md); default the config's scene, an open field")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap, its flight log beside it) "
                         "to open in Foxglove or `activemocap view`")
@@ -100,6 +103,14 @@ class _Run:
         check_output_dir("--out", args.out)
         try:
             cfg = config.load(args.config)
+            if args.scene is not None:
+                from core.scene import SceneError, scene_from_config, scene_option
+
+                try:
+                    cfg = cfg.with_overrides(scene_option(args.scene), source="--scene")
+                    scene_from_config(cfg)
+                except SceneError as exc:
+                    raise CliError(f"--scene {args.scene}: {exc}" if not str(exc).startswith("--scene") else str(exc)) from None
             exp = flight.FlightExperimentSettings.from_config(
                 cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
                 past_frames=args.past_frames, future_frames=args.future_frames,

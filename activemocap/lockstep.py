@@ -94,7 +94,7 @@ class Episode:
 
 def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, seed: int = 0, policy=None,
                  dt_s: float = 0.01, flight_log_path=None, vehicle_config=None, record_frames: bool = False,
-                 inputs=None) -> Episode:
+                 inputs=None, world_scene=None) -> Episode:
     """The daemon's loop over a lockstep world: emulator ``Vehicle`` in-process, frames straight into the daemon.
 
     The world's camera keeps the daemon's fixed pitch (``camera.gimbal_pitch_rad``), as with a
@@ -102,7 +102,8 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
     captured frame (default an in-memory :class:`~service.daemon.io.MemoryInputs`). Drive it with
     :func:`run_episode`. When the daemon records its flight (``daemon.record_mcap``), the
     simulation's ground truth goes into the recording too, and with ``record_frames`` a rendered
-    JPEG of every frame (as the bridge's ``--render``).
+    JPEG of every frame (as the bridge's ``--render``). ``world_scene``: the obstacles of the world (default the
+    daemon's own, ``settings.scene``): they hide joints, and the episode ends as crashed when the vehicle hits one.
     """
     from sim_bridge.emulator.vehicle import Vehicle, VehicleConfig
     from sim_bridge.lockstep import LockstepSim
@@ -120,9 +121,11 @@ def make_episode(cfg, settings, *, motion: str = "walk", still_s: float = 20.0, 
                      subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
     world = World(clip, still_s=still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                   noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
-                  fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m, seed=seed)
+                  fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m, seed=seed,
+                  scene=settings.scene if world_scene is None else world_scene)
     vehicle = Vehicle(vehicle_config or VehicleConfig())
-    sim = LockstepSim(world, vehicle, rate_hz=settings.loop.frame_rate_hz, dt_s=dt_s)
+    sim = LockstepSim(world, vehicle, rate_hz=settings.loop.frame_rate_hz, dt_s=dt_s,
+                      body_radius_m=float(cfg.get_key("scene.body_radius_m")))
     clock = EventClock(sim)
     inputs, outputs = inputs if inputs is not None else MemoryInputs(), MemoryOutputs()
     episode_truth: dict = {}
@@ -179,14 +182,15 @@ async def with_side_task(run_to_end, side: asyncio.Task | None):
 
 
 async def run_episode(episode: Episode, max_time_s: float = 600.0, during=None):
-    """Run the daemon to DONE (or ``max_time_s`` of simulated time); ``during(episode)`` is awaited alongside."""
+    """Run the daemon to DONE (or ``max_time_s`` of simulated time, or a crash: ``episode.sim.collision``, then the
+    daemon is stopped); ``during(episode)`` is awaited alongside."""
     task = asyncio.create_task(episode.daemon.run(), name="daemon")
     extra = asyncio.create_task(during(episode)) if during is not None else None
 
     async def run_to_end():
-        await episode.clock.drive(task.done, max_time_s)
+        await episode.clock.drive(lambda: task.done() or episode.sim.collision is not None, max_time_s)
         if not task.done():
-            episode.daemon.request_stop("lockstep time limit")
+            episode.daemon.request_stop("lockstep time limit" if episode.sim.collision is None else "crashed into an obstacle")
             await episode.clock.drive(task.done, max_time_s + 120.0)
         return await task
 

@@ -504,5 +504,17 @@ def scene_from_config(cfg) -> Scene:
     return Scene(scene.cylinders, scene.boxes, scene.no_fly, float(s["ground_d_m"]))
 
 
-__all__ = ["PROCEDURAL_SCENES", "Scene", "SceneError", "load_scene_file", "merge_scenes", "procedural_scene",
+
+
+def scene_option(value: str) -> dict[str, str]:
+    """The config overrides of a command's ``--scene NAME|FILE``: a procedural place by name, or a scene file
+    (which must exist); SceneError naming the option otherwise."""
+    if value in PROCEDURAL_SCENES:
+        return {"scene.procedural": value}
+    if Path(value).is_file():
+        return {"scene.file": str(value)}
+    raise SceneError(f"--scene: {value!r} is neither a procedural scene ({', '.join(PROCEDURAL_SCENES)}) nor a scene file")
+
+
+__all__ = ["PROCEDURAL_SCENES", "Scene", "SceneError", "load_scene_file", "merge_scenes", "procedural_scene", "scene_option",
            "scene_from_config", "scene_from_tables"]

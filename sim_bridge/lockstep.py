@@ -114,10 +114,13 @@ class LockstepSim:
     """The world and an in-process vehicle, advanced together in steps of at most ``dt_s``.
 
     ``rate_hz``: frame rate; frame ``k`` is captured at episode time ``k / rate_hz`` (frame 0 at
-    0), its observation and ground truth stamped with that episode time.
+    0), its observation and ground truth stamped with that episode time. With obstacles in the
+    world's scene, every step checks the vehicle against them: within ``body_radius_m`` of one it
+    has crashed (:attr:`collision`), and whoever drives the episode ends it there.
     """
 
-    def __init__(self, world: World, vehicle: SteppableVehicle, *, rate_hz: float = 5.0, dt_s: float = 0.01) -> None:
+    def __init__(self, world: World, vehicle: SteppableVehicle, *, rate_hz: float = 5.0, dt_s: float = 0.01,
+                 body_radius_m: float = 0.3) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
         if not (math.isfinite(dt_s) and dt_s > 0):
@@ -131,6 +134,9 @@ class LockstepSim:
         self._captures: deque[Capture] = deque()
         self._callbacks: list[Callable[[Capture], None]] = []
         self.steps = 0
+        self.body_radius_m = float(body_radius_m)
+        self.collision: tuple[float, np.ndarray] | None = None
+        """The first crash: (episode time s, the vehicle's NED position (3,) m); None while it has hit nothing."""
 
     @property
     def now_s(self) -> float:
@@ -161,7 +167,16 @@ class LockstepSim:
             self.vehicle.step(h)
             self._now_s += h
             self.steps += 1
+            self._check_collision()
         self._now_s = max(self._now_s, t_s)
+
+    def _check_collision(self) -> None:
+        scene = getattr(self.world, "scene", None)
+        if scene is None or self.collision is not None:
+            return
+        position = np.asarray(self.vehicle.snapshot().position_ned_m, dtype=float)
+        if float(scene.signed_distance(position)) < self.body_radius_m:
+            self.collision = (self._now_s, position.copy())
 
     def _capture(self) -> Capture:
         frame_id = self._next_frame

@@ -6,6 +6,8 @@
   the lift is pelvis-relative by definition).
 * Joints behind the camera or projecting outside the image get zero 2D confidence (their
   pixel values stay finite); all lift confidences are 1.
+* With a scene (:class:`core.scene.Scene`), so do the joints whose line of sight from the camera
+  centre a cylinder or a box cuts (occluded: a tree or a wall in front of them).
 
 Noise means and stds are scalars or per-joint (15,) arrays. A real detector's error does not
 average out from frame to frame, so the noise may be correlated in time: each coordinate's noise
@@ -25,6 +27,7 @@ import numpy as np
 
 from core.camera import CameraPose, Intrinsics, in_front, in_image, project, world_to_camera
 from core.observation import InputError, Observation, checked_array
+from core.scene import Scene
 from core.skeleton import NUM_JOINTS, PELVIS
 
 
@@ -119,12 +122,14 @@ def simulate_observations(
     rng: np.random.Generator | NoiseProcess,
     times_s,
     first_frame_id: int = 0,
+    scene: Scene | None = None,
 ) -> list[Observation]:
     """Noisy observations of true poses ``joints_m`` (T, 15, 3) NED seen from ``cameras`` (batch (T,)) at ``times_s`` (T,).
 
     Vectorised over frames; draws the 2D noise (T, 15, 2) then the lift noise (T, 15, 3). ``rng``:
     a Generator (the T frames are one sequence, correlated by ``noise.correlation_s``) or a
-    :class:`NoiseProcess` that continues across calls (its own correlation time).
+    :class:`NoiseProcess` that continues across calls (its own correlation time). ``scene``: its obstacles
+    hide the joints behind them (zero 2D confidence; None or empty: nothing hides).
     """
     joints = checked_array("joints_m", joints_m, (None, NUM_JOINTS, 3))
     n = joints.shape[0]
@@ -133,6 +138,8 @@ def simulate_observations(
         raise InputError(f"cameras: expected batch shape ({n},), got {cameras.batch_shape}")
     true_px = project(joints, cameras, intrinsics)
     visible = in_front(joints, cameras) & in_image(true_px, intrinsics)
+    if scene is not None and not scene.empty:
+        visible &= ~scene.sight_blocked(cameras.position_m[:, None, :], joints)
     process = rng if isinstance(rng, NoiseProcess) else NoiseProcess(rng, noise.correlation_s)
     z2, z3 = process.draw(times)
     px = true_px + noise.mean_2d_px[:, None] + noise.std_2d_px[:, None] * z2
@@ -164,6 +171,7 @@ def simulate_observation(
     rng: np.random.Generator | NoiseProcess,
     time_s: float,
     frame_id: int = 0,
+    scene: Scene | None = None,
 ) -> Observation:
     """One noisy observation of a true pose (15, 3) from one camera (batch ()); pass a
     :class:`NoiseProcess` to keep the noise correlated from one call to the next."""
@@ -171,7 +179,7 @@ def simulate_observation(
     if camera.batch_shape != ():
         raise InputError(f"camera: expected a single camera pose, got batch shape {camera.batch_shape}")
     cams = CameraPose(camera.position_m[None], camera.rotation[None])
-    return simulate_observations(joints[None], cams, intrinsics, noise, rng, [time_s], frame_id)[0]
+    return simulate_observations(joints[None], cams, intrinsics, noise, rng, [time_s], frame_id, scene)[0]
 
 
 def orbit_cameras(

@@ -21,6 +21,7 @@ import numpy as np
 from core.camera import CameraPose, Intrinsics, camera_pose_from_drone
 from core.messages import GroundTruthMsg
 from core.observation import Observation
+from core.scene import Scene, SceneError, scene_from_config
 from core.skeleton import PELVIS
 from sim_bridge.observe import NoiseProcess, ObservationNoise, simulate_observation
 
@@ -97,7 +98,7 @@ class World:
     pelvis (clamped to :data:`GIMBAL_PITCH_LIMITS_RAD`), "fixed" keeps ``fixed_pitch_rad``,
     "vehicle" takes the pitch the vehicle's gimbal reports (``VehiclePose.gimbal_pitch_rad``:
     whoever flies the vehicle aims it; ``fixed_pitch_rad`` while it reports none); the camera's
-    yaw is always the vehicle's. Observation noise draws from a Generator seeded with
+    yaw is always the vehicle's. ``scene``: obstacles that hide the joints behind them. Observation noise draws from a Generator seeded with
     ``seed``, so an episode with the same vehicle poses is reproduced exactly.
     """
 
@@ -113,6 +114,7 @@ class World:
         camera_offset_body_m=(0.0, 0.0, 0.0),
         seed: int = 0,
         source: str = "sim_bridge",
+        scene: Scene | None = None,
     ) -> None:
         if gimbal not in GIMBAL_MODES:
             raise WorldError(f"sim.gimbal: {gimbal!r} is not one of {', '.join(GIMBAL_MODES)}")
@@ -132,6 +134,8 @@ class World:
         self.camera_offset_body_m = offset
         self.source = source
         self.seed = int(seed)
+        self.scene = scene if scene is not None and not scene.empty else None
+        """The obstacles (:class:`core.scene.Scene`): they hide the joints behind them; None: an open field."""
         self._noise = NoiseProcess(np.random.default_rng(seed), noise.correlation_s)
 
     @property
@@ -170,7 +174,7 @@ class World:
         stamp = float(episode_time_s if timestamp_s is None else timestamp_s)
         joints = self.subject_at(episode_time_s)
         camera, pitch = self.camera_for(vehicle, joints)
-        obs = simulate_observation(joints, camera, self.intrinsics, self.noise, self._noise, stamp, frame_id)
+        obs = simulate_observation(joints, camera, self.intrinsics, self.noise, self._noise, stamp, frame_id, self.scene)
         truth = GroundTruthMsg(
             frame_id=frame_id,
             timestamp_s=stamp,
@@ -215,6 +219,10 @@ def world_from_config(cfg, *, motion: str | None = None, rate_hz: float | None =
     rate_hz = float(cfg.resolve("sim.rate_hz", rate_hz))
     still_s = float(cfg.resolve("sim.still_s", still_s))
     seed = int(cfg.resolve("sim.seed", seed))
+    try:
+        scene = scene_from_config(cfg)
+    except SceneError as exc:
+        raise WorldError(str(exc)) from None
     clip = load_clip(
         motion,
         rate_hz=rate_hz,
@@ -233,6 +241,7 @@ def world_from_config(cfg, *, motion: str | None = None, rate_hz: float | None =
         fixed_pitch_rad=cfg.get_key("camera.gimbal_pitch_rad"),
         camera_offset_body_m=cfg.get_key("camera.offset_body_m"),
         seed=seed,
+        scene=scene,
     )
 
 

@@ -151,6 +151,14 @@ class EpisodeResult:
     """A team: the smallest true distance between two members in the air, both daemons running, at any capture-phase frame, metres."""
     min_distance_m: float = math.inf
     """A team: the same at any frame, members whose daemon finished (holding or landed) counted, metres."""
+    obstacles: int = 0
+    """Obstacles in the episode's scene (config ``[scene]``, ``--scene``); 0: an open field."""
+    collisions: int = 0
+    """1 when the vehicle came within ``scene.body_radius_m`` of an obstacle (the episode then ended, outcome "crashed")."""
+    occluded_fraction: float = 0.0
+    """Of the capture-phase joint-frames (frames x 15), those an obstacle hid from the camera."""
+    min_obstacle_distance_m: float = math.inf
+    """The vehicle's smallest distance to an obstacle at any capture-phase frame, metres (inf: none)."""
 
     def score_spread(self) -> float:
         """Median over decisions of (max - min) / min of the valid candidates' uncertainty: how much the choice matters."""
@@ -176,6 +184,8 @@ class EpisodeResult:
             "camera_position_error_m": float(self.camera_errors[:, 0].mean()) if len(self.camera_errors) else 0.0,
             "camera_axis_error_rad": float(self.camera_errors[:, 1].mean()) if len(self.camera_errors) else 0.0,
             "counters": {k: int(v) for k, v in sorted(self.counters.items())},
+            **({"obstacles": self.obstacles, "collisions": self.collisions, "occluded_fraction": self.occluded_fraction,
+                "min_obstacle_distance_m": self.min_obstacle_distance_m} if self.obstacles else {}),
             **({"drones": self.drones, "member_errors_m": list(self.member_errors_m),
                 "min_separation_m": self.min_separation_m, "min_distance_m": self.min_distance_m} if self.drones > 1 else {}),
         }
@@ -348,6 +358,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
     from sim_bridge.lockstep import LockstepSim, lockstep_vehicle
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World
+    from core.scene import SceneError, scene_from_config
 
     wall0 = time.perf_counter()
     if policy_name not in POLICIES:
@@ -360,15 +371,20 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             flight_log_path = Path(record_dir) / f"{recording_name(motion, policy_name, seed)}.csv"
         settings = DaemonSettings.from_config(cfg)
         keys = Keys(settings.zenoh.key_prefix)
+        try:
+            scene = scene_from_config(cfg)
+        except SceneError as exc:
+            raise FlightExperimentError(str(exc)) from None
         deferred = _DeferredClip(clip)
         # No gimbal in-process: the daemon models the fixed camera pitch, so the world films with it.
         world = World(deferred, still_s=0.0, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                       noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
                       fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m,
-                      seed=seed, source="flight_experiment")
+                      seed=seed, source="flight_experiment", scene=scene)
         physics_dt_s = float(cfg.get_key("sim.lockstep_physics_dt_s"))
         vehicle = lockstep_vehicle(physics_dt_s, start_position_ned_m=(0.0, 0.0, 0.0), seed=seed)
-        sim = LockstepSim(world, vehicle, rate_hz=exp.rate_hz, dt_s=physics_dt_s)
+        sim = LockstepSim(world, vehicle, rate_hz=exp.rate_hz, dt_s=physics_dt_s,
+                          body_radius_m=float(cfg.get_key("scene.body_radius_m")))
         clock = EventClock(sim)
         link = InProcessVehicle(vehicle, clock, history_s=settings.vehicle.history_s)
         inputs = MemoryInputs()
@@ -379,6 +395,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         true_cameras: dict = {}
         drone_track: list[np.ndarray] = []
         pelvis_track: list[np.ndarray] = []
+        occluded = [0, 0]  # joint-frames hidden by an obstacle, joint-frames, over the capture phase
 
         def on_capture(capture) -> None:
             truth[capture.frame_id] = np.asarray(capture.joints_m)
@@ -388,6 +405,9 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             if outputs.capturing:
                 drone_track.append(np.asarray(capture.vehicle.position_m, dtype=float))
                 pelvis_track.append(np.asarray(capture.joints_m[PELVIS], dtype=float))
+                if world.scene is not None:
+                    occluded[0] += int(world.scene.sight_blocked(capture.camera.position_m, capture.joints_m).sum())
+                    occluded[1] += len(capture.joints_m)
             if detector is None:
                 inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
             else:
@@ -400,7 +420,10 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         try:
             detector = _episode_detector(exp, clip, seed, user_cfg)
             task = asyncio.create_task(daemon.run(), name="daemon")
-            await clock.drive(task.done, exp.max_episode_s)
+            await clock.drive(lambda: task.done() or sim.collision is not None, exp.max_episode_s)
+            if sim.collision is not None and not task.done():
+                daemon.request_stop(f"flight experiment: crashed into an obstacle at {sim.collision[0]:.1f} s")
+                await clock.drive(task.done, sim.now_s + 60.0)
             if not task.done():
                 daemon.request_stop(f"flight experiment: {exp.max_episode_s:.0f} s of simulated time")
                 await clock.drive(task.done, exp.max_episode_s + 60.0)
@@ -427,13 +450,18 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
     chosen = tuple(d.candidate_names[d.chosen_index] if d.chosen_index >= 0 else "" for d in daemon.decisions)
     scores = np.array([np.where(d.valid, d.uncertainty, np.inf) for d in daemon.decisions], dtype=float)
     names = tuple(daemon.decisions[0].candidate_names) if daemon.decisions else ()
+    drone = np.array(drone_track).reshape(-1, 3)
+    clearance = float(np.maximum(scene.signed_distance(drone), 0.0).min()) if len(drone) and not scene.empty else math.inf
     return EpisodeResult(
         motion=motion_label(motion), policy=policy_name, seed=seed, mean_error_m=float(errors.mean()), errors_m=errors,
-        frames_captured=int(result.frames_captured), frames_evaluated=int(errors.size), outcome=str(result.outcome),
-        drone_m=np.array(drone_track).reshape(-1, 3), pelvis_m=np.array(pelvis_track).reshape(-1, 3), chosen=chosen,
+        frames_captured=int(result.frames_captured), frames_evaluated=int(errors.size),
+        outcome="crashed" if sim.collision is not None else str(result.outcome),
+        drone_m=drone, pelvis_m=np.array(pelvis_track).reshape(-1, 3), chosen=chosen,
         sim_time_s=float(sim.now_s), wall_time_s=time.perf_counter() - wall0,
         counters={**result.counters, **(detector.counters() if detector is not None else {})},
-        scores=scores, candidate_names=names, camera_errors=camera_errors,
+        scores=scores, candidate_names=names, camera_errors=camera_errors, obstacles=scene.num_obstacles,
+        collisions=int(sim.collision is not None), occluded_fraction=occluded[0] / occluded[1] if occluded[1] else 0.0,
+        min_obstacle_distance_m=clearance,
     )
 
 
@@ -687,6 +715,23 @@ def team_markdown(results: list[EpisodeResult]) -> str:
         f"team episode: {min(seps):.2f} m ({min(near):.2f} m counting members whose daemon had finished).", ""])
 
 
+def scene_markdown(results: list[EpisodeResult]) -> str:
+    """Per policy and motion over the episodes flown among obstacles: the collisions, the episodes, the mean fraction
+    of the capture-phase joint-frames an obstacle hid, and the vehicle's smallest distance to an obstacle."""
+    rows = ["| Policy | Motion | Episodes | Collisions | Occluded joint-frames | Closest to an obstacle (m) | MPJPE (m) |",
+            "|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[EpisodeResult]] = {}
+    for r in results:
+        if r.obstacles and r.drones == 1:
+            groups.setdefault((r.policy, r.motion), []).append(r)
+    for (policy, motion), group in groups.items():
+        rows.append(f"| {policy} | {motion} | {len(group)} | {sum(r.collisions for r in group)} | "
+                    f"{np.mean([r.occluded_fraction for r in group]):.3f} | {min(r.min_obstacle_distance_m for r in group):.2f} | "
+                    f"{np.mean([r.mean_error_m for r in group]):.3f} |")
+    count = max(r.obstacles for r in results)
+    return "\n".join([f"### Among obstacles ({count} in the scene)", "", *rows, ""])
+
+
 def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
     """The markdown report: Table 2, the CW/CCW table (both directions ran) and the flight-model ablation
     (active-uniform ran), each with the rows and motions that ran; ``settings["episodes_planned"]`` and friends
@@ -713,6 +758,7 @@ def tables_markdown(results: list[EpisodeResult], settings: dict) -> str:
         markdown_table(summary, motions, ["active", "active-uniform"], "Ablation: active with and without the flight model")
         if "active-uniform" in ran else None,
         *([team_markdown(results)] if any(r.drones > 1 for r in results) else []),
+        *([scene_markdown(results)] if any(r.obstacles for r in results) else []),
         "Paper (AirSim, noisy ground truth), walk/dance/run: active 0.26/0.22/0.44, constant rotation 0.28/0.21/0.41, "
         "random 0.60/0.44/0.81, constant angle 0.41/0.63/1.26 m; ablation total 0.18 (with) vs 0.45 (without).", "",
     ]
@@ -789,5 +835,7 @@ def results_from_json(doc: dict) -> list[EpisodeResult]:
             sim_time_s=float(e["sim_time_s"]), wall_time_s=float(e["wall_time_s"]), counters=dict(e.get("counters", {})),
             drones=int(e.get("drones", 1)), member_errors_m=tuple(float(x) for x in e.get("member_errors_m", ())),
             min_separation_m=float(e.get("min_separation_m", math.inf)),
-            min_distance_m=float(e.get("min_distance_m", math.inf))))
+            min_distance_m=float(e.get("min_distance_m", math.inf)), obstacles=int(e.get("obstacles", 0)),
+            collisions=int(e.get("collisions", 0)), occluded_fraction=float(e.get("occluded_fraction", 0.0)),
+            min_obstacle_distance_m=float(e.get("min_obstacle_distance_m", math.inf))))
     return out
