@@ -214,7 +214,6 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "detector.onnx.layout": ("coco17", "halpe26"),
     "detector.lift": ("backend", "onnx", "none"),
     "detector.zenoh_mode": ("peer", "client"),
-    "detector.zenoh_mode": ("peer", "client"),
     "detector.lift_onnx.normalisation": ("rays", "screen"),
     "daemon.policy": ("active", "random", "rotation-cw", "rotation-ccw", "angle"),
     "daemon.detector": ("none",),
