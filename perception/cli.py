@@ -74,8 +74,14 @@ def build_detector(cfg, backend_name: str | None = None, model: str | None = Non
                                 threads=cfg.get_key("detector.lift_onnx.threads"))
         except BackendError as exc:
             raise CliError(str(exc)) from None
+    zoom = float(cfg.get_key("detector.zoom"))
     try:
         backend = create_backend(backend_name, options)
+        if zoom > 1.0 and backend_name == "mediapipe":
+            from perception.zoom import ZoomFallback
+
+            fallback = create_backend(backend_name, {**options, "static_image_mode": True})
+            backend = ZoomFallback(backend, fallback, zoom=zoom, max_age_frames=cfg.get_key("detector.zoom_max_age_frames"))
     except BackendError as exc:
         raise CliError(str(exc)) from None
     return Detector(backend, lifter=lifter, backend_lift=lift == "backend")
