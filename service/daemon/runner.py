@@ -69,6 +69,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
         max_radius_m=min(cands.max_radius_m, s.max_subject_distance_m),
         geofence_max_altitude_m=min(cands.geofence_max_altitude_m, s.geofence_ceiling_m),
     )
+    if not settings.scene.empty and (planning or {}).get("occlusion_aware", True):
+        uncertainty = dataclasses.replace(uncertainty, occluders=settings.scene)
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
                             offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad,
                             min_separation_m=settings.team.min_separation_m,

@@ -80,6 +80,7 @@ from service.fusion.window import (
     with_virtual_views,
 )
 from core.observation import InputError, checked_array
+from core.scene import Scene
 from service.planning import blocktri
 from service.planning import hessian as hz
 from core.skeleton import NUM_JOINTS
@@ -120,6 +121,10 @@ class UncertaintySettings:
     """The down coordinate of an ankle on the ground (``GroundSettings.ankle_d_m``), NED metres: with
     ``weights.ground`` > 0 every frame of the window, observed and forecast, carries the
     ground-contact term (the subject keeps standing on the ground); None = no ground term."""
+    occluders: Scene | None = None
+    """Obstacles (:class:`core.scene.Scene`, config ``[scene]`` with ``planning.occlusion_aware``): a forecast joint
+    whose line of sight from a candidate's camera one of them cuts gives that candidate no projection information
+    (its block is zero, as for a joint out of frame); the candidate stays valid. None = nothing hides."""
 
     def __post_init__(self) -> None:
         if self.block not in BLOCKS:
@@ -472,7 +477,7 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
     return _virtual_projection_blocks(
         future[None], cameras, intr.focal_px, (intr.cx_px, intr.cy_px), (intr.width_px, intr.height_px),
-        settings.visibility_margin_px, a_p,
+        settings.visibility_margin_px, a_p, settings.occluders,
     )
 
 
@@ -487,10 +492,11 @@ def planned_view_blocks(window: PlanningWindow, planned: PlannedViews, settings:
     return _virtual_projection_blocks(points, planned.camera, focal, centre, size, settings.visibility_margin_px, a_p)
 
 
-def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centre, size, margin: float, a_p: float):
+def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centre, size, margin: float, a_p: float,
+                               occluders: Scene | None = None):
     """``2 a_p c A^T A`` (..., 15, 3, 3) and visibility (..., 15) of points (..., 15, 3) in cameras (...,) where the
     residual is zero (virtual observations); ``f`` (a number or (..., 1)), ``centre`` and ``size`` ((2,) or (..., 1, 2)),
-    pixels, describe the cameras."""
+    pixels, describe the cameras. ``occluders``: the joints they hide get a zero block (visibility stays in-frame)."""
     rot = cameras.rotation  # (..., 3, 3), R_world_from_camera: its columns are the camera axes
     pc = (points - cameras.position_m[..., None, :]) @ rot  # (..., 15, 3): R^T (X - C) per joint
     z = pc[..., 2]
@@ -502,7 +508,10 @@ def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centr
     axes = np.swapaxes(rot, -1, -2)[..., None, :, :]  # (..., 1, 3, 3): rows = camera x, y, z axes in NED
     # dPi/dX rows (f / z) (axis_x - x/z axis_z), (f / z) (axis_y - y/z axis_z): (..., 15, 2, 3)
     jac = (f / zc)[..., None, None] * (axes[..., :2, :] - xy_z[..., None] * axes[..., 2:, :])
-    weight = np.where(visible, 2.0 * a_p, 0.0)
+    seen = visible
+    if occluders is not None and not occluders.empty:
+        seen = visible & ~occluders.sight_blocked(np.broadcast_to(cameras.position_m[..., None, :], pc.shape), points)
+    weight = np.where(seen, 2.0 * a_p, 0.0)
     wjac = weight[..., None, None] * jac
     return np.swapaxes(wjac, -1, -2) @ jac, visible
 
