@@ -33,6 +33,9 @@ def register(subparsers) -> None:
     demo.add_argument("--frames", type=int, default=None, help="frames to capture (default mission.capture_frames)")
     demo.add_argument("--calibration-s", type=float, default=None, help="calibration orbit, seconds (default mission.calibration_duration_s)")
     demo.add_argument("--seed", type=int, default=None, help="seed of the motion and the noise (default sim.seed)")
+    demo.add_argument("--scene", metavar="NAME|FILE", default=None,
+                      help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
+                           "(config [scene], docs/scene.md); the simulator films and the daemon avoids the same ones")
     demo.add_argument("--drones", type=int, default=1, metavar="N",
                       help="N drones: N emulators, one bridge, one Zenoh router, N daemons in their own processes "
                            "(default 1: the one-drone demo)")
@@ -95,6 +98,15 @@ def _demo(args) -> int:
         check_output_file("--record", args.record)
     if args.frames is not None and args.frames < 1:
         raise CliError(f"--frames {args.frames}: must be >= 1")
+    if args.scene is not None:
+        from core.scene import SceneError, scene_option
+
+        if args.drones != 1:
+            raise CliError("--scene: a team demo among obstacles is not supported yet; fly one drone (--drones 1)")
+        try:
+            scene_option(args.scene)
+        except SceneError as exc:
+            raise CliError(str(exc)) from None
     if args.calibration_s is not None and not args.calibration_s >= 0:
         raise CliError(f"--calibration-s {args.calibration_s}: must be >= 0")
     if args.motion is not None:
@@ -114,7 +126,7 @@ def _demo(args) -> int:
         record = out_dir / "recording.mcap"
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
-                       seed=args.seed, record_path=record, out=out_dir, progress=True)
+                       seed=args.seed, record_path=record, out=out_dir, progress=True, scene=args.scene)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:  # Ctrl-C outside the flight (the daemon handles it in flight): nothing flew
@@ -241,9 +253,11 @@ def _free_port(kind: int) -> int:
 
 
 def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None,
-                mavlink_port: int, zenoh_port: int, flight_log_dir: str) -> tuple[Config, DaemonSettings]:
-    """The demo's config: the user's file (if any) with the loopback's ports and the demo's choices over it."""
+                mavlink_port: int, zenoh_port: int, flight_log_dir: str, scene=None) -> tuple[Config, DaemonSettings]:
+    """The demo's config: the user's file (if any) with the loopback's ports and the demo's choices over it
+    (``scene``: the ``--scene NAME|FILE``)."""
     import config
+    from core.scene import scene_option
 
     overrides = {
         "vehicle.connection_url": f"udpin://127.0.0.1:{mavlink_port}",
@@ -259,12 +273,14 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
         overrides["sim.motion"] = motion
     if seed is not None:
         overrides["sim.seed"] = int(seed)
+    if scene is not None:
+        overrides.update(scene_option(scene))
     cfg = config.load(config_path, overrides=overrides)
     return cfg, DaemonSettings.from_config(cfg)
 
 
 def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None, watch=None, keep: dict | None = None, out=None, progress: bool = False) -> dict:
+             record_path=None, watch=None, keep: dict | None = None, out=None, progress: bool = False, scene=None) -> dict:
     """The loopback demo; returns the result as a JSON-ready dict.
 
     ``out``: the folder the flight log goes to (created; see :func:`output_folder`); None: a temporary
@@ -284,19 +300,34 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
 
     mav_port, z_port = _free_port(2), _free_port(1)
     cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="")
+                                mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir="", scene=scene)
     # The child would fail on a motion it cannot load: say so here, in one line, before anything starts.
     load_clip(cfg.get_key("sim.motion"), rate_hz=settings.loop.frame_rate_hz, still_s=0.0, num_frames=2,
               seed=int(cfg.get_key("sim.seed")))
     with output_folder(out) as log_dir:
         cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
-                                    mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=str(log_dir))
+                                    mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=str(log_dir), scene=scene)
         summary = _fly(cfg, settings, mav_port, z_port, policy=policy, record_path=record_path, watch=watch, keep=keep,
                        progress=progress)
         if out is None:
             summary["flight_log"] = None  # removed with the temporary folder
         summary["out_dir"] = None if out is None else str(log_dir)
     return summary
+
+
+def _scene_overrides(cfg) -> dict:
+    """The config overrides that give the loopback's child the daemon's scene (none for an open field)."""
+    from pathlib import Path
+
+    scene = cfg.section("scene")
+    if not (scene["cylinders"] or scene["boxes"] or scene["no_fly"] or scene["file"] or scene["procedural"]):
+        return {}
+    out = {f"scene.{key}": value for key, value in scene.items()}
+    if scene["file"]:
+        out["scene.file"] = str(Path(scene["file"]).resolve())
+    out["mission.subject_position_m"] = cfg.get_key("mission.subject_position_m")
+    out["sim.subject_heading_rad"] = cfg.get_key("sim.subject_heading_rad")
+    return out
 
 
 def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep, progress) -> dict:
@@ -308,7 +339,7 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
                    still=cfg.get_key("sim.still"),
                    seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
                    gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
-                   render=record_path is not None)
+                   render=record_path is not None, overrides=_scene_overrides(cfg))
     holder = {}
     with SimProcess(spec) as sim:
         recording = _start_recording(record_path, z_port, settings) if record_path is not None else None

@@ -114,6 +114,7 @@ def _child(spec: SimSpec) -> None:
 
     import config
     from core.camera import Intrinsics
+    from core.scene import scene_from_config
     from core.messages import Keys
     from core.zenoh_io import close_quietly, open_session
     from sim_bridge.bridge import Bridge, run_bridges
@@ -195,7 +196,8 @@ def _child(spec: SimSpec) -> None:
                      subject_heading_rad=cfg.get_key("sim.subject_heading_rad"))
     world = World(clip, still_s=still_s, intrinsics=Intrinsics.from_config(cfg.section("camera")),
                   noise=ObservationNoise.from_config(cfg.section("observation")),
-                  gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed)
+                  gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed,
+                  scene=scene_from_config(cfg), body_radius_m=float(cfg.get_key("scene.body_radius_m")))
     drones: list[Drone] = []
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
 

@@ -345,7 +345,9 @@ async def run_bridges(
     Each bridge numbers its own published frames and counts its own skips; ``max_frames`` is per
     bridge (a bridge that reached it stops publishing; the run ends when all have). The subject
     starts moving when every bridge that follows a mission has heard its daemon say capturing
-    (one subject: it waits for the last drone's calibration), episode time 0 then.
+    (one subject: it waits for the last drone's calibration), episode time 0 then. A vehicle that comes
+    within ``world.body_radius_m`` of an obstacle of its world's scene has crashed: an error line says
+    where, its counters get ``vehicle.crashed``, and its camera films no more (its episode ends there).
     """
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
@@ -361,8 +363,10 @@ async def run_bridges(
     slot = 0
     frame_ids = [0] * len(members)
 
+    crashed: set[int] = set()
+
     def wanted(i: int) -> bool:
-        return max_frames is None or frame_ids[i] < max_frames
+        return i not in crashed and (max_frames is None or frame_ids[i] < max_frames)
 
     while (stop is None or not stop.is_set()) and any(wanted(i) for i in range(len(members))):
         due = start + slot * period
@@ -381,6 +385,11 @@ async def run_bridges(
                 if bridge.counters.skipped_stale_pose == 1:
                     log.warning("sim bridge %s: vehicle pose is %.2f s old; skipping frames until it is fresh",
                                 bridge.keys.prefix, now - pose.time_s)
+            elif bridge.world.collides(pose.position_m):
+                crashed.add(i)
+                bridge.counters.extra["vehicle.crashed"] = 1
+                log.error("sim bridge %s: the vehicle crashed into an obstacle at NED (%.2f, %.2f, %.2f) m; "
+                          "no more frames from it", bridge.keys.prefix, *pose.position_m)
             else:
                 if moving_since is None and all(b.mission.capturing for b in following):
                     moving_since = now

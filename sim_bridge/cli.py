@@ -51,6 +51,10 @@ def register(subparsers) -> None:
                         "fixed: for --still-s seconds from the start (default sim.still; --still-s alone means fixed)")
     p.add_argument("--still-s", type=float, metavar="S", help="with --still fixed: still phase before the motion starts (default sim.still_s)")
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
+    p.add_argument("--scene", metavar="NAME|FILE",
+                   help="film among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file (config "
+                        "[scene], docs/scene.md); they hide joints, and a vehicle that hits one is filmed no more. Give "
+                        "the daemon the same [scene] to keep its margin from them")
     p.add_argument("--gimbal", choices=("aim", "fixed", "vehicle"),
                    help="aim the camera pitch at the subject, keep it fixed, or give the emulator a gimbal the daemon aims")
     p.add_argument("--render", nargs="?", const="", default=None, metavar="STYLE",
@@ -115,6 +119,10 @@ def run_sim(args: argparse.Namespace) -> int:
     check_output_file("--json", args.json)  # written at exit: refused now, before anything starts
     try:
         cfg = config.load(args.config)
+        if args.scene is not None:
+            from core.scene import scene_option
+
+            cfg = cfg.with_overrides(scene_option(args.scene), source="--scene")
         vehicle_kind = cfg.resolve("sim.vehicle", args.vehicle)
         rate_hz = float(cfg.resolve("sim.rate_hz", args.rate_hz))
         listen = cfg.resolve("sim.zenoh_listen", args.zenoh)

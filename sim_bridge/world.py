@@ -115,6 +115,7 @@ class World:
         seed: int = 0,
         source: str = "sim_bridge",
         scene: Scene | None = None,
+        body_radius_m: float = 0.3,
     ) -> None:
         if gimbal not in GIMBAL_MODES:
             raise WorldError(f"sim.gimbal: {gimbal!r} is not one of {', '.join(GIMBAL_MODES)}")
@@ -136,6 +137,7 @@ class World:
         self.seed = int(seed)
         self.scene = scene if scene is not None and not scene.empty else None
         """The obstacles (:class:`core.scene.Scene`): they hide the joints behind them; None: an open field."""
+        self.body_radius_m = float(body_radius_m)
         self._noise = NoiseProcess(np.random.default_rng(seed), noise.correlation_s)
 
     @property
@@ -147,6 +149,10 @@ class World:
         """The subject's joints (15, 3) NED metres at episode time ``t_s`` (clamped to the clip)."""
         t = min(max(float(t_s), self.clip.start_time_s), self.clip.end_time_s)
         return np.asarray(self.clip.pose_at(t))
+
+    def collides(self, position_m) -> bool:
+        """The vehicle at ``position_m`` (3,) NED m is within ``body_radius_m`` of an obstacle (it has crashed)."""
+        return self.scene is not None and float(self.scene.signed_distance(position_m)) < self.body_radius_m
 
     def restart_noise(self) -> None:
         """Draw the observation noise from the seed's start again (when the motion starts on a signal, so
@@ -242,6 +248,7 @@ def world_from_config(cfg, *, motion: str | None = None, rate_hz: float | None =
         camera_offset_body_m=cfg.get_key("camera.offset_body_m"),
         seed=seed,
         scene=scene,
+        body_radius_m=float(cfg.get_key("scene.body_radius_m")),
     )
 
 

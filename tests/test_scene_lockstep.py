@@ -94,3 +94,32 @@ def test_a_scene_that_is_neither_a_name_nor_a_file_is_a_one_line_error(tmp_path,
     bad.write_text('{"boxes": [{"north_m": 1}]}')
     assert main(["eval", "flight", "--motion", "walk", "--scene", str(bad), "--out", str(tmp_path)]) == 2
     assert f"{bad}.boxes[0]: missing" in capsys.readouterr().err
+
+
+def test_the_emulator_worlds_bridge_films_no_more_from_a_vehicle_that_hit_a_tree():
+    import math
+
+    from core.messages import Keys
+    from sim_bridge.bridge import Bridge, BridgeCounters, run_bridges
+    from sim_bridge.lockstep import HoverVehicle
+    from sim_bridge.world import World, load_clip
+
+    clip = load_clip("walk", rate_hz=20.0, still_s=0.0, subject_position_m=(7.0, 0.0), subject_heading_rad=math.pi)
+
+    class StubBridge(Bridge):
+        def __init__(self, world):
+            self.world, self.keys, self.mission = world, Keys("test/stub"), None
+            self.counters, self.motion_started_s, self.captures = BridgeCounters(), None, []
+
+        def publish_capture(self, capture):
+            self.captures.append(capture)
+
+        def publish_health(self, now_s, force=False):
+            pass
+
+    tree = Scene(cylinders=[[0.0, 0.1, 0.3, 8.0]])
+    bridges = [StubBridge(World(clip, noise=ObservationNoise(), gimbal="fixed", scene=tree)) for _ in range(2)]
+    vehicles = [HoverVehicle((0.0, 0.0, -2.0)), HoverVehicle((0.0, -5.0, -2.0))]  # in the tree, clear of it
+    counters = asyncio.run(run_bridges(list(zip(bridges, vehicles)), rate_hz=20.0, max_frames=4))
+    assert counters[0].as_dict()["vehicle.crashed"] == 1 and not bridges[0].captures
+    assert "vehicle.crashed" not in counters[1].as_dict() and len(bridges[1].captures) == 4
