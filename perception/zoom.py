@@ -5,7 +5,10 @@ detector on the whole frame shrunk to 224x224, where a body 7 m away is some 25 
 missed (docs/rendering.md). :class:`ZoomFallback` keeps the box of the last frame with a person,
 and when the backend finds nobody within ``max_age_frames`` of it, runs a second backend (static
 image mode: no tracking state to disturb) on the image cut around that box and enlarged ``zoom``
-times, and maps the keypoints back to the frame's pixels. Pure numpy and OpenCV, no I/O.
+times, and maps the keypoints back to the frame's pixels. With no recent detection (at the start,
+or a person lost for longer) it searches instead: each missed frame looks at the next window of a
+grid of overlapping windows of the same size (:func:`search_windows`, the middle ones first), so a
+small person anywhere in the frame is found within a few frames. Pure numpy and OpenCV, no I/O.
 """
 
 from __future__ import annotations
@@ -56,14 +59,26 @@ def zoomed_image(image: np.ndarray, window: ZoomWindow) -> np.ndarray:
     return cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def search_windows(width_px: int, height_px: int, zoom: float) -> list[ZoomWindow]:
+    """The windows 1/``zoom`` of the frame that together cover it with half a window of overlap, nearest to the
+    centre first: ``ceil(2 zoom - 1)`` per side (3 x 3 at zoom 2)."""
+    n = max(1, int(np.ceil(2.0 * zoom - 1.0 - 1e-9)))
+    w, h = width_px / zoom, height_px / zoom
+    us, vs = np.linspace(w / 2.0, width_px - w / 2.0, n), np.linspace(h / 2.0, height_px - h / 2.0, n)
+    centres = sorted(((u, v) for v in vs for u in us),
+                     key=lambda c: (abs(c[1] - height_px / 2.0) / height_px + abs(c[0] - width_px / 2.0) / width_px, c[1], c[0]))
+    return [zoom_window(Box((float(u), float(v)), (w, h)), width_px, height_px, zoom) for u, v in centres]
+
+
 class ZoomFallback:
     """``backend`` on the frame; where it finds nobody, ``fallback`` on the zoomed window around the last person.
 
+    ``search``: with no detection in the last ``max_age_frames`` frames, look at the :func:`search_windows` in turn.
     ``counters``: ``frame.zoom_tried`` (zoomed looks), ``frame.zoom_found`` (those that found the person).
     """
 
     def __init__(self, backend: PoseBackend, fallback: PoseBackend, *, zoom: float = 2.0, max_age_frames: int = 10,
-                 min_confidence: float = 0.3) -> None:
+                 min_confidence: float = 0.3, search: bool = True) -> None:
         if not zoom >= 1.0:
             raise ValueError(f"detector.zoom: must be >= 1, got {zoom}")
         if max_age_frames < 1:
@@ -76,18 +91,24 @@ class ZoomFallback:
         self.min_confidence = float(min_confidence)
         self._box: Box | None = None
         self._age = 0
+        self.search = bool(search)
+        self._searched = 0
         self.counters = {"frame.zoom_tried": 0, "frame.zoom_found": 0}
 
     def estimate(self, image_bgr: np.ndarray) -> PoseEstimate:
         h, w = image_bgr.shape[:2]
         estimate = self.backend.estimate(image_bgr)
-        if not estimate.found and self._box is not None and self._age < self.max_age_frames:
-            estimate = self._zoomed(image_bgr, self._box, w, h)
+        if not estimate.found:
+            if self._box is not None and self._age < self.max_age_frames:
+                estimate = self._zoomed(image_bgr, zoom_window(self._box, w, h, self.zoom))
+            elif self.search:
+                windows = search_windows(w, h, self.zoom)
+                estimate = self._zoomed(image_bgr, windows[self._searched % len(windows)])
+                self._searched += 1
         self._remember(estimate, w, h)
         return estimate
 
-    def _zoomed(self, image_bgr: np.ndarray, box: Box, w: int, h: int) -> PoseEstimate:
-        window = zoom_window(box, w, h, self.zoom)
+    def _zoomed(self, image_bgr: np.ndarray, window: ZoomWindow) -> PoseEstimate:
         self.counters["frame.zoom_tried"] += 1
         found = self.fallback.estimate(zoomed_image(image_bgr, window))
         if not found.found:

@@ -7,7 +7,7 @@ import pytest
 
 from perception.backend import PoseEstimate
 from perception.crop import Box, box_from_keypoints
-from perception.zoom import ZoomFallback, zoom_window, zoomed_image
+from perception.zoom import ZoomFallback, search_windows, zoom_window, zoomed_image
 
 W, H = 320, 240
 
@@ -79,11 +79,28 @@ def test_a_lost_person_is_found_again_in_the_zoomed_window_and_placed_in_frame_p
 def test_no_zoomed_look_without_a_recent_detection():
     main = Scripted([False, True, False, False, False], _person())
     fallback = Scripted([False] * 5, _person())
-    zoom = ZoomFallback(main, fallback, zoom=2.0, max_age_frames=2)
+    zoom = ZoomFallback(main, fallback, zoom=2.0, max_age_frames=2, search=False)
     image = np.zeros((H, W, 3), dtype=np.uint8)
     for _ in range(5):
         zoom.estimate(image)
     assert zoom.counters["frame.zoom_tried"] == 2  # never before the first detection, nor 2 frames after the last
+
+
+def test_with_nobody_seen_yet_the_search_covers_the_frame_middle_first():
+    windows = search_windows(W, H, 2.0)
+    assert len(windows) == 9
+    assert windows[0].origin_px == (80.0, 60.0)  # the centre window first
+    assert {w.origin_px for w in windows} == {(u, v) for u in (0.0, 80.0, 160.0) for v in (0.0, 60.0, 120.0)}
+    person = _person(center=(280.0, 200.0))
+    fallback_hits = [w.origin_px == (160.0, 120.0) for w in windows]
+    main = Scripted([False] * 9, person)
+    fallback = Scripted(fallback_hits, (person - (160.0, 120.0)) * 2.0)
+    zoom = ZoomFallback(main, fallback, zoom=2.0)
+    image = np.zeros((H, W, 3), dtype=np.uint8)
+    results = [zoom.estimate(image) for _ in range(9)]
+    first = next(i for i, r in enumerate(results) if r.found)
+    assert first == fallback_hits.index(True)
+    np.testing.assert_allclose(results[first].keypoints_px, person, atol=1e-9)
 
 
 def test_bad_settings_are_named():
