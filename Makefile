@@ -10,11 +10,11 @@ DETECT ?= venv-detect
 PIP_INSTALL := $(BIN)/pip install --progress-bar off --disable-pip-version-check
 
 $(BIN)/activemocap: pyproject.toml
-	@echo "== setting up $(VENV): pip, torch 2.13.0, then activemocap and its test dependencies (a few minutes on a fresh clone)"
+	@echo "== setting up $(VENV): pip, torch 2.13.0, then activemocap, its test dependencies and the [cluster] extra (a few minutes on a fresh clone)"
 	$(PYTHON) -m venv $(VENV)
 	$(PIP_INSTALL) --upgrade pip
 	$(PIP_INSTALL) torch==2.13.0
-	$(PIP_INSTALL) -e '.[test]'
+	$(PIP_INSTALL) -e '.[test,cluster]'
 	touch $@
 	@echo "== $(VENV) is ready: run the commands of README.md as $(BIN)/activemocap, or after 'source $(BIN)/activate'"
 

@@ -51,10 +51,18 @@ MOTION_HELP = ("procedural motions (walk, run_circle, dance, stand) or CMU .amc/
 
 
 def add_sweep_arguments(p: argparse.ArgumentParser, *, out_files: str) -> None:
-    """The flags both evals share, spelt and parsed the same way: --motion, --jobs, --out, --resume, --config,
-    --no-plots, --no-progress."""
+    """The flags both evals share, spelt and parsed the same way: --motion, --jobs, --executor, --ray-address, --out,
+    --resume, --config, --no-plots, --no-progress."""
     p.add_argument("--motion", action="extend", nargs="+", default=None, metavar="NAME|PATH", help=MOTION_HELP)
-    p.add_argument("--jobs", type=int, default=1, help="episodes run at once, one worker process each (default 1)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="episodes run at once, one worker process each (default 1); with --executor ray and no "
+                        "--ray-address, the CPUs of the local Ray it starts")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where the episodes run: local worker processes (default), or Ray tasks (the [cluster] "
+                        "extra; docs/flight_experiment.md \"Long sweeps\"); the same results either way")
+    p.add_argument("--ray-address", metavar="ADDR", default=None,
+                   help="with --executor ray: a running Ray cluster (auto, HOST:6379, ray://HOST:10001); "
+                        "default: start a local Ray for this run and shut it down at the end")
     p.add_argument("--out", required=True, metavar="DIR", help=f"output folder (created): {out_files}")
     p.add_argument("--resume", action="store_true",
                    help="keep the episodes whose results already sit in --out/results.json (same clip content, policy, "
@@ -62,6 +70,28 @@ def add_sweep_arguments(p: argparse.ArgumentParser, *, out_files: str) -> None:
     p.add_argument("--config", default=None, metavar="FILE", help="a TOML config file over the built-in defaults")
     p.add_argument("--no-plots", action="store_true", help="skip the trajectory PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress log lines")
+
+
+def make_executor(args, *, processes: bool = True, files=()):
+    """The executor of ``--executor`` (``--jobs``, ``--ray-address``); ``files``: clip files the jobs name, which a
+    Ray cluster's workers get shipped."""
+    from core.arguments import CliError
+    from activemocap.experiments.sweep import LocalExecutor
+
+    if args.jobs < 1:
+        raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.executor == "local":
+        if args.ray_address is not None:
+            raise CliError("--ray-address: only with --executor ray")
+        return LocalExecutor(args.jobs, processes=processes)
+    from activemocap.experiments.ray_executor import RayExecutor
+
+    try:
+        import ray  # noqa: F401 - the check only
+    except ImportError:
+        raise CliError("--executor ray: Ray is not installed; pip install -e '.[cluster]'") from None
+    return RayExecutor(args.ray_address, num_cpus=args.jobs if args.ray_address is None else None,
+                       files=[f for f in files if Path(f).is_file()])
 
 
 def motion_names(values) -> list[str]:
@@ -131,8 +161,8 @@ def _teleport(args) -> int:
     import config as config_mod
     from core.arguments import CliError, check_output_dir
     from activemocap.experiments import report, teleport
-    from activemocap.experiments.sweep import (LocalExecutor, SweepProgress, SweepStopped, finished_episodes, run_sweep,
-                                               stop_on_signals)
+    from activemocap.experiments.ray_executor import RayUnavailable
+    from activemocap.experiments.sweep import SweepProgress, SweepStopped, finished_episodes, run_sweep, stop_on_signals
 
     state, written, write = None, [], None
     with stop_on_signals():
@@ -146,8 +176,7 @@ def _teleport(args) -> int:
             except (config_mod.ConfigError, ValueError) as exc:
                 raise CliError(str(exc)) from None
             policies = policy_names(args.policies if args.policies else cfg.get_key("teleport.policies"), teleport.POLICIES)
-            if args.jobs < 1:
-                raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+            make_executor(args)  # a wrong --jobs, --executor or --ray-address fails before anything is written
             check_output_dir("--out", args.out)
             cfg = cfg.with_overrides({"planning.block": block, "planning.score": score})
             settings = teleport_settings(cfg)
@@ -180,9 +209,13 @@ def _teleport(args) -> int:
                 nonlocal state, written
                 state, written = s, write(s)
 
-            state = run_sweep(planned, teleport.episode_job, LocalExecutor(args.jobs, processes=args.jobs > 1),
-                              to_doc=report.episode_document, from_doc=report.episode_from_document, on_change=on_change,
-                              resume=resume, progress=SweepProgress("teleport", enabled=not args.no_progress))
+            executor = make_executor(args, processes=args.jobs > 1)
+            try:
+                state = run_sweep(planned, teleport.episode_job, executor, to_doc=report.episode_document,
+                                  from_doc=report.episode_from_document, on_change=on_change, resume=resume,
+                                  progress=SweepProgress("teleport", enabled=not args.no_progress))
+            except RayUnavailable as exc:
+                raise CliError(str(exc)) from None
             written = write(state, plots=not args.no_plots)
             print(report.markdown_table(result_of(state), state.completeness()))
             for path in written:

@@ -78,7 +78,8 @@ class _Run:
 
         import config
         from core.arguments import CliError, check_output_dir
-        from activemocap.eval_cli import motion_names, policy_names
+        from activemocap.eval_cli import make_executor, motion_names, policy_names
+        from activemocap.experiments.ray_executor import RayUnavailable
         from activemocap.experiments import flight
         from activemocap.experiments.sweep import finished_episodes
         from activemocap.experiments.team_flight import TEAM_POLICIES
@@ -96,8 +97,7 @@ class _Run:
                            f"(single-drone policies fly with 1 drone, {', '.join(TEAM_POLICIES)} with 2 or more)")
         if args.record and any(n > 1 for n in drones):
             raise CliError("--record: recording team episodes is not supported yet; record single-drone runs (--drones 1)")
-        if args.jobs < 1:
-            raise CliError(f"--jobs: must be >= 1, got {args.jobs}")
+        executor = make_executor(args, files=motions)
         if args.seeds < 1:
             raise CliError(f"--seeds: must be >= 1, got {args.seeds}")
         check_output_dir("--out", args.out)
@@ -147,8 +147,8 @@ class _Run:
         try:
             state = flight.run_experiment(motions, policies, seeds, exp, cfg, progress=not args.no_progress,
                                           on_change=on_change, jobs=args.jobs, record_dir=args.record, drones=drones,
-                                          resume=resume)
-        except flight.FlightExperimentError as exc:
+                                          resume=resume, executor=executor)
+        except (flight.FlightExperimentError, RayUnavailable) as exc:
             raise CliError(str(exc)) from None
         self.state = state
         self.written = write(state, plots=not args.no_plots)

@@ -1,0 +1,43 @@
+"""``eval flight --executor ray``: a local Ray on loopback runs the episodes and gives the results.json of the local run."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+ray = pytest.importorskip("ray", reason="the [cluster] extra (ray) is not installed")
+
+pytestmark = [pytest.mark.optional, pytest.mark.slow]
+
+FLIGHT = ["eval", "flight", "--motion", "walk", "--policies", "active,random", "--seeds", "1", "--frames", "6",
+          "--no-plots", "--no-progress"]
+
+
+def _episodes(out) -> list[dict]:
+    """The episodes of a results.json, less the one field that is the machine's (wall time)."""
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["complete"] is True
+    return [{k: v for k, v in e.items() if k != "wall_time_s"} for e in doc["episodes"]]
+
+
+def test_ray_executor_gives_the_local_results(tmp_path):
+    from activemocap.cli import main
+
+    try:
+        assert main(FLIGHT + ["--out", str(tmp_path / "local")]) == 0
+        assert main(FLIGHT + ["--executor", "ray", "--jobs", "2", "--out", str(tmp_path / "ray")]) == 0
+        assert not ray.is_initialized()  # the Ray the command started, it shut down
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+    local, remote = _episodes(tmp_path / "local"), _episodes(tmp_path / "ray")
+    assert [(e["policy"], e["seed"]) for e in local] == [("active", 0), ("random", 0)]
+    assert remote == local  # bit for bit: every error, trajectory point and counter
+
+
+def test_ray_address_needs_the_ray_executor(tmp_path, capsys):
+    from activemocap.cli import main
+
+    assert main(FLIGHT + ["--ray-address", "127.0.0.1:1", "--out", str(tmp_path / "x")]) == 2
+    assert "--ray-address: only with --executor ray" in capsys.readouterr().err
