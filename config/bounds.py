@@ -71,6 +71,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "sim.lockstep_physics_dt_s": (0.001, 0.02),
     "detector.health_period_s": (0.05, 3600.0),
     "detector.zoom": (1.0, 8.0),
+    "fusion.swap_ratio": (0.0, 1.0),
     "detector.zoom_max_age_frames": (1, 1000),
     "detector.mediapipe.min_detection_confidence": (0.0, 1.0),
     "detector.mediapipe.min_tracking_confidence": (0.0, 1.0),

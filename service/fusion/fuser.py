@@ -95,6 +95,9 @@ class FuserSettings:
     """A frame that comes more than this after the previous one starts the window anew, seconds (0 = never).
     Across a long gap (a link loss, the subject out of view) a smoothness prior ties the frames after it to
     a motion that no longer holds, and the warm start extrapolates the old velocity over the whole gap."""
+    swap_ratio: float = 0.0
+    """The left/right swap test (:func:`service.fusion.swap.swap_test`) against the previous window's forecast:
+    a frame whose sides fit it better than this ratio exchanged is exchanged before it is fused (0 = no test)."""
 
     def __post_init__(self) -> None:
         if self.past_frames < 1:
@@ -111,6 +114,8 @@ class FuserSettings:
             raise ValueError(f"fuser settings: max_pending_views must be >= 0, got {self.max_pending_views}")
         if not np.isfinite(self.restart_gap_s) or self.restart_gap_s < 0:
             raise ValueError(f"fuser settings: restart_gap_s must be >= 0, got {self.restart_gap_s}")
+        if not (np.isfinite(self.swap_ratio) and 0.0 <= self.swap_ratio <= 1.0):
+            raise ValueError(f"fuser settings: swap_ratio must be in [0, 1], got {self.swap_ratio}")
 
     @classmethod
     def from_config(cls, cfg, rate_hz: float | None = None) -> "FuserSettings":
@@ -127,6 +132,7 @@ class FuserSettings:
             anchor_frames=int(fusion["anchor_frames"]),
             ground=GroundSettings.from_config(fusion["ground"]),
             restart_gap_s=float(fusion["restart_gap_s"]),
+            swap_ratio=float(fusion["swap_ratio"]),
         )
 
 
@@ -150,6 +156,8 @@ class PoseFuser:
         self._views_rejected = 0
         self.restarts = 0
         """How many times a long gap started the window anew (:attr:`FuserSettings.restart_gap_s`)."""
+        self.swaps = 0
+        """How many frames the swap test exchanged left for right (:attr:`FuserSettings.swap_ratio`)."""
 
     def reset(self) -> None:
         """Forget the window and the other members' observations (the next observation is a first frame again)."""
@@ -214,6 +222,8 @@ class PoseFuser:
                 self._anchors.clear()
                 self._previous = None
                 self.restarts += 1
+        if self.settings.swap_ratio > 0 and self._previous is not None:
+            observation = self._swap_tested(observation, self._previous)
         full = len(self._frames) == self._frames.maxlen
         if full and self._previous is not None and self._anchors.maxlen:
             self._anchors.append(self._previous.poses_m[0])
@@ -234,6 +244,15 @@ class PoseFuser:
         result = self._result(window, solved)
         self._previous = result
         return result
+
+    def _swap_tested(self, observation: Observation, prev: FusionResult) -> Observation:
+        """The observation, its sides exchanged where the previous window's pose nearest its time says so."""
+        from service.fusion.swap import swap_test
+
+        nearest = int(np.argmin(np.abs(prev.times_s - observation.timestamp_s)))
+        observation, exchanged = swap_test(observation, prev.poses_m[nearest], self.settings.swap_ratio)
+        self.swaps += int(exchanged)
+        return observation
 
     def _slot_tolerance_s(self, frame_times_s: np.ndarray) -> float:
         if self.settings.max_slot_offset_s is not None:
