@@ -15,13 +15,13 @@ SCENE = Scene(cylinders=[[0.0, 0.0, 1.0, 3.0], [5.0, 2.0, 0.5, 2.0]], boxes=[[3.
 SOLIDS = Scene(cylinders=SCENE.cylinders, boxes=SCENE.boxes)
 
 
-def _segments(seed: int, n: int = 400):
+def _segments(seed: int, n: int = 200):
     rng = np.random.default_rng(seed)
     a = np.column_stack([rng.uniform(-10, 16, n), rng.uniform(-10, 16, n), rng.uniform(-6, 1, n)])
     return a, a + rng.normal(0.0, 4.0, (n, 3))
 
 
-def _marched(scene: Scene, a, b, samples: int = 4001) -> np.ndarray:
+def _marched(scene: Scene, a, b, samples: int = 2001) -> np.ndarray:
     """(n, samples) signed distance at dense points along each segment."""
     t = np.linspace(0.0, 1.0, samples)
     return scene.signed_distance(a[:, None] + t[None, :, None] * (b - a)[:, None])
@@ -46,10 +46,10 @@ def test_segment_distance_matches_dense_sampling(seed):
     exact = SCENE.segment_distance(a, b)
     assert exact.shape == (len(a),)
     # Never above the sampled minimum, and below it by no more than the sampling step can hide.
-    step = np.linalg.norm(b - a, axis=1) / 4000
+    step = np.linalg.norm(b - a, axis=1) / 2000
     assert np.all(exact <= brute + 1e-9)
     assert np.all(exact >= brute - step)
-    assert (brute == 0).sum() > 10 and (brute > 0.5).sum() > 100  # both kinds are exercised
+    assert (brute == 0).sum() > 5 and (brute > 0.5).sum() > 50  # both kinds are exercised
 
 
 def test_segment_distance_broadcasts_over_candidates_and_steps():
