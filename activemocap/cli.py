@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "activemocap.fuse_cli",
     "activemocap.eval_cli",
     "activemocap.eval_flight_cli",
+    "activemocap.tune_cli",
     "flightmodel.cli",
     "sim_bridge.cli",
     "service.daemon.cli",
