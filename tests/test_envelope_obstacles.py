@@ -62,17 +62,21 @@ def test_far_from_every_obstacle_the_setpoint_is_the_open_fields():
     assert SafetyEnvelope(LIMITS, Scene()).scene is None
 
 
-def test_a_path_that_cuts_past_a_tree_is_slowed_though_its_end_is_clear():
-    """From beside a tree, a fast request past it: the end of the horizon is clear of the margin, the middle is not."""
-    tree = Scene(cylinders=[[0.0, 0.0, 0.3, 8.0]])
-    limits = EnvelopeLimits(obstacle_margin_m=1.0, braking_decel_m_s2=20.0, horizon_s=1.0)
-    env = SafetyEnvelope(limits, tree)
-    p, u = np.array([-1.5, -1.5, -2.0]), np.array([3.0, 3.0, 0.0])  # heads straight at the tree, ends beyond it
-    assert tree.signed_distance(p + u * limits.horizon_s) > 1.0 and tree.segment_distance(p, p + u) < 1.0
-    sp = env.apply(p, HOME, None, u, 0.0)
+def test_a_path_that_cuts_a_no_fly_corner_is_refused_though_braking_at_the_nearest_point_passes_it():
+    """A U-shaped no-fly zone: its nearest point's normal does not bound the path past its other arm, the path check does."""
+    zone = Scene(no_fly=[[[0, 0], [6, 0], [6, 6], [4, 6], [4, 2], [2, 2], [2, 6], [0, 6]]])
+    limits = EnvelopeLimits(obstacle_margin_m=1.0, horizon_s=1.0, braking_decel_m_s2=20.0)
+
+    class EndOnly(SafetyEnvelope):
+        def _path_clear(self, p, u):
+            return True
+
+    p, u = np.array([3.09, 6.48, -2.0]), np.array([-3.26, 0.63, 0.0])
     t = np.linspace(0.0, 1.0, 401)[:, None]
-    assert tree.signed_distance(p + t * sp.velocity_ned_m_s).min() >= 1.0 - 1e-6
-    assert not np.allclose(sp.velocity_ned_m_s, u)
+    braked_only = EndOnly(limits, zone).apply(p, HOME, None, u, 0.0).velocity_ned_m_s
+    assert zone.signed_distance(p + t * braked_only).min() < 0.9  # the braking alone lets it into the margin
+    sp = SafetyEnvelope(limits, zone).apply(p, HOME, None, u, 0.0)
+    assert zone.signed_distance(p + t * sp.velocity_ned_m_s).min() >= 1.0 - 1e-6
 
 
 def test_candidates_whose_path_passes_a_tree_between_steps_are_not_clear():

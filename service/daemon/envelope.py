@@ -234,7 +234,8 @@ class SafetyEnvelope:
             if not self._predicted_inside(p, h, s, u):
                 slower = self._slower_clear(p, h, s, u)
                 if slower is not None:
-                    return Setpoint(slower, yaw, tuple(limited) + (() if "obstacle" in limited else ("obstacle",)))
+                    rule = "obstacle" if not self._path_clear(p, u) else "slowed"
+                    return Setpoint(slower, yaw, tuple(limited) + (() if rule in limited else (rule,)))
                 return Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",))
             return Setpoint(u, yaw, tuple(limited))
         return self._keep_separation(p, h, s, u, yaw, limited, bounds, others)
