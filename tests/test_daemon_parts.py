@@ -223,7 +223,7 @@ def _decision(frame_id, planned=True):
                            velocity_m_s=np.array([1.0, 0, 0]), gimbal_pitch_rad=-0.3, timings_ms={"total": 4.0})
 
 
-def _handoff(state: State, planner, tmp_path, gimbal=False):
+def _handoff(state: State, planner, tmp_path, gimbal=False, capture_frames=0):
     mission = Mission(0.0)
     for s in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING, State.CAPTURING):
         mission.to(s, "", 0.0)
@@ -242,7 +242,7 @@ def _handoff(state: State, planner, tmp_path, gimbal=False):
     published = []
     h = PlannerHandoff(mission, planner, vehicle, _Clock(), _Streamer(), params=FlightModelParams,
                        publish=lambda key, msg: published.append(key), intake=intake, flight_log=flight_log,
-                       counters=Counter(), warn=_Warnings(), keep_decisions=True)
+                       counters=Counter(), warn=_Warnings(), keep_decisions=True, capture_frames=capture_frames)
     h.gimbal = gimbal
     h.publish_fused = lambda d: published.append(("fused", d.frame_id))
     h.publish_decision = lambda d: published.append(("decision", d.frame_id))
@@ -287,6 +287,25 @@ def test_handoff_commands_a_planned_decision_at_once_and_only_fuses_the_frames_b
     assert track.time_s == 3.0 and np.allclose(track.velocity_m_s, [1.0, 0.0, 0.0])
     assert np.allclose(track.pose_at(4.0, max_extrapolation_s=3.0)[0], [4.0, 0.0, -1.0])
     assert np.allclose(track.pose_at(10.0, max_extrapolation_s=3.0)[0], [6.0, 0.0, -1.0])
+
+
+def test_handoff_counts_no_frame_past_the_capture_target(tmp_path):
+    """A frame that comes before the sequence sees the target reached (a loaded machine) is not captured:
+    demo and run said ``121 frames captured`` of 120."""
+    class Planner:
+        async def start_capture(self, bones, still_pose_m=None):
+            return ""
+
+        async def step(self, obs, kin, params):
+            return _decision(obs.frame_id)
+
+    h, published, _, log = _handoff(State.CAPTURING, Planner(), tmp_path, capture_frames=2)
+    asyncio.run(h.start_capture(np.ones(14)))
+    for k in range(4):
+        asyncio.run(h.handle(SimpleNamespace(frame_id=k, timestamp_s=1.0 + k)))
+    log.close()
+    assert h.frames_captured == 2 and len(h.decisions) == 2
+    assert published == [("decision", 0), ("decision", 1)] and len(h.streamer.commands) == 2
 
 
 def test_handoff_hovers_when_the_planner_fails(tmp_path):

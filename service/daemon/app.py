@@ -124,7 +124,8 @@ class Daemon:
                                       publish=lambda key, msg: self.outputs.publish(key, msg),
                                       intake=self.intake, flight_log=self.flight_log, counters=self.counters,
                                       warn=self._warn_once, keep_decisions=keep_decisions,
-                                      team=self._team_now if self.team is not None else None)
+                                      team=self._team_now if self.team is not None else None,
+                                      capture_frames=settings.mission.capture_frames)
         self.refitter = OnlineRefit(settings.loop, planner, self._warn_once)
         self.calibration = BoneCalibration(settings.mission, settings.calibration_checks, planner, self.counters)
         self.offboard = OffboardHandshake()

@@ -48,10 +48,11 @@ class PlannerHandoff:
     """``planner``: the worker backend; ``params()``: the flight-model parameters to plan with now;
     ``publish(key, msg)``: the daemon's output port; ``intake``: the :class:`~service.daemon.intake.ObservationIntake`
     (its camera pitch follows the gimbal); ``flight_log``: the :class:`~service.daemon.flightlog.FlightLog`
-    (its step buffer gets each control step)."""
+    (its step buffer gets each control step); ``capture_frames``: the capture's target (``mission.capture_frames``,
+    0 = until stopped), past which no frame is captured."""
 
     def __init__(self, mission, planner, vehicle, clock, streamer, *, params, publish, intake, flight_log, counters, warn,
-                 keep_decisions: bool = False, team=None):
+                 keep_decisions: bool = False, team=None, capture_frames: int = 0):
         self.mission = mission
         self.planner = planner
         self.vehicle = vehicle
@@ -64,6 +65,7 @@ class PlannerHandoff:
         self.counters = counters
         self._warn = warn
         self.keep_decisions = keep_decisions
+        self.capture_frames = capture_frames
         self.team = team
         """A team: a zero-argument callable giving the :class:`~service.daemon.teamlink.TeamLink` up to date
         (its port polled), whose inputs go with each step and which makes this drone's plan for the others."""
@@ -139,6 +141,8 @@ class PlannerHandoff:
             return
         if not self.capture_ready or not self._in_phase(State.CAPTURING):
             return
+        if self.capture_frames and self.frames_captured >= self.capture_frames:
+            return  # the target is reached; the sequence (polling) has not moved on to finishing yet
         kin = self.kinematics(obs.timestamp_s)
         if kin is None:
             return
