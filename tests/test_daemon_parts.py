@@ -588,6 +588,9 @@ class _Capture:
     async def start_capture(self, bones, still_pose_m=None):
         self.capture_ready, self.bones, self.started_s = True, bones, self.clock.now_s()
 
+    async def planner_started(self):
+        """The planner is ready at once (the take-off waits for it)."""
+
     @property
     def frames_captured(self):
         return 0 if self.started_s is None else int((self.clock.now_s() - self.started_s) / 0.2)
