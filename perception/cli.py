@@ -98,6 +98,7 @@ def _handler(args: argparse.Namespace) -> int:
     from perception.ros2 import require_rosbags
     from core.camera import Intrinsics
     from core.messages import Keys
+    from core.progress import Progress
     from core.zenoh_io import ZenohError, open_session_from_config
 
     try:
@@ -138,7 +139,14 @@ def _handler(args: argparse.Namespace) -> int:
             lift = detector.lifter.name if detector.lifter else ("backend" if detector.backend_lift else "none")
             print(f"detector: backend {detector.backend.name}, lift {lift}, frames from {source.key}, "
                   f"observations on {keys.observation}, health on {keys.health}", flush=True)
-            await node.run(stop)
+            progress = Progress(0, counted="observations published")
+            watcher = asyncio.create_task(_watch(node, progress), name="progress")
+            try:
+                await node.run(stop)
+            finally:
+                watcher.cancel()
+                progress.close()
+            print(f"detector: stopped: {describe_counts(node.counters())}", flush=True)
         finally:
             if node is not None:
                 node.close()
@@ -152,3 +160,28 @@ def _handler(args: argparse.Namespace) -> int:
             detector.lifter.close()
     log.info("detector stopped")
     return 0
+
+
+PROGRESS_POLL_S = 0.5
+"""How often the detector's progress reads its node, seconds."""
+
+
+def describe_counts(counters: dict[str, int]) -> str:
+    """The node's work in words: frames received and processed, the person found, observations published."""
+    processed = counters.get("frame.processed", 0)
+    found = processed - counters.get("frame.no_person", 0)
+    return (f"{counters.get('frame.received', 0)} frames received, {processed} processed, a person found in {found}, "
+            f"{counters.get('observation.published', 0)} observations published")
+
+
+async def _watch(node, progress, poll_s: float = PROGRESS_POLL_S) -> None:
+    """Report the observations published and :func:`describe_counts` every ``poll_s`` until cancelled."""
+    import asyncio
+
+    while True:
+        counters = node.counters()
+        processed = counters.get("frame.processed", 0)
+        progress.update(counters.get("observation.published", 0),
+                        f"{counters.get('frame.received', 0)} frames received, "
+                        f"a person in {processed - counters.get('frame.no_person', 0)} of {processed}")
+        await asyncio.sleep(poll_s)

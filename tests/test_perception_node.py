@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -235,6 +236,8 @@ def test_the_detect_command_runs_as_a_separate_process(hub, model_path, tmp_path
         observations.close(); frames.close()
     assert proc.returncode == 0, out
     assert "lift onnx-lifter" in out and "observations on activemocap/test_detector/observation" in out
+    assert re.search(r"detector: stopped: \d+ frames received, \d+ processed, a person found in \d+, "
+                     r"[1-9]\d* observations published", out), out  # what it did, at exit
     obs = next(o for o in observations.snapshot() if o.frame_id == 42)
     assert np.all(obs.lift_confidence > 0) and np.any(obs.lift_m != 0)  # the lifter's output went out
 

@@ -149,3 +149,25 @@ def test_the_sim_reports_the_frames_all_its_bridges_published():
 
     asyncio.run(main())
     assert seen[0] == (7, "subject moving; drone1 capturing, drone2 capturing") and seen[-1][0] == 8
+
+
+def test_the_detector_reports_frames_received_people_found_and_observations_published():
+    from perception.cli import _watch, describe_counts
+
+    counters = {"frame.received": 12, "frame.processed": 10, "frame.no_person": 3, "observation.published": 10}
+    assert describe_counts(counters) == ("12 frames received, 10 processed, a person found in 7, "
+                                         "10 observations published")
+    seen = []
+    progress = SimpleNamespace(update=lambda done, status: seen.append((done, status)))
+    node = SimpleNamespace(counters=lambda: dict(counters))
+
+    async def main():
+        task = asyncio.create_task(_watch(node, progress, poll_s=0.01))
+        await asyncio.sleep(0.03)
+        counters.update({"frame.received": 13, "frame.processed": 11, "observation.published": 11})
+        await asyncio.sleep(0.03)
+        task.cancel()
+
+    asyncio.run(main())
+    assert seen[0] == (10, "12 frames received, a person in 7 of 10")
+    assert seen[-1] == (11, "13 frames received, a person in 8 of 11")
