@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import math
+import time
+
+PROGRESS_POLL_S = 0.5
+"""How often the recording's progress is updated, seconds."""
 
 
 def register(subparsers) -> None:
@@ -29,6 +34,7 @@ def run_record(args: argparse.Namespace) -> int:
     import config
     from activemocap.cli import CliError
     from core.messages import Keys
+    from core.progress import Progress
     from service.recording.mcap_file import BackgroundRecorder, McapRecorder
     from service.recording.zenoh_recorder import ZenohRecorder
     from core.zenoh_io import ZenohError, close_quietly, open_session
@@ -59,7 +65,8 @@ def run_record(args: argparse.Namespace) -> int:
         print(f"activemocap record: recording {keys.all} from {', '.join(connect)} into {args.out}"
               f"{f' for {args.duration:g} s' if args.duration else ' until Ctrl-C'}", flush=True)
         started = time.monotonic()
-        stop.wait(args.duration if args.duration else None)
+        with Progress(0, counted="samples recorded") as progress:
+            record_until(stop, args.duration or math.inf, lambda: (zr.total, len(zr.received)), progress)
         path = zr.close()
         counts = recorder.recorder.counts
         print(f"activemocap record: {zr.total} samples in {time.monotonic() - started:.1f} s "
@@ -70,3 +77,12 @@ def run_record(args: argparse.Namespace) -> int:
     finally:
         close_quietly(session)
     return 0
+
+
+def record_until(stop, duration_s: float, counts, progress, poll_s: float = PROGRESS_POLL_S) -> None:
+    """Wait until ``stop`` (a threading.Event) is set or ``duration_s`` (s) have passed, reporting ``counts()``
+    (samples recorded, keys heard) to ``progress`` every ``poll_s``."""
+    end_s = time.monotonic() + duration_s
+    while (left_s := end_s - time.monotonic()) > 0 and not stop.wait(min(poll_s, left_s)):
+        samples, keys = counts()
+        progress.update(samples, f"{keys} key{'' if keys == 1 else 's'} heard")

@@ -171,3 +171,21 @@ def test_the_detector_reports_frames_received_people_found_and_observations_publ
     asyncio.run(main())
     assert seen[0] == (10, "12 frames received, a person in 7 of 10")
     assert seen[-1] == (11, "13 frames received, a person in 8 of 11")
+
+
+def test_record_reports_the_samples_and_keys_until_its_duration_or_a_stop():
+    import threading
+
+    from activemocap.record_cli import record_until
+
+    seen, counts = [], iter([(0, 0), (5, 1), (9, 3)] + [(9, 3)] * 100)
+    progress = SimpleNamespace(update=lambda done, status: seen.append((done, status)))
+    started = time.monotonic()
+    record_until(threading.Event(), 0.1, lambda: next(counts), progress, poll_s=0.02)
+    assert 0.1 <= time.monotonic() - started < 1.0
+    assert seen[:3] == [(0, "0 keys heard"), (5, "1 key heard"), (9, "3 keys heard")]
+    stop = threading.Event()
+    stop.set()
+    seen.clear()
+    record_until(stop, float("inf"), lambda: (1, 1), progress, poll_s=0.02)  # a stop ends it at once
+    assert seen == []
