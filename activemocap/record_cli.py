@@ -29,7 +29,6 @@ def register(subparsers) -> None:
 def run_record(args: argparse.Namespace) -> int:
     import signal
     import threading
-    import time
 
     import config
     from activemocap.cli import CliError
