@@ -6,9 +6,10 @@ import json
 
 import pytest
 
-ray = pytest.importorskip("ray", reason="the [cluster] extra (ray) is not installed")
-
-pytestmark = [pytest.mark.optional, pytest.mark.slow]
+try:  # at collection: importing ray sets a variable of its own (RAY_CLIENT_MODE), which the suite's fixture checks
+    import ray
+except ImportError:
+    ray = None
 
 FLIGHT = ["eval", "flight", "--motion", "walk", "--policies", "active,random", "--seeds", "1", "--frames", "6",
           "--no-plots", "--no-progress"]
@@ -21,7 +22,11 @@ def _episodes(out) -> list[dict]:
     return [{k: v for k, v in e.items() if k != "wall_time_s"} for e in doc["episodes"]]
 
 
+@pytest.mark.optional
+@pytest.mark.slow
 def test_ray_executor_gives_the_local_results(tmp_path):
+    if ray is None:
+        pytest.skip("the [cluster] extra (ray) is not installed")
     from activemocap.cli import main
 
     try:
@@ -41,3 +46,20 @@ def test_ray_address_needs_the_ray_executor(tmp_path, capsys):
 
     assert main(FLIGHT + ["--ray-address", "127.0.0.1:1", "--out", str(tmp_path / "x")]) == 2
     assert "--ray-address: only with --executor ray" in capsys.readouterr().err
+
+
+def test_a_shipped_clip_file_is_written_where_the_worker_lacks_it(tmp_path, monkeypatch):
+    from activemocap.experiments.ray_executor import _localised
+
+    here = tmp_path / "driver" / "07_05.amc"
+    here.parent.mkdir()
+    here.write_bytes(b"the clip")
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path / "worker_tmp"))
+    job = (str(here), "active", 0)
+    assert _localised(job, {str(here): b"the clip"}) == job  # the same bytes at that path: used as it is
+    gone = str(tmp_path / "elsewhere" / "07_05.amc")
+    copy = _localised((gone, "active", 0), {gone: b"the clip"})
+    assert copy[1:] == ("active", 0) and copy[0] != gone
+    assert copy[0].endswith("/07_05.amc") and open(copy[0], "rb").read() == b"the clip"
+    other = _localised((str(here), "active", 0), {str(here): b"another clip"})  # other bytes at that path
+    assert other[0] != str(here) and open(other[0], "rb").read() == b"another clip"
