@@ -63,3 +63,25 @@ def test_a_shipped_clip_file_is_written_where_the_worker_lacks_it(tmp_path, monk
     assert copy[0].endswith("/07_05.amc") and open(copy[0], "rb").read() == b"the clip"
     other = _localised((str(here), "active", 0), {str(here): b"another clip"})  # other bytes at that path
     assert other[0] != str(here) and open(other[0], "rb").read() == b"another clip"
+
+
+@pytest.mark.optional
+@pytest.mark.slow
+def test_ctrl_c_stops_a_ray_eval_and_its_local_ray(tmp_path):
+    """Ctrl-C to the whole group once an episode is in: exit 130, one line, the episode kept, no process of the
+    command's session left (the raylet, the GCS, the workers)."""
+    if ray is None:
+        pytest.skip("the [cluster] extra (ray) is not installed")
+    import signal
+
+    from tests.test_eval_stop_resume import _start, _stop
+
+    out = tmp_path / "stopped"
+    proc = _start(["eval", "flight", "--motion", "walk", "--policies", "active", "--seeds", "4", "--frames", "6",
+                   "--executor", "ray", "--jobs", "1"], out)
+    status, stdout, stderr, _ = _stop(proc, out, signal.SIGINT, group=True)
+    assert status == 130, stderr[-2000:]
+    assert "Traceback" not in stderr
+    assert "stopped by the user after" in stdout and "of 4 episodes" in stdout
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["complete"] is False and 1 <= len(doc["episodes"]) < 4
