@@ -73,8 +73,8 @@ def add_sweep_arguments(p: argparse.ArgumentParser, *, out_files: str) -> None:
 
 
 def make_executor(args, *, processes: bool = True, files=()):
-    """The executor of ``--executor`` (``--jobs``, ``--ray-address``); ``files``: clip files the jobs name, which a
-    Ray cluster's workers get shipped."""
+    """The executor of ``--executor`` (``--jobs``, ``--ray-address``); ``files``: the motion specs the jobs name,
+    whose clip files a Ray cluster's workers get shipped."""
     from core.arguments import CliError
     from activemocap.experiments.sweep import LocalExecutor
 
@@ -90,8 +90,7 @@ def make_executor(args, *, processes: bool = True, files=()):
         import ray  # noqa: F401 - the check only
     except ImportError:
         raise CliError("--executor ray: Ray is not installed; pip install -e '.[cluster]'") from None
-    return RayExecutor(args.ray_address, num_cpus=args.jobs if args.ray_address is None else None,
-                       files=[f for f in files if Path(f).is_file()])
+    return RayExecutor(args.ray_address, num_cpus=args.jobs if args.ray_address is None else None, files=list(files))
 
 
 def motion_names(values) -> list[str]:

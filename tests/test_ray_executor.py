@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -48,21 +49,31 @@ def test_ray_address_needs_the_ray_executor(tmp_path, capsys):
     assert "--ray-address: only with --executor ray" in capsys.readouterr().err
 
 
-def test_a_shipped_clip_file_is_written_where_the_worker_lacks_it(tmp_path, monkeypatch):
-    from activemocap.experiments.ray_executor import _localised
+def test_a_shipped_clip_is_written_where_the_worker_lacks_it(tmp_path, monkeypatch):
+    from activemocap.experiments.ray_executor import _localised, clip_bundle
 
-    here = tmp_path / "driver" / "07_05.amc"
-    here.parent.mkdir()
-    here.write_bytes(b"the clip")
+    here = tmp_path / "driver"
+    here.mkdir()
+    (here / "07_05.amc").write_bytes(b"the motion")
+    (here / "07.asf").write_bytes(b"the skeleton")
+    spec = str(here / "07_05.amc")
+    bundle = clip_bundle(spec)
+    assert sorted(bundle) == [str(here / "07.asf"), spec]  # the skeleton beside it goes too
     monkeypatch.setattr("tempfile.tempdir", str(tmp_path / "worker_tmp"))
-    job = (str(here), "active", 0)
-    assert _localised(job, {str(here): b"the clip"}) == job  # the same bytes at that path: used as it is
+    assert _localised((spec, "active", 0), {spec: bundle}) == (spec, "active", 0)  # the same bytes here: as it is
+
+    moved = {str(tmp_path / "elsewhere" / name): data for name, data in
+             (("07_05.amc", b"the motion"), ("07.asf", b"the skeleton"))}  # the driver's paths, absent on this worker
     gone = str(tmp_path / "elsewhere" / "07_05.amc")
-    copy = _localised((gone, "active", 0), {gone: b"the clip"})
-    assert copy[1:] == ("active", 0) and copy[0] != gone
-    assert copy[0].endswith("/07_05.amc") and open(copy[0], "rb").read() == b"the clip"
-    other = _localised((str(here), "active", 0), {str(here): b"another clip"})  # other bytes at that path
-    assert other[0] != str(here) and open(other[0], "rb").read() == b"another clip"
+    copy, policy, seed = _localised((gone, "active", 0), {gone: moved})
+    assert (policy, seed) == ("active", 0) and copy != gone and copy.endswith("/07_05.amc")
+    assert Path(copy).read_bytes() == b"the motion" and (Path(copy).parent / "07.asf").read_bytes() == b"the skeleton"
+
+    paired = f"{here / '07_05.amc'}:{here / '07.asf'}"
+    other = {str(here / "07_05.amc"): b"another motion", str(here / "07.asf"): b"the skeleton"}  # other bytes here
+    amc, asf = _localised((paired,), {paired: other})[0].split(":")
+    assert Path(amc).read_bytes() == b"another motion" and Path(asf).read_bytes() == b"the skeleton"
+    assert Path(amc).parent == Path(asf).parent != here
 
 
 @pytest.mark.optional

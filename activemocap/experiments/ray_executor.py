@@ -10,9 +10,9 @@ down the Ray this process started. Ray is the optional extra ``[cluster]``; noth
   driver's code, not whichever version a node has installed; its dependencies (numpy, torch, casadi, ...) must be
   installed on the nodes (``pip install 'activemocap[cluster]'`` there).
 * **The clips.** Teleport jobs carry their loaded clip's arrays. Flight jobs name their motion: a procedural name
-  needs nothing, a clip file named in ``files`` goes into Ray's object store once, and a worker that lacks that
-  file (or holds other bytes under its path) writes the shipped copy under its own temp folder, same file name,
-  and runs the job on it.
+  needs nothing; a clip's files (the ``.bvh``, or the ``.amc`` with its ``.asf``) go into Ray's object store once,
+  and a worker that lacks them (or holds other bytes under their paths) writes the shipped copies into one temp
+  folder, same file names, and runs the job on them (:func:`_localised`).
 * **The same results.** Each task sees the BLAS thread variables of the driver (``runtime_env["env_vars"]``), so an
   episode runs as in a local worker process and gives the same numbers bit for bit.
 """
@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import signal
 import tempfile
 from collections.abc import Sequence
@@ -47,25 +48,47 @@ def _import_ray():
     return ray
 
 
-def _localised(job, files: dict):
-    """``job`` with each string element that names a shipped file replaced by a copy of the shipped bytes on this
-    worker where its own file at that path is missing or differs (a temp folder keyed by the content)."""
-    if not files or not isinstance(job, tuple):
+def clip_files(spec: str) -> list[Path]:
+    """The files a motion spec reads (none for a procedural name): ``x.bvh``; ``x.amc`` and the ``.asf`` beside it
+    named by subject; ``x.amc:y.asf`` both (:func:`sim_bridge.motion.load_motion`)."""
+    from sim_bridge.motion.asf_amc import default_asf_path
+
+    paired = re.match(r"^(?P<amc>.+\.amc):(?P<asf>.+\.asf)$", str(spec), re.IGNORECASE)
+    if paired:
+        return [Path(paired["amc"]), Path(paired["asf"])]
+    path = Path(str(spec))
+    if not path.is_file():
+        return []
+    return [path, default_asf_path(path)] if path.suffix.lower() == ".amc" else [path]
+
+
+def clip_bundle(spec: str) -> dict[str, bytes]:
+    """{path as the spec names it: bytes} of the files of ``spec`` that exist here."""
+    return {str(f): f.read_bytes() for f in clip_files(spec) if f.is_file()}
+
+
+def _localised(job, bundles: dict):
+    """``job`` with each string element that is a shipped motion spec rewritten to a copy of its files on this
+    worker, where its own files at those paths are missing or differ: all of one spec's files in one temp folder
+    keyed by their content, under their own names (so a ``.asf`` stays beside its ``.amc``, the stem, and with it
+    the episode's motion label, stays the same)."""
+    if not bundles or not isinstance(job, tuple):
         return job
     out = []
     for item in job:
-        if isinstance(item, str) and item in files:
-            data = files[item]
-            path = Path(item)
-            if not (path.is_file() and path.read_bytes() == data):
-                folder = Path(tempfile.gettempdir()) / "activemocap-clips" / hashlib.sha256(data).hexdigest()[:16]
-                folder.mkdir(parents=True, exist_ok=True)
-                path = folder / Path(item).name
+        bundle = bundles.get(item) if isinstance(item, str) else None
+        if bundle and not all(Path(f).is_file() and Path(f).read_bytes() == data for f, data in bundle.items()):
+            digest = hashlib.sha256(b"".join(Path(f).name.encode() + b"\0" + data for f, data in sorted(bundle.items())))
+            folder = Path(tempfile.gettempdir()) / "activemocap-clips" / digest.hexdigest()[:16]
+            folder.mkdir(parents=True, exist_ok=True)
+            for f, data in bundle.items():
+                path = folder / Path(f).name
                 if not path.is_file():
-                    partial = path.with_suffix(path.suffix + f".{os.getpid()}.part")
+                    partial = path.with_name(path.name + f".{os.getpid()}.part")
                     partial.write_bytes(data)
                     os.replace(partial, path)
-                item = str(path)
+            item = ":".join(str(folder / Path(part).name) for part in
+                            ([p for p in re.split(r"(?<=\.amc):", item, maxsplit=1, flags=re.IGNORECASE)]))
         out.append(item)
     return tuple(out)
 
@@ -95,7 +118,8 @@ def _task(fn, job, files):
 class RayExecutor:
     """Each job a Ray task of one CPU. ``address``: a running cluster ("auto", "ray://host:10001", "host:6379"),
     or None to start a local Ray of ``num_cpus`` CPUs on loopback that :meth:`close` shuts down again.
-    ``files``: clip files the jobs name, shipped to the workers (module docstring)."""
+    ``files``: motion specs the jobs name (``x.bvh``, ``x.amc``, ``x.amc:y.asf``; procedural names ship nothing),
+    their files shipped to the workers (module docstring)."""
 
     def __init__(self, address: str | None = None, *, num_cpus: int | None = None, files: Sequence[str] = (),
                  poll_s: float = 0.5) -> None:
@@ -151,7 +175,7 @@ class RayExecutor:
         ray = self._connect()
         if self.close not in _HARD_STOPS:
             _HARD_STOPS.append(self.close)
-        shipped = {f: Path(f).read_bytes() for f in self.files if Path(f).is_file()}
+        shipped = {spec: bundle for spec in self.files if (bundle := clip_bundle(spec))}
         files_ref = ray.put(shipped)
         fn_ref = ray.put(fn)
         remote = ray.remote(num_cpus=1, max_retries=0)(_task)
