@@ -238,26 +238,33 @@ class LocalExecutor:
                 yield None  # a tick: the caller's progress may say the time
                 continue
             for w in busy:
+                died = w["process"].sentinel in ready
                 if w["conn"] in ready:
                     try:
                         index, result, error = w["conn"].recv()
                     except (EOFError, OSError):
-                        continue  # it died: its sentinel says so below
-                    w["job"] = None
-                    left -= 1
-                    give(w)
-                    yield Outcome(index, result, error)
-                elif w["process"].sentinel in ready:
+                        died = True  # its pipe closed with it: the same as its sentinel (which may come later)
+                    else:
+                        w["job"] = None
+                        left -= 1
+                        if not died:
+                            give(w)
+                        yield Outcome(index, result, error)
+                        if not died:
+                            continue
+                if died:
                     w["process"].join(1.0)  # its sentinel fired: it has ended, its status is about to be known
                     index, code = w["job"], w["process"].exitcode
-                    if code in (-signal.SIGINT, -signal.SIGTERM):
-                        time.sleep(0.2)  # the group's signal reaches this process's handler too: a stop, not a failure
-                    w["job"] = None
-                    left -= 1
                     self._workers.remove(w)
                     w["conn"].close()
                     if pending:
                         give(self._start_worker())
+                    if index is None:
+                        continue  # it had answered its job before it ended
+                    if code in (-signal.SIGINT, -signal.SIGTERM):
+                        time.sleep(0.2)  # the group's signal reaches this process's handler too: a stop, not a failure
+                    w["job"] = None
+                    left -= 1
                     yield Outcome(index, None, f"its worker process died (exit status {code})")
         self._stop_workers()
 
