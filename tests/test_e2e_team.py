@@ -17,6 +17,7 @@ from activemocap.team_demo import fly_team, team_spec
 from core.zenoh_io import close_quietly, open_session
 from tests.support.daemon import loopback_settings
 from tests.support.env import free_tcp_port, free_udp_port
+from tests.support.px4 import PX4_SIH
 from tests.test_e2e_loopback import ERROR_BOUND_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
@@ -47,6 +48,7 @@ def _report(d: dict) -> str:
     return "\n".join(f"{t['time_s']:.2f} {t['to']}: {t['reason']}" for t in d.get("transitions", [])) + d.get("log_tail", "")
 
 
+@pytest.mark.skipif(PX4_SIH.is_file(), reason="tests/test_px4_team.py flies the same two daemons against two real PX4s")
 def test_two_emulators_two_daemons_one_router_capture_and_land(tmp_path):
     cfg, settings = loopback_settings(tmp_path)
     ports = [free_udp_port(), free_udp_port()]
