@@ -34,8 +34,10 @@ Heavy imports (torch via fusion) happen inside the functions that need them.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
+import os
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -568,6 +570,23 @@ BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THR
 several times faster single-threaded, above all on a shared machine."""
 
 
+@contextlib.contextmanager
+def single_threaded_blas():
+    """:data:`BLAS_THREAD_VARIABLES` at 1 unless the user set them, for the worker processes started inside;
+    the environment as it was afterwards."""
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    for k in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _episode_job(job):
     motion, policy, seed, exp, cfg, record_dir, drones = job
     if drones > 1:
@@ -631,8 +650,6 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
     ``record_dir``: one MCAP recording per episode there (:func:`run_episode`; single drones only).
     ``drones``: team sizes; the single-drone policies fly with 1, the team ones
     (:data:`~activemocap.experiments.team_flight.TEAM_POLICIES`) with each size of 2 or more."""
-    import os
-
     import config as config_mod
     from activemocap.experiments.sweep import LocalExecutor, SweepProgress, run_sweep
 
@@ -640,19 +657,10 @@ def run_experiment(motions, policies, seeds, exp: FlightExperimentSettings, cfg=
     if int(jobs) < 1:
         raise FlightExperimentError(f"--jobs: must be >= 1, got {jobs}")
     planned = plan_episodes(motions, policies, seeds, exp, cfg, record_dir, drones)
-    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
-    for k in BLAS_THREAD_VARIABLES:
-        os.environ.setdefault(k, "1")
-    try:
+    with single_threaded_blas():
         return run_sweep(planned, _episode_job, executor or LocalExecutor(int(jobs)), to_doc=episode_document,
                          from_doc=lambda doc: results_from_json({"episodes": [doc]})[0], on_change=on_change,
                          resume=resume, progress=SweepProgress("flight", enabled=progress))
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def episode_document(result: EpisodeResult, key: str) -> dict:

@@ -11,9 +11,7 @@ and :func:`plot_search`.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,31 +144,14 @@ def _flight_jobs(task: Task, motions, cfg):
     return flight._episode_job, [p.job for p in planned]
 
 
-@contextlib.contextmanager
-def _single_threaded_blas():
-    """The BLAS thread variables at 1 unless the user set them, for the workers started inside (as ``eval flight``:
-    :data:`~activemocap.experiments.flight.BLAS_THREAD_VARIABLES`)."""
-    from activemocap.experiments.flight import BLAS_THREAD_VARIABLES
-
-    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
-    for k in BLAS_THREAD_VARIABLES:
-        os.environ.setdefault(k, "1")
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def evaluate(task: Task, motions, cfg, executor) -> float:
     """The mean middle-frame error, metres, of ``task``'s episodes on ``motions`` under ``cfg``; an episode that fails
     is a :class:`TuneError` naming it (a search must not score a trial on part of its episodes)."""
+    from activemocap.experiments.flight import single_threaded_blas
+
     fn, jobs = (_teleport_jobs if task.experiment == "teleport" else _flight_jobs)(task, motions, cfg)
     errors = []
-    with _single_threaded_blas():
+    with single_threaded_blas():
         for outcome in executor.map(fn, jobs):
             if outcome is None:
                 continue
