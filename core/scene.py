@@ -89,6 +89,26 @@ class Scene:
     def num_obstacles(self) -> int:
         return len(self.cylinders) + len(self.boxes) + len(self.no_fly)
 
+    def shifted(self, offset_ned_m) -> "Scene":
+        """The same obstacles moved by ``offset_ned_m`` (3,) NED m: the scene in another vehicle's local frame
+        (``-home``); the ground moves with the down component."""
+        off = np.asarray(offset_ned_m, dtype=float)
+        if off.shape != (3,) or not np.all(np.isfinite(off)):
+            raise SceneError(f"scene: an offset must be 3 finite numbers, got {offset_ned_m!r}")
+        cyl, box = np.array(self.cylinders), np.array(self.boxes)
+        cyl[:, :2] += off[:2]
+        box[:, :2] += off[:2]
+        return Scene(cylinders=cyl, boxes=box, no_fly=tuple(p + off[:2] for p in self.no_fly),
+                     ground_d_m=self.ground_d_m + float(off[2]))
+
+    def tables(self) -> dict:
+        """The ``[scene]`` config table of these obstacles (``cylinders``, ``boxes``, ``no_fly``, ``ground_d_m``), as
+        :func:`scene_from_tables` reads it back: for a config file another process loads."""
+        return {"cylinders": [dict(zip(_CYLINDER_KEYS, map(float, row))) for row in self.cylinders],
+                "boxes": [dict(zip(_BOX_KEYS, map(float, row))) for row in self.boxes],
+                "no_fly": [{"vertices_ne_m": p.tolist()} for p in self.no_fly],
+                "ground_d_m": self.ground_d_m}
+
     # --- signed distance ---------------------------------------------------------------------
     def _solid_distance(self, points: np.ndarray, aligned: bool = False) -> np.ndarray:
         """(..., K + B) signed distance (m, negative inside) to each cylinder and box: of ``points`` (..., 3), or with

@@ -194,7 +194,8 @@ def run_sim(args: argparse.Namespace) -> int:
             endpoint = listen[0] if listen else "tcp/127.0.0.1:7447"
             try:
                 paths = write_member_configs(args.write_configs, members, mavlink_urls=client_urls, zenoh_endpoint=endpoint,
-                                             subject_position_m=cfg.get_key("sim.subject_position_m"))
+                                             subject_position_m=cfg.get_key("sim.subject_position_m"), scene=world.scene,
+                                             body_radius_m=cfg.get_key("scene.body_radius_m"))
             except (ValueError, OSError) as exc:
                 raise CliError(str(exc) if isinstance(exc, ValueError) else f"--write-configs {args.write_configs}: {exc}") from None
             print(f"activemocap sim: wrote {', '.join(str(p) for p in paths)} (activemocap run --config FILE, one per drone)",

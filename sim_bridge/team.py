@@ -74,15 +74,16 @@ def team_members(n: int, prefix: str = "activemocap/drone1", subject_position_m=
 
 
 def member_world(world: World, home_ned_m, seed: int) -> World:
-    """``world`` as seen in the local frame of a vehicle whose home is ``home_ned_m``: the subject shifted by
-    ``-home``; its own observation noise drawn from ``seed`` (each camera's noise is its own)."""
+    """``world`` as seen in the local frame of a vehicle whose home is ``home_ned_m``: the subject and the obstacles
+    shifted by ``-home``; its own observation noise drawn from ``seed`` (each camera's noise is its own)."""
     home = np.asarray(home_ned_m, dtype=float)
     if home.shape != (3,) or not np.all(np.isfinite(home)):
         raise WorldError(f"home_ned_m: must be 3 finite numbers, got {home_ned_m!r}")
     clip = world.clip if not np.any(home) else replace(world.clip, joints_m=world.clip.joints_m - home)
     return World(clip, still_s=world.still_s, intrinsics=world.intrinsics, noise=world.noise, gimbal=world.gimbal,
                  fixed_pitch_rad=world.fixed_pitch_rad, camera_offset_body_m=world.camera_offset_body_m, seed=seed,
-                 source=world.source)
+                 source=world.source, scene=None if world.scene is None else world.scene.shifted(-home),
+                 body_radius_m=world.body_radius_m)
 
 
 def member_vehicle_config(home_ned_m, base=None):

@@ -213,3 +213,37 @@ def test_sim_command_checks_the_drones_and_their_addresses(capsys):
     assert "--mavlink: given 2 times for 3 drones" in capsys.readouterr().err
     assert main(["sim", "--drones", "2", "--system-id", "2"]) == 2
     assert "--system-id" in capsys.readouterr().err
+
+
+def test_daemon_configs_carry_the_scene_into_each_drones_frame(tmp_path):
+    from core.scene import Scene, scene_from_config
+
+    world_scene = Scene(cylinders=[[9.0, 3.0, 0.3, 8.0]], boxes=[[0.0, 20.0, 10.0, 4.0, 0.3, 6.0]],
+                        no_fly=([[-10.0, -10.0], [-6.0, -10.0], [-8.0, -6.0]],))
+    members = team_members(2, "activemocap/drone1", SUBJECT)
+    urls = ["udpin://127.0.0.1:24601", "udpin://127.0.0.1:24602"]
+    paths = write_member_configs(tmp_path / "cfg", members, mavlink_urls=urls, zenoh_endpoint="tcp/127.0.0.1:27447",
+                                 subject_position_m=SUBJECT, scene=world_scene, body_radius_m=0.4)
+    probes = np.array([[9.0, 3.3, -2.0], [0.0, 17.0, -1.0], [-8.0, -8.0, -3.0], [4.0, 4.0, -2.0]])
+    for member, path in zip(members, paths):
+        cfg = config.load(path)
+        local = scene_from_config(cfg)
+        home = np.asarray(member.home_ned_m)
+        assert cfg.get_key("scene.body_radius_m") == 0.4
+        assert local.num_obstacles == 3
+        assert np.allclose(local.obstacle_distances(probes - home), world_scene.obstacle_distances(probes))
+    bare = write_member_configs(tmp_path / "bare", members[:1], mavlink_urls=urls[:1], zenoh_endpoint="tcp/127.0.0.1:1",
+                                subject_position_m=SUBJECT)
+    assert "[scene]" not in bare[0].read_text()
+
+
+def test_a_members_world_films_among_the_same_obstacles():
+    from core.scene import Scene
+
+    scene = Scene(cylinders=[[9.0, 3.0, 0.3, 8.0]])
+    world = small_world()
+    world = World(world.clip, still_s=world.still_s, scene=scene, body_radius_m=0.5)
+    home = np.array([14.0, 0.0, 0.0])
+    local = member_world(world, home, seed=1)
+    assert local.body_radius_m == 0.5
+    assert local.collides(np.array([9.0, 3.4, -2.0]) - home) and not local.collides(np.array([9.0, 4.0, -2.0]) - home)
