@@ -39,6 +39,8 @@ MAX_PLAN_STEPS = 1024
 MAX_PLAN_HORIZON_S = 60.0
 """Furthest a team plan may predict past its own timestamp, seconds."""
 MAX_COUNTERS = 1024
+MAX_OBSTACLES = 4096
+"""Most cylinders, boxes or no-fly polygons (each) in one scene message."""
 MAX_FRAME_ID = 2**63 - 1
 ROTATION_TOLERANCE = 1e-4
 """How far from orthonormal (max |R^T R - I|) a received R_world_from_camera may be."""
@@ -835,15 +837,87 @@ class TeamPlanMsg(_JsonMessage):
                 "positions_m": self.positions_m.tolist()}
 
 
+@dataclass(frozen=True, eq=False)
+class SceneMsg(_JsonMessage):
+    """The static obstacles the drone flies among (:class:`core.scene.Scene`, docs/scene.md), for recordings and viewers.
+
+    Published by the daemon with its health while its ``[scene]`` has obstacles, so a recorder or viewer that
+    joins late still gets them. NED metres, the vehicle's local frame:
+
+    * ``cylinders`` (K, 4): north, east, radius, height (trees, posts);
+    * ``boxes`` (B, 6): north, east, length along the yaw, width across it, yaw (rad, NED), height (buildings, walls);
+    * ``no_fly_vertices_ne_m`` (V, 2): the no-fly polygons' north/east vertices one polygon after the other,
+      ``no_fly_sizes`` (P,): each polygon's vertex count (>= 3, summing to V);
+    * ``ground_d_m``: the down coordinate the cylinders and boxes stand on; ``source``: who sent it.
+    """
+
+    SCHEMA: ClassVar[str] = "activemocap.scene"
+    VERSION: ClassVar[int] = 1
+
+    timestamp_s: float
+    cylinders: np.ndarray = _shaped(None, 4)
+    boxes: np.ndarray = _shaped(None, 6)
+    no_fly_vertices_ne_m: np.ndarray = _shaped(None, 2)
+    no_fly_sizes: tuple[int, ...] = ()
+    ground_d_m: float = 0.0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        def check() -> None:
+            _set(self, "timestamp_s", _float("timestamp_s", self.timestamp_s))
+            for name, width, sizes in (("cylinders", 4, (2, 3)), ("boxes", 6, (2, 3, 5))):
+                arr = _array(name, getattr(self, name), (None, width), lo=-1e7, hi=1e7)
+                if len(arr) > MAX_OBSTACLES:
+                    raise MessageError(f"{name}: more than {MAX_OBSTACLES} obstacles")
+                if np.any(arr[:, list(sizes)] <= 0):
+                    raise MessageError(f"{name}: sizes and heights must be > 0")
+                _set(self, name, arr)
+            verts = _array("no_fly_vertices_ne_m", self.no_fly_vertices_ne_m, (None, 2), lo=-1e7, hi=1e7)
+            sizes = self.no_fly_sizes
+            if not isinstance(sizes, (list, tuple)):
+                raise MessageError(f"no_fly_sizes: expected a list of integers, got {type(sizes).__name__}")
+            if len(sizes) > MAX_OBSTACLES:
+                raise MessageError(f"no_fly_sizes: more than {MAX_OBSTACLES} polygons")
+            sizes = tuple(_int(f"no_fly_sizes[{i}]", n, lo=3, hi=MAX_OBSTACLES) for i, n in enumerate(sizes))
+            if sum(sizes) != len(verts):
+                raise MessageError(f"no_fly_sizes: sum to {sum(sizes)}, but there are {len(verts)} vertices")
+            _set(self, "no_fly_vertices_ne_m", verts)
+            _set(self, "no_fly_sizes", sizes)
+            _set(self, "ground_d_m", _float("ground_d_m", self.ground_d_m, lo=-1e7, hi=1e7))
+            _set(self, "source", _text("source", self.source))
+
+        _wrap_init(self.SCHEMA, check)
+
+    def _to_json(self) -> dict:
+        return {"timestamp_s": self.timestamp_s, "cylinders": self.cylinders.tolist(), "boxes": self.boxes.tolist(),
+                "no_fly_vertices_ne_m": self.no_fly_vertices_ne_m.tolist(), "no_fly_sizes": list(self.no_fly_sizes),
+                "ground_d_m": self.ground_d_m, "source": self.source}
+
+    @classmethod
+    def from_scene(cls, scene, timestamp_s: float, source: str = "") -> "SceneMsg":
+        """The message of a :class:`core.scene.Scene`."""
+        verts = np.concatenate([np.asarray(p) for p in scene.no_fly]) if scene.no_fly else np.zeros((0, 2))
+        return cls(timestamp_s=timestamp_s, cylinders=scene.cylinders, boxes=scene.boxes, no_fly_vertices_ne_m=verts,
+                   no_fly_sizes=tuple(len(p) for p in scene.no_fly), ground_d_m=scene.ground_d_m, source=source)
+
+    def to_scene(self):
+        """The :class:`core.scene.Scene` it carries."""
+        from core.scene import Scene
+
+        ends = np.cumsum((0,) + self.no_fly_sizes)
+        polygons = tuple(self.no_fly_vertices_ne_m[a:b] for a, b in zip(ends[:-1], ends[1:]))
+        return Scene(cylinders=self.cylinders, boxes=self.boxes, no_fly=polygons, ground_d_m=self.ground_d_m)
+
+
 JSON_MESSAGES: tuple[type, ...] = (
     ObservationMsg, GroundTruthMsg, FusedPoseMsg, PlanMsg, WindowMsg, VehicleMsg, MissionMsg, HealthMsg,
-    TeamPlanMsg,
+    TeamPlanMsg, SceneMsg,
 )
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in JSON_MESSAGES + (FrameMsg,)}
 """Schema name -> message class."""
 
 Message = (ObservationMsg | GroundTruthMsg | FrameMsg | FusedPoseMsg | PlanMsg | WindowMsg | VehicleMsg | MissionMsg
-           | HealthMsg | TeamPlanMsg)
+           | HealthMsg | TeamPlanMsg | SceneMsg)
 
 
 def decode_any(payload: bytes | bytearray | memoryview, attachment: bytes | bytearray | memoryview | None = None) -> Message:
@@ -904,6 +978,11 @@ class Keys:
     @property
     def health(self) -> str:
         return f"{self.prefix}/health"
+
+    @property
+    def scene(self) -> str:
+        """The obstacles (:class:`SceneMsg`), published with the daemon's health."""
+        return f"{self.prefix}/scene"
 
     @property
     def team_plan(self) -> str:

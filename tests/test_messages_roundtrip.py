@@ -21,6 +21,7 @@ from core.messages import (
     MissionMsg,
     ObservationMsg,
     PlanMsg,
+    SceneMsg,
     TeamPlanMsg,
     VehicleMsg,
     WindowMsg,
@@ -68,6 +69,10 @@ def _all_messages(rng):
         HealthMsg(2.0, "daemon", {"observation.dropped": 3, "observation.malformed": 0}),
         TeamPlanMsg("drone2", 5.0, [1.0, 2.0, -3.0], [0.5, 0.0, -0.1], [5.2, 5.4, 5.6], rng.normal(size=(3, 3))),
         TeamPlanMsg("drone_3-b", 5.0, [1.0, 2.0, -3.0], [0.0, 0.0, 0.0], [], np.zeros((0, 3))),
+        SceneMsg(1.0, [[9.0, 3.0, 0.3, 8.0]], [[0.0, 20.0, 10.0, 4.0, 0.3, 6.0]],
+                 [[-10.0, -10.0], [-6.0, -10.0], [-8.0, -6.0], [0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], (3, 4),
+                 -0.5, "daemon"),
+        SceneMsg(0.0, np.zeros((0, 4)), np.zeros((0, 6)), np.zeros((0, 2)), ()),
     ]
 
 
@@ -344,3 +349,19 @@ def test_team_plan_hold_and_keys():
     for bad in ("", "a/b", "*"):
         with pytest.raises(ValueError, match="team member id"):
             keys.member(bad)
+
+
+def test_a_scene_message_carries_the_scene_and_names_what_is_wrong():
+    from core.scene import Scene, procedural_scene
+
+    street = procedural_scene("street", seed=1)
+    scene = Scene(street.cylinders, street.boxes, ([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]],), ground_d_m=0.5)
+    back = SceneMsg.decode(SceneMsg.from_scene(scene, 2.0, "daemon").encode()).to_scene()
+    assert np.array_equal(back.cylinders, scene.cylinders) and np.array_equal(back.boxes, scene.boxes)
+    assert len(back.no_fly) == 1 and np.array_equal(back.no_fly[0], scene.no_fly[0]) and back.ground_d_m == 0.5
+    with pytest.raises(MessageError, match="activemocap.scene.no_fly_sizes: sum to 3, but there are 4 vertices"):
+        SceneMsg(0.0, np.zeros((0, 4)), np.zeros((0, 6)), np.zeros((4, 2)), (3,))
+    with pytest.raises(MessageError, match="no_fly_sizes\\[0\\]"):
+        SceneMsg(0.0, np.zeros((0, 4)), np.zeros((0, 6)), np.zeros((2, 2)), (2,))
+    with pytest.raises(MessageError, match="activemocap.scene.cylinders: sizes and heights must be > 0"):
+        SceneMsg(0.0, [[1.0, 1.0, 0.0, 5.0]], np.zeros((0, 6)), np.zeros((0, 2)), ())
