@@ -61,8 +61,99 @@ def detector_toml(detector_table: dict) -> str:
     return to_toml(tables)
 
 
+class DetectorProcess:
+    """A detector node (``python -m perception detect --source frame``) in a child process, joined over Zenoh.
+
+    ``endpoint``: the Zenoh endpoint the node dials; ``mode``: its session mode ("peer" to a session
+    that listens there, "client" to a router such as the loopback's); ``key_prefix``: the drone's keys
+    (frames in, observations out); ``config_file``: the node's TOML config (None: the defaults).
+    ``ready()`` is true once the node has printed its start line (it subscribes to the frames then).
+    :meth:`stop` ends it (SIGTERM, then SIGKILL) and returns its exit line (``detector: stopped: ...``).
+    """
+
+    def __init__(self, python: str | os.PathLike | None, *, endpoint: str, mode: str, key_prefix: str,
+                 config_file: str | os.PathLike | None = None) -> None:
+        self.python = detector_python(python)
+        if not self.python.is_file():
+            raise DetectorLinkError(f"detector environment: no interpreter at {self.python} "
+                                    f"(run `make setup-detect`, or set {PYTHON_VARIABLE})")
+        command = [str(self.python), "-m", "perception", "detect", "--zenoh", endpoint, "--mode", mode,
+                   "--source", "frame", "--key-prefix", key_prefix]
+        if config_file:
+            command += ["--config", str(config_file)]
+        env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), PYTHONUNBUFFERED="1")
+        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            env.setdefault(name, "1")
+        self._stderr: deque[str] = deque(maxlen=40)
+        self._ready = threading.Event()
+        self.exit_line = ""
+        """The node's last stdout line that starts with ``detector: stopped:`` (its counts), once it has said it."""
+        self._process = subprocess.Popen(command, cwd=REPO_ROOT, env=env, stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self._readers = [threading.Thread(target=self._read_stdout, args=(self._process.stdout,), daemon=True,
+                                          name="detector-stdout"),
+                         threading.Thread(target=self._read_stderr, args=(self._process.stderr,), daemon=True,
+                                          name="detector-stderr")]
+        for reader in self._readers:
+            reader.start()
+
+    def ready(self) -> bool:
+        """Whether the node has started (printed its start line); DetectorLinkError if it exited instead."""
+        self.check_alive("at start")
+        return self._ready.is_set()
+
+    def wait_ready(self, timeout_s: float, also=lambda: True) -> None:
+        """Block until :meth:`ready` and ``also()``; DetectorLinkError when the node exits or ``timeout_s`` passes."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.ready() and also()):
+            if time.monotonic() > deadline:
+                raise DetectorLinkError(f"detector node not ready within {timeout_s:g} s: {self.tail()}")
+            time.sleep(0.05)
+
+    def check_alive(self, where: str) -> None:
+        """DetectorLinkError naming ``where`` if the node has exited (or was stopped)."""
+        if self._process is None:
+            raise DetectorLinkError("detector node: already stopped")
+        if self._process.poll() is not None:
+            raise DetectorLinkError(f"detector node exited with code {self._process.returncode} {where}: {self.tail()}")
+
+    def _read_stdout(self, stream) -> None:
+        for line in stream:
+            if line.startswith("detector:"):
+                self._ready.set()
+            if line.startswith("detector: stopped:"):
+                self.exit_line = line.strip()
+
+    def _read_stderr(self, stream) -> None:
+        for line in stream:
+            self._stderr.append(line.rstrip())
+
+    def tail(self) -> str:
+        """The node's last lines of stderr, joined (for an error message)."""
+        return " | ".join(list(self._stderr)[-6:]) or "(no output)"
+
+    def stop(self) -> str:
+        """Stop the node (SIGTERM, then SIGKILL after 10 s) and return its exit line ("" if it gave none)."""
+        process, self._process = self._process, None
+        if process is None:
+            return self.exit_line
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(timeout=10.0)
+        for reader in self._readers:
+            reader.join(timeout=2.0)
+        for stream in (process.stdout, process.stderr):
+            if stream is not None:
+                stream.close()
+        return self.exit_line
+
+
 class DetectorLink:
-    """A detector node (``python -m perception detect``) in a child process; :meth:`observe` one frame at a time.
+    """A detector node (:class:`DetectorProcess`) driven frame by frame; :meth:`observe` one frame at a time.
 
     ``python``: the detector environment's interpreter (:func:`detector_python`); ``detector_table``: the
     node's ``[detector]`` config table (nested dict, e.g. ``cfg.section("detector")``), None for the
@@ -86,10 +177,9 @@ class DetectorLink:
         self.sent = 0
         self.stale = 0
         """Observations of an earlier frame than the one waited for (none in a healthy run)."""
-        self._stderr: deque[str] = deque(maxlen=40)
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self._session = open_session(listen=[self.endpoint], gossip=False)
-        self._process = None
+        self._node: DetectorProcess | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="activemocap-detector-")
         try:
             config_file = None
@@ -98,63 +188,30 @@ class DetectorLink:
                 config_file.write_text(detector_toml(detector_table))
             self._observations = BlockingSubscription(self._session, self.keys.observation, ObservationMsg)
             self._frames = Publisher(self._session, self.keys.frame)
-            self._start(config_file, float(start_timeout_s))
+            self._node = DetectorProcess(self.python, endpoint=self.endpoint, mode="peer", key_prefix=self.keys.prefix,
+                                         config_file=config_file)
+            # Ready: the node said it subscribes (its start line), and its subscription has reached this session.
+            self._node.wait_ready(float(start_timeout_s), also=lambda: self._frames.has_subscribers)
         except BaseException:
             self._stop_process()
             close_quietly(getattr(self, "_frames", None), getattr(self, "_observations", None), self._session)
             self._tmp.cleanup()
             raise
 
-    def _start(self, config_file: str | None, timeout_s: float) -> None:
-        command = [str(self.python), "-m", "perception", "detect", "--zenoh", self.endpoint, "--mode", "peer",
-                   "--source", "frame", "--key-prefix", self.keys.prefix]
-        if config_file:
-            command += ["--config", str(config_file)]
-        env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), PYTHONUNBUFFERED="1")
-        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            env.setdefault(name, "1")
-        self._process = subprocess.Popen(command, cwd=REPO_ROOT, env=env, stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        ready = threading.Event()
-        threading.Thread(target=self._read_stdout, args=(ready,), daemon=True, name="detector-stdout").start()
-        threading.Thread(target=self._read_stderr, daemon=True, name="detector-stderr").start()
-        deadline = time.monotonic() + timeout_s
-        # Ready: the node said it subscribes (its start line), and its subscription has reached this session.
-        while not (ready.is_set() and self._frames.has_subscribers):
-            if self._process.poll() is not None:
-                raise DetectorLinkError(f"detector node exited with code {self._process.returncode} at start: {self._tail()}")
-            if time.monotonic() > deadline:
-                raise DetectorLinkError(f"detector node not ready within {timeout_s:g} s: {self._tail()}")
-            time.sleep(0.05)
-
-    def _read_stdout(self, ready: threading.Event) -> None:
-        for line in self._process.stdout:
-            if line.startswith("detector:"):
-                ready.set()
-
-    def _read_stderr(self) -> None:
-        for line in self._process.stderr:
-            self._stderr.append(line.rstrip())
-
-    def _tail(self) -> str:
-        return " | ".join(list(self._stderr)[-6:]) or "(no output)"
-
     def observe(self, frame):
         """The node's :class:`~core.messages.ObservationMsg` for ``frame`` (a FrameMsg); DetectorLinkError when
         the node dies or stays silent for ``frame_timeout_s``."""
-        if self._process is None:
+        if self._node is None:
             raise DetectorLinkError("detector link: already closed")
         self._frames.publish(frame)
         self.sent += 1
         deadline = time.monotonic() + self.frame_timeout_s
         while True:
             left = deadline - time.monotonic()
-            if self._process.poll() is not None:
-                raise DetectorLinkError(f"detector node exited with code {self._process.returncode} "
-                                        f"at frame {frame.frame_id}: {self._tail()}")
+            self._node.check_alive(f"at frame {frame.frame_id}")
             if left <= 0:
                 raise DetectorLinkError(f"detector node: no observation of frame {frame.frame_id} within "
-                                        f"{self.frame_timeout_s:g} s: {self._tail()}")
+                                        f"{self.frame_timeout_s:g} s: {self._node.tail()}")
             try:
                 msg = self._observations.get(min(left, 0.5))
             except TimeoutError:
@@ -164,19 +221,9 @@ class DetectorLink:
             self.stale += 1
 
     def _stop_process(self) -> None:
-        process, self._process = self._process, None
-        if process is None:
-            return
-        if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=10.0)
-        for stream in (process.stdout, process.stderr):
-            if stream is not None:
-                stream.close()
+        node, self._node = self._node, None
+        if node is not None:
+            node.stop()
 
     def close(self) -> None:
         from core.zenoh_io import close_quietly
