@@ -36,6 +36,10 @@ def register(subparsers) -> None:
     demo.add_argument("--scene", metavar="NAME|FILE", default=None,
                       help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
                            "(config [scene], docs/scene.md); the simulator films and the daemon avoids the same ones")
+    demo.add_argument("--observations", choices=("simulated", "detector"), default="simulated",
+                      help="simulated: the bridge's simulated detections (the default); detector: the bridge renders the "
+                           "human and the real detector node (its own environment, `make setup-detect`) makes the "
+                           "daemon's observations from those frames")
     demo.add_argument("--drones", type=int, default=1, metavar="N",
                       help="N drones: N emulators, one bridge, one Zenoh router, N daemons in their own processes "
                            "(default 1: the one-drone demo)")
@@ -107,6 +111,14 @@ def _demo(args) -> int:
             scene_option(args.scene)
         except SceneError as exc:
             raise CliError(str(exc)) from None
+    if args.observations == "detector":
+        from activemocap.detector_link import PYTHON_VARIABLE, detector_python
+
+        if args.drones != 1:
+            raise CliError("--observations detector: the detector films one drone; fly one (--drones 1)")
+        if not detector_python().is_file():
+            raise CliError(f"--observations detector: no detector environment at {detector_python()} "
+                           f"(run `make setup-detect`, or set {PYTHON_VARIABLE})")
     if args.calibration_s is not None and not args.calibration_s >= 0:
         raise CliError(f"--calibration-s {args.calibration_s}: must be >= 0")
     if args.motion is not None:
@@ -126,7 +138,8 @@ def _demo(args) -> int:
         record = out_dir / "recording.mcap"
     try:
         out = run_demo(config_path=args.config, motion=args.motion, frames=args.frames, calibration_s=args.calibration_s,
-                       seed=args.seed, record_path=record, out=out_dir, progress=True, scene=args.scene)
+                       seed=args.seed, record_path=record, out=out_dir, progress=True, scene=args.scene,
+                       observations=args.observations)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:  # Ctrl-C outside the flight (the daemon handles it in flight): nothing flew
@@ -149,6 +162,8 @@ def _demo(args) -> int:
           f"{'n/a' if now is None else f'{now:.3f} m'} at the newest frame, over {out['frames_evaluated']} frames")
     print(f"setpoints: {out['setpoints_sent']} sent, largest gap {out['max_setpoint_gap_s'] * 1e3:.0f} ms, "
           f"{out['setpoints_outside_envelope']} outside the envelope")
+    if out.get("detector"):
+        print(out["detector"])
     if out.get("flight_log"):
         print(f"wrote flight log to {out['flight_log']}")
     if out.get("recording"):
@@ -280,7 +295,8 @@ def demo_config(config_path=None, *, motion=None, frames=None, calibration_s=Non
 
 
 def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, seed=None, policy=None,
-             record_path=None, watch=None, keep: dict | None = None, out=None, progress: bool = False, scene=None) -> dict:
+             record_path=None, watch=None, keep: dict | None = None, out=None, progress: bool = False, scene=None,
+             observations: str = "simulated") -> dict:
     """The loopback demo; returns the result as a JSON-ready dict.
 
     ``out``: the folder the flight log goes to (created; see :func:`output_folder`); None: a temporary
@@ -294,7 +310,10 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
 
     ``record_path``: also record every key of the drone over Zenoh into this MCAP file (the bridge
     then renders frames too), as ``activemocap record`` would. ``progress``: report the mission state and
-    the frames captured while it flies (``demo`` does; :mod:`service.daemon.progress`).
+    the frames captured while it flies (``demo`` does; :mod:`service.daemon.progress`). ``observations``:
+    "detector" has the bridge render the human and publish no detection, and a detector node
+    (:class:`~activemocap.detector_link.DetectorProcess`, a client of the loopback's router) makes the
+    daemon's observations from those frames; the result's ``detector`` is its closing counts.
     """
     from sim_bridge.world import load_clip
 
@@ -308,7 +327,7 @@ def run_demo(config_path=None, *, motion=None, frames=None, calibration_s=None, 
         cfg, settings = demo_config(config_path, motion=motion, frames=frames, calibration_s=calibration_s, seed=seed,
                                     mavlink_port=mav_port, zenoh_port=z_port, flight_log_dir=str(log_dir), scene=scene)
         summary = _fly(cfg, settings, mav_port, z_port, policy=policy, record_path=record_path, watch=watch, keep=keep,
-                       progress=progress)
+                       progress=progress, observations=observations)
         if out is None:
             summary["flight_log"] = None  # removed with the temporary folder
         summary["out_dir"] = None if out is None else str(log_dir)
@@ -330,8 +349,10 @@ def _scene_overrides(cfg) -> dict:
     return out
 
 
-def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep, progress) -> dict:
-    """The loopback's flight: the child, the daemon against it, the recording; the summary."""
+def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watch, keep, progress,
+         observations: str = "simulated") -> dict:
+    """The loopback's flight: the child, the detector node (with ``observations="detector"``), the daemon against
+    them, the recording; the summary."""
     from activemocap.loopback import SimProcess, SimSpec
 
     still_s = settings.mission.calibration_duration_s + 25.0  # sim.still = "fixed": take-off, approach and orbit
@@ -339,9 +360,10 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
                    still=cfg.get_key("sim.still"),
                    seed=int(cfg.get_key("sim.seed")), rate_hz=settings.loop.frame_rate_hz,
                    gimbal_pitch_rad=settings.gimbal_pitch_rad, key_prefix=settings.zenoh.key_prefix,
-                   render=record_path is not None, overrides=_scene_overrides(cfg))
+                   render=record_path is not None, overrides=_scene_overrides(cfg), observations=observations)
     holder = {}
-    with SimProcess(spec) as sim:
+    detector_line = None
+    with SimProcess(spec) as sim, _detector_node(observations, cfg, z_port, settings) as node:
         recording = _start_recording(record_path, z_port, settings) if record_path is not None else None
         try:
             with watch(cfg, settings) if watch is not None else contextlib.nullcontext():
@@ -350,6 +372,8 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
         finally:
             recorded = _stop_recording(recording)
         truth = sim.ground_truth()
+        if node is not None:
+            detector_line = node.stop() or "detector: stopped without its counts"
     daemon = holder["d"]
     if keep is not None:
         keep.update(cfg=cfg, settings=settings, daemon=daemon, result=result, truth=truth)
@@ -374,7 +398,34 @@ def _fly(cfg, settings, mav_port: int, z_port: int, *, policy, record_path, watc
         "motion": spec.motion,
         "seed": spec.seed,
         "recording": recorded,
+        "observations": observations,
+        "detector": detector_line,
     }
+
+
+DETECTOR_START_S = 90.0
+"""How long the demo waits for the detector node to start (its imports and MediaPipe's model load)."""
+
+
+@contextlib.contextmanager
+def _detector_node(observations: str, cfg, zenoh_port: int, settings: DaemonSettings):
+    """With ``observations="detector"``, the detector node as a client of the loopback's router on the drone's keys,
+    with the config's ``[detector]`` table; stopped at exit. None otherwise."""
+    if observations != "detector":
+        yield None
+        return
+    from activemocap.detector_link import DetectorProcess, detector_toml
+
+    with tempfile.TemporaryDirectory(prefix="activemocap-detector-") as tmp:
+        config_file = Path(tmp) / "detector.toml"
+        config_file.write_text(detector_toml(cfg.section("detector")))
+        node = DetectorProcess(None, endpoint=f"tcp/127.0.0.1:{zenoh_port}", mode="client",
+                               key_prefix=settings.zenoh.key_prefix, config_file=config_file)
+        try:
+            node.wait_ready(DETECTOR_START_S)
+            yield node
+        finally:
+            node.stop()
 
 
 def _start_recording(path, zenoh_port: int, settings: DaemonSettings):

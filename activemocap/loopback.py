@@ -56,6 +56,9 @@ class MemberSpec:
         return f"udpin://127.0.0.1:{self.mavlink_port}"
 
 
+OBSERVATION_SOURCES = ("simulated", "detector")
+
+
 @dataclass(frozen=True)
 class SimSpec:
     """What the child runs: ports, motion, still phase, seed, camera pitch (fixed, as the daemon assumes),
@@ -77,6 +80,9 @@ class SimSpec:
     overrides: dict = field(default_factory=dict)
     render: bool = False
     """Also publish rendered JPEG frames (``{prefix}/frame``), e.g. for a recording of the demo."""
+    observations: str = "simulated"
+    """"simulated": the bridge publishes its simulated detections; "detector": it publishes the rendered
+    human's frames and no detection, for a detector node on the router to make the daemon's observations."""
     external_mavlink: str | None = None
     members: tuple[MemberSpec, ...] = ()
     """Several vehicles (:meth:`team`), one bridge filming all, one Zenoh router; empty: the one vehicle
@@ -85,6 +91,10 @@ class SimSpec:
     def __post_init__(self) -> None:
         members = tuple(m if isinstance(m, MemberSpec) else MemberSpec(**m) for m in self.members)
         object.__setattr__(self, "members", members)
+        if self.observations not in OBSERVATION_SOURCES:
+            raise ValueError(f"SimSpec.observations: {self.observations!r} is not one of {', '.join(OBSERVATION_SOURCES)}")
+        if self.observations == "detector" and len(self.vehicles) > 1:
+            raise ValueError("SimSpec.observations: the detector films one drone only")
 
     @classmethod
     def team(cls, members, zenoh_port: int, **kwargs) -> "SimSpec":
@@ -160,7 +170,8 @@ def _child(spec: SimSpec) -> None:
             self.address = f"udpout://127.0.0.1:{member.mavlink_port}"
             self.external = ExternalVehicle(member.external_mavlink).start() if member.external_mavlink else None
             self.server = None if self.external else self.serve()
-            self.bridge = RecordingBridge(session, Keys(member.key_prefix), world, render=spec.render,
+            self.bridge = RecordingBridge(session, Keys(member.key_prefix), world, render=spec.render or detector,
+                                          scene=human, publish_observations=not detector,
                                           jpeg_quality=cfg.get_key("sim.jpeg_quality"), follow_mission=follow_mission)
 
         def serve(self):
@@ -198,6 +209,13 @@ def _child(spec: SimSpec) -> None:
                   noise=ObservationNoise.from_config(cfg.section("observation")),
                   gimbal="vehicle" if spec.gimbal else "fixed", fixed_pitch_rad=spec.gimbal_pitch_rad, seed=spec.seed,
                   scene=scene_from_config(cfg), body_radius_m=float(cfg.get_key("scene.body_radius_m")))
+    detector = spec.observations == "detector"
+    human = None
+    if detector:
+        from sim_bridge.render_human import scene_for_world
+
+        human = scene_for_world(world, exposure_s=cfg.get_key("sim.render_exposure_s"),
+                                noise_std=cfg.get_key("sim.render_noise_std"))
     drones: list[Drone] = []
     modes = {"HOLD": HOLD, "POSCTL": POSCTL, "LAND": LAND, "RTL": RTL}
 
