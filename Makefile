@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 DETECT ?= venv-detect
 
-.PHONY: demo test test-main test-detect setup setup-detect clean
+.PHONY: demo demo-detector test test-main test-detect setup setup-detect clean
 
 # pip says what it downloads and installs (no --quiet: a fresh set-up takes minutes and must not look hung).
 PIP_INSTALL := $(BIN)/pip install --progress-bar off --disable-pip-version-check
@@ -30,8 +30,13 @@ setup-detect: $(DETECT)/.ready
 demo: setup
 	$(BIN)/activemocap demo
 
-test-main: setup
-	$(BIN)/python -m pytest -q
+# The same flight with the real detector: the bridge renders the human, MediaPipe makes the observations.
+demo-detector: setup setup-detect
+	ACTIVEMOCAP_DETECT_PYTHON=$(abspath $(DETECT))/bin/python $(BIN)/activemocap demo --observations detector --record
+
+# The detector's environment first: the main suite's detector-in-the-loop tests run the node from it.
+test-main: setup setup-detect
+	ACTIVEMOCAP_DETECT_PYTHON=$(abspath $(DETECT))/bin/python $(BIN)/python -m pytest -q
 
 test-detect: setup-detect
 	$(DETECT)/bin/python -m pytest -q -p no:cacheprovider tests/test_perception_mediapipe.py
