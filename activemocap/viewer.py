@@ -10,6 +10,13 @@ seconds since the first message):
   plan (dark = lowest), grey when invalid; ``world/candidates/chosen``: the chosen one's end (red).
 * ``world/camera``: the camera pose; ``world/camera/image``: a pinhole with the frame's image,
   ``.../observed`` (green) and ``.../reprojected`` (the fused pose projected, orange) 2D joints.
+* ``world/scene/{cylinders,boxes,no_fly}``: the obstacles of the scene message (static).
+* ``world/occluded`` (and ``.../sight``, the blocked lines of sight): the joints an obstacle hid from the
+  camera, magenta, and ``world/camera/image/occluded`` the same on the image; from the truth and its camera
+  in simulation, else from the fused pose and the frame's camera. ``plots/hidden_joints/{occluded,out_of_frame}``
+  count them per frame (:mod:`service.recording.views`).
+* ``world/chosen_view``: the chosen candidate's camera (a red pinhole frustum) at the end of its path, aimed
+  at the window's forecast pelvis; ``world/chosen_views``: the ends of every chosen path so far.
 * ``plots/error_m`` (mean per-joint error against the truth, when there is one),
   ``plots/uncertainty`` (the chosen candidate's), ``plots/setpoint_speed_m_s``, ``plots/mission_state``
   (the state's index in :class:`~service.daemon.mission.State`) and ``mission`` (a text log).
@@ -23,9 +30,9 @@ import numpy as np
 
 from core.camera import project
 from service.daemon.mission import State
-from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, MissionMsg, ObservationMsg, PlanMsg, VehicleMsg,
-                              WindowMsg)
-from service.recording import style
+from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, MissionMsg, ObservationMsg, PlanMsg, SceneMsg,
+                              VehicleMsg, WindowMsg)
+from service.recording import style, views
 from core.skeleton import BONES
 
 STATE_INDEX = {s.value: i for i, s in enumerate(State)}
@@ -57,6 +64,7 @@ def blueprint():
                 rrb.Horizontal(rrb.TimeSeriesView(origin="/plots/error_m", name="error (m)"),
                                rrb.TimeSeriesView(origin="/plots/uncertainty", name="uncertainty")),
                 rrb.Horizontal(rrb.TimeSeriesView(origin="/plots/setpoint_speed_m_s", name="setpoint speed (m/s)"),
+                               rrb.TimeSeriesView(origin="/plots/hidden_joints", name="joints hidden"),
                                rrb.TimeSeriesView(origin="/plots/mission_state", name="mission state")),
                 rrb.TextLogView(origin="/mission", name="mission"),
                 row_shares=[3, 2, 2, 1],
@@ -86,11 +94,17 @@ class FlightView:
         self._camera: dict[int, tuple] = {}
         self._reprojected: dict[int, bool] = {}
         self._intrinsics = None
+        self._scene = None
+        self._scene_seen: tuple | None = None
+        self._plan_msg: PlanMsg | None = None
+        self._chosen_ends: list[np.ndarray] = []
         self.frames: set[int] = set()
         self.logged = 0
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
         for path, name in (("plots/error_m", "mean per-joint error, m"), ("plots/uncertainty", "chosen candidate's uncertainty"),
-                           ("plots/setpoint_speed_m_s", "setpoint speed, m/s"), ("plots/mission_state", "mission state index")):
+                           ("plots/setpoint_speed_m_s", "setpoint speed, m/s"), ("plots/mission_state", "mission state index"),
+                           ("plots/hidden_joints/occluded", "occluded by an obstacle"),
+                           ("plots/hidden_joints/out_of_frame", "out of frame")):
             rec.log(path, rr.SeriesLines(names=name), static=True)
 
     # --- time ------------------------------------------------------------------------------
@@ -146,6 +160,8 @@ class FlightView:
             self._skeleton("world/fused", msg.joints_m, style.FUSED_RGBA)
             self._error(frame_id)
             self._maybe_reproject(frame_id)
+            if not self._truth and frame_id in self._camera:  # no simulation: the estimate's occlusion
+                self._hidden(msg.joints_m, *self._camera[frame_id])
         elif isinstance(msg, GroundTruthMsg):
             _remember(self._truth, frame_id, np.asarray(msg.joints_m))
             self._skeleton("world/truth", msg.joints_m, style.TRUE_RGBA)
@@ -153,6 +169,7 @@ class FlightView:
             if frame_id not in self._camera and self._intrinsics is not None:
                 # No frame or observation carried this frame's camera pose: the simulation's true one.
                 self._log_camera(frame_id, msg.camera, self._intrinsics)
+            self._hidden(msg.joints_m, msg.camera, self._intrinsics)
         elif isinstance(msg, WindowMsg):
             future = np.asarray(msg.joints_m)[msg.current_index + 1:]
             if future.size:
@@ -160,8 +177,11 @@ class FlightView:
             else:
                 self.rec.log("world/forecast", rr.Clear(recursive=True))
             self.rec.log("plots/setpoint_speed_m_s", rr.Scalars(float(np.linalg.norm(msg.velocity_m_s))))
+            self._chosen_view(msg)
         elif isinstance(msg, PlanMsg):
             self._plan(msg)
+        elif isinstance(msg, SceneMsg):
+            self._log_scene(msg)
         elif isinstance(msg, VehicleMsg):
             p = np.asarray(msg.position_m, dtype=float)
             self._trail.append(p)
@@ -187,8 +207,82 @@ class FlightView:
             if camera is not None and frame_id not in self._camera:
                 self._log_camera(frame_id, camera, msg.intrinsics)
 
+    def _log_scene(self, msg: SceneMsg) -> None:
+        """The obstacles, static (the daemon repeats its scene with its health: logged again only when it changes)."""
+        rr = self.rr
+        same = (msg.cylinders.tobytes(), msg.boxes.tobytes(), msg.no_fly_vertices_ne_m.tobytes(), msg.no_fly_sizes,
+                msg.ground_d_m)
+        if same == self._scene_seen:
+            return
+        self._scene_seen = same
+        self._scene = msg.to_scene()
+        ground = msg.ground_d_m
+        cyl, box = np.asarray(msg.cylinders), np.asarray(msg.boxes)
+        if len(cyl):
+            self.rec.log("world/scene/cylinders", rr.Cylinders3D(
+                lengths=cyl[:, 3], radii=cyl[:, 2], centers=np.column_stack([cyl[:, :2], ground - 0.5 * cyl[:, 3]]),
+                colors=_rgba8(style.TREE_RGBA), fill_mode=rr.components.FillMode.Solid), static=True)
+        else:
+            self.rec.log("world/scene/cylinders", rr.Clear(recursive=False), static=True)
+        if len(box):
+            self.rec.log("world/scene/boxes", rr.Boxes3D(
+                sizes=box[:, [2, 3, 5]], centers=np.column_stack([box[:, :2], ground - 0.5 * box[:, 5]]),
+                rotation_axis_angles=[rr.RotationAxisAngle(axis=(0.0, 0.0, 1.0), radians=float(y)) for y in box[:, 4]],
+                colors=_rgba8(style.BUILDING_RGBA), fill_mode=rr.components.FillMode.Solid), static=True)
+        else:
+            self.rec.log("world/scene/boxes", rr.Clear(recursive=False), static=True)
+        walls = []
+        top = ground - style.NO_FLY_DRAWN_HEIGHT_M
+        for poly in self._scene.no_fly:
+            ring = np.vstack([poly, poly[:1]])
+            walls += [np.column_stack([ring, np.full(len(ring), ground)]), np.column_stack([ring, np.full(len(ring), top)])]
+            walls += [np.array([[n, e, ground], [n, e, top]]) for n, e in poly]
+        if walls:
+            self.rec.log("world/scene/no_fly", rr.LineStrips3D(walls, radii=0.03, colors=_rgba8(style.NO_FLY_RGBA)), static=True)
+        else:
+            self.rec.log("world/scene/no_fly", rr.Clear(recursive=False), static=True)
+
+    def _hidden(self, joints_m, camera, intrinsics) -> None:
+        """The joints an obstacle hid from ``camera`` (magenta, with their lines of sight) and the count of those and
+        of the joints out of frame."""
+        rr = self.rr
+        hidden = views.hidden_joints(self._scene, joints_m, camera, intrinsics)
+        joints = np.asarray(joints_m, dtype=float)[hidden.occluded]
+        colour = _rgba8(style.OCCLUDED_RGBA)
+        self.rec.log("world/occluded", rr.Points3D(joints, radii=1.5 * style.JOINT_RADIUS_M, colors=colour))
+        origin = np.asarray(camera.position_m, dtype=float)
+        self.rec.log("world/occluded/sight", rr.LineStrips3D([np.array([origin, p]) for p in joints], radii=0.005,
+                                                              colors=colour))
+        if intrinsics is not None:
+            shown = hidden.occluded & ~hidden.out_of_frame
+            self.rec.log("world/camera/image/occluded", rr.Points2D(hidden.pixels_px[shown], radii=6.0, colors=colour))
+        self.rec.log("plots/hidden_joints/occluded", rr.Scalars(float(hidden.occluded.sum())))
+        self.rec.log("plots/hidden_joints/out_of_frame", rr.Scalars(float(hidden.out_of_frame.sum())))
+
+    def _chosen_view(self, window: WindowMsg) -> None:
+        """The chosen candidate's camera of the plan of this window's frame (the plan comes just before it)."""
+        rr = self.rr
+        plan = self._plan_msg
+        if plan is None or plan.frame_id != window.frame_id or self._intrinsics is None:
+            return
+        camera = views.chosen_view(plan.positions_m, plan.chosen_index, views.forecast_pelvis(window.joints_m))
+        if camera is None:
+            self.rec.log("world/chosen_view", rr.Clear(recursive=True))
+            return
+        k = self._intrinsics
+        self.rec.log("world/chosen_view", rr.Transform3D(translation=camera.position_m, mat3x3=camera.rotation))
+        self.rec.log("world/chosen_view", rr.Pinhole(focal_length=k.focal_px, principal_point=[k.cx_px, k.cy_px],
+                                                     resolution=[k.width_px, k.height_px], camera_xyz=rr.ViewCoordinates.RDF,
+                                                     image_plane_distance=style.CHOSEN_VIEW_DEPTH_M,
+                                                     color=_rgba8(style.CHOSEN_VIEW_RGBA)))
+        self._chosen_ends.append(np.asarray(camera.position_m, dtype=float))
+        del self._chosen_ends[:-TRAIL_POINTS]
+        self.rec.log("world/chosen_views", rr.Points3D(np.array(self._chosen_ends), radii=0.05,
+                                                      colors=_rgba8(style.CHOSEN_VIEW_RGBA)))
+
     def _plan(self, msg: PlanMsg) -> None:
         rr = self.rr
+        self._plan_msg = msg
         paths = np.asarray(msg.positions_m)
         if paths.shape[0] == 0 or paths.shape[1] == 0:
             self.rec.log("world/candidates", rr.Clear(recursive=True))

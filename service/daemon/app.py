@@ -394,12 +394,18 @@ class Daemon:
         return {k: int(v) for k, v in out.items()}
 
     def _publish_health(self, now: float) -> None:
-        from core.messages import HealthMsg
+        """The health counters and, while the scene has obstacles, the scene (for recorders and viewers that join late)."""
+        from core.messages import HealthMsg, SceneMsg
 
         try:
             self.outputs.publish("health", HealthMsg(timestamp_s=now, source="daemon", counters=self.health_counters()))
         except Exception as exc:  # noqa: BLE001
             self._warn_once("publish.health_failed", "cannot publish health: %s", exc)
+        if not self.s.scene.empty:
+            try:
+                self.outputs.publish("scene", SceneMsg.from_scene(self.s.scene, now, source="daemon"))
+            except Exception as exc:  # noqa: BLE001
+                self._warn_once("publish.scene_failed", "cannot publish the scene: %s", exc)
 
     # --- online flight-model refit ---------------------------------------------------------
     async def _refit(self) -> None:

@@ -176,7 +176,7 @@ class ZenohPorts:
     ``team_keys``: a team's other members' keys to take raw samples of (:meth:`team_samples`);
     with them, ``team_observation`` and ``team_plan`` are published too."""
 
-    KINDS = ("fused_pose", "plan", "window", "vehicle", "mission", "health")
+    KINDS = ("fused_pose", "plan", "window", "vehicle", "mission", "health", "scene")
 
     def __init__(self, session, keys: Keys, frames_dir: str = "", team_keys: tuple[str, ...] = ()) -> None:
         from core.zenoh_io import Publisher, subscribe_messages

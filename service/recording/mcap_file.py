@@ -7,7 +7,8 @@ Channels (docs/viewer.md):
   message's JSON schema (:mod:`service.recording.schema`), schema name = the message's ``SCHEMA``;
   the frame key's channel is ``foxglove.CompressedImage`` (the JPEG/PNG bytes unchanged) and its
   metadata goes to ``{prefix}/frame/metadata`` (JSON, schema ``activemocap.frame``);
-* Foxglove well-known channels derived from them under each key (:mod:`service.recording.wellknown`)
+* Foxglove well-known channels derived from them under each key (:mod:`service.recording.wellknown`;
+  the obstacles of the latest scene message, the joints they hide, the chosen view)
   and ``{prefix}/tf_static`` (the z-up display frame).
 
 Log and publish times are the message's ``timestamp_s`` (clamped at 0) in nanoseconds, so the
@@ -68,6 +69,7 @@ class McapRecorder:
         self._sequence: Counter[str] = Counter()
         self.counts: Counter[str] = Counter()
         self._static_written = False
+        self._known = wellknown.Known()
         self.closed = False
 
     # --- registration ------------------------------------------------------------------------
@@ -122,7 +124,8 @@ class McapRecorder:
         else:
             self._add(key, self._json_channel(key, type(msg)), t, msg.encode())
         if self.foxglove:
-            for topic, derived in wellknown.derived(key, msg):
+            self._known.update(msg)
+            for topic, derived in wellknown.derived(key, msg, self._known):
                 self._add_foxglove(topic, t, derived)
 
     def write_sample(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:

@@ -25,6 +25,22 @@ OBSERVED_2D_RGBA = (0.1, 0.9, 0.2, 1.0)
 """Observed 2D joints on the image: green."""
 REPROJECTED_2D_RGBA = (1.0, 0.55, 0.1, 1.0)
 """The fused pose reprojected into the image: orange, as the fused skeleton."""
+TREE_RGBA = (0.45, 0.32, 0.18, 0.85)
+"""Cylinders of the scene (trees, posts): bark brown."""
+BUILDING_RGBA = (0.6, 0.6, 0.65, 0.7)
+"""Boxes of the scene (buildings, walls): translucent grey."""
+NO_FLY_RGBA = (0.95, 0.15, 0.1, 0.8)
+"""No-fly polygons' outlines: red."""
+NO_FLY_DRAWN_HEIGHT_M = 20.0
+"""How high a no-fly zone's walls are drawn (it covers every altitude)."""
+OCCLUDED_RGBA = (1.0, 0.0, 0.85, 1.0)
+"""Joints an obstacle hid from the camera, and their blocked lines of sight: magenta."""
+OUT_OF_FRAME_RGBA = (0.55, 0.55, 0.55, 1.0)
+"""Joints out of frame (behind the camera or outside the image): grey."""
+CHOSEN_VIEW_RGBA = (1.0, 0.1, 0.1, 1.0)
+"""The chosen candidate's camera (its frustum at the end of its path): red, as its marker."""
+CHOSEN_VIEW_DEPTH_M = 1.0
+"""How deep the chosen view's frustum is drawn, metres."""
 JOINT_RADIUS_M = 0.04
 BONE_WIDTH_M = 0.02
 

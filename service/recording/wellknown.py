@@ -9,7 +9,12 @@
 * frame -> ``foxglove.CompressedImage`` (the frame key's own channel, written by the recorder) and
   ``foxglove.CameraCalibration``; observation -> ``foxglove.ImageAnnotations`` (the 2D joints);
 * fused pose, ground truth -> ``foxglove.SceneUpdate`` skeletons; plan -> the candidates' predicted
-  paths coloured by uncertainty, the chosen one marked; window -> the forecast frames' skeletons.
+  paths coloured by uncertainty, the chosen one marked; window -> the forecast frames' skeletons;
+* scene -> the obstacles (cylinders, boxes, no-fly walls) as a SceneUpdate;
+* what needs an earlier message (:class:`Known`: the scene, the camera's intrinsics, the latest plan):
+  ground truth -> the joints an obstacle hid from the camera (a SceneUpdate with their blocked lines of
+  sight, and ImageAnnotations on the image); window -> the chosen candidate's camera as a frustum at the
+  end of its path, aimed at the forecast pelvis (:mod:`service.recording.views`).
 
 :func:`static_transforms` gives the ENU display frame above NED (Foxglove draws z up).
 """
@@ -22,9 +27,10 @@ import numpy as np
 from foxglove import messages as fm
 
 from core.camera import CameraPose
-from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, ObservationMsg, PlanMsg, VehicleMsg,
+from core.messages import (FrameMsg, FusedPoseMsg, GroundTruthMsg, ObservationMsg, PlanMsg, SceneMsg, VehicleMsg,
                               WindowMsg)
-from service.recording import style
+from core.scene import Scene
+from service.recording import style, views
 from core.skeleton import BONES
 
 WORLD_FRAME = "ned"
@@ -170,23 +176,115 @@ def _camera_records(key: str, time_s: float, camera: CameraPose | None, child: s
             (f"{key}/camera_pose", _pose(time_s, camera.position_m, camera.rotation))]
 
 
-def derived(key: str, msg) -> list[tuple[str, object]]:
-    """The Foxglove messages derived from ``msg`` received on ``key``: ``(topic, message)`` pairs, topics under ``key``."""
+class Known:
+    """What the derivations of later messages need from earlier ones: the latest scene, camera intrinsics and plan."""
+
+    def __init__(self) -> None:
+        self.scene: Scene | None = None
+        self.intrinsics = None
+        self.plan: PlanMsg | None = None
+
+    def update(self, msg) -> None:
+        if isinstance(msg, SceneMsg):
+            self.scene = msg.to_scene()
+        elif isinstance(msg, (ObservationMsg, FrameMsg)):
+            self.intrinsics = msg.intrinsics
+        elif isinstance(msg, PlanMsg):
+            self.plan = msg
+
+
+_FOREVER = fm.Duration(sec=0, nsec=0)
+"""A SceneEntity lifetime of zero: until replaced."""
+
+
+def obstacles_entity(msg: SceneMsg) -> fm.SceneEntity:
+    """The scene's cylinders and boxes standing on its ground, and each no-fly polygon's walls (outlines at the
+    ground and :data:`style.NO_FLY_DRAWN_HEIGHT_M` up, and the vertical edges), in the world frame (NED)."""
+    ground = msg.ground_d_m
+    cylinders = [fm.CylinderPrimitive(pose=fm.Pose(position=_vector((n, e, ground - 0.5 * h)), orientation=_IDENTITY),
+                                      size=_vector((2 * r, 2 * r, h)), bottom_scale=1.0, top_scale=1.0,
+                                      color=_colour(style.TREE_RGBA)) for n, e, r, h in msg.cylinders]
+    cubes = [fm.CubePrimitive(pose=fm.Pose(position=_vector((n, e, ground - 0.5 * h)), orientation=quaternion(_yaw_rotation(yaw))),
+                              size=_vector((length, width, h)), color=_colour(style.BUILDING_RGBA))
+             for n, e, length, width, yaw, h in msg.boxes]
+    lines = []
+    top = ground - style.NO_FLY_DRAWN_HEIGHT_M
+    for poly in msg.to_scene().no_fly:
+        points, indices = [], []
+        for i, (n, e) in enumerate(poly):
+            points += [_point((n, e, ground)), _point((n, e, top))]
+            j = (i + 1) % len(poly)
+            indices += [2 * i, 2 * j, 2 * i + 1, 2 * j + 1, 2 * i, 2 * i + 1]
+        lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.05, points=points,
+                                      indices=indices, color=_colour(style.NO_FLY_RGBA)))
+    return fm.SceneEntity(timestamp=stamp(msg.timestamp_s), frame_id=WORLD_FRAME, id="obstacles", lifetime=_FOREVER,
+                          cylinders=cylinders, cubes=cubes, lines=lines)
+
+
+def _occlusion_records(key: str, msg: GroundTruthMsg, known: Known) -> list[tuple[str, object]]:
+    """The true joints an obstacle hid from the true camera: magenta spheres and their blocked lines of sight in 3D,
+    magenta circles on the image (when the intrinsics are known)."""
     t = float(msg.timestamp_s)
+    hidden = views.hidden_joints(known.scene, msg.joints_m, msg.camera, known.intrinsics)
+    joints = np.asarray(msg.joints_m)[hidden.occluded]
+    colour = _colour(style.OCCLUDED_RGBA)
+    size = _vector((3 * style.JOINT_RADIUS_M,) * 3)
+    spheres = [fm.SpherePrimitive(pose=fm.Pose(position=_vector(p), orientation=_IDENTITY), size=size, color=colour)
+               for p in joints]
+    origin = _point(msg.camera.position_m)
+    sight = [fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.01, color=colour,
+                              points=[q for p in joints for q in (origin, _point(p))])] if len(joints) else []
+    out = [(f"{key}/occluded", fm.SceneUpdate(entities=[fm.SceneEntity(
+        timestamp=stamp(t), frame_id=WORLD_FRAME, id="occluded", lifetime=fm.Duration(sec=int(_LIFETIME_S), nsec=0),
+        spheres=spheres, lines=sight)]))]
+    if known.intrinsics is not None:
+        shown = hidden.occluded & ~hidden.out_of_frame
+        out.append((f"{key}/occluded_annotations", fm.ImageAnnotations(points=[fm.PointsAnnotation(
+            timestamp=stamp(t), type=fm.PointsAnnotationType.Points, thickness=10.0, outline_color=colour,
+            fill_color=_colour((0.0, 0.0, 0.0, 0.0)),
+            points=[fm.Point2(x=float(u), y=float(v)) for u, v in hidden.pixels_px[shown]])])))
+    return out
+
+
+def _chosen_view_records(key: str, msg: WindowMsg, known: Known) -> list[tuple[str, object]]:
+    """The chosen candidate's camera of the plan of this window's frame: a red frustum at its path's end."""
+    plan = known.plan
+    if plan is None or plan.frame_id != msg.frame_id or known.intrinsics is None:
+        return []
+    camera = views.chosen_view(plan.positions_m, plan.chosen_index, views.forecast_pelvis(msg.joints_m))
+    if camera is None:
+        return []
+    segments = views.frustum_lines(camera, known.intrinsics, style.CHOSEN_VIEW_DEPTH_M)
+    line = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.03, color=_colour(style.CHOSEN_VIEW_RGBA),
+                            points=[_point(p) for seg in segments for p in seg])
+    return [(f"{key}/chosen_view", fm.SceneUpdate(entities=[fm.SceneEntity(
+        timestamp=stamp(msg.timestamp_s), frame_id=WORLD_FRAME, id="chosen_view",
+        lifetime=fm.Duration(sec=int(_LIFETIME_S), nsec=0), lines=[line])]))]
+
+
+def derived(key: str, msg, known: Known | None = None) -> list[tuple[str, object]]:
+    """The Foxglove messages derived from ``msg`` received on ``key``: ``(topic, message)`` pairs, topics under ``key``.
+    ``known``: what earlier messages told (update it with each message first); without it, what needs it is left out."""
+    t = float(msg.timestamp_s)
+    if isinstance(msg, SceneMsg):
+        return [(f"{key}/obstacles", fm.SceneUpdate(entities=[obstacles_entity(msg)]))]
     if isinstance(msg, VehicleMsg):
         rot = _yaw_rotation(msg.yaw_rad)
         return [(f"{key}/tf", _transform(t, DRONE_FRAME, msg.position_m, rot)), (f"{key}/pose", _pose(t, msg.position_m, rot))]
     if isinstance(msg, FusedPoseMsg):
         return [(f"{key}/scene", fm.SceneUpdate(entities=[skeleton_entity(t, "fused", msg.joints_m, style.FUSED_RGBA)]))]
     if isinstance(msg, GroundTruthMsg):
+        occluded = _occlusion_records(key, msg, known) if known is not None and known.scene is not None else []
         return [(f"{key}/scene", fm.SceneUpdate(entities=[skeleton_entity(t, "true", msg.joints_m, style.TRUE_RGBA)])),
-                *_camera_records(key, t, msg.camera, TRUE_CAMERA_FRAME)]
+                *_camera_records(key, t, msg.camera, TRUE_CAMERA_FRAME), *occluded]
     if isinstance(msg, PlanMsg):
         return [(f"{key}/scene", fm.SceneUpdate(entities=[candidates_entity(msg)]))]
     if isinstance(msg, WindowMsg):
         future = range(msg.current_index + 1, msg.times_s.size)
+        chosen = _chosen_view_records(key, msg, known) if known is not None else []
         return [(f"{key}/scene", fm.SceneUpdate(entities=[
-            skeleton_entity(t, f"forecast/{i - msg.current_index}", msg.joints_m[i], style.FORECAST_RGBA) for i in future]))]
+            skeleton_entity(t, f"forecast/{i - msg.current_index}", msg.joints_m[i], style.FORECAST_RGBA) for i in future])),
+            *chosen]
     if isinstance(msg, ObservationMsg):
         return [(f"{key}/annotations", _image_points(msg)), *_camera_records(key, t, msg.camera, CAMERA_FRAME)]
     if isinstance(msg, FrameMsg):
