@@ -153,7 +153,21 @@ def register(subparsers) -> None:
     p.add_argument("--score", default=None, help="score: trace, max_eigenvalue, logdet (default: planning.score)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap) to open in Foxglove or `activemocap view`")
+    p.add_argument("--observations", choices=("simulated", "detector"), default=None,
+                   help="simulated: the noisy ground truth; detector: each filmed view rendered and seen by the real "
+                        "detector node in venv-detect (make setup-detect; the oracles need simulated) "
+                        "(teleport.observations, simulated)")
     p.set_defaults(func=_teleport)
+
+
+def check_detector_environment() -> None:
+    """``--observations detector``: CliError naming the missing detector environment and how to make it."""
+    from activemocap.detector_link import PYTHON_VARIABLE, detector_python
+    from core.arguments import CliError
+
+    if not detector_python().is_file():
+        raise CliError(f"--observations detector: no detector environment at {detector_python()} "
+                       f"(run `make setup-detect`, or set {PYTHON_VARIABLE} to its python)")
 
 
 def _teleport(args) -> int:
@@ -172,12 +186,19 @@ def _teleport(args) -> int:
                 n_seeds = int(cfg.resolve("teleport.seeds", args.seeds))
                 block = cfg.resolve("planning.block", args.block)
                 score = cfg.resolve("planning.score", args.score)
+                observations = cfg.resolve("teleport.observations", args.observations)
             except (config_mod.ConfigError, ValueError) as exc:
                 raise CliError(str(exc)) from None
             policies = policy_names(args.policies if args.policies else cfg.get_key("teleport.policies"), teleport.POLICIES)
+            if observations == "detector":
+                check_detector_environment()
+                oracles = [p for p in policies if p.startswith("oracle")]
+                if oracles:
+                    raise CliError(f"--observations detector: {', '.join(oracles)} film every candidate of a frame and need "
+                                   f"the simulated observations; leave them out (--policies)")
             make_executor(args)  # a wrong --jobs, --executor or --ray-address fails before anything is written
             check_output_dir("--out", args.out)
-            cfg = cfg.with_overrides({"planning.block": block, "planning.score": score})
+            cfg = cfg.with_overrides({"planning.block": block, "planning.score": score, "teleport.observations": observations})
             settings = teleport_settings(cfg)
             clips = [_load_clip(spec, cfg, frames) for spec in motion_names(args.motion)]
             seeds = list(range(n_seeds))
@@ -193,6 +214,7 @@ def _teleport(args) -> int:
                 "num_candidates": settings.num_candidates, "past_frames": settings.planner.past_frames,
                 "future_frames": settings.planner.future_frames, "block": block, "score": score,
                 "ring_centre": settings.ring_centre, "anchor_frames": settings.anchor_frames,
+                "observations": settings.observations,
                 "decision_weights": settings.planner.uncertainty.weights.__dict__,
                 "reconstruction_weights": settings.reconstruction_weights.__dict__,
             }
@@ -239,6 +261,7 @@ def teleport_settings(cfg):
     from service.fusion.ground import GroundSettings
     from service.fusion.solver import SolverOptions
     from service.planning.planner import PlannerSettings
+    from activemocap.detector_loop import DetectorLoopSettings
     from activemocap.experiments.teleport import TeleportSettings
     from sim_bridge.observe import ObservationNoise
 
@@ -256,6 +279,8 @@ def teleport_settings(cfg):
         ring_centre=str(tp["ring_centre"]),
         anchor_frames=int(tp["anchor_frames"]),
         ground=GroundSettings.from_config(fusion["ground"]),
+        observations=str(tp["observations"]),
+        detector=DetectorLoopSettings.from_config(cfg),
     )
 
 

@@ -199,6 +199,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "planning.score": ("trace", "max_eigenvalue", "logdet"),
     "planning.decision_smoothness_order": (1, 2),
     "teleport.ring_centre": ("subject", "forecast"),
+    "teleport.observations": ("simulated", "detector"),
     "fusion.normalisation": ("mean", "coordinate", "sum"),
     "fusion.linear_solver": ("banded", "reference"),
     "flightmodel.kind": ("gain", "magnitude"),

@@ -131,3 +131,42 @@ def test_the_loop_benchmark_says_when_it_has_no_detector(monkeypatch, tmp_path, 
     monkeypatch.setenv("ACTIVEMOCAP_DETECT_PYTHON", str(tmp_path / "none" / "python"))
     assert load_benchmark("detect_loop").main([]) == 0
     assert "no detector environment" in json.loads(capsys.readouterr().out)["skipped"]
+
+
+def test_eval_teleport_with_the_detector_refuses_the_oracles_and_a_missing_environment(monkeypatch, tmp_path, capsys):
+    from activemocap.cli import main
+
+    out = tmp_path / "out"
+    if HAVE_DETECTOR:
+        assert main(["eval", "teleport", "--observations", "detector", "--policies", "active,oracle", "--frames", "6",
+                     "--seeds", "1", "--out", str(out), "--no-progress", "--no-plots"]) == 2
+        assert "oracle film every candidate" in capsys.readouterr().err
+    monkeypatch.setenv("ACTIVEMOCAP_DETECT_PYTHON", str(tmp_path / "none" / "python"))
+    assert main(["eval", "teleport", "--observations", "detector", "--policies", "active", "--frames", "6",
+                 "--out", str(out), "--no-progress"]) == 2
+    assert "no detector environment" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="teleport.observations"):
+        from activemocap.experiments.teleport import TeleportSettings
+
+        TeleportSettings(observations="camera")
+
+
+@pytest.mark.optional
+@pytest.mark.slow
+@needs_detector
+def test_the_teleport_experiment_films_with_the_detector_reproducibly():
+    from activemocap.eval_cli import teleport_settings
+    from activemocap.experiments import teleport
+    from sim_bridge.motion import load_motion
+
+    cfg = config.load().with_overrides({"teleport.observations": "detector"})
+    settings = teleport_settings(cfg)
+    clip = load_motion("walk", rate_hz=5.0, num_frames=8)
+    first, second = (teleport.run_episode(clip, "active", 1, settings) for _ in range(2))
+    simulated = teleport.run_episode(clip, "active", 1, teleport_settings(config.load()))
+    assert first.frame_errors_m.size > 0 and np.all(np.isfinite(first.frame_errors_m))
+    np.testing.assert_array_equal(first.frame_errors_m, second.frame_errors_m)
+    np.testing.assert_array_equal(first.chosen, second.chosen)
+    assert not np.array_equal(first.frame_errors_m, simulated.frame_errors_m)  # the detector's, not the simulation's
+    assert first.frame_errors_m.mean() < 0.5  # it found the person: a lost one would be metres off

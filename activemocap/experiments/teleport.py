@@ -29,6 +29,10 @@ Protocol (docs/planning.md):
   the valid candidates is recorded per decision.
 * Seeds vary the noise and the starting viewpoint (``default_rng([seed, 1])``); the motion
   itself does not depend on the seed.
+* With ``observations = "detector"`` each filmed view is rendered (the seed's body and clothes) and
+  the real detector makes its observation (:mod:`activemocap.detector_loop`: a node of its own per
+  episode, every frame once, in order); the oracles, which film every candidate of a frame, need the
+  simulated observations.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from activemocap.detector_loop import DetectorLoopSettings
 from core.camera import CameraPose, Intrinsics, camera_looking_at
 from service.fusion.energy import EnergyWeights
 from service.fusion.fuser import FuserSettings, PoseFuser
@@ -55,6 +60,8 @@ from sim_bridge.observe import ObservationNoise, simulate_observation
 RING_CENTRES = ("subject", "forecast")
 POLICIES = ("active", "random", "rotation-cw", "rotation-ccw", "angle", "oracle", "oracle-expected")
 """The experiment's policy names: the flight experiment's for those both have (constant rotation by its direction)."""
+OBSERVATION_SOURCES = ("simulated", "detector")
+"""Who makes the observations: the simulated noisy ground truth, or the detector on rendered frames."""
 
 
 def teleport_policy(name: str, seed: int):
@@ -82,8 +89,13 @@ class TeleportSettings:
     ring_centre: str = "subject"
     anchor_frames: int = 0
     ground: GroundSettings = GroundSettings()
+    observations: str = "simulated"
+    detector: DetectorLoopSettings = field(default_factory=DetectorLoopSettings)
+    """With ``observations = "detector"``: the node's table and the rendering's settings."""
 
     def __post_init__(self) -> None:
+        if self.observations not in OBSERVATION_SOURCES:
+            raise ValueError(f"teleport.observations: must be one of {', '.join(OBSERVATION_SOURCES)}, got {self.observations!r}")
         if self.ring_centre not in RING_CENTRES:
             raise ValueError(f"teleport: ring_centre must be one of {RING_CENTRES}, got {self.ring_centre!r}")
         if self.anchor_frames < 0:
@@ -224,16 +236,26 @@ def run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepor
 
     ``record_path``: also write the episode as an MCAP recording there (:class:`EpisodeRecording`).
     """
+    detector = None
+    if settings.observations == "detector":
+        if teleport_policy(policy_name, seed).needs_oracle:
+            raise ValueError(f"teleport: the {policy_name} policy films every candidate of a frame, which needs the "
+                             f"simulated observations, not the detector")
+        from activemocap.detector_loop import EpisodeDetector
+
+        detector = EpisodeDetector(clip.joints_m, seed, settings.detector, name=clip.name)
     recording = EpisodeRecording(record_path, policy_name) if record_path is not None else None
     try:
-        return _run_episode(clip, policy_name, seed, settings, snapshot_decision, recording)
+        return _run_episode(clip, policy_name, seed, settings, snapshot_decision, recording, detector)
     finally:
         if recording is not None:
             recording.close()
+        if detector is not None:
+            detector.close()
 
 
 def _run_episode(clip: MotionClip, policy_name: str, seed: int, settings: TeleportSettings, snapshot_decision: int | None,
-                 recording: EpisodeRecording | None) -> EpisodeResult:
+                 recording: EpisodeRecording | None, detector=None) -> EpisodeResult:
     truth = clip.joints_m
     n_frames = truth.shape[0]
     k, m = settings.planner.past_frames, settings.planner.future_frames
@@ -257,8 +279,12 @@ def _run_episode(clip: MotionClip, policy_name: str, seed: int, settings: Telepo
         return simulate_observation(truth[frame], camera, settings.intrinsics, settings.noise, rng, float(clip.times_s[frame]), frame)
 
     def take(frame: int, camera: CameraPose):
-        """The frame actually filmed: fused (and recorded)."""
-        obs = observe(frame, camera)
+        """The frame actually filmed (by the detector, where it is in the loop): fused (and recorded)."""
+        if detector is None:
+            obs = observe(frame, camera)
+        else:
+            obs = detector.observe_view(frame, float(clip.times_s[frame]), truth[frame], camera,
+                                        settings.intrinsics).to_observation()
         result = fuser.update(obs)
         if recording is not None:
             recording.frame(obs, truth[frame])
