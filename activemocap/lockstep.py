@@ -155,7 +155,7 @@ def record_capture(recorder, keys, capture, world, *, render: bool = False) -> N
         from sim_bridge.render import encode_jpeg, render_frame
 
         k = world.intrinsics
-        image = encode_jpeg(render_frame(capture.joints_m, capture.camera, k))
+        image = encode_jpeg(render_frame(capture.joints_m, capture.camera, k, obstacles=world.scene))
         recorder.write(keys.frame, FrameMsg(frame_id=capture.frame_id, timestamp_s=capture.observation.timestamp_s,
                                             encoding="jpeg", width_px=k.width_px, height_px=k.height_px, image=image,
                                             intrinsics=k, camera=capture.camera, source=world.source))

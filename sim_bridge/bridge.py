@@ -278,7 +278,7 @@ class Bridge:
                 from sim_bridge.render import encode_jpeg, render_frame
 
                 if self.scene is None:
-                    frame = render_frame(capture.joints_m, capture.camera, self.world.intrinsics)
+                    frame = render_frame(capture.joints_m, capture.camera, self.world.intrinsics, obstacles=self.world.scene)
                 else:
                     frame = self.scene.render_capture(capture, self.world)
                 image = encode_jpeg(frame, self.jpeg_quality)

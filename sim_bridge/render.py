@@ -19,6 +19,10 @@ _GRID = (70, 96, 76)
 _LEFT = (60, 90, 220)  # BGR: red-ish for the left side (as in most pose viewers)
 _RIGHT = (220, 140, 50)
 _CENTRE = (90, 200, 240)
+SUN_NED = np.array([-0.35, 0.45, -0.82]) / np.linalg.norm([-0.35, 0.45, -0.82])
+"""Unit vector towards the sun (NED: from the south-east, 55 degrees up): the human's and the obstacles' light."""
+AMBIENT = 0.38
+DIFFUSE = 0.62
 _MIN_DEPTH_M = 0.2
 _GRID_HALF_M = 40.0
 _GRID_STEP_M = 2.0
@@ -74,8 +78,10 @@ def draw_grid(img: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, centr
 
 
 def render_frame(joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, *, bone_radius_m: float = 0.06,
-                 grid: bool = True) -> np.ndarray:
-    """The camera's view (H, W, 3) uint8 BGR of the subject's joints (15, 3) NED from ``camera`` (batch ())."""
+                 grid: bool = True, obstacles=None) -> np.ndarray:
+    """The camera's view (H, W, 3) uint8 BGR of the subject's joints (15, 3) NED from ``camera`` (batch ()).
+    ``obstacles`` (:class:`core.scene.Scene`, None: none): drawn where nearer than the figure (each bone at its
+    mean depth)."""
     import cv2
 
     joints = np.asarray(joints_m, dtype=float)
@@ -91,6 +97,7 @@ def render_frame(joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsic
     limit = 4.0 * max(intrinsics.width_px, intrinsics.height_px)
     # Far bones first so near ones cover them; each capsule is a dark rim, a body and a highlight.
     order = np.argsort(-(depth[BONES[:, 0]] + depth[BONES[:, 1]]))
+    figure = None if obstacles is None or obstacles.empty else np.full(img.shape[:2], np.inf)
     for bi in order:
         a, b = BONES[bi]
         if depth[a] < _MIN_DEPTH_M or depth[b] < _MIN_DEPTH_M:
@@ -102,6 +109,8 @@ def render_frame(joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsic
         colour = np.array(_bone_colour(int(a), int(b)), dtype=float)
         q0, q1 = tuple(np.round(p0).astype(int)), tuple(np.round(p1).astype(int))
         cv2.line(img, q0, q1, tuple(int(c) for c in colour * 0.45), 2 * radius_px + 2, cv2.LINE_AA)
+        if figure is not None:  # far to near, so each pixel keeps its nearest bone's depth
+            cv2.line(figure, q0, q1, float(0.5 * (depth[a] + depth[b])), 2 * radius_px + 2, cv2.LINE_8)
         cv2.line(img, q0, q1, tuple(int(c) for c in colour), 2 * radius_px, cv2.LINE_AA)
         offset = np.array([-0.35, -0.35]) * radius_px
         h0, h1 = tuple(np.round(p0 + offset).astype(int)), tuple(np.round(p1 + offset).astype(int))
@@ -112,6 +121,12 @@ def render_frame(joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsic
         cv2.circle(img, centre, r + 1, (40, 60, 80), -1, cv2.LINE_AA)
         cv2.circle(img, centre, r, (150, 185, 225), -1, cv2.LINE_AA)
         cv2.circle(img, (centre[0] - r // 3, centre[1] - r // 3), max(1, r // 3), (200, 225, 250), -1, cv2.LINE_AA)
+        if figure is not None:
+            cv2.circle(figure, centre, r + 1, float(depth[HEAD]), -1, cv2.LINE_8)
+    if figure is not None:
+        from sim_bridge.render_obstacles import draw_obstacles
+
+        draw_obstacles(img, obstacles, camera, intrinsics, figure)
     return img
 
 

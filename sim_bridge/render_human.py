@@ -20,12 +20,9 @@ from sim_bridge.body import FittedBody, fit_body, load_body_asset
 from sim_bridge.body.lod import coarse_mesh
 from sim_bridge.body.appearance import Appearance, choose_appearance, face_colours
 from sim_bridge.degrade import motion_blur, sensor_noise
-from sim_bridge.render import background, draw_grid
+from sim_bridge.render import AMBIENT, DIFFUSE, SUN_NED, background, draw_grid
+from sim_bridge.render_obstacles import draw_obstacles
 
-SUN_NED = np.array([-0.35, 0.45, -0.82]) / np.linalg.norm([-0.35, 0.45, -0.82])
-"""Unit vector towards the sun (NED: from the south-east, 55 degrees up)."""
-AMBIENT = 0.38
-DIFFUSE = 0.62
 MIN_DEPTH_M = 0.05
 LOD_CELL_M = 0.015
 """Grid of the render mesh's vertex clustering, metres (:mod:`sim_bridge.body.lod`): 2-4 px at 2-4 m with f = 500 px."""
@@ -58,15 +55,16 @@ class HumanScene:
         self.face_bgr = face_colours(asset, self.appearance)[self.mesh.face_index]
         self.grid = grid
 
-    def render(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics) -> np.ndarray:
-        """The camera's view (H, W, 3) uint8 BGR of the subject posed on ``joints_m`` (15, 3) NED (camera batch ())."""
-        return self.render_posed(joints_m, camera, intrinsics)[0]
+    def render(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, obstacles=None) -> np.ndarray:
+        """The camera's view (H, W, 3) uint8 BGR of the subject posed on ``joints_m`` (15, 3) NED (camera batch ()),
+        among ``obstacles`` (:class:`core.scene.Scene`; None: an open field)."""
+        return self.render_posed(joints_m, camera, intrinsics, obstacles)[0]
 
     def render_capture(self, capture, world) -> np.ndarray:
         """The frame of a :class:`~sim_bridge.world.Capture` of ``world``, with the degradations configured:
         motion blur over ``exposure_s`` (the vehicle's velocity and the subject's motion; the camera's
         turn during the exposure is left out), then sensor noise."""
-        image = self.render(capture.joints_m, capture.camera, world.intrinsics)
+        image = self.render(capture.joints_m, capture.camera, world.intrinsics, getattr(world, "scene", None))
         if self.exposure_s > 0.0:
             earlier = world.subject_at(capture.episode_time_s - self.exposure_s)[PELVIS]
             moved = capture.camera.position_m - self.exposure_s * np.asarray(capture.vehicle.velocity_m_s)
@@ -76,8 +74,9 @@ class HumanScene:
             image = motion_blur(image, now - then)
         return sensor_noise(image, self.noise_std, self.seed, capture.frame_id)
 
-    def render_posed(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics):
-        """(image, posed body): the frame and the :class:`~sim_bridge.body.PosedBody` drawn in it."""
+    def render_posed(self, joints_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics, obstacles=None):
+        """(image, posed body): the frame and the :class:`~sim_bridge.body.PosedBody` drawn in it; ``obstacles``
+        drawn where nearer than the body (its depth per pixel: each triangle's mean depth, nearest kept)."""
         joints = np.asarray(joints_m, dtype=float)
         if joints.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(joints)):
             raise ValueError(f"render_human: joints_m must be finite with shape (15, 3), got {joints.shape}")
@@ -86,13 +85,16 @@ class HumanScene:
         if self.grid:
             draw_grid(img, camera, intrinsics, joints[PELVIS, :2])
         draw_shadow(img, posed.vertices_m, camera, intrinsics)
-        draw_mesh(img, posed.vertices_m, self.mesh.faces, self.face_bgr, camera, intrinsics)
+        body_depth = None if obstacles is None or obstacles.empty else np.full(img.shape[:2], np.inf, dtype=np.float32)
+        draw_mesh(img, posed.vertices_m, self.mesh.faces, self.face_bgr, camera, intrinsics, body_depth)
+        draw_obstacles(img, obstacles, camera, intrinsics, body_depth)
         return img, posed
 
 
 def draw_mesh(img: np.ndarray, vertices_m: np.ndarray, faces: np.ndarray, face_bgr: np.ndarray, camera: CameraPose,
-              intrinsics: Intrinsics) -> int:
-    """Paint the mesh (vertices (V, 3) NED, faces (F, 3), base colours (F, 3) BGR) into ``img``; returns the triangles drawn."""
+              intrinsics: Intrinsics, depth_out: np.ndarray | None = None) -> int:
+    """Paint the mesh (vertices (V, 3) NED, faces (F, 3), base colours (F, 3) BGR) into ``img``; returns the triangles drawn.
+    ``depth_out`` (H, W) float32: also fill each triangle's mean camera depth there, in the same order (nearest kept)."""
     import cv2
 
     pc = world_to_camera(vertices_m, camera)  # (V, 3) camera frame
@@ -117,6 +119,9 @@ def draw_mesh(img: np.ndarray, vertices_m: np.ndarray, faces: np.ndarray, face_b
     fill = cv2.fillConvexPoly
     for p, c in zip(points, colour[order].tolist()):
         fill(img, p, c, cv2.LINE_8, _SUBPIXEL_BITS)
+    if depth_out is not None:
+        for p, z in zip(points, (depth[idx[order]].mean(axis=1)).tolist()):
+            fill(depth_out, p, z, cv2.LINE_8, _SUBPIXEL_BITS)
     return int(idx.size)
 
 
