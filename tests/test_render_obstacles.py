@@ -97,3 +97,33 @@ def test_a_trunk_in_front_covers_the_joints_and_one_behind_does_not(human, walk,
     # Without the depth test the same trunk would paint over the body.
     _, back_depth = obstacle_layer(back, camera, K)
     assert np.isfinite(back_depth[px[:, 1], px[:, 0]][on_body]).sum() >= 6
+
+
+@pytest.mark.parametrize("style", ["human", "capsule"])
+def test_the_bridge_frames_draw_its_worlds_obstacles(style):
+    """``sim --render human|capsule`` with a scene: the published frame is the render among the world's obstacles."""
+    from core.messages import FrameMsg, Keys
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.render_human import scene_for_world
+    from sim_bridge.world import VehiclePose, World
+    from tests.support.bridge import small_world
+    from tests.test_render_human import _FakeSession
+
+    base = small_world(still_s=0.0, rate_hz=5.0)
+    pelvis = base.subject_at(0.4)[PELVIS]
+    trunk = Scene(cylinders=[[0.5 * pelvis[0], 0.5 * pelvis[1], 0.6, 8.0]])  # halfway between home and the walker
+    world = World(base.clip, still_s=0.0, intrinsics=base.intrinsics, noise=base.noise, scene=trunk)
+    human = scene_for_world(world) if style == "human" else None
+    session = _FakeSession()
+    keys = Keys("test/obstacles")
+    bridge = Bridge(session, keys, world, render=True, scene=human, jpeg_quality=95)
+    capture = world.capture(0, 0.4, VehiclePose(time_s=0.4, position_m=np.array([0.0, 0.0, -1.5]), yaw_rad=0.0))
+    assert not capture.observation.confidence.any()  # the trunk hides every joint
+    bridge.publish_capture(capture)
+    assert bridge.counters.render_errors == 0 and bridge.counters.rendered == 1
+    (payload, attachment), = [(p, a) for k, p, a in session.sent if k == keys.frame]
+    image = cv2.imdecode(np.frombuffer(FrameMsg.from_sample(payload, attachment).image, np.uint8), cv2.IMREAD_COLOR)
+    colour, depth = obstacle_layer(trunk, capture.camera, world.intrinsics)
+    px = np.floor(project(capture.joints_m, capture.camera, world.intrinsics)).astype(int)
+    assert np.isfinite(depth[px[:, 1], px[:, 0]]).all()
+    assert np.abs(image[px[:, 1], px[:, 0]].astype(int) - colour[px[:, 1], px[:, 0]].astype(int)).max() < 12  # a JPEG of it
