@@ -82,6 +82,7 @@ class _Run:
         from activemocap.experiments.ray_executor import RayUnavailable
         from activemocap.experiments import flight
         from activemocap.experiments.sweep import finished_episodes
+        from activemocap.experiments import team_flight
         from activemocap.experiments.team_flight import TEAM_POLICIES
 
         motions = motion_names(args.motion)
@@ -119,6 +120,11 @@ class _Run:
             raise CliError(str(exc)) from None
         if exp.observations == "detector":
             _check_detector(drones)
+        if any(n > 1 for n in drones):
+            try:
+                team_flight.check_no_scene(cfg)
+            except flight.FlightExperimentError as exc:
+                raise CliError(str(exc)) from None
         for m in motions:  # fail before the first episode on a motion that cannot load
             try:
                 flight.load_episode_clip(m, num_frames=2, rate_hz=exp.rate_hz, subject_position_m=(7.0, 0.0), heading_rad=0.0)

@@ -123,3 +123,13 @@ def test_the_emulator_worlds_bridge_films_no_more_from_a_vehicle_that_hit_a_tree
     counters = asyncio.run(run_bridges(list(zip(bridges, vehicles)), rate_hz=20.0, max_frames=4))
     assert counters[0].as_dict()["vehicle.crashed"] == 1 and not bridges[0].captures
     assert "vehicle.crashed" not in counters[1].as_dict() and len(bridges[1].captures) == 4
+
+
+def test_a_team_among_obstacles_is_refused_not_flown_in_an_open_field(tmp_path, capsys):
+    from activemocap.cli import main
+
+    code = main(["eval", "flight", "--motion", "walk", "--drones", "2", "--policies", "coordinated", "--scene", "park",
+                 "--frames", "3", "--out", str(tmp_path / "out"), "--no-progress"])
+    assert code == 2
+    assert "team episodes among obstacles are not supported" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -81,11 +81,23 @@ class _MemberOutputs:
         self._out.close()
 
 
+def check_no_scene(cfg) -> None:
+    """FlightExperimentError when ``cfg`` has obstacles: a team's world films and crashes in an open field only
+    (each member's scene would have to move into its own local frame; docs/scene.md)."""
+    from activemocap.experiments.flight import FlightExperimentError
+    from core.scene import scene_from_config
+
+    if not scene_from_config(cfg).empty:
+        raise FlightExperimentError("--scene / [scene]: team episodes among obstacles are not supported yet; "
+                                    "fly the scene with single drones (--drones 1)")
+
+
 def run_team_episode(motion: str, policy_name: str, seed: int, drones: int, exp, cfg=None):
     """One team episode (``drones`` >= 2 members, ``policy_name`` in :data:`TEAM_POLICIES`) -> an EpisodeResult."""
     import config as config_mod
 
     cfg = cfg if cfg is not None else config_mod.load()
+    check_no_scene(cfg)
     return asyncio.run(_run_team_episode(motion, policy_name, int(seed), int(drones), exp, cfg))
 
 
