@@ -36,14 +36,16 @@ def _pixel_rays(intrinsics: Intrinsics, u0: int, u1: int, v0: int, v1: int) -> n
     return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
 
 
+_SUBPIXEL_BITS = 4
 _PAIRS = np.array([(i, j) for i in range(8) for j in range(i + 1, 8)])
 """Every pair of a prism's 8 corners: their segments span its hull, edges included."""
 
 
-def _bounds(corners_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics) -> tuple[int, int, int, int] | None:
-    """The pixel box [u0, u1) x [v0, v1) holding the projection of the convex hull of ``corners_m`` (8, 3) NED, its
-    part in front of the camera (the corners there and where the segments between corners cross the near plane);
-    None when it all lies behind or the box misses the image."""
+def _bounds(corners_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics):
+    """``((u0, u1, v0, v1), hull_px)``: the pixel box [u0, u1) x [v0, v1) holding the projection of the convex hull of
+    ``corners_m`` (8, 3) NED, its part in front of the camera (the corners there and where the segments between
+    corners cross the near plane), and those points projected (N, 2) px; None when it all lies behind or the box
+    misses the image."""
     pc = world_to_camera(corners_m, camera)
     w, h = intrinsics.width_px, intrinsics.height_px
     if np.all(pc[:, 2] < MIN_DEPTH_M):
@@ -56,7 +58,21 @@ def _bounds(corners_m: np.ndarray, camera: CameraPose, intrinsics: Intrinsics) -
     v = intrinsics.focal_px * pc[:, 1] / pc[:, 2] + intrinsics.cy_px
     u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, w)
     v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, h)
-    return None if u0 >= u1 or v0 >= v1 else (u0, u1, v0, v1)
+    return None if u0 >= u1 or v0 >= v1 else ((u0, u1, v0, v1), np.column_stack([u, v]))
+
+
+def _hull_mask(hull_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """(h, w) bool over the pixel box: the pixels the projected hull touches, one pixel wider all round (so that
+    no pixel whose centre it covers is missed)."""
+    import cv2
+
+    u0, u1, v0, v1 = box
+    mask = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
+    local = np.clip(hull_px - (u0 + 0.5, v0 + 0.5), -1e6, 1e6)  # to OpenCV's integer pixel centres
+    points = cv2.convexHull(np.round(local * (1 << _SUBPIXEL_BITS)).astype(np.int32))
+    cv2.fillConvexPoly(mask, points, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+    cv2.polylines(mask, [points], True, 1, 3, cv2.LINE_8, _SUBPIXEL_BITS)
+    return mask.astype(bool)
 
 
 def _cylinder_hit(o: np.ndarray, d: np.ndarray, cyl: np.ndarray, ground_d_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -128,24 +144,25 @@ def obstacle_layer(scene: Scene, camera: CameraPose, intrinsics: Intrinsics) -> 
             height = shape[5]
         corners = np.concatenate([np.column_stack([foot, np.full(4, ground)]),
                                   np.column_stack([foot, np.full(4, ground - height)])])
-        box = _bounds(corners, camera, intrinsics)
-        if box is not None:
-            solids.append((float(world_to_camera(corners, camera)[:, 2].min()), kind, shape, box))
+        bounds = _bounds(corners, camera, intrinsics)
+        if bounds is not None:
+            solids.append((float(world_to_camera(corners, camera)[:, 2].min()), kind, shape, *bounds))
     # Nearest first, so that a pixel an obstacle already covers nearer than another could reach is not cast again.
     solids.sort(key=lambda item: item[0])
     with np.errstate(invalid="ignore", over="ignore"):  # the rays that miss carry inf until masked
-        for nearest_m, kind, shape, box in solids:
-            _cast(kind, shape, box, nearest_m, o, rot, ground, intrinsics, colour, depth)
+        for nearest_m, kind, shape, box, hull_px in solids:
+            _cast(kind, shape, box, hull_px, nearest_m, o, rot, ground, intrinsics, colour, depth)
     return colour, depth
 
 
-def _cast(kind: str, shape: np.ndarray, box: tuple[int, int, int, int], nearest_m: float, o: np.ndarray, rot: np.ndarray,
-          ground: float, intrinsics: Intrinsics, colour: np.ndarray, depth: np.ndarray) -> None:
-    """Cast the pixels of one obstacle's image bounds that nothing covers nearer than ``nearest_m`` (its nearest
+def _cast(kind: str, shape: np.ndarray, box: tuple[int, int, int, int], hull_px: np.ndarray, nearest_m: float,
+          o: np.ndarray, rot: np.ndarray, ground: float, intrinsics: Intrinsics, colour: np.ndarray,
+          depth: np.ndarray) -> None:
+    """Cast the pixels of one obstacle's projected hull that nothing covers nearer than ``nearest_m`` (its nearest
     corner's depth) against it; keep its hits nearer than ``depth`` (in place)."""
     u0, u1, v0, v1 = box
     window = depth[v0:v1, u0:u1]
-    open_ = window > nearest_m
+    open_ = (window > nearest_m) & _hull_mask(hull_px, box)
     if not open_.any():
         return
     rays = _pixel_rays(intrinsics, u0, u1, v0, v1)[open_] @ rot.T  # NED directions; t is the camera-frame depth

@@ -127,3 +127,16 @@ def test_the_bridge_frames_draw_its_worlds_obstacles(style):
     px = np.floor(project(capture.joints_m, capture.camera, world.intrinsics)).astype(int)
     assert np.isfinite(depth[px[:, 1], px[:, 0]]).all()
     assert np.abs(image[px[:, 1], px[:, 0]].astype(int) - colour[px[:, 1], px[:, 0]].astype(int)).max() < 12  # a JPEG of it
+
+
+def test_casting_only_within_each_obstacles_projected_hull_loses_no_pixel(monkeypatch):
+    from core.scene import procedural_scene
+    from sim_bridge import render_obstacles
+
+    street = procedural_scene("street", seed=0)
+    camera = camera_looking_at(np.array([3.0, 2.0, -2.0]), np.array([-4.0, 0.5, -1.0]))  # obstacles beside and behind
+    colour, depth = obstacle_layer(street, camera, K)
+    monkeypatch.setattr(render_obstacles, "_hull_mask", lambda hull, box: np.ones((box[3] - box[2], box[1] - box[0]), bool))
+    every_colour, every_depth = obstacle_layer(street, camera, K)
+    assert 0.05 < np.isfinite(depth).mean() < 0.95
+    assert np.array_equal(depth, every_depth) and np.array_equal(colour, every_colour)
