@@ -9,6 +9,9 @@ each as the median and the 90th percentile over the frames, wall and process CPU
 * ``human_stages``: the pose alone, the background (sky, grid, shadow) alone, the mesh alone;
 * ``human_full_mesh``: the same frame from the asset's full mesh (no vertex clustering);
 * ``capsule``: the capsule figure (``sim --render``'s default) for comparison;
+* ``among_obstacles``: ``human`` and ``capsule`` among the procedural ``park`` and ``street``
+  (:func:`core.scene.procedural_scene` laid along the walk), the obstacles ray-cast and depth-tested
+  against the subject (:mod:`sim_bridge.render_obstacles`), with the median share of the image they cover;
 * ``moderngl_egl`` (only where ``moderngl`` imports and an EGL context opens): the full mesh
   through OpenGL on EGL (Mesa's llvmpipe software rasteriser, ``LP_NUM_THREADS`` as set; the
   command sets 1 unless given), vertices uploaded and pixels read back each frame.
@@ -116,6 +119,25 @@ def moderngl_timing(scene, items, warmup: int) -> dict | None:
     return timing
 
 
+def among_obstacles(scene, items, intrinsics, warmup: int, seed: int) -> dict:
+    """The human and capsule frames among the park's trees and the street's buildings and posts."""
+    from core.scene import procedural_scene
+    from sim_bridge.render import render_frame
+    from sim_bridge.render_obstacles import obstacle_layer
+
+    out = {}
+    for name in ("park", "street"):
+        place = procedural_scene(name, seed, start_ne_m=(0.0, 0.0), heading_rad=0.0, home_ne_m=(-50.0, 0.0))
+        cover = [float(np.isfinite(obstacle_layer(place, c, intrinsics)[1]).mean()) for _, c in items]
+        out[name] = {
+            "obstacles": place.num_obstacles,
+            "image_covered_median": round(float(np.median(cover)), 3),
+            "human": timed(lambda j, c: scene.render(j, c, intrinsics, place), items, warmup)[0],
+            "capsule": timed(lambda j, c: render_frame(j, c, intrinsics, obstacles=place), items, warmup)[0],
+        }
+    return out
+
+
 def run(frames: int = 60, warmup: int = 5, seed: int = 0) -> dict:
     from threadpoolctl import threadpool_limits
 
@@ -156,6 +178,7 @@ def run(frames: int = 60, warmup: int = 5, seed: int = 0) -> dict:
         full = HumanScene(joints, seed, lod_cell_m=0.0)
         out["human_full_mesh"], _ = timed(full.render, [(j, c, intrinsics) for j, c in items], warmup)
         out["capsule"], _ = timed(render_frame, [(j, c, intrinsics) for j, c in items], warmup)
+        out["among_obstacles"] = among_obstacles(scene, items, intrinsics, warmup, seed)
         gl = moderngl_timing(full, items, warmup)
         if gl is not None:
             out["moderngl_egl"] = gl

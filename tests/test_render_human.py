@@ -269,3 +269,6 @@ def test_render_benchmark_reports_every_renderer():
         assert out[key]["cpu_ms"]["median"] > 0 and out[key]["wall_ms"]["p90"] >= out[key]["wall_ms"]["median"]
     assert set(out["human_stages"]) == {"pose", "background", "mesh"}
     assert 0 < out["triangles_drawn"] <= out["subject"]["render_triangles"]
+    for place in ("park", "street"):
+        among = out["among_obstacles"][place]
+        assert among["obstacles"] > 0 and among["human"]["cpu_ms"]["median"] > 0 and among["capsule"]["cpu_ms"]["median"] > 0
