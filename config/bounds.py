@@ -195,6 +195,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
 }
 
 CHOICES: dict[str, tuple[object, ...]] = {
+    "observation.model": ("gaussian", "learned"),
     "planning.block": ("window", "first_future", "middle"),
     "planning.score": ("trace", "max_eigenvalue", "logdet"),
     "planning.decision_smoothness_order": (1, 2),
@@ -238,4 +239,4 @@ OPEN_TABLES: frozenset[str] = frozenset()
 # Path keys whose relative value in a config file names a file beside that config file (as a config file
 # means it, wherever the command runs); from the command line or code (overrides) they stay relative to the
 # working directory.
-RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file"})
+RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file", "observation.model_file"})

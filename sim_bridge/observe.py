@@ -27,8 +27,13 @@ import numpy as np
 
 from core.camera import CameraPose, Intrinsics, in_front, in_image, project, world_to_camera
 from core.observation import InputError, Observation, checked_array
+from core.observation_model import DEFAULT_MODEL_FILE, MIRROR, ObservationModel, load_observation_model
 from core.scene import Scene
 from core.skeleton import NUM_JOINTS, PELVIS
+
+
+OBSERVATION_MODELS = ("gaussian", "learned")
+"""``observation.model``: the Gaussian (AR(1)) noise of the ``noise_*`` keys, or the learned view table."""
 
 
 def _per_joint(name: str, value) -> np.ndarray:
@@ -54,8 +59,14 @@ class ObservationNoise:
     mean_3d_m: np.ndarray | float = 0.0
     std_3d_m: np.ndarray | float = 0.05
     correlation_s: float = 0.0
+    model: ObservationModel | None = None
+    """The learned view table (``observation.model = "learned"``): when set, the 2D and lift spreads, the
+    missed frames and joints, the confidences and the left/right swaps come from it by view, and the four
+    Gaussian fields above are not used (module docstring)."""
 
     def __post_init__(self) -> None:
+        if self.model is not None and not isinstance(self.model, ObservationModel):
+            raise InputError(f"model: expected an ObservationModel or None, got {type(self.model).__name__}")
         for name in ("mean_2d_px", "std_2d_px", "mean_3d_m", "std_3d_m"):
             arr = _per_joint(name, getattr(self, name))
             if name.startswith("std") and np.any(arr < 0):
@@ -66,18 +77,24 @@ class ObservationNoise:
 
     @classmethod
     def from_config(cls, section: dict) -> "ObservationNoise":
-        """From the ``[observation]`` table; a non-empty ``*_per_joint`` list (15 values) overrides its scalar."""
+        """From the ``[observation]`` table; a non-empty ``*_per_joint`` list (15 values) overrides its scalar.
+        ``model = "learned"`` loads ``model_file`` (its correlation time replaces ``noise_correlation_s``)."""
 
         def pick(key: str):
             per_joint = section.get(f"{key}_per_joint", [])
             return per_joint if len(per_joint) else section[key]
 
+        kind = section.get("model", "gaussian")
+        if kind not in OBSERVATION_MODELS:
+            raise InputError(f"observation.model: {kind!r} is not one of {', '.join(OBSERVATION_MODELS)}")
+        model = load_observation_model(section.get("model_file", DEFAULT_MODEL_FILE)) if kind == "learned" else None
         return cls(
             mean_2d_px=pick("noise_2d_mean_px"),
             std_2d_px=pick("noise_2d_std_px"),
             mean_3d_m=pick("noise_3d_mean_m"),
             std_3d_m=pick("noise_3d_std_m"),
-            correlation_s=float(section.get("noise_correlation_s", 0.0)),
+            correlation_s=model.correlation_s if model is not None else float(section.get("noise_correlation_s", 0.0)),
+            model=model,
         )
 
 
@@ -142,25 +159,52 @@ def simulate_observations(
         visible &= ~scene.sight_blocked(cameras.position_m[:, None, :], joints)
     process = rng if isinstance(rng, NoiseProcess) else NoiseProcess(rng, noise.correlation_s)
     z2, z3 = process.draw(times)
-    px = true_px + noise.mean_2d_px[:, None] + noise.std_2d_px[:, None] * z2
     relative = joints - joints[:, PELVIS : PELVIS + 1, :]
     lift = world_to_camera(relative, CameraPose(np.zeros((n, 3)), cameras.rotation))
-    lift_noise = noise.mean_3d_m[:, None] + noise.std_3d_m[:, None] * z3
-    lift_noise[:, PELVIS] = 0.0
-    lift = lift + lift_noise
+    if noise.model is not None:
+        px, confidence, lift, lift_confidence = _learned(noise.model, joints, cameras, true_px, visible, lift, z2, z3,
+                                                         process.rng)
+    else:
+        px = true_px + noise.mean_2d_px[:, None] + noise.std_2d_px[:, None] * z2
+        lift_noise = noise.mean_3d_m[:, None] + noise.std_3d_m[:, None] * z3
+        lift_noise[:, PELVIS] = 0.0
+        lift = lift + lift_noise
+        confidence, lift_confidence = visible.astype(float), np.ones((n, NUM_JOINTS))
     return [
         Observation(
             timestamp_s=float(times[i]),
             keypoints_px=px[i],
-            confidence=visible[i].astype(float),
+            confidence=confidence[i],
             lift_m=lift[i],
             camera=cameras[i],
             intrinsics=intrinsics,
-            lift_confidence=np.ones(NUM_JOINTS),
+            lift_confidence=lift_confidence[i],
             frame_id=first_frame_id + i,
         )
         for i in range(n)
     ]
+
+
+def _learned(model: ObservationModel, joints, cameras: CameraPose, true_px, visible, lift, z2, z3, rng: np.random.Generator):
+    """2D joints, confidences, lift and lift confidences (T frames) drawn from the learned view table: the unit
+    draws ``z2``/``z3`` scaled by the view's spreads, then (T, 17) uniforms (one for the frame's miss, one for its
+    swap, one per joint for its miss) from ``rng``. A swapped frame has every sided joint's 2D point, confidence
+    and lift exchanged with its other side's; a missed frame has zero confidences throughout."""
+    view = model.lookup(cameras.position_m, joints)
+    u = rng.random((joints.shape[0], 2 + NUM_JOINTS))
+    found = u[:, 0] >= view.frame_miss
+    swap = found & (u[:, 1] < view.swap)
+    seen = found[:, None] & (u[:, 2:] >= view.joint_miss)
+    px = true_px + view.std_2d_px[..., None] * z2
+    lift_noise = view.std_3d_m[..., None] * z3
+    lift_noise[:, PELVIS] = 0.0
+    lift = lift + lift_noise
+    confidence = np.where(seen & visible, view.confidence, 0.0)
+    px[swap] = px[swap][:, MIRROR]
+    lift[swap] = lift[swap][:, MIRROR]
+    confidence[swap] = confidence[swap][:, MIRROR]
+    lift_confidence = np.where(found[:, None], 1.0, 0.0) * np.ones(NUM_JOINTS)
+    return px, confidence, lift, lift_confidence
 
 
 def simulate_observation(
