@@ -22,7 +22,9 @@ def register(subparsers) -> None:
         description="A Rerun view of one flight: the fused skeleton (and, in simulation, the true one), the camera as "
                     "a pinhole with its image and the observed and reprojected 2D joints, the drone's trail, the "
                     "candidates coloured by predicted uncertainty with the chosen one marked, the window's forecast "
-                    "frames, and time series of the error, the uncertainty, the setpoint speed and the mission state. "
+                    "frames, the scene's obstacles with the joints they hid from the camera, the chosen candidate's "
+                    "camera, and time series of the error, the uncertainty, the setpoint speed, the hidden joints and "
+                    "the mission state. "
                     "With --save it writes an .rrd file instead of opening a viewer (headless machines).")
     p.add_argument("recording", nargs="?", metavar="FLIGHT.mcap", help="a recording (activemocap record, demo --record, "
                                                                        "daemon.record_mcap, eval --record)")
