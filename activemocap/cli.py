@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "perception.cli",
     "activemocap.record_cli",
     "activemocap.view_cli",
+    "activemocap.fit_cli",
 )
 
 
