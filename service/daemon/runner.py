@@ -71,6 +71,11 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
     )
     if not settings.scene.empty and (planning or {}).get("occlusion_aware", True):
         uncertainty = dataclasses.replace(uncertainty, occluders=settings.scene)
+    if (planning or {}).get("view_weights", False):
+        from core.observation_model import DEFAULT_MODEL_FILE, load_observation_model
+
+        model_file = (_section(cfg, "observation") or {}).get("model_file", DEFAULT_MODEL_FILE)
+        uncertainty = dataclasses.replace(uncertainty, view_model=load_observation_model(model_file))
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
                             offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad,
                             min_separation_m=settings.team.min_separation_m,

@@ -2,7 +2,8 @@
 
 For a candidate, the future frames of the window get virtual measurements: the 2D joints are
 the forecast pose projected into the candidate camera (confidence 1 where in front and in the
-image, 0 elsewhere) and the lift is the forecast pose itself, so their residuals are zero. The
+image, 0 elsewhere; with ``UncertaintySettings.view_model`` the learned information weight of the
+joint's view instead of 1) and the lift is the forecast pose itself, so their residuals are zero. The
 pose covariance is approximated by the inverse of the exact Hessian H_c of the whole energy
 (decision weights, :mod:`service.fusion.energy`) at the estimate over all k + M frames (MAP
 poses for the observed frames, the forecast for the future ones). The score is a scalar of a
@@ -80,6 +81,7 @@ from service.fusion.window import (
     with_virtual_views,
 )
 from core.observation import InputError, checked_array
+from core.observation_model import ObservationModel
 from core.scene import Scene
 from service.planning import blocktri
 from service.planning import hessian as hz
@@ -125,6 +127,11 @@ class UncertaintySettings:
     """Obstacles (:class:`core.scene.Scene`, config ``[scene]`` with ``planning.occlusion_aware``): a forecast joint
     whose line of sight from a candidate's camera one of them cuts gives that candidate no projection information
     (its block is zero, as for a joint out of frame); the candidate stays valid. None = nothing hides."""
+    view_model: ObservationModel | None = None
+    """The detector's learned errors by view (:mod:`core.observation_model`, config ``planning.view_weights``): a
+    candidate's virtual projection of a forecast joint counts ``(1 - miss) / std_2d_px^2`` of its view relative
+    to the model's average view (:meth:`~core.observation_model.ObservationModel.information_weight`), so a
+    candidate from which the detector errs or misses more gets less information. None = every visible joint 1."""
 
     def __post_init__(self) -> None:
         if self.block not in BLOCKS:
@@ -143,6 +150,8 @@ class UncertaintySettings:
             raise ValueError("uncertainty: the decision energy has no robust (Huber) projection or lift terms; set their thresholds to 0")
         if self.contact_d_m is not None and not np.isfinite(self.contact_d_m):
             raise ValueError(f"uncertainty: contact_d_m must be finite or None, got {self.contact_d_m!r}")
+        if self.view_model is not None and not isinstance(self.view_model, ObservationModel):
+            raise ValueError(f"uncertainty: view_model must be an ObservationModel or None, got {type(self.view_model).__name__}")
 
     @property
     def ground_on(self) -> bool:
@@ -417,8 +426,13 @@ def reference_hessians(window: PlanningWindow, cameras: CameraPose, settings: Un
     if planned is not None:
         data = with_virtual_views(data, window.poses_m, window.num_past + planned.frame, planned.camera, planned.intrinsics,
                                   settings.visibility_margin_px)
+    weights = view_weights(window, cameras, settings)
     for c in range(cameras.batch_shape[0]):
         data_c = with_virtual_observations(data, window.poses_m, window.future_frames, cameras[c], settings.visibility_margin_px)
+        if weights is not None:
+            conf = np.array(data_c.confidence)
+            conf[window.future_frames] *= weights[c]
+            data_c = data_c.replace(confidence=conf)
         tensors = window_tensors(data_c)
         h = torch.autograd.functional.hessian(lambda x: energy_torch(x, data_c, settings.weights, tensors), x0, vectorize=True)
         out[c] = h.reshape(n_var, n_var).numpy()
@@ -477,8 +491,17 @@ def candidate_projection_blocks(window: PlanningWindow, cameras: CameraPose, set
     a_p = term_scales(settings.weights, window.num_frames, frame_interval_s=window.frame_interval_s).projection
     return _virtual_projection_blocks(
         future[None], cameras, intr.focal_px, (intr.cx_px, intr.cy_px), (intr.width_px, intr.height_px),
-        settings.visibility_margin_px, a_p, settings.occluders,
+        settings.visibility_margin_px, a_p, settings.occluders, view_weights(window, cameras, settings),
     )
+
+
+def view_weights(window: PlanningWindow, cameras: CameraPose, settings: UncertaintySettings) -> np.ndarray | None:
+    """(C, M, 15) the learned model's information weight of each forecast joint from each candidate camera (batch
+    (C, M)), or None without ``settings.view_model``."""
+    if settings.view_model is None:
+        return None
+    future = window.poses_m[window.num_past :]
+    return settings.view_model.information_weight(cameras.position_m, np.broadcast_to(future, cameras.batch_shape + future.shape[-2:]))
 
 
 def planned_view_blocks(window: PlanningWindow, planned: PlannedViews, settings: UncertaintySettings) -> tuple[np.ndarray, np.ndarray]:
@@ -493,10 +516,11 @@ def planned_view_blocks(window: PlanningWindow, planned: PlannedViews, settings:
 
 
 def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centre, size, margin: float, a_p: float,
-                               occluders: Scene | None = None):
+                               occluders: Scene | None = None, joint_weight: np.ndarray | None = None):
     """``2 a_p c A^T A`` (..., 15, 3, 3) and visibility (..., 15) of points (..., 15, 3) in cameras (...,) where the
     residual is zero (virtual observations); ``f`` (a number or (..., 1)), ``centre`` and ``size`` ((2,) or (..., 1, 2)),
-    pixels, describe the cameras. ``occluders``: the joints they hide get a zero block (visibility stays in-frame)."""
+    pixels, describe the cameras. ``occluders``: the joints they hide get a zero block (visibility stays in-frame);
+    ``joint_weight`` (..., 15): c of each visible joint (None: 1)."""
     rot = cameras.rotation  # (..., 3, 3), R_world_from_camera: its columns are the camera axes
     pc = (points - cameras.position_m[..., None, :]) @ rot  # (..., 15, 3): R^T (X - C) per joint
     z = pc[..., 2]
@@ -512,6 +536,8 @@ def _virtual_projection_blocks(points: np.ndarray, cameras: CameraPose, f, centr
     if occluders is not None and not occluders.empty:
         seen = visible & ~occluders.sight_blocked(np.broadcast_to(cameras.position_m[..., None, :], pc.shape), points)
     weight = np.where(seen, 2.0 * a_p, 0.0)
+    if joint_weight is not None:
+        weight = weight * joint_weight
     wjac = weight[..., None, None] * jac
     return np.swapaxes(wjac, -1, -2) @ jac, visible
 
