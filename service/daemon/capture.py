@@ -14,8 +14,8 @@ Stages:
 4. :func:`service.planning.uncertainty.score_candidates`: Hessian-trace uncertainty of the
    window if the next frames were taken from each candidate's predicted cameras.
 5. The policy picks one valid candidate (kinematically valid, the forecast subject in view, and
-   for a fixed camera with ``framing_hold_s`` the framing kept if the drone stopped after it:
-   :mod:`service.planning.framing`; in a team, clear of the other members' predicted paths by
+   with ``framing_hold_s`` the framing kept if the drone stopped after it (a fixed camera, or a gimbal
+   aimed within its limits): :mod:`service.planning.framing`; in a team, clear of the other members' predicted paths by
    ``min_separation_m``: :mod:`service.planning.separation`; with a scene, its whole predicted path
    ``obstacle_margin_m`` from every obstacle: :mod:`service.planning.obstacles`); its commanded velocity and the yaw
    towards the predicted pelvis are the decision.
@@ -31,6 +31,7 @@ False).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -44,9 +45,10 @@ from service.fusion.window import WindowData
 from core.observation import Observation
 from core.scene import Scene
 from service.planning.forecast import ForecastSettings, forecast_poses
+from service.planning.clearance import braking_paths, closest_approach, subject_carried_on
 from service.planning.framing import framed_for_s
 from service.planning.obstacles import clear_candidates
-from service.planning.separation import MemberTracks, path_min_distance, separated_candidates
+from service.planning.separation import MemberTracks, separated_candidates
 from service.planning.uncertainty import PlannedViews, UncertaintySettings, planning_window, score_candidates
 from core.skeleton import PELVIS
 
@@ -133,12 +135,26 @@ class PipelineSettings:
     offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     fixed_pitch_rad: float | None = -0.1
     """Camera pitch of the candidate cameras when there is no gimbal; None: each candidate's aimed pitch."""
+    gimbal_pitch_limits_rad: tuple[float, float] = (-1.5708, 0.5236)
+    """The gimbal's pitch range (config ``camera.gimbal_pitch_limits_rad``), radians (min, max): an aimed pitch,
+    the candidates' and the command's, is clamped to it, so the candidates are scored and framed with the pitch
+    the camera will have."""
+    clearance_horizon_s: float = 0.0
+    """How long after a candidate's last step the ``subject_clearance_m`` still holds, along its braking path (config
+    ``planning.clearance_horizon_s``; :mod:`service.planning.clearance`), seconds; 0 = the candidates' own steps only."""
     min_separation_m: float = 3.0
     """From the other team members' predicted paths (config ``team.min_separation_m``); used only when given members."""
     scene: Scene | None = None
     """The obstacles (config ``[scene]``); None or empty: an open field."""
     obstacle_margin_m: float = 1.0
     """From every obstacle along a candidate's path (config ``safety.obstacle_margin_m``); used only with a scene."""
+
+    def __post_init__(self) -> None:
+        lo, hi = (float(x) for x in self.gimbal_pitch_limits_rad)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"pipeline: gimbal_pitch_limits_rad must be finite (min, max) with min < max, got {self.gimbal_pitch_limits_rad!r}")
+        if not (math.isfinite(self.clearance_horizon_s) and self.clearance_horizon_s >= 0):
+            raise ValueError(f"pipeline: clearance_horizon_s must be finite and >= 0, got {self.clearance_horizon_s!r}")
 
     def with_calibrated_ground(self, still_pose_m) -> tuple["PipelineSettings", str]:
         """The fusion's and the decision's ground contact from a calibration's still pose
@@ -232,8 +248,8 @@ class CapturePipeline:
         positions = tracks.at(times_s)  # (K, N, 3)
         d = future[None, :, PELVIS] - positions
         yaw = np.arctan2(d[..., 1], d[..., 0])
-        pitch = (np.arctan2(-d[..., 2], np.hypot(d[..., 0], d[..., 1])) if s.fixed_pitch_rad is None
-                 else np.full(yaw.shape, s.fixed_pitch_rad))
+        pitch = (np.clip(np.arctan2(-d[..., 2], np.hypot(d[..., 0], d[..., 1])), *s.gimbal_pitch_limits_rad)
+                 if s.fixed_pitch_rad is None else np.full(yaw.shape, s.fixed_pitch_rad))
         return PlannedViews.from_plans(camera_pose_from_drone(positions, yaw, pitch, s.offset_body_m), intrinsics)
 
     def step(self, observation: Observation, kin: Kinematics, others: MemberTracks | None = None,
@@ -272,7 +288,8 @@ class CapturePipeline:
         t2 = time.perf_counter()
         cands = flight_candidates(kin.position_m, kin.velocity_m_s, kin.prev_accel_m_s2, pelvis, self.flight_params,
                                   s.candidates, predicted_pelvis_m=predicted_pelvis, radius_m=self._radius_m)
-        pitch = cands.pitch_rad if s.fixed_pitch_rad is None else np.full_like(cands.yaw_rad, s.fixed_pitch_rad)
+        aimed = np.clip(cands.pitch_rad, *s.gimbal_pitch_limits_rad)  # (C, N): what a gimbal can give
+        pitch = aimed if s.fixed_pitch_rad is None else np.full_like(cands.yaw_rad, s.fixed_pitch_rad)
         cameras = camera_pose_from_drone(cands.positions_m, cands.yaw_rad, pitch, s.offset_body_m)
         window = planning_window(past, past_poses, future)
         planned = None
@@ -281,22 +298,27 @@ class CapturePipeline:
         scored = (score_candidates(window, cameras, s.uncertainty) if planned is None
                   else score_candidates(window, cameras, s.uncertainty, planned_views=planned))
         valid = np.asarray(cands.valid, bool) & np.asarray(scored.visible, bool)
-        if s.fixed_pitch_rad is not None and s.uncertainty.framing_hold_s > 0 and valid.any():
+        if s.uncertainty.framing_hold_s > 0 and valid.any():
             # Those that keep the subject framed longest if the drone stopped after them: all that
             # hold framing_hold_s, or where none does, the ones that come closest.
             framed = framed_for_s(cands.positions_m[:, -1], future[-1], self._forecast_velocity(past_poses, future),
                                   s.fixed_pitch_rad, window.past.intrinsics, s.uncertainty.visibility_margin_px,
-                                  s.uncertainty.framing_hold_s, s.offset_body_m)
+                                  s.uncertainty.framing_hold_s, s.offset_body_m, pitch_limits_rad=s.gimbal_pitch_limits_rad)
             valid &= framed >= framed[valid].max()
         if not valid.any():
             valid = np.asarray(cands.valid, bool).copy()
         if s.uncertainty.subject_clearance_m > 0:
-            # Keep the forecast subject at a distance, whether it is in view or not: those that keep
-            # the clearance, or where none does (a runner closing in faster than any candidate
-            # escapes), those within CLEARANCE_TIE_M of the largest closest approach.
-            ahead = cands.positions_m - predicted_pelvis[None]  # (C, N, 3)
-            rel = np.concatenate([np.broadcast_to(kin.position_m - pelvis, (len(ahead), 1, 3)), ahead], axis=1)
-            closest = path_min_distance(rel)
+            # Keep the forecast subject at a distance, whether it is in view or not, over the candidates'
+            # steps and (clearance_horizon_s) the braking path after them: those that keep the clearance,
+            # or where none does (a runner closing in faster than any candidate escapes), those within
+            # CLEARANCE_TIE_M of the largest closest approach.
+            braking = after = None
+            if s.clearance_horizon_s > 0:
+                braking = braking_paths(self.flight_params, kin.position_m, kin.velocity_m_s, kin.prev_accel_m_s2,
+                                        cands.commanded_velocity_m_s, cands.positions_m, s.clearance_horizon_s)
+                after = subject_carried_on(predicted_pelvis[-1], self._forecast_velocity(past_poses, future),
+                                           braking.shape[1], self.flight_params.dt_s)
+            closest = closest_approach(kin.position_m - pelvis, cands.positions_m, predicted_pelvis, braking, after)
             valid &= closest >= min(s.uncertainty.subject_clearance_m, closest[valid].max() - CLEARANCE_TIE_M)
         if not getattr(self.policy, "needs_uncertainty", False):  # the fixed policies fly the paper's fixed sphere
             valid[len(CANDIDATE_NAMES):] = False
@@ -312,12 +334,12 @@ class CapturePipeline:
             self._radius_m = float(cands.radius_m[chosen])
             velocity = np.array(cands.commanded_velocity_m_s[chosen], dtype=float)
             yaw = float(cands.yaw_rad[chosen, 0])
-            gimbal = float(cands.pitch_rad[chosen, 0])
+            gimbal = float(aimed[chosen, 0])
         else:
             velocity = np.zeros(3)
             d = pelvis - kin.position_m
             yaw = float(np.arctan2(d[1], d[0]))
-            gimbal = float(np.arctan2(-d[2], np.hypot(d[0], d[1])))
+            gimbal = float(np.clip(np.arctan2(-d[2], np.hypot(d[0], d[1])), *s.gimbal_pitch_limits_rad))
         t4 = time.perf_counter()
         self._last_plan = Decision(
             frame_id=observation.frame_id, timestamp_s=observation.timestamp_s, fused=fused,

@@ -78,6 +78,8 @@ def pipeline_settings(cfg: Config, settings: DaemonSettings) -> PipelineSettings
         uncertainty = dataclasses.replace(uncertainty, view_model=load_observation_model(model_file))
     return PipelineSettings(fuser=fuser, forecast=forecast, uncertainty=uncertainty, candidates=cands,
                             offset_body_m=settings.camera_offset_body_m, fixed_pitch_rad=settings.gimbal_pitch_rad,
+                            gimbal_pitch_limits_rad=settings.gimbal_pitch_limits_rad,
+                            clearance_horizon_s=float((planning or {}).get("clearance_horizon_s", 0.0)),
                             min_separation_m=settings.team.min_separation_m,
                             scene=None if settings.scene.empty else settings.scene,
                             obstacle_margin_m=settings.safety.obstacle_margin_m)

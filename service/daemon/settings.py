@@ -225,6 +225,8 @@ class DaemonSettings:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     gimbal_pitch_rad: float = -0.1
+    gimbal_pitch_limits_rad: tuple[float, float] = (-1.5708, 0.5236)
+    """The gimbal's pitch range (config ``camera.gimbal_pitch_limits_rad``), radians: min, max."""
     camera_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     calibration_checks: CalibrationChecks = field(default_factory=_default_calibration_checks)
     team: TeamSettings = field(default_factory=TeamSettings)
@@ -261,6 +263,7 @@ class DaemonSettings:
                                     config_file=z["config_file"]),
                 intrinsics=Intrinsics.from_config(cam),
                 gimbal_pitch_rad=float(cam["gimbal_pitch_rad"]),
+                gimbal_pitch_limits_rad=tuple(float(x) for x in cam["gimbal_pitch_limits_rad"]),
                 camera_offset_body_m=tuple(float(x) for x in cam["offset_body_m"]),
                 calibration_checks=CalibrationChecks.from_config(cfg.section("calibration")),
                 team=team,
@@ -288,6 +291,10 @@ class DaemonSettings:
             raise ConfigError(f"{src}: config key 'mission.subject_position_m' must be [north, east]")
         if len(self.camera_offset_body_m) != 3:
             raise ConfigError(f"{src}: config key 'camera.offset_body_m' must have 3 values")
+        limits = self.gimbal_pitch_limits_rad
+        if len(limits) != 2 or not all(math.isfinite(x) for x in limits) or not limits[0] < limits[1]:
+            raise ConfigError(f"{src}: config key 'camera.gimbal_pitch_limits_rad' = {list(limits)} must be "
+                              f"[min, max] radians with min < max")
         for key, alt in (("mission.takeoff_altitude_m", m.takeoff_altitude_m), ("mission.start_altitude_m", m.start_altitude_m)):
             if not s.min_altitude_m <= alt <= s.ceiling_m:
                 raise ConfigError(f"{src}: config key '{key}' = {alt} lies outside the safety altitude band "

@@ -7,7 +7,9 @@ subject under the image's lower edge, and nothing brings it back (docs/planning.
 survives a stop"; the lost-subject case is in docs/results.md, 2026-12-20). :func:`framed_for_s` asks, for each candidate's last predicted position,
 for how long a drone stopped there and turned to face the subject (as the setpoint streamer does while
 hovering) would keep every joint in the image while the subject walks on at its forecast
-horizontal velocity, up to ``hold_s`` seconds. Pure numpy, vectorised over candidates and times.
+horizontal velocity, up to ``hold_s`` seconds; with a gimbal (``pitch_rad`` None) the camera's pitch
+follows the subject's pelvis within the gimbal's limits, so only a subject too close for the image
+(or beyond the limits) is lost. Pure numpy, vectorised over candidates and times.
 
 When a subject is lost all the same, :func:`reacquisition_point` says where to fly to see it again:
 the nearest viewpoint, on the subject's bearing, from which a drone facing it frames every joint.
@@ -24,15 +26,17 @@ from core.skeleton import PELVIS
 
 
 def framed_for_s(
-    end_positions_m, last_pose_m, velocity_m_s, pitch_rad: float, intrinsics: Intrinsics, margin_px: float,
+    end_positions_m, last_pose_m, velocity_m_s, pitch_rad: float | None, intrinsics: Intrinsics, margin_px: float,
     hold_s: float, offset_body_m=(0.0, 0.0, 0.0), step_s: float = 0.25,
+    pitch_limits_rad: tuple[float, float] = (-math.pi / 2, math.pi / 2),
 ) -> np.ndarray:
     """(C,) seconds the subject stays framed from each of ``end_positions_m`` (C, 3) NED m: ``hold_s``
     when it never leaves, else the last checked time before it does (0 when it is out at once).
 
     ``last_pose_m`` (15, 3): the subject's forecast pose at the candidates' last step;
     ``velocity_m_s`` (3,): its forecast velocity (only the horizontal part is carried on: the
-    subject stays on the ground); ``pitch_rad``: the fixed camera pitch; ``margin_px``: how far
+    subject stays on the ground); ``pitch_rad``: the fixed camera pitch, or None for a gimbal aimed
+    at the pelvis at each time, clamped to ``pitch_limits_rad`` (min, max); ``margin_px``: how far
     inside the border every joint must stay. Checked every ``step_s`` up to ``hold_s`` seconds
     (all 0 when ``hold_s`` is 0).
     """
@@ -50,6 +54,8 @@ def framed_for_s(
     poses = pose[None] + times_s[:, None, None] * v  # (T, 15, 3)
     towards = poses[None, :, PELVIS] - end[:, None]  # (C, T, 3)
     yaw = np.arctan2(towards[..., 1], towards[..., 0])
+    if pitch_rad is None:
+        pitch_rad = np.clip(np.arctan2(-towards[..., 2], np.hypot(towards[..., 0], towards[..., 1])), *pitch_limits_rad)
     cameras = camera_pose_from_drone(np.broadcast_to(end[:, None], towards.shape), yaw, pitch_rad, offset_body_m)
     joints = np.broadcast_to(poses[None], (end.shape[0],) + poses.shape)
     framed = np.all(visible(joints, cameras, intrinsics, margin_px), axis=2)  # (C, T)
