@@ -39,6 +39,9 @@ def register(subparsers) -> None:
     p.add_argument("--scene", metavar="NAME|FILE", default=None,
                    help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
                         "(config [scene]; docs/scene.md); default the config's scene, an open field")
+    p.add_argument("--gimbal", action="store_const", const=True, default=None,
+                   help="the vehicle carries a pitch gimbal that the daemon aims at the subject within "
+                        "camera.gimbal_pitch_limits_rad (flight_experiment.gimbal, false: the fixed camera.gimbal_pitch_rad)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="record every episode as MCAP (DIR/{motion}_{policy}_seed{N}.mcap, its flight log beside it) "
                         "to open in Foxglove or `activemocap view`")
@@ -115,11 +118,13 @@ class _Run:
             exp = flight.FlightExperimentSettings.from_config(
                 cfg, frames=args.frames, radius_m=args.radius_m, top_speed_m_s=args.top_speed_m_s,
                 past_frames=args.past_frames, future_frames=args.future_frames,
-                calibration=args.calibration, observations=args.observations)
+                calibration=args.calibration, observations=args.observations, gimbal=args.gimbal)
         except (config.ConfigError, flight.FlightExperimentError) as exc:
             raise CliError(str(exc)) from None
         if exp.observations == "detector":
             _check_detector(drones)
+        if exp.gimbal and any(n > 1 for n in drones):
+            raise CliError("--gimbal: team episodes fly the fixed camera; fly single drones (--drones 1)")
         if any(n > 1 for n in drones):
             try:
                 team_flight.check_no_scene(cfg)

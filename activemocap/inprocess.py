@@ -27,12 +27,15 @@ def mavsdk_mode_name(emulator_mode_name: str) -> str:
 
 
 class InProcessVehicle:
-    """``vehicle``: an emulator ``Vehicle``; ``clock``: the daemon's clock (its ``now_s`` stamps the telemetry)."""
+    """``vehicle``: an emulator ``Vehicle``; ``clock``: the daemon's clock (its ``now_s`` stamps the telemetry);
+    ``gimbal``: its pitch gimbal (:class:`~sim_bridge.emulator.gimbal.GimbalModel`, stepped by whoever steps the
+    vehicle), which the daemon finds and aims as MAVSDK's gimbal plugin would; None: a vehicle without one."""
 
     url = "in-process emulator"
 
-    def __init__(self, vehicle, clock, history_s: float = 5.0, mode_period_s: float = 0.0):
+    def __init__(self, vehicle, clock, history_s: float = 5.0, mode_period_s: float = 0.0, gimbal=None):
         self._vehicle = vehicle
+        self._gimbal = gimbal
         self._clock = clock
         self.history = PoseHistory(history_s)
         self.connected = False
@@ -135,10 +138,13 @@ class InProcessVehicle:
             raise VehicleError(f"vehicle: read parameter {name} failed: {exc}") from None
 
     async def has_gimbal(self) -> bool:
-        return False
+        return self._gimbal is not None
 
     async def set_gimbal_pitch(self, pitch_rad: float) -> None:
-        raise VehicleError("vehicle: gimbal pitch failed: no gimbal")
+        if self._gimbal is None:
+            raise VehicleError("vehicle: gimbal pitch failed: no gimbal")
+        self._require_link("gimbal pitch")
+        self._check("gimbal pitch", self._gimbal.command_pitch(float(pitch_rad)))
 
     async def close(self) -> None:
         self.connected = False

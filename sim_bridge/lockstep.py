@@ -116,17 +116,20 @@ class LockstepSim:
     ``rate_hz``: frame rate; frame ``k`` is captured at episode time ``k / rate_hz`` (frame 0 at
     0), its observation and ground truth stamped with that episode time. With obstacles in the
     world's scene, every step checks the vehicle against them: within ``body_radius_m`` of one it
-    has crashed (:attr:`collision`), and whoever drives the episode ends it there.
+    has crashed (:attr:`collision`), and whoever drives the episode ends it there. ``gimbal``: the vehicle's
+    pitch gimbal (:class:`~sim_bridge.emulator.gimbal.GimbalModel`, stepped with it; its pitch goes into
+    every :class:`VehiclePose`, which a world with ``gimbal="vehicle"`` films with); None: no gimbal.
     """
 
     def __init__(self, world: World, vehicle: SteppableVehicle, *, rate_hz: float = 5.0, dt_s: float = 0.01,
-                 body_radius_m: float = 0.3) -> None:
+                 body_radius_m: float = 0.3, gimbal=None) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise WorldError(f"sim.rate_hz: must be > 0, got {rate_hz!r}")
         if not (math.isfinite(dt_s) and dt_s > 0):
             raise WorldError(f"sim.lockstep_dt_s: must be > 0, got {dt_s!r}")
         self.world = world
         self.vehicle = vehicle
+        self.gimbal = gimbal
         self.rate_hz = float(rate_hz)
         self.dt_s = float(dt_s)
         self._now_s = 0.0
@@ -159,12 +162,15 @@ class LockstepSim:
         self._callbacks.append(callback)
 
     def vehicle_pose(self) -> VehiclePose:
-        return pose_from_snapshot(self.vehicle.snapshot(), self._now_s)
+        pitch = None if self.gimbal is None else float(self.gimbal.pitch_rad)
+        return pose_from_snapshot(self.vehicle.snapshot(), self._now_s, gimbal_pitch_rad=pitch)
 
     def _step_vehicle_to(self, t_s: float) -> None:
         while self._now_s < t_s - 1e-12:
             h = min(self.dt_s, t_s - self._now_s)
             self.vehicle.step(h)
+            if self.gimbal is not None:
+                self.gimbal.step(h)
             self._now_s += h
             self.steps += 1
             self._check_collision()

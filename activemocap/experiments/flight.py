@@ -76,7 +76,9 @@ class FlightExperimentSettings:
     ``max_episode_s``: simulated time after which an episode is stopped (a stuck mission);
     ``observations``: the daemon's input, "simulated" (the world's noisy ground truth) or "detector"
     (every frame rendered with the skinned human and run through the detector node,
-    :class:`activemocap.detector_link.DetectorLink`).
+    :class:`activemocap.detector_link.DetectorLink`); ``gimbal``: the vehicle carries a pitch gimbal
+    (the emulator's :class:`~sim_bridge.emulator.gimbal.GimbalModel`) that the daemon finds and aims, and
+    the world films with its pitch; False: the fixed ``camera.gimbal_pitch_rad``.
     """
 
     frames: int = 120
@@ -90,6 +92,7 @@ class FlightExperimentSettings:
     online_refit: bool = False
     max_episode_s: float = 300.0
     observations: str = "simulated"
+    gimbal: bool = False
 
     def __post_init__(self) -> None:
         if int(self.frames) < 1:
@@ -105,6 +108,8 @@ class FlightExperimentSettings:
         if self.observations not in OBSERVATION_SOURCES:
             raise FlightExperimentError(f"flight_experiment.observations: {self.observations!r} is not one of "
                                         f"{', '.join(OBSERVATION_SOURCES)}")
+        if not isinstance(self.gimbal, bool):
+            raise FlightExperimentError(f"flight_experiment.gimbal: must be true or false, got {self.gimbal!r}")
         if not (math.isfinite(self.calibration_s) and self.calibration_s >= 0):
             raise FlightExperimentError(f"flight_experiment.calibration_s: must be >= 0, got {self.calibration_s!r}")
 
@@ -357,6 +362,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
     from service.daemon.runner import build_daemon
     from service.daemon.settings import DaemonSettings
     from core.messages import Keys, ObservationMsg
+    from sim_bridge.emulator.gimbal import GimbalModel
     from sim_bridge.lockstep import LockstepSim, lockstep_vehicle
     from sim_bridge.observe import ObservationNoise
     from sim_bridge.world import World
@@ -378,17 +384,20 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         except SceneError as exc:
             raise FlightExperimentError(str(exc)) from None
         deferred = _DeferredClip(clip)
-        # No gimbal in-process: the daemon models the fixed camera pitch, so the world films with it.
+        # Without a gimbal the daemon models the fixed camera pitch, so the world films with it; with one, the
+        # world films with the pitch the daemon aimed the vehicle's gimbal to (as the emulator's --gimbal vehicle).
+        gimbal = GimbalModel(pitch_rad=settings.gimbal_pitch_rad) if exp.gimbal else None
         world = World(deferred, still_s=0.0, intrinsics=Intrinsics.from_config(cfg.section("camera")),
-                      noise=ObservationNoise.from_config(cfg.section("observation")), gimbal="fixed",
+                      noise=ObservationNoise.from_config(cfg.section("observation")),
+                      gimbal="vehicle" if exp.gimbal else "fixed",
                       fixed_pitch_rad=settings.gimbal_pitch_rad, camera_offset_body_m=settings.camera_offset_body_m,
                       seed=seed, source="flight_experiment", scene=scene)
         physics_dt_s = float(cfg.get_key("sim.lockstep_physics_dt_s"))
         vehicle = lockstep_vehicle(physics_dt_s, start_position_ned_m=(0.0, 0.0, 0.0), seed=seed)
         sim = LockstepSim(world, vehicle, rate_hz=exp.rate_hz, dt_s=physics_dt_s,
-                          body_radius_m=float(cfg.get_key("scene.body_radius_m")))
+                          body_radius_m=float(cfg.get_key("scene.body_radius_m")), gimbal=gimbal)
         clock = EventClock(sim)
-        link = InProcessVehicle(vehicle, clock, history_s=settings.vehicle.history_s)
+        link = InProcessVehicle(vehicle, clock, history_s=settings.vehicle.history_s, gimbal=gimbal)
         inputs = MemoryInputs()
         outputs = _MissionWatch(deferred, clock)
         detector = None
