@@ -188,21 +188,27 @@ class DetectorLink:
                 config_file.write_text(detector_toml(detector_table))
             self._observations = BlockingSubscription(self._session, self.keys.observation, ObservationMsg)
             self._frames = Publisher(self._session, self.keys.frame)
+            self._subject = Publisher(self._session, self.keys.fused_pose)
             self._node = DetectorProcess(self.python, endpoint=self.endpoint, mode="peer", key_prefix=self.keys.prefix,
                                          config_file=config_file)
             # Ready: the node said it subscribes (its start line), and its subscription has reached this session.
             self._node.wait_ready(float(start_timeout_s), also=lambda: self._frames.has_subscribers)
         except BaseException:
             self._stop_process()
-            close_quietly(getattr(self, "_frames", None), getattr(self, "_observations", None), self._session)
+            close_quietly(getattr(self, "_frames", None), getattr(self, "_subject", None),
+                          getattr(self, "_observations", None), self._session)
             self._tmp.cleanup()
             raise
 
-    def observe(self, frame):
+    def observe(self, frame, subject=None):
         """The node's :class:`~core.messages.ObservationMsg` for ``frame`` (a FrameMsg); DetectorLinkError when
-        the node dies or stays silent for ``frame_timeout_s``."""
+        the node dies or stays silent for ``frame_timeout_s``. ``subject``: the daemon's latest
+        :class:`~core.messages.FusedPoseMsg`, sent just before the frame (on the same session, so it reaches
+        the node first) for the node's subject hint; None sends none."""
         if self._node is None:
             raise DetectorLinkError("detector link: already closed")
+        if subject is not None:
+            self._subject.publish(subject)
         self._frames.publish(frame)
         self.sent += 1
         deadline = time.monotonic() + self.frame_timeout_s
@@ -229,7 +235,7 @@ class DetectorLink:
         from core.zenoh_io import close_quietly
 
         self._stop_process()
-        close_quietly(self._frames, self._observations, self._session)
+        close_quietly(self._frames, self._subject, self._observations, self._session)
         self._tmp.cleanup()
 
     def __enter__(self) -> "DetectorLink":

@@ -45,19 +45,20 @@ class EpisodeDetector:
         self.frames = 0
         self.found = 0
 
-    def observe(self, frame):
-        """The node's :class:`~core.messages.ObservationMsg` of one :class:`~core.messages.FrameMsg`."""
-        msg = self.link.observe(frame)
+    def observe(self, frame, subject=None):
+        """The node's :class:`~core.messages.ObservationMsg` of one :class:`~core.messages.FrameMsg`; ``subject``: the
+        daemon's latest :class:`~core.messages.FusedPoseMsg` for the node's subject hint (None: none)."""
+        msg = self.link.observe(frame, subject)
         self.frames += 1
         self.found += int(np.any(msg.confidence > 0))
         return msg
 
-    def observe_capture(self, capture, world):
+    def observe_capture(self, capture, world, subject=None):
         """The observation of a :class:`~sim_bridge.world.Capture` of ``world``, rendered as the bridge renders it
-        (with the vehicle's and the subject's motion blur)."""
+        (with the vehicle's and the subject's motion blur); ``subject`` as in :meth:`observe`."""
         from sim_bridge.render_human import frame_message
 
-        return self.observe(frame_message(self.scene, capture, world, self.settings.jpeg_quality))
+        return self.observe(frame_message(self.scene, capture, world, self.settings.jpeg_quality), subject)
 
     def observe_view(self, frame_id: int, timestamp_s: float, joints_m: np.ndarray, camera, intrinsics):
         """The observation of the subject posed on ``joints_m`` (15, 3) NED m seen from ``camera`` (a camera that

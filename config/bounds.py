@@ -74,6 +74,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "detector.zoom": (1.0, 8.0),
     "fusion.swap_ratio": (0.0, 1.0),
     "detector.zoom_max_age_frames": (1, 1000),
+    "detector.subject_hint_max_age_s": (0.01, 60.0),
     "detector.mediapipe.min_detection_confidence": (0.0, 1.0),
     "detector.mediapipe.min_tracking_confidence": (0.0, 1.0),
     "detector.mediapipe.threads": (1, 256),

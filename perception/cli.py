@@ -130,8 +130,13 @@ def _handler(args: argparse.Namespace) -> int:
                 source = Ros2FrameSource(session, ros2_key, intrinsics)
             else:
                 source = ZenohFrameSource(session, keys)
+            hint = None
+            if cfg.get_key("detector.subject_hint"):
+                from perception.subject_hint import SubjectHint
+
+                hint = SubjectHint(cfg.get_key("detector.subject_hint_max_age_s"))
             node = DetectorNode(session, detector, keys, source,
-                                health_period_s=cfg.get_key("detector.health_period_s"))
+                                health_period_s=cfg.get_key("detector.health_period_s"), subject_hint=hint)
             stop = asyncio.Event()
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -66,8 +66,10 @@ class Detector:
         # thread can read the dict while the worker thread increments it (no change of size).
         self.counters: Counter[str] = Counter({name: 0 for name in COUNTERS})
 
-    def detect(self, frame: FrameMsg) -> ObservationMsg:
-        estimate = self._estimate(frame)
+    def detect(self, frame: FrameMsg, hint=None) -> ObservationMsg:
+        """The observation of ``frame``. ``hint``: a :class:`~perception.crop.Box` where the person is expected
+        (the daemon's fused pose in this frame), for a backend that searches (``takes_hint``); else unused."""
+        estimate = self._estimate(frame, hint)
         try:
             observation = self._observation(frame, estimate)
         except MessageError as exc:  # e.g. a lift of kilometres: treat as a failed backend
@@ -105,7 +107,7 @@ class Detector:
             self._count("frame.lift_error", "frame %d: lifter %s failed: %s", frame.frame_id, self.lifter.name, exc)
             return nothing
 
-    def _estimate(self, frame: FrameMsg) -> PoseEstimate:
+    def _estimate(self, frame: FrameMsg, hint=None) -> PoseEstimate:
         nothing = PoseEstimate.nothing(frame.width_px, frame.height_px)
         try:
             image = decode_image(frame)
@@ -113,7 +115,10 @@ class Detector:
             self._count("frame.bad_image", "%s", exc)
             return nothing
         try:
-            estimate = self.backend.estimate(image)
+            if hint is not None and getattr(self.backend, "takes_hint", False):
+                estimate = self.backend.estimate(image, hint=hint)
+            else:
+                estimate = self.backend.estimate(image)
         except Exception as exc:  # a backend failing on one frame must not stop the stream
             self._count("frame.backend_error", "frame %d: backend %s failed: %s", frame.frame_id, self.backend.name, exc)
             return nothing

@@ -5,6 +5,9 @@ one frame, later frames replace each other and only the newest is processed next
 replaced are counted as ``frame.dropped``. Observations go out on ``{prefix}/observation``, the
 key the simulation bridge uses, so the daemon cannot tell detector from simulator; the health
 counters go out on ``{prefix}/health`` every ``health_period_s`` with source "detector".
+With a :class:`~perception.subject_hint.SubjectHint` the node also listens to the daemon's fused
+pose (``{prefix}/fused_pose``) and gives the detector its box in each frame, where the zoomed look
+searches when the person is lost (``frame.hinted`` counts the frames that had one).
 
 Frame sources: :class:`ZenohFrameSource` (the project's FrameMsg on ``{prefix}/frame``) and
 :class:`Ros2FrameSource` (CDR sensor_msgs/CompressedImage from rmw_zenoh or zenoh-bridge-ros2dds).
@@ -23,7 +26,7 @@ from typing import Protocol
 from perception.detector import Detector
 from perception.ros2 import RosMessageError, frame_from_cdr, require_rosbags
 from core.camera import Intrinsics
-from core.messages import FrameMsg, HealthMsg, Keys
+from core.messages import FrameMsg, FusedPoseMsg, HealthMsg, Keys
 from core.zenoh_io import MailboxClosed, Publisher, close_quietly, subscribe, subscribe_messages
 
 log = logging.getLogger(__name__)
@@ -95,10 +98,11 @@ class DetectorNode:
     """Runs ``detector`` on the frames of ``source`` and publishes observations and health under ``keys``.
 
     ``processing_ms`` keeps the last ``history`` per-frame wall times (image decode + backend + publish), ms.
+    ``subject_hint``: the daemon's fused pose, a box for each frame (None: the node finds the person alone).
     """
 
     def __init__(self, session, detector: Detector, keys: Keys, source: FrameSource, *,
-                 health_period_s: float = 1.0, history: int = 1000) -> None:
+                 health_period_s: float = 1.0, history: int = 1000, subject_hint=None) -> None:
         if not health_period_s > 0:
             raise ValueError(f"detector.health_period_s: must be positive, got {health_period_s}")
         self.detector = detector
@@ -109,12 +113,25 @@ class DetectorNode:
         self._health = Publisher(session, keys.health)
         self.published = 0
         self.processing_ms: collections.deque[float] = collections.deque(maxlen=history)
+        self.subject_hint = subject_hint
+        self._fused = subscribe_messages(session, keys.fused_pose, FusedPoseMsg) if subject_hint is not None else None
 
     def counters(self) -> dict[str, int]:
         out = dict(self.source.counters())
         out.update(self.detector.counters)
         out["observation.published"] = self.published
+        if self.subject_hint is not None:
+            out["frame.hinted"] = self.subject_hint.used
         return out
+
+    def _hint_for(self, frame: FrameMsg):
+        """The box of the daemon's latest fused pose in ``frame`` (None without a hint or a recent pose)."""
+        if self._fused is None:
+            return None
+        msg = self._fused.get_nowait()
+        if msg is not None:
+            self.subject_hint.update(msg)
+        return self.subject_hint.box_for(frame)
 
     def publish_health(self) -> None:
         self._health.publish(HealthMsg(timestamp_s=time.time(), source="detector", counters=self.counters()))
@@ -139,7 +156,7 @@ class DetectorNode:
                 except MailboxClosed:
                     break
                 start = time.perf_counter()
-                observation = await loop.run_in_executor(executor, self.detector.detect, frame)
+                observation = await loop.run_in_executor(executor, self.detector.detect, frame, self._hint_for(frame))
                 self._observations.publish(observation)
                 self.published += 1
                 self.processing_ms.append((time.perf_counter() - start) * 1e3)
@@ -154,4 +171,4 @@ class DetectorNode:
                 log.debug("detector: final health message not sent", exc_info=True)
 
     def close(self) -> None:
-        close_quietly(self.source, self._observations, self._health)
+        close_quietly(self.source, self._fused, self._observations, self._health)

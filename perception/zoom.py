@@ -73,9 +73,13 @@ def search_windows(width_px: int, height_px: int, zoom: float) -> list[ZoomWindo
 class ZoomFallback:
     """``backend`` on the frame; where it finds nobody, ``fallback`` on the zoomed window around the last person.
 
-    ``search``: with no detection in the last ``max_age_frames`` frames, look at the :func:`search_windows` in turn.
-    ``counters``: ``frame.zoom_tried`` (zoomed looks), ``frame.zoom_found`` (those that found the person).
+    ``search``: with no detection in the last ``max_age_frames`` frames, look at the :func:`search_windows` in turn
+    (or, given a ``hint`` box, around it). ``counters``: ``frame.zoom_tried`` (zoomed looks), ``frame.zoom_found``
+    (those that found the person), ``frame.zoom_hinted`` (looks around a hint).
     """
+
+    takes_hint = True
+    """:meth:`estimate` takes a ``hint`` box (the :class:`~perception.detector.Detector` passes one where it has it)."""
 
     def __init__(self, backend: PoseBackend, fallback: PoseBackend, *, zoom: float = 2.0, max_age_frames: int = 10,
                  min_confidence: float = 0.3, search: bool = True) -> None:
@@ -93,14 +97,19 @@ class ZoomFallback:
         self._age = 0
         self.search = bool(search)
         self._searched = 0
-        self.counters = {"frame.zoom_tried": 0, "frame.zoom_found": 0}
+        self.counters = {"frame.zoom_tried": 0, "frame.zoom_found": 0, "frame.zoom_hinted": 0}
 
-    def estimate(self, image_bgr: np.ndarray) -> PoseEstimate:
+    def estimate(self, image_bgr: np.ndarray, hint: Box | None = None) -> PoseEstimate:
+        """The backend's estimate; where it finds nobody, the zoomed look around the last person, else around
+        ``hint`` (a box where the person is expected, pixels), else at the next search window."""
         h, w = image_bgr.shape[:2]
         estimate = self.backend.estimate(image_bgr)
         if not estimate.found:
             if self._box is not None and self._age < self.max_age_frames:
                 estimate = self._zoomed(image_bgr, zoom_window(self._box, w, h, self.zoom))
+            elif hint is not None:
+                self.counters["frame.zoom_hinted"] += 1
+                estimate = self._zoomed(image_bgr, zoom_window(hint, w, h, self.zoom))
             elif self.search:
                 windows = search_windows(w, h, self.zoom)
                 estimate = self._zoomed(image_bgr, windows[self._searched % len(windows)])

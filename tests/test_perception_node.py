@@ -73,11 +73,11 @@ async def _until(predicate, timeout_s: float = 10.0) -> None:
         await asyncio.sleep(0.02)
 
 
-async def _with_node(endpoint: str, detector: Detector, scenario, source_factory=None):
+async def _with_node(endpoint: str, detector: Detector, scenario, source_factory=None, subject_hint=None):
     """Run ``scenario(node)`` while the node runs on its own session connected to ``endpoint``."""
     session = open_session(connect=[endpoint])
     source = (source_factory or (lambda s: ZenohFrameSource(s, KEYS)))(session)
-    node = DetectorNode(session, detector, KEYS, source, health_period_s=0.2)
+    node = DetectorNode(session, detector, KEYS, source, health_period_s=0.2, subject_hint=subject_hint)
     stop = asyncio.Event()
     task = asyncio.create_task(node.run(stop))
     try:
@@ -246,3 +246,52 @@ def test_the_detect_command_names_a_missing_model():
     proc = subprocess.run([sys.executable, "-m", "perception", "detect", "--backend", "onnx"], cwd=REPO_ROOT,
                           capture_output=True, text=True, timeout=60, env={**os.environ})
     assert proc.returncode == 2 and "--model PATH" in proc.stderr and "no weights ship" in proc.stderr
+
+
+class _HintRecorder:
+    """A backend that finds nobody and keeps the hint boxes it was handed."""
+
+    name = "hint-recorder"
+    takes_hint = True
+
+    def __init__(self):
+        self.hints = []
+
+    def estimate(self, image_bgr, hint=None):
+        self.hints.append(hint)
+        return PoseEstimate.nothing(image_bgr.shape[1], image_bgr.shape[0])
+
+    def close(self):
+        pass
+
+
+def test_the_node_hands_the_daemons_fused_pose_to_the_detector_as_a_box_in_the_frame(hub):
+    from core.camera import project
+    from core.messages import FusedPoseMsg
+    from perception.subject_hint import SubjectHint
+
+    hub_session, endpoint = hub
+    observations = Collector(hub_session, KEYS.observation, ObservationMsg.from_sample)
+    frames = Publisher(hub_session, KEYS.frame)
+    fused = Publisher(hub_session, KEYS.fused_pose)
+    backend = _HintRecorder()
+    joints = np.stack([np.linspace(-0.3, 0.3, 15), np.linspace(0.2, -0.2, 15), np.zeros(15)], axis=-1)
+
+    async def scenario(node):
+        await _warm_up(lambda: frames.publish(_frame(999, 0.5)), observations)
+        await asyncio.sleep(0.3)  # the fused-pose subscription reaches the hub
+        fused.publish(FusedPoseMsg(frame_id=1, timestamp_s=100.0, joints_m=joints))
+        frames.publish(_frame(1, 100.2))
+        await _until(lambda: any(o.frame_id == 1 for o in observations.snapshot()))
+        frames.publish(_frame(2, 103.0))  # the pose is 3 s old by then: no hint
+        await _until(lambda: any(o.frame_id == 2 for o in observations.snapshot()))
+        assert node.counters()["frame.hinted"] == 1
+
+    try:
+        asyncio.run(_with_node(endpoint, Detector(backend), scenario, subject_hint=SubjectHint(max_age_s=1.0)))
+    finally:
+        observations.close(); frames.close(); fused.close()
+    box = backend.hints[-2]
+    uv = project(joints, _frame(1, 0.0).camera, INTRINSICS)
+    np.testing.assert_allclose(box.center_px, (uv.min(axis=0) + uv.max(axis=0)) / 2)
+    assert backend.hints[-1] is None

@@ -73,7 +73,7 @@ def test_a_lost_person_is_found_again_in_the_zoomed_window_and_placed_in_frame_p
     assert second.found and len(fallback.images) == 1
     np.testing.assert_allclose(second.keypoints_px, person, atol=1e-9)
     assert not zoom.estimate(image).found  # the fallback missed too: nothing is made up
-    assert zoom.counters == {"frame.zoom_tried": 2, "frame.zoom_found": 1}
+    assert zoom.counters == {"frame.zoom_tried": 2, "frame.zoom_found": 1, "frame.zoom_hinted": 0}
 
 
 def test_no_zoomed_look_without_a_recent_detection():
@@ -108,3 +108,43 @@ def test_bad_settings_are_named():
         ZoomFallback(Scripted([], _person()), Scripted([], _person()), zoom=0.5)
     with pytest.raises(ValueError, match="zoom_max_age_frames"):
         ZoomFallback(Scripted([], _person()), Scripted([], _person()), max_age_frames=0)
+
+
+def test_a_hint_is_searched_before_the_grid_and_only_where_the_own_box_is_stale():
+    person = _person(center=(280.0, 200.0))
+    hint = box_from_keypoints(person, np.full(15, 0.9), W, H)
+    window = zoom_window(hint, W, H, 2.0)
+    main = Scripted([False, False], person)
+    fallback = Scripted([True, False], (person - window.origin_px) * window.scale)
+    zoom = ZoomFallback(main, fallback, zoom=2.0)
+    image = np.zeros((H, W, 3), dtype=np.uint8)
+    found = zoom.estimate(image, hint=hint)
+    assert found.found and zoom.counters["frame.zoom_hinted"] == 1  # the grid's centre window would have missed it
+    np.testing.assert_allclose(found.keypoints_px, person, atol=1e-9)
+    zoom.estimate(image, hint=Box((10.0, 10.0), (20.0, 20.0)))  # lost again: its own fresh box wins over a hint
+    assert zoom.counters["frame.zoom_hinted"] == 1 and zoom.counters["frame.zoom_tried"] == 2
+
+
+def test_the_detector_hands_the_hint_to_a_backend_that_takes_one_only():
+    from core.camera import Intrinsics
+    from core.messages import FrameMsg
+    from perception.detector import Detector
+
+    class Plain(Scripted):
+        def estimate(self, image_bgr):  # no hint argument: it must never get one
+            return super().estimate(image_bgr)
+
+    import cv2
+
+    jpeg = cv2.imencode(".jpg", np.zeros((H, W, 3), dtype=np.uint8))[1].tobytes()
+    frame = FrameMsg(frame_id=1, timestamp_s=0.0, encoding="jpeg", width_px=W, height_px=H, image=jpeg,
+                     intrinsics=Intrinsics(width_px=W, height_px=H, focal_px=200.0))
+    plain = Detector(Plain([False], _person()))
+    plain.detect(frame, hint=Box((100.0, 80.0), (20.0, 40.0)))
+    assert plain.counters["frame.backend_error"] == 0
+    person = _person(center=(280.0, 200.0))
+    hint = box_from_keypoints(person, np.full(15, 0.9), W, H)
+    window = zoom_window(hint, W, H, 2.0)
+    zoom = ZoomFallback(Scripted([False], person), Scripted([True], (person - window.origin_px) * window.scale))
+    observation = Detector(zoom).detect(frame, hint=hint)
+    assert np.count_nonzero(observation.confidence) > 0 and zoom.counters["frame.zoom_hinted"] == 1

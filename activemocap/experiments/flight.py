@@ -255,11 +255,15 @@ class _MissionWatch:
         self._clip = clip
         self._clock = clock
         self.capturing = False
+        self.fused = None
+        """The daemon's latest FusedPoseMsg (for the detector's subject hint); None before the first."""
 
     def publish(self, kind: str, msg) -> None:
         if kind == "mission" and getattr(msg, "state", "") == "capturing":
             self.capturing = True
             self._clip.start(self._clock.now_s())
+        if kind == "fused_pose":
+            self.fused = msg
         self._out.publish(kind, msg)
 
     def counters(self) -> dict[str, int]:
@@ -422,7 +426,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             if detector is None:
                 inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
             else:
-                inputs.put(detector.observe(capture, world))
+                inputs.put(detector.observe_capture(capture, world, outputs.fused))
 
         sim.on_capture(on_capture)
         # The daemon's own policy from daemon.policy and daemon.seed (runner.make_policy), as in a real flight.
@@ -476,46 +480,16 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
     )
 
 
-class _EpisodeDetector:
-    """The detector in the loop of one episode: each capture rendered (:class:`~sim_bridge.render_human.HumanScene`
-    of the episode's clip and seed) and its observation asked of a fresh detector node, so the tracker starts
-    from nothing in every episode and sees its frames once, in order."""
-
-    def __init__(self, clip, seed: int, cfg) -> None:
-        from activemocap.detector_link import DetectorLink
-        from sim_bridge.render_human import HumanScene
-
-        self.scene = HumanScene(clip.joints_m, seed, name=clip.name, exposure_s=cfg.get_key("sim.render_exposure_s"),
-                                noise_std=cfg.get_key("sim.render_noise_std"))
-        self.jpeg_quality = int(cfg.get_key("sim.jpeg_quality"))
-        self.link = DetectorLink(detector_table=cfg.section("detector"))
-        self.frames = 0
-        self.found = 0
-
-    def observe(self, capture, world):
-        from sim_bridge.render_human import frame_message
-
-        msg = self.link.observe(frame_message(self.scene, capture, world, self.jpeg_quality))
-        self.frames += 1
-        self.found += int(np.any(msg.confidence > 0))
-        return msg
-
-    def counters(self) -> dict[str, int]:
-        """``detector.frames``: frames rendered and detected; ``detector.found``: those in which it found the person."""
-        return {"detector.frames": self.frames, "detector.found": self.found}
-
-    def close(self) -> None:
-        self.link.close()
-
-
 def _episode_detector(exp: FlightExperimentSettings, clip, seed: int, cfg):
-    """The episode's :class:`_EpisodeDetector` with ``observations = "detector"``, else None."""
+    """The episode's :class:`~activemocap.detector_loop.EpisodeDetector` with ``observations = "detector"``, else
+    None: the clip's rendered human, the seed's body, a fresh node whose tracker starts from nothing."""
     if exp.observations != "detector":
         return None
     from activemocap.detector_link import DetectorLinkError
+    from activemocap.detector_loop import DetectorLoopSettings, EpisodeDetector
 
     try:
-        return _EpisodeDetector(clip, seed, cfg)
+        return EpisodeDetector(clip.joints_m, seed, DetectorLoopSettings.from_config(cfg), name=clip.name)
     except DetectorLinkError as exc:
         raise FlightExperimentError(f"--observations detector: {exc}") from None
 
