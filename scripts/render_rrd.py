@@ -3,8 +3,9 @@
 Rerun's viewer needs a GPU window, which a headless machine has not; this draws the same logged
 entities, read back from the .rrd with rerun's own reader (``rerun.chunk.RrdReader``), as a
 faithful still: the 3D scene at one frame (fused, true and forecast skeletons, candidates by
-uncertainty with the chosen one, the drone's trail, the camera), the camera image with the
-observed and reprojected 2D joints, and the time series. It is a stand-in for a screenshot of
+uncertainty with the chosen one and its view, the drone's trail, the camera, the obstacles near the
+subject and the joints they hid), the camera image with the observed, reprojected and occluded 2D
+joints, and the time series. It is a stand-in for a screenshot of
 the Rerun viewer, not one.
 
     python scripts/render_rrd.py FLIGHT.rrd OUT.png [--frame N]
@@ -23,13 +24,14 @@ def _seconds(value) -> float:
     return float(value) * 1e-9  # Rerun durations: nanoseconds
 
 
-def read_entities(path: str) -> dict[str, list[dict]]:
-    """{entity path: rows (dicts of the component columns, with ``frame`` and ``time_s``)} of the temporal data."""
+def read_entities(path: str, static: bool = False) -> dict[str, list[dict]]:
+    """{entity path: rows (dicts of the component columns, with ``frame`` and ``time_s``)} of the temporal data
+    (with ``static``, of the static data instead)."""
     from rerun.chunk import RrdReader
 
     out: dict[str, list[dict]] = {}
     for chunk in RrdReader(path).stream():
-        if chunk.is_static:
+        if chunk.is_static != static:
             continue
         batch = chunk.to_record_batch()
         cols = {name: (batch.column(name).cast("int64") if name in ("flight_time", "log_time") else batch.column(name)).to_pylist()
@@ -57,6 +59,41 @@ def _rgba(packed) -> np.ndarray:
     return np.stack([(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255, c & 255], axis=-1) / 255.0
 
 
+def _obstacles(ax3, fixed: dict, ned) -> None:
+    """The static obstacles within the axes' current extent (the skeletons, candidates and drone), drawn without
+    widening it: trunks as vertical lines, box footprints and tops as outlines."""
+    lims = ax3.get_xlim(), ax3.get_ylim(), ax3.get_zlim()
+    (e0, e1), (n0, n1), _ = lims
+    pad = 3.0
+
+    def near(east, north):
+        return e0 - pad <= east <= e1 + pad and n0 - pad <= north <= n1 + pad
+
+    rows = fixed.get("/world/scene/cylinders") or []
+    for row in [r for r in rows[-1:] if r.get("centers")]:
+        for (n, e, d), r, length in zip(row["centers"], row["radii"], row["lengths"]):
+            if near(e, n):  # cut at the top of the axes: matplotlib's 3D axes do not clip
+                ax3.plot([e, e], [n, n], [-(d - 0.5 * length), min(-(d + 0.5 * length), lims[2][1])], color="saddlebrown",
+                         lw=max(1.0, 12.0 * r), alpha=0.8)
+    rows = fixed.get("/world/scene/boxes") or []
+    for row in [r for r in rows[-1:] if r.get("centers")]:
+        angles = row.get("rotation_axis_angles") or [None] * len(row["centers"])
+        for (n, e, d), (length, width, height), rot in zip(row["centers"], row.get("half_sizes") or row["sizes"], angles):
+            if "half_sizes" in row:
+                length, width, height = 2 * length, 2 * width, 2 * height
+            yaw = float(rot["angle"]) if isinstance(rot, dict) and "angle" in rot else 0.0
+            if not near(e, n):
+                continue
+            c, s = np.cos(yaw), np.sin(yaw)
+            corners = [(n + a * c * length / 2 - b * s * width / 2, e + a * s * length / 2 + b * c * width / 2)
+                       for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))]
+            for up in (min(-(d + 0.5 * height), lims[2][1]), -(d - 0.5 * height)):
+                ax3.plot([q[1] for q in corners], [q[0] for q in corners], [up] * 5, color="0.45", lw=1.0)
+    ax3.set_xlim(*lims[0])
+    ax3.set_ylim(*lims[1])
+    ax3.set_zlim(min(lims[2][0], 0.0), lims[2][1])
+
+
 def render(path: str, out: str, frame: int | None = None) -> int:
     import matplotlib
 
@@ -64,6 +101,7 @@ def render(path: str, out: str, frame: int | None = None) -> int:
     import matplotlib.pyplot as plt
 
     ents = read_entities(path)
+    fixed = read_entities(path, static=True)
     fused = ents.get("/world/fused/joints", [])
     if not fused:
         raise SystemExit(f"{path}: no fused skeleton logged")
@@ -104,11 +142,20 @@ def render(path: str, out: str, frame: int | None = None) -> int:
     trail = [r for r in ents.get("/world/drone/trail", []) if r["time_s"] is not None and r["time_s"] <= t_frame]
     if trail:
         ax3.plot(*ned(trail[-1]["strips"][0]), color="black", lw=1.0, label="drone trail")
+    occluded = _at_frame(ents.get("/world/occluded"), frame, "positions")
+    if occluded is not None and len(occluded["positions"]):
+        ax3.scatter(*ned(occluded["positions"]), s=30, color="magenta", label="joints an obstacle hid", depthshade=False)
+    view = _at_frame(ents.get("/world/chosen_view"), frame, "translation")
+    if view is not None:
+        c = np.asarray(view["translation"][0], dtype=float)
+        axis = np.asarray(view["mat3x3"][0], dtype=float).reshape(3, 3, order="F")[:, 2]
+        ax3.quiver(*ned(c), *ned(axis * 1.5), color="red", label="chosen view (aimed at the forecast)")
     cam = _at_frame(ents.get("/world/camera"), frame, "translation")
     if cam is not None:
         c = np.asarray(cam["translation"][0], dtype=float)
         axis = np.asarray(cam["mat3x3"][0], dtype=float).reshape(3, 3, order="F")[:, 2]  # Rerun's Mat3x3: column-major
         ax3.quiver(*ned(c), *ned(axis * 1.5), color="tab:green", label="camera (optical axis)")
+    _obstacles(ax3, fixed, ned)
     ax3.set_xlabel("east (m)")
     ax3.set_ylabel("north (m)")
     ax3.set_zlabel("up (m)")
@@ -127,9 +174,11 @@ def render(path: str, out: str, frame: int | None = None) -> int:
     shown = []
     for entity, label, style in (("/world/camera/image/reprojected", "fused pose reprojected", dict(marker="x", s=40, color="tab:orange")),
                                  ("/world/camera/image/observed", "observed 2D joints", dict(marker="o", s=40, facecolors="none",
-                                                                                            edgecolors="tab:green", linewidths=1.5))):
+                                                                                            edgecolors="tab:green", linewidths=1.5)),
+                                 ("/world/camera/image/occluded", "occluded joints", dict(marker="s", s=50, facecolors="none",
+                                                                                         edgecolors="magenta", linewidths=1.5))):
         r = _at_frame(ents.get(entity), frame, "positions")
-        if r is not None:
+        if r is not None and len(r["positions"]):
             p = np.asarray(r["positions"], dtype=float).reshape(-1, 2)
             axi.scatter(p[:, 0], p[:, 1], label=label, **style)
             shown.append(p)
