@@ -243,10 +243,14 @@ class FlightView:
             self.rec.log("world/scene/no_fly", rr.Clear(recursive=False), static=True)
 
     def _hidden(self, joints_m, camera, intrinsics) -> None:
-        """The joints an obstacle hid from ``camera`` (magenta, with their lines of sight) and the count of those and
-        of the joints out of frame."""
+        """The count of the joints an obstacle hid from ``camera`` and of those out of frame; with a scene, the hidden
+        ones (magenta, with their lines of sight)."""
         rr = self.rr
         hidden = views.hidden_joints(self._scene, joints_m, camera, intrinsics)
+        self.rec.log("plots/hidden_joints/occluded", rr.Scalars(float(hidden.occluded.sum())))
+        self.rec.log("plots/hidden_joints/out_of_frame", rr.Scalars(float(hidden.out_of_frame.sum())))
+        if self._scene is None:  # an open field: nothing to draw
+            return
         joints = np.asarray(joints_m, dtype=float)[hidden.occluded]
         colour = _rgba8(style.OCCLUDED_RGBA)
         self.rec.log("world/occluded", rr.Points3D(joints, radii=1.5 * style.JOINT_RADIUS_M, colors=colour))
@@ -256,8 +260,6 @@ class FlightView:
         if intrinsics is not None:
             shown = hidden.occluded & ~hidden.out_of_frame
             self.rec.log("world/camera/image/occluded", rr.Points2D(hidden.pixels_px[shown], radii=6.0, colors=colour))
-        self.rec.log("plots/hidden_joints/occluded", rr.Scalars(float(hidden.occluded.sum())))
-        self.rec.log("plots/hidden_joints/out_of_frame", rr.Scalars(float(hidden.out_of_frame.sum())))
 
     def _chosen_view(self, window: WindowMsg) -> None:
         """The chosen candidate's camera of the plan of this window's frame (the plan comes just before it)."""

@@ -131,6 +131,16 @@ def test_view_save_has_the_obstacles_the_occluded_joints_and_the_chosen_views(re
                    "/plots/hidden_joints/occluded", "/plots/hidden_joints/out_of_frame"):
         assert rows.get(entity) == 3, (entity, rows.get(entity))
     assert rows.get("/world/chosen_view", 0) >= 3 and rows.get("/world/chosen_views") == 3
+    # The same frames in an open field: the counts, nothing drawn.
+    bare = tmp_path / "bare.mcap"
+    with McapRecorder(bare, PREFIX) as recorder:
+        for key, msg in _frames(Keys(PREFIX))[1:]:
+            recorder.write(key, msg)
+    assert main(["view", str(bare), "--save", str(tmp_path / "bare.rrd")]) == 0
+    static, rows = _static_and_temporal(tmp_path / "bare.rrd")
+    assert not [e for e in set(rows) | static if e.startswith(("/world/scene", "/world/occluded", "/world/camera/image/occluded"))]
+    assert rows.get("/plots/hidden_joints/occluded") == 3 and rows.get("/plots/hidden_joints/out_of_frame") == 3
+    assert not [t for t in read_back(bare) if t.endswith(("/occluded", "/occluded_annotations", "/obstacles"))]
 
 
 def test_the_daemon_publishes_its_scene_into_its_recording(tmp_path):
