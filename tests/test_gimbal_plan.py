@@ -175,3 +175,48 @@ def test_eval_flight_gimbal_flag_and_key(tmp_path, capsys):
         config.load().with_overrides({"flight_experiment.gimbal": "yes"})
     assert main(["eval", "flight", "--gimbal", "--drones", "2", "--policies", "coordinated", "--out", str(tmp_path / "t")]) == 2
     assert "--gimbal: team episodes" in capsys.readouterr().err
+
+
+def test_a_hover_with_a_gimbal_holds_and_aims_it_at_the_subject_carried_on():
+    # The capture aims the gimbal only at its decisions; a runner lost under the drone stops the plans, and
+    # the gimbal stayed looking down where it had been (15 Hz run_circle, failsafe after 290 frames).
+    import asyncio
+    from types import SimpleNamespace
+
+    from service.daemon.handoff import SubjectTrack
+    from service.daemon.mission import State
+    from service.daemon.reacquire import Reacquisition
+
+    def hover(limits):
+        settings = DaemonSettings.from_config(config.load().with_overrides({"camera.gimbal_pitch_limits_rad": limits}))
+        mission = SimpleNamespace(state=State.HOVER)
+        aimed, commands = [], []
+
+        class Handoff:
+            gimbal = True
+            subject_track = SubjectTrack(0.0, np.array([2.0, 0.0, -0.95]) + _STANDING_M, np.array([1.0, 0.0, 0.0]))
+
+            async def aim_gimbal(self, pitch_rad):
+                aimed.append(pitch_rad)
+
+        class Clock:
+            t = 1.0
+
+            def now_s(self):
+                return self.t
+
+            async def sleep_until(self, t_s):
+                self.t = t_s
+                mission.state = State.CAPTURING if self.t > 1.15 else State.HOVER  # a frame showed it again
+
+        drone = SimpleNamespace(position_m=np.array([0.0, 0.0, -3.0]), altitude_m=3.0, home_m=np.zeros(3))
+        reacquisition = Reacquisition(settings, mission, SimpleNamespace(state=lambda: drone), Clock(),
+                                      SimpleNamespace(command=commands.append), Handoff())
+        assert reacquisition.applies()
+        asyncio.run(reacquisition.run())
+        assert all(np.all(c.velocity_ned_m_s == 0.0) and c.yaw_rad == pytest.approx(0.0) for c in commands) and commands
+        return aimed
+
+    # the pelvis carried on at 1 m/s: 3 m then 3.1 m ahead of the drone, 2.05 m below it
+    np.testing.assert_allclose(hover([-1.5708, 0.5236]), [math.atan2(-2.05, 3.0), math.atan2(-2.05, 3.1)])
+    assert hover([-0.5, 0.5]) == [-0.5, -0.5]

@@ -1,7 +1,9 @@
-"""Re-acquisition: fly a fixed camera back to a viewpoint that frames the subject it lost.
+"""Re-acquisition: fly a fixed camera back to a viewpoint that frames the subject it lost; aim a gimbal at it.
 
 The failsafe hovers the drone when no frame showed the subject for T1 (``failsafe.observation_hover_s``).
-With a gimbal that is enough (it aims at the subject estimate); with a fixed-pitch camera a subject
+With a gimbal the drone holds and the gimbal follows the subject carried on (below): the capture aims
+it only at its decisions, so a runner lost under the drone left it looking down where the runner had
+been (run_circle at 15 Hz, docs/results.md 2026-12-24). With a fixed-pitch camera a subject
 that walked under the image's lower edge stays there, since a hovering drone only turns to face it,
 and T2 later the failsafe action ends the capture (docs/planning.md, "Framing that survives a stop").
 While that hover lasts, :class:`Reacquisition` flies towards the nearest viewpoint on the subject's
@@ -75,8 +77,13 @@ class Reacquisition:
         self.attempts = 0
 
     def applies(self) -> bool:
-        """On with ``failsafe.reacquire``, for a fixed camera, once a decision saw the subject."""
-        return self.s.failsafe.reacquire and not self.handoff.gimbal and self.handoff.subject_track is not None
+        """On with ``failsafe.reacquire``, once a decision saw the subject."""
+        return self.s.failsafe.reacquire and self.handoff.subject_track is not None
+
+    def _aim(self, st, pose) -> float:
+        """The gimbal pitch (radians) that faces the carried-on pelvis from the drone, within the gimbal's limits."""
+        d = pose[PELVIS] - st.position_m
+        return float(np.clip(np.arctan2(-d[2], np.hypot(d[0], d[1])), *self.s.gimbal_pitch_limits_rad))
 
     async def run(self) -> None:
         """Command towards the viewpoint at :data:`RATE_HZ` until the mission leaves HOVER."""
@@ -84,7 +91,12 @@ class Reacquisition:
         announced = False
         while self.mission.state is State.HOVER:
             st, track = self.vehicle.state(), self.handoff.subject_track
-            if st is not None and track is not None:
+            if st is not None and track is not None and self.handoff.gimbal:
+                now = self.clock.now_s()  # hold, facing the subject carried on, the gimbal aimed at it
+                pose = track.pose_at(now, MAX_EXTRAPOLATION_S)
+                self.streamer.command(Command(np.zeros(3), facing_yaw(st.position_m, pose[PELVIS]), now, "reacquire"))
+                await self.handoff.aim_gimbal(self._aim(st, pose))
+            elif st is not None and track is not None:
                 now = self.clock.now_s()
                 target, pose = reacquisition_target(self.s, st, track, now)
                 if target is None:

@@ -117,7 +117,9 @@ class Responses:
             self.streamer.hover_now()
             self.counters["failsafe.hover"] += 1
             self.to(State.HOVER, step.reason)
-            if step.subject_lost and self.reacquisition.applies():
+            # A gimbal is aimed at the subject carried on in any hover: a runner lost under the drone stops the
+            # plans (1 s) before the frames count as lost, and the gimbal would stay where the last plan left it.
+            if (step.subject_lost or self.handoff.gimbal) and self.reacquisition.applies():
                 self.counters["failsafe.reacquire"] += 1
                 self.reacquiring = asyncio.create_task(self.reacquisition.run(), name="reacquire")
         elif step.action is Action.RESUME:
