@@ -230,6 +230,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "mission.calibration": ("orbit", "load", "skip"),
     "flight_experiment.calibration": ("orbit", "true"),
     "flight_experiment.observations": ("simulated", "detector"),
+    "flight_experiment.detector_hybrid": ("none", "simulated-lift", "simulated-2d", "unbiased-2d", "model-confidence"),
     "mission.finish_action": ("hold", "land", "return"),
     "failsafe.action": ("hold", "land", "return"),
     "scene.procedural": ("", "park", "street"),
@@ -242,4 +243,5 @@ OPEN_TABLES: frozenset[str] = frozenset()
 # Path keys whose relative value in a config file names a file beside that config file (as a config file
 # means it, wherever the command runs); from the command line or code (overrides) they stay relative to the
 # working directory.
-RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file", "observation.model_file"})
+RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file", "observation.model_file",
+                                                  "flight_experiment.detector_offsets_file"})

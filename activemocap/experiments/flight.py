@@ -76,7 +76,9 @@ class FlightExperimentSettings:
     ``max_episode_s``: simulated time after which an episode is stopped (a stuck mission);
     ``observations``: the daemon's input, "simulated" (the world's noisy ground truth) or "detector"
     (every frame rendered with the skinned human and run through the detector node,
-    :class:`activemocap.detector_link.DetectorLink`); ``gimbal``: the vehicle carries a pitch gimbal
+    :class:`activemocap.detector_link.DetectorLink`); ``detector_hybrid``: with the detector, the part of its
+    observation replaced by the world's (:mod:`activemocap.experiments.detector_hybrid`, "none" = none), with
+    ``detector_offsets_file`` for "unbiased-2d"; ``gimbal``: the vehicle carries a pitch gimbal
     (the emulator's :class:`~sim_bridge.emulator.gimbal.GimbalModel`) that the daemon finds and aims, and
     the world films with its pitch; False: the fixed ``camera.gimbal_pitch_rad``.
     """
@@ -92,6 +94,8 @@ class FlightExperimentSettings:
     online_refit: bool = False
     max_episode_s: float = 300.0
     observations: str = "simulated"
+    detector_hybrid: str = "none"
+    detector_offsets_file: str = ""
     gimbal: bool = False
 
     def __post_init__(self) -> None:
@@ -108,6 +112,16 @@ class FlightExperimentSettings:
         if self.observations not in OBSERVATION_SOURCES:
             raise FlightExperimentError(f"flight_experiment.observations: {self.observations!r} is not one of "
                                         f"{', '.join(OBSERVATION_SOURCES)}")
+        from activemocap.experiments.detector_hybrid import DETECTOR_HYBRIDS
+
+        if self.detector_hybrid not in DETECTOR_HYBRIDS:
+            raise FlightExperimentError(f"flight_experiment.detector_hybrid: {self.detector_hybrid!r} is not one of "
+                                        f"{', '.join(DETECTOR_HYBRIDS)}")
+        if self.detector_hybrid != "none" and self.observations != "detector":
+            raise FlightExperimentError(f"flight_experiment.detector_hybrid = {self.detector_hybrid!r} mixes the detector's "
+                                        "observations: it needs observations = \"detector\"")
+        if self.detector_hybrid == "unbiased-2d" and not self.detector_offsets_file:
+            raise FlightExperimentError('flight_experiment.detector_hybrid = "unbiased-2d" needs flight_experiment.detector_offsets_file')
         if not isinstance(self.gimbal, bool):
             raise FlightExperimentError(f"flight_experiment.gimbal: must be true or false, got {self.gimbal!r}")
         if not (math.isfinite(self.calibration_s) and self.calibration_s >= 0):
@@ -405,6 +419,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         inputs = MemoryInputs()
         outputs = _MissionWatch(deferred, clock)
         detector = None
+        hybrid = _episode_hybrid(exp, user_cfg)
 
         truth: dict[int, np.ndarray] = {}
         true_cameras: dict = {}
@@ -426,7 +441,7 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
             if detector is None:
                 inputs.put(ObservationMsg.from_observation(capture.observation, source="flight_experiment"))
             else:
-                inputs.put(detector.observe_capture(capture, world, outputs.fused))
+                inputs.put(hybrid.mix(detector.observe_capture(capture, world, outputs.fused), capture))
 
         sim.on_capture(on_capture)
         # The daemon's own policy from daemon.policy and daemon.seed (runner.make_policy), as in a real flight.
@@ -478,6 +493,17 @@ async def _run_episode(motion: str, policy_name: str, seed: int, exp: FlightExpe
         collisions=int(sim.collision is not None), occluded_fraction=occluded[0] / occluded[1] if occluded[1] else 0.0,
         min_obstacle_distance_m=clearance,
     )
+
+
+def _episode_hybrid(exp: FlightExperimentSettings, cfg):
+    """The episode's :class:`~activemocap.experiments.detector_hybrid.Hybrid` (``detector_hybrid``; "none": the
+    detector's observations as they are)."""
+    from activemocap.experiments.detector_hybrid import HybridError, hybrid_from_config
+
+    try:
+        return hybrid_from_config(exp.detector_hybrid, exp.detector_offsets_file, cfg)
+    except (HybridError, ValueError) as exc:
+        raise FlightExperimentError(str(exc)) from None
 
 
 def _episode_detector(exp: FlightExperimentSettings, clip, seed: int, cfg):
