@@ -18,7 +18,8 @@ from flightmodel.params import FlightModelParams
 from service.daemon.capture import _STANDING_M, CapturePipeline, Kinematics, PipelineSettings
 from service.daemon.settings import DaemonSettings
 from service.fusion.fuser import FuserSettings
-from service.planning.clearance import braking_paths, closest_approach, subject_carried_on
+from flightmodel.braking import braking_paths
+from service.planning.clearance import closest_approach, subject_carried_on
 from service.planning.framing import framed_for_s
 from service.planning.policy import make_policy
 from service.planning.uncertainty import UncertaintySettings

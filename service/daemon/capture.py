@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flightmodel.braking import braking_paths
 from flightmodel.candidates import CANDIDATE_NAMES, CandidateSettings, flight_candidates
 from flightmodel.params import FlightModelParams
 from core.camera import camera_pose_from_drone
@@ -45,7 +46,7 @@ from service.fusion.window import WindowData
 from core.observation import Observation
 from core.scene import Scene
 from service.planning.forecast import ForecastSettings, forecast_poses
-from service.planning.clearance import braking_paths, closest_approach, subject_carried_on
+from service.planning.clearance import closest_approach, subject_carried_on
 from service.planning.framing import framed_for_s
 from service.planning.obstacles import clear_candidates
 from service.planning.separation import MemberTracks, separated_candidates
