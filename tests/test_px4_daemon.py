@@ -1,14 +1,17 @@
 """The daemon against the real PX4 SITL (../shared/px4_sitl): its full mission and its failsafes.
 
 The daemon flies PX4 through PX4's API link with the real MAVSDK client, as ``activemocap run``
-does; the loopback child films the subject from PX4's pose read on PX4's ground-station link, as
-``activemocap sim --vehicle external`` does, and acts as the pilot's ground station on that link.
+does. The mission's flight films the subject with ``activemocap sim --vehicle external`` itself, from
+PX4's pose read on PX4's ground-station link; the failsafe flights use the loopback child, which does
+the same and also acts as the pilot's ground station on that link.
 Each test flies PX4 as few times as it can: starting PX4 and taking off is most of a flight.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
+import logging
 import os
 import re
 import signal
@@ -24,12 +27,13 @@ import config
 from service.daemon.offboard import OFFBOARD_CONFIRM_S
 from activemocap.lockstep import make_episode, run_episode
 from activemocap.loopback import SimProcess, SimSpec
+from service.daemon.cli import _load_settings as load_run_settings
 from service.daemon.mission import State
 from service.daemon.runner import envelope_violations, mean_joint_error
 from core.skeleton import bone_lengths
 from sim_bridge.world import world_from_config
 from tests.support.env import free_tcp_port, free_udp_port
-from tests.support.daemon import fly, wait_until
+from tests.support.daemon import fly, fly_settings, wait_until
 from tests.support.px4 import PX4_SIH, px4_factory  # noqa: F401  (fixture)
 from tests.test_e2e_loopback import ERROR_BOUND_M
 
@@ -67,12 +71,6 @@ def _capturing(daemon, frames: int):
     return lambda: daemon.mission.state is State.CAPTURING and daemon.frames_captured >= frames
 
 
-def _true_bones(sim: SimProcess) -> np.ndarray:
-    truth = sim.ground_truth()
-    first = min(truth)
-    return bone_lengths(np.asarray(truth[first][1])[None])[0]
-
-
 def _bones_near(bones, bones_true) -> bool:
     """Every calibrated bone within 10 % of the subject's, or 2 cm for the short ones: the walk's hips are
     0.10 m, and their std over a 20 s orbit is about 0.7 cm (in lockstep, 8 seeds: -0.9 to +1.5 cm, one
@@ -90,7 +88,11 @@ def _gap_report(daemon, result) -> str:
 
 
 def _emulator_reference(tmp_path, overrides: dict) -> float:
-    """The same mission on the emulator, same motion and seed, in lockstep (deterministic): its fused error, m."""
+    """The same mission on the emulator, same motion and seed, in lockstep (deterministic): its fused error, m.
+
+    Its subject walks from ``STILL_S``, 2 s into the lockstep capture (which starts at 28.05 s), where the sim's
+    default walks from the capture's first frame: the walk from the first frame gives 0.059 m in lockstep, the
+    reference 0.049 m, so the bound made from it is the tighter one."""
     from tests.support.daemon import loopback_settings
 
     cfg, settings = loopback_settings(tmp_path, **overrides)
@@ -102,88 +104,103 @@ def _emulator_reference(tmp_path, overrides: dict) -> float:
     return error
 
 
-def test_mission_on_px4_matches_the_emulator(px4_factory, tmp_path):  # noqa: F811
-    """Connect, armable, arm, take-off, start viewpoint, calibration, capture, land, disarm: on PX4 as on the emulator."""
-    overrides = {"mission.capture_frames": FRAMES, "mission.calibration_duration_s": 20.0}
-    emulator_error = _emulator_reference(tmp_path, overrides)
+def _start_docs_sim(sitl, endpoint: str, json_path) -> tuple[subprocess.Popen, str]:
+    """docs/px4.md's `activemocap sim --vehicle external --mavlink URL`, its Zenoh router on ``endpoint``, the
+    defaults otherwise (the walk, standing until the daemon's mission says capturing, the fixed pitch); once
+    its router is up. Returns the process and what it printed until then."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    sim = subprocess.Popen([sys.executable, "-m", "activemocap", "sim", "--vehicle", "external", "--mavlink", sitl.gcs_url,
+                            "--zenoh", endpoint, "--json", str(json_path)],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines = []
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # the router is up once the sim says what it publishes
+        line = sim.stdout.readline()
+        lines.append(line)
+        if not line or "publishing" in line:
+            break
+    if not lines or "publishing" not in lines[-1]:
+        sim.kill()
+        raise AssertionError("activemocap sim did not start:\n" + "".join(lines) + sim.communicate(timeout=30)[0])
+    return sim, "".join(lines)
 
+
+def test_the_docs_commands_fly_the_mission_on_px4_as_the_emulator_does(px4_factory, tmp_path, caplog):  # noqa: F811
+    """docs/px4.md "PX4 SITL with SIH" as a new user runs it, one flight: `activemocap sim --vehicle external`
+    as its own process, and the daemon of `activemocap run --config my.toml` (the command's own config loader,
+    the defaults but the links, their timeouts and the capture's length). Connect, armable, arm, take-off, start viewpoint,
+    the 20 s calibration orbit, capture, land, disarm: on PX4 as on the emulator.
+
+    The bridge is the `sim` command, not the loopback child: its camera comes from the config's defaults, which
+    once aimed the pitch at the subject while the daemon assumed the fixed one (the calibration refused at 13.9
+    and 15.3 px, a 2.1 m fused error; docs/px4.md "Frame and pose times"). The daemon runs in this process: the
+    envelope, the setpoint gaps and the silence after the landing are checked on every setpoint it sent, which
+    it neither logs nor writes. The `run` command as a process is flown to the end against the emulator
+    (test_e2e_sim_run) and stopped by signals against PX4 (test_daemon_stopped_or_killed_on_px4).
+    """
+    emulator_error = _emulator_reference(tmp_path, {"mission.capture_frames": FRAMES,
+                                                    "mission.calibration_duration_s": 20.0})
     sitl = px4_factory()
-    sim = _px4_sim(sitl)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    path = tmp_path / "my.toml"
+    path.write_text(f'[vehicle]\nconnection_url = "{sitl.api_url}"\nconnect_timeout_s = 30.0\narmable_timeout_s = 60.0\n'
+                    f'[zenoh]\nconnect = ["{endpoint}"]\n'
+                    f'[daemon]\nflight_log_dir = "{tmp_path / "px4"}"\nonline_refit = false\n'
+                    f'[mission]\ncapture_frames = {FRAMES}\n')
+    sim_json = tmp_path / "sim.json"
+    sim, sim_out = _start_docs_sim(sitl, endpoint, sim_json)
     try:
-        result, daemon = fly(sim, tmp_path / "px4", timeout_s=240.0, **overrides, **_px4_overrides(sitl))
-        truth = sim.ground_truth()
-        time.sleep(2.5)  # a heartbeat or two after the disarm: the mode PX4 reports on the ground
-        ground = sim.command("snapshot")
-        bones_true = _true_bones(sim)
+        cfg, settings = load_run_settings(str(path))
+        assert settings.mission.calibration_duration_s == 20.0  # the default orbit, as the user flies it
+        with caplog.at_level(logging.INFO):
+            result, daemon = fly_settings(cfg, settings, timeout_s=240.0)
     finally:
-        sim.stop()
+        sim.send_signal(signal.SIGTERM)
+        sim_out += sim.communicate(timeout=30)[0]
+    log = caplog.text
     assert result.outcome == "completed", _report(result) + "\n" + sitl.log_text()[-3000:]
     states = [t.target for t in result.transitions]
     for s in (State.WAITING_ARMABLE, State.ARMING, State.TAKING_OFF, State.TO_START, State.CALIBRATING,
               State.CAPTURING, State.FINISHING, State.DONE):
         assert s in states, _report(result)
     assert result.frames_captured >= FRAMES
-    # The calibration passed its checks at the first orbit (a refused one falls back to the average bones,
-    # which for the procedural walk are the subject's own: only the counters tell them apart), and the
-    # calibrated bones are near the subject's.
+    assert sim.returncode == 0 and f"until {settings.zenoh.key_prefix}/mission says capturing" in sim_out, sim_out[-3000:]
+    # The calibration passed its checks at the first orbit (a refused one falls back to the average bones, which
+    # for the procedural walk are the subject's own: only the counters tell them apart), its residual is what the
+    # noise gives, and the bones it logged, the daemon's, are near the subject's still pose.
     assert daemon.counters["calibration.attempts"] == 1 and daemon.counters["calibration.refused"] == 0, daemon.counters
-    bones = np.asarray(daemon.bone_lengths_m)
-    assert _bones_near(bones, bones_true), (bones, bones_true)
-    assert envelope_violations(daemon) == 0
-    gaps = daemon.streamer.gaps_s()
-    assert gaps.size > 200 and gaps.max() < 0.150, _gap_report(daemon, result)
-    error, n = mean_joint_error(result.decisions, truth)
-    print(f"fused error: PX4 {error:.3f} m over {n} frames, emulator {emulator_error:.3f} m")
-    # Against the deterministic lockstep flight of the same mission (0.107 m). The issue asked for 25 % of
-    # an emulator flight, but the real-time emulator's own flights (the loopback, as test_e2e_loopback)
-    # spread over 0.108-0.198 m, 1.0-1.85x the lockstep figure (4 runs, loaded 2-core machine), and
-    # sometimes lose the subject: no 25 % band holds the emulator against itself. PX4 measured
-    # 0.150 and 0.169 m (1.4x, 1.6x), inside that spread; the bound is what the emulator itself needs.
-    assert n >= FRAMES and error <= REALTIME_SPREAD * emulator_error, (error, emulator_error)
-    # Landed and disarmed, and no setpoint after the landing was asked for (MAVSDK's own re-sending
-    # stops with the streamer: test_emulator_mavsdk). PX4 then reports OFFBOARD on the ground (the
-    # user's last mode), setpoints or not: not asserted either way.
-    finishing = _times(result, State.FINISHING)[0]
-    assert not [s for s in daemon.streamer.sent if s.time_s > finishing + 0.06]
-    assert ground["armed"] is False, ground
-    assert "Disarmed by landing" in sitl.log_text() or "disarmed by landing" in sitl.log_text().lower()
-
-
-def test_the_docs_commands_calibrate_and_capture_on_px4(px4_factory, tmp_path):  # noqa: F811
-    """docs/px4.md "PX4 SITL with SIH" as a new user runs it: `activemocap sim --vehicle external` and
-    `activemocap run`, two processes, the defaults (the procedural walk, the 20 s orbit).
-
-    The bridge is the `sim` command here, not the loopback child: its camera comes from the config's
-    defaults, which once aimed the pitch at the subject while the daemon assumed the fixed one (the
-    calibration refused at 13.9 and 15.3 px, a 2.1 m fused error; docs/px4.md "Frame and pose times").
-    """
-    sitl = px4_factory()
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    path = tmp_path / "my.toml"
-    path.write_text(f'[vehicle]\nconnection_url = "{sitl.api_url}"\nconnect_timeout_s = 30.0\narmable_timeout_s = 60.0\n'
-                    f'[zenoh]\nconnect = ["{endpoint}"]\n'
-                    f'[daemon]\nflight_log_dir = "{tmp_path}"\nonline_refit = false\n'
-                    f'[mission]\ncapture_frames = 10\n')
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    sim = subprocess.Popen([sys.executable, "-m", "activemocap", "sim", "--vehicle", "external", "--mavlink", sitl.gcs_url,
-                            "--zenoh", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    try:
-        run = subprocess.run([sys.executable, "-m", "activemocap", "run", "--config", str(path)],
-                             capture_output=True, text=True, env=env, timeout=240)
-    finally:
-        sim.send_signal(signal.SIGTERM)
-        sim_out, _ = sim.communicate(timeout=30)
-    log = run.stdout + run.stderr
-    assert run.returncode == 0 and "outcome completed" in log, log[-3000:] + sim_out[-1000:]
+    assert daemon.counters["observation.camera_pitch_differs"] == 0, daemon.counters  # the sim films with the daemon's pitch
     checks = re.search(r"calibration checks over \d+ frames: reprojection residual ([\d.]+) px", log)
     found = re.search(r"calibration: bone lengths from (\d+) frames: \[([^\]]+)\] m", log)
     assert checks and found and "refused" not in log, log[-3000:]
     assert float(checks.group(1)) < 6.0, checks.group(0)  # 3 px noise per coordinate gives 4.2-4.4 px
     bones = np.array(found.group(2).split(), dtype=float)
+    np.testing.assert_allclose(bones, daemon.bone_lengths_m, atol=5e-4)
     truth = world_from_config(config.load(), still_s=0.0, num_frames=2).subject_at(0.0)
     bones_true = bone_lengths(truth[None])[0]
     assert _bones_near(bones, bones_true), (bones, bones_true)
-    assert "isarmed by landing" in sitl.log_text()
+    assert envelope_violations(daemon) == 0
+    gaps = daemon.streamer.gaps_s()
+    assert gaps.size > 200 and gaps.max() < 0.150, _gap_report(daemon, result)
+    # The fused error as the sim scores the daemon's published windows (the demo's metric, test_e2e_sim_run),
+    # against the deterministic lockstep flight of the same mission. The issue asked for 25 % of an emulator
+    # flight, but the real-time emulator's own flights (the loopback, as test_e2e_loopback) spread over
+    # 1.0-1.85x the lockstep figure (4 runs, loaded 2-core machine), and sometimes lose the subject: no 25 %
+    # band holds the emulator against itself; the bound is what the emulator itself needs.
+    report = json.loads(sim_json.read_text())
+    error, n = report["mean_joint_error_m"], report["frames_evaluated"]
+    print(f"fused error: PX4 {error:.3f} m over {n} windows, emulator {emulator_error:.3f} m")
+    assert report["windows_without_truth"] == 0 and report["frames_evaluated_current_frame"] >= FRAMES, report
+    assert n >= FRAMES - 2 and error <= REALTIME_SPREAD * emulator_error, (error, emulator_error)
+    # Landed and disarmed, and no setpoint after the landing was asked for (MAVSDK's own re-sending stops with
+    # the streamer: test_emulator_mavsdk). PX4 then reports OFFBOARD on the ground (the user's last mode),
+    # setpoints or not: not asserted either way.
+    finishing = _times(result, State.FINISHING)[0]
+    assert not [s for s in daemon.streamer.sent if s.time_s > finishing + 0.06]
+    last = daemon.vehicle.state()
+    assert not last.armed and not last.in_air, last
+    arming = [line for line in sitl.log_text().splitlines() if re.search(r"\b(Armed|Disarmed) by", line)]
+    assert arming and "Disarmed by landing" in arming[-1], arming
 
 
 class _DaemonProcess:

@@ -72,6 +72,11 @@ def fly(sim: SimProcess, tmp_path, during=None, timeout_s: float = 150.0, lag: L
     """One real-time flight (real MAVSDK, real Zenoh); ``during(daemon)`` runs alongside, and ``lag``
     (a :class:`LoopLag`) measures the event loop's stalls. Returns (result, daemon)."""
     cfg, settings = loopback_config(sim, tmp_path, **overrides)
+    return fly_settings(cfg, settings, during=during, timeout_s=timeout_s, lag=lag)
+
+
+def fly_settings(cfg, settings, during=None, timeout_s: float = 150.0, lag: LoopLag | None = None):
+    """:func:`fly` with a config already made (e.g. loaded from a user's TOML file, as ``activemocap run`` does)."""
     holder = {}
 
     async def main():
