@@ -34,7 +34,7 @@ def register(subparsers) -> None:
     demo.add_argument("--calibration-s", type=float, default=None, help="calibration orbit, seconds (default mission.calibration_duration_s)")
     demo.add_argument("--seed", type=int, default=None, help="seed of the motion and the noise (default sim.seed)")
     demo.add_argument("--scene", metavar="NAME|FILE", default=None,
-                      help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
+                      help="fly among obstacles: a procedural place (park, street, grove, hedge) or a JSON/GeoJSON scene file "
                            "(config [scene], docs/scene.md); the simulator films and the daemon avoids the same ones")
     demo.add_argument("--observations", choices=("simulated", "detector"), default="simulated",
                       help="simulated: the bridge's simulated detections (the default); detector: the bridge renders the "

@@ -37,7 +37,7 @@ def register(subparsers) -> None:
                    help="the daemon's input: simulated noisy ground truth, or the rendered human through the detector node "
                         "in venv-detect (make setup-detect; docs/perception.md) (flight_experiment.observations, simulated)")
     p.add_argument("--scene", metavar="NAME|FILE", default=None,
-                   help="fly among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file "
+                   help="fly among obstacles: a procedural place (park, street, grove, hedge) or a JSON/GeoJSON scene file "
                         "(config [scene]; docs/scene.md); default the config's scene, an open field")
     p.add_argument("--gimbal", action="store_const", const=True, default=None,
                    help="the vehicle carries a pitch gimbal that the daemon aims at the subject within "

@@ -233,7 +233,7 @@ CHOICES: dict[str, tuple[object, ...]] = {
     "flight_experiment.detector_hybrid": ("none", "simulated-lift", "simulated-2d", "unbiased-2d", "model-confidence"),
     "mission.finish_action": ("hold", "land", "return"),
     "failsafe.action": ("hold", "land", "return"),
-    "scene.procedural": ("", "park", "street"),
+    "scene.procedural": ("", "park", "street", "grove", "hedge"),
     "failsafe.stop_action": ("hold", "land"),
 }
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-PROCEDURAL_SCENES = ("park", "street")
+PROCEDURAL_SCENES = ("park", "street", "grove", "hedge")
 """Names of the seeded procedural scenes (:func:`procedural_scene`)."""
 
 _GOLDEN_ITERATIONS = 60
@@ -461,7 +461,13 @@ def procedural_scene(name: str, seed: int = 0, start_ne_m=(7.0, 0.0), heading_ra
       50 x 30 m around the walk, none within 2 m of the walk line nor 3 m of ``home_ne_m``, 4 m apart;
     * ``street``: buildings (boxes 6-14 m long, 8 m deep, 6-15 m tall) in a row on each side of the walk,
       their fronts 9-10 m from its line, with 1-3 m gaps, and lamp posts (0.12 m, 5 m tall) every 10 m on
-      each side 4.5 m from the line.
+      each side 4.5 m from the line;
+    * ``grove``: trees (0.2-0.35 m radius, 6-9 m tall) close along the walk, every 2-3 m, alternately on
+      its left and right 1.5-2.5 m from the line, none within 3 m of home: a place where a view from
+      the side is often cut by a trunk;
+    * ``hedge``: a hedge (a box 0.4 m wide, 1.1 m high) along each side of the walk, 1.6 m from its
+      line, from 6 m behind the start to 38 m along it: low enough to fly over, high enough to hide the
+      legs from a low view from the side.
     """
     if name not in PROCEDURAL_SCENES:
         raise SceneError(f"scene: {name!r} is not a procedural scene; choose from {', '.join(PROCEDURAL_SCENES)}")
@@ -488,8 +494,20 @@ def procedural_scene(name: str, seed: int = 0, start_ne_m=(7.0, 0.0), heading_ra
             trees.append(p)
             rows.append([p[0], p[1], rng.uniform(0.15, 0.4), rng.uniform(5.0, 10.0)])
         return Scene(cylinders=np.array(rows))
-    boxes, posts = [], []
+    if name == "grove":
+        rows, s, side = [], -6.0, 1.0
+        while s < 40.0:
+            p = place(s, side * rng.uniform(1.5, 2.5))
+            if np.hypot(*(p - np.asarray(home_ne_m))) > 3.0:
+                rows.append([p[0], p[1], rng.uniform(0.2, 0.35), rng.uniform(6.0, 9.0)])
+            s += rng.uniform(2.0, 3.0)
+            side = -side
+        return Scene(cylinders=np.array(rows))
     yaw = math.atan2(along[1], along[0])
+    if name == "hedge":
+        centre_s, length = 16.0, 44.0
+        return Scene(boxes=np.array([[*place(centre_s, side * 1.6), length, 0.4, yaw, 1.1] for side in (-1.0, 1.0)]))
+    boxes, posts = [], []
     for side in (-1.0, 1.0):
         s = -12.0 + rng.uniform(0.0, 3.0)
         while s < 48.0:

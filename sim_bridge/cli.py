@@ -52,7 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--still-s", type=float, metavar="S", help="with --still fixed: still phase before the motion starts (default sim.still_s)")
     p.add_argument("--seed", type=int, help="seed of the motion and the observation noise (default sim.seed)")
     p.add_argument("--scene", metavar="NAME|FILE",
-                   help="film among obstacles: a procedural place (park, street) or a JSON/GeoJSON scene file (config "
+                   help="film among obstacles: a procedural place (park, street, grove, hedge) or a JSON/GeoJSON scene file (config "
                         "[scene], docs/scene.md); they hide joints, and a vehicle that hits one is filmed no more. Give "
                         "the daemon the same [scene] to keep its margin from them")
     p.add_argument("--gimbal", choices=("aim", "fixed", "vehicle"),

@@ -148,3 +148,19 @@ def test_procedural_places_are_seeded_and_keep_the_walk_and_home_clear():
     walk = np.column_stack([np.linspace(7, -35, 200), np.zeros(200), np.full(200, -1.0)])
     assert street.signed_distance(walk).min() > 3.0 and park.signed_distance(walk).min() > 1.5
     assert scene_from_config(config.load()).empty
+
+
+def test_the_grove_and_the_hedge_line_the_walk_close_and_leave_it_and_home_free():
+    walk = np.column_stack([np.linspace(7, -30, 200), np.zeros(200), np.full(200, -1.0)])
+    grove = procedural_scene("grove", seed=0)
+    lateral = np.abs(grove.cylinders[:, 1])
+    assert len(grove.cylinders) > 10 and np.all((lateral >= 1.5) & (lateral <= 2.5))
+    assert np.any(grove.cylinders[:, 1] > 0) and np.any(grove.cylinders[:, 1] < 0)  # both sides of the walk
+    assert np.all(np.hypot(grove.cylinders[:, 0], grove.cylinders[:, 1]) > 3.0)
+    assert 0.9 < grove.signed_distance(walk).min() < 2.5
+    hedge = procedural_scene("hedge")
+    assert len(hedge.boxes) == 2 and np.all(hedge.boxes[:, 5] == 1.1)
+    np.testing.assert_allclose(hedge.signed_distance(walk).min(), 1.4, atol=1e-9)  # 1.6 m off the line, 0.4 m wide
+    above = walk + [0.0, 1.6, -0.2]  # 1.2 m up over the hedge (1.1 m high): 0.1 m clear
+    np.testing.assert_allclose(hedge.signed_distance(above).min(), 0.1, atol=1e-9)
+    assert scene_from_config(config.load().with_overrides({"scene.procedural": "hedge"})).num_obstacles == 2

@@ -89,7 +89,7 @@ def test_a_scene_that_is_neither_a_name_nor_a_file_is_a_one_line_error(tmp_path,
     from activemocap.cli import main
 
     assert main(["eval", "flight", "--motion", "walk", "--scene", "forest", "--out", str(tmp_path)]) == 2
-    assert "--scene: 'forest' is neither a procedural scene (park, street) nor a scene file" in capsys.readouterr().err
+    assert "--scene: 'forest' is neither a procedural scene (park, street, grove, hedge) nor a scene file" in capsys.readouterr().err
     bad = tmp_path / "bad.json"
     bad.write_text('{"boxes": [{"north_m": 1}]}')
     assert main(["eval", "flight", "--motion", "walk", "--scene", str(bad), "--out", str(tmp_path)]) == 2
