@@ -89,32 +89,6 @@ def test_active_capture_end_to_end(loopback, tmp_path):
     assert len(steps) >= 30
 
 
-def test_run_demo_without_out_flies_in_a_temporary_folder_it_removes(tmp_path, monkeypatch):
-    """``run_demo(out=None)`` (the benchmarks'): the flight log lives in a temporary folder that is gone on return;
-    ``watch`` and ``keep`` still work. Before: an activemocap-demo-* folder stayed in the temporary folder."""
-    import contextlib
-    import tempfile
-
-    from activemocap.demo import run_demo
-
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
-    watched, keep = [], {}
-
-    @contextlib.contextmanager
-    def watch(cfg, settings):
-        watched.append(settings.loop.flight_log_dir)
-        yield
-
-    out = run_demo(frames=5, calibration_s=2.0, watch=watch, keep=keep, out=None)
-    assert out["outcome"] == "completed" and out["frames_captured"] >= 5
-    assert out["flight_log"] is None and out["out_dir"] is None
-    assert watched and watched[0].startswith(str(tmp))
-    assert keep["daemon"].flight_log_path is not None and not keep["daemon"].flight_log_path.exists()
-    assert list(tmp.iterdir()) == []
-
-
 def test_output_folder_removes_the_folders_it_made_when_nothing_was_written(tmp_path):
     from activemocap.demo import default_out_dir, output_folder
 

@@ -1,7 +1,9 @@
 """benchmarks/realtime_vs_lockstep.py: one seed flown in lockstep and in real time over the UDP loopback.
 
 Only the report's structure and that both flights worked are checked; the ratio of the two errors
-depends on the machine's timing and is the benchmark's to measure, not a test's to assert.
+depends on the machine's timing and is the benchmark's to measure, not a test's to assert. The real-time
+flight is ``run_demo(out=None)`` with ``watch`` and ``keep``, as the benchmarks call it: the same flight
+checks that its temporary folder is gone on return.
 """
 
 from __future__ import annotations
@@ -17,8 +19,22 @@ pytestmark = [pytest.mark.slow, pytest.mark.network]
 FRAMES = 20
 
 
-def test_one_seed_in_lockstep_and_real_time_reports_both_errors_frame_by_frame():
+def test_one_seed_in_lockstep_and_real_time_reports_both_errors_frame_by_frame(tmp_path, monkeypatch):
+    import tempfile
+
     bench = load_benchmark("realtime_vs_lockstep")
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    watched, flown = [], {}
+    listener, realtime_run = bench._true_camera_listener, bench.realtime_run
+
+    def watch(cameras, cfg, settings):
+        watched.append(settings.loop.flight_log_dir)
+        return listener(cameras, cfg, settings)
+
+    monkeypatch.setattr(bench, "_true_camera_listener", watch)
+    monkeypatch.setattr(bench, "realtime_run", lambda *args: flown.setdefault("rt", realtime_run(*args)))
     report = bench.run(frames=FRAMES, seeds=[0], calibration_s=5.0)
     assert set(report) >= {"summary", "per_seed", "setup", "metric", "cpu_count", "load_average"}
     (seed,) = report["per_seed"]
@@ -60,3 +76,10 @@ def test_one_seed_in_lockstep_and_real_time_reports_both_errors_frame_by_frame()
     assert summary["realtime_mean_m"] == pytest.approx(errors["realtime"])
     assert summary["target_ratio"] == 1.25 and isinstance(summary["within_target"], bool)
     assert "still_phase" in report["setup"]["aligned"] and "planner" in report["setup"]["by_construction"]
+    # run_demo(out=None): the flight log lived in a temporary folder that is gone on return, while ``watch``
+    # and ``keep`` still worked. Before: an activemocap-demo-* folder stayed in the temporary folder.
+    rt = flown["rt"]
+    assert rt["out"]["flight_log"] is None and rt["out"]["out_dir"] is None
+    assert watched and watched[0].startswith(str(tmp)), watched
+    assert rt["daemon"].flight_log_path is not None and not rt["daemon"].flight_log_path.exists()
+    assert list(tmp.iterdir()) == []  # nor anything of the lockstep flight's
