@@ -82,6 +82,17 @@ def report(samples, offsets_m, lift_offsets_m, focal_px: float) -> dict:
     return out
 
 
+def offsets_json(offsets: np.ndarray, lift_offsets: np.ndarray, meta: dict) -> str:
+    """The offsets file's text (:func:`core.joint_offsets.load_joint_offsets` reads it), one joint a line."""
+    from core.skeleton import JOINT_NAMES
+
+    def rows(a: np.ndarray) -> str:
+        return "[\n" + ",\n".join("  " + json.dumps(np.round(r, 4).tolist()) for r in a) + "\n ]"
+
+    return ("{\n" + f' "schema": "activemocap.joint_offsets",\n "version": 1,\n "joints": {json.dumps(list(JOINT_NAMES))},\n'
+            f' "offsets_m": {rows(offsets)},\n "lift_offsets_m": {rows(lift_offsets)},\n "meta": {json.dumps(meta)}\n}}\n')
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("samples", help="samples .npz of activemocap fit observation-model --samples (the offsets are fitted on it)")
@@ -108,11 +119,9 @@ def main(argv=None) -> int:
         result["test_samples"] = args.test
         result["test"] = report(test, offsets, lift_offsets, args.focal_px)
     if args.out:
-        Path(args.out).write_text(json.dumps({
-            "schema": "activemocap.joint_offsets", "version": 1, "joints": list(JOINT_NAMES),
-            "offsets_m": np.round(offsets, 4).tolist(), "lift_offsets_m": np.round(lift_offsets, 4).tolist(),
-            "meta": {"command": "python benchmarks/detector_bias.py " + " ".join(sys.argv[1:] if argv is None else argv),
-                     "frames": int(len(train.orbit))}}, indent=1) + "\n")
+        Path(args.out).write_text(offsets_json(offsets, lift_offsets, {
+            "command": "python benchmarks/detector_bias.py " + " ".join(sys.argv[1:] if argv is None else argv),
+            "frames": int(len(train.orbit))}))
     print(json.dumps(result, indent=1))
     return 0
 

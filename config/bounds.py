@@ -244,4 +244,4 @@ OPEN_TABLES: frozenset[str] = frozenset()
 # means it, wherever the command runs); from the command line or code (overrides) they stay relative to the
 # working directory.
 RELATIVE_TO_CONFIG_FILE: frozenset[str] = frozenset({"daemon.flightmodel_params", "scene.file", "observation.model_file",
-                                                  "flight_experiment.detector_offsets_file"})
+                                                  "flight_experiment.detector_offsets_file", "detector.joint_offsets_file"})

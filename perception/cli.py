@@ -84,7 +84,16 @@ def build_detector(cfg, backend_name: str | None = None, model: str | None = Non
             backend = ZoomFallback(backend, fallback, zoom=zoom, max_age_frames=cfg.get_key("detector.zoom_max_age_frames"))
     except BackendError as exc:
         raise CliError(str(exc)) from None
-    return Detector(backend, lifter=lifter, backend_lift=lift == "backend")
+    offsets = None
+    if cfg.get_key("detector.joint_offsets_file"):
+        from core.joint_offsets import load_joint_offsets
+        from core.observation import InputError
+
+        try:
+            offsets = load_joint_offsets(cfg.get_key("detector.joint_offsets_file"))
+        except InputError as exc:
+            raise CliError(f"detector.joint_offsets_file: {exc}") from None
+    return Detector(backend, lifter=lifter, backend_lift=lift == "backend", offsets=offsets)
 
 
 def _handler(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ import numpy as np
 from perception.backend import PoseBackend, PoseEstimate
 from perception.lift import Lifter, observation_lift
 from core.camera import in_image
+from core.joint_offsets import JointOffsets
 from core.messages import FrameMsg, MessageError, ObservationMsg
 from core.skeleton import NUM_JOINTS
 
@@ -51,14 +52,17 @@ class Detector:
     """A backend wrapped into FrameMsg -> ObservationMsg, with counters.
 
     The lift is the ``lifter``'s when given, else the backend's own (``backend_lift``), else none.
+    ``offsets``: where the backend's joints sit on the body against the project's
+    (:class:`core.joint_offsets.JointOffsets`, ``detector.joint_offsets_file``), taken off each detection.
     ``counters`` (name -> count): ``frame.processed`` (observations made), ``frame.bad_image``
     (did not decode or wrong size), ``frame.no_person`` (backend found nobody),
     ``frame.backend_error`` (backend raised), ``frame.lift_error`` (lifter raised).
     """
 
     def __init__(self, backend: PoseBackend, source: str | None = None, *, lifter: Lifter | None = None,
-                 backend_lift: bool = True) -> None:
+                 backend_lift: bool = True, offsets: JointOffsets | None = None) -> None:
         self.backend = backend
+        self.offsets = offsets
         self.source = source or backend.name
         self.lifter = lifter
         self.backend_lift = backend_lift
@@ -83,10 +87,13 @@ class Detector:
         # A joint the backend placed outside the image (a padded crop reaches past the border) is not seen.
         confidence = np.where(in_image(estimate.keypoints_px, frame.intrinsics), estimate.confidence, 0.0)
         lift, lift_confidence = self._lift(frame, estimate, confidence)
+        keypoints = estimate.keypoints_px
+        if self.offsets is not None and np.any(confidence > 0):
+            keypoints, lift = self.offsets.correct(keypoints, confidence, lift, lift_confidence)
         return ObservationMsg(
             frame_id=frame.frame_id,
             timestamp_s=frame.timestamp_s,
-            keypoints_px=estimate.keypoints_px,
+            keypoints_px=keypoints,
             confidence=confidence,
             lift_m=lift,
             lift_confidence=lift_confidence,

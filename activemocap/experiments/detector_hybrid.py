@@ -23,7 +23,6 @@ A frame in which the detector found nobody stays empty in every hybrid, so the m
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -55,19 +54,14 @@ def swapped_against_truth(msg, capture) -> bool:
 
 
 def load_offsets(path: str | Path) -> np.ndarray:
-    """(15, 3) torso-frame offsets (m) from a ``benchmarks/detector_bias.py --out`` file (``offsets_m``)."""
-    from core.observation_model import resolve_model_path
-    from core.skeleton import NUM_JOINTS
+    """(15, 3) torso-frame offsets (m) of a joint offsets file (:func:`core.joint_offsets.load_joint_offsets`)."""
+    from core.joint_offsets import load_joint_offsets
+    from core.observation import InputError
 
-    file = resolve_model_path(path)
     try:
-        body = json.loads(file.read_text(encoding="utf-8"))
-        offsets = np.asarray(body["offsets_m"], dtype=float)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise HybridError(f"flight_experiment.detector_offsets_file {file}: not a readable offsets file: {exc}") from None
-    if offsets.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(offsets)):
-        raise HybridError(f"flight_experiment.detector_offsets_file {file}: offsets_m must be 15 x 3 finite numbers")
-    return offsets
+        return load_joint_offsets(path).offsets_m
+    except InputError as exc:
+        raise HybridError(f"flight_experiment.detector_offsets_file: {exc}") from None
 
 
 @dataclasses.dataclass(frozen=True)
