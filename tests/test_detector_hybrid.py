@@ -102,3 +102,16 @@ def test_the_settings_refuse_a_hybrid_without_the_detector_or_its_file(tmp_path)
         load_offsets(bad)
     with pytest.raises(HybridError, match="detector_offsets_file"):
         hybrid_from_config("unbiased-2d", "", None)
+
+
+def test_simulated_depth_takes_the_lifts_depth_from_the_world_at_the_detectors_scale():
+    import dataclasses
+
+    capture, det = capture_and_detection()
+    flat = np.array(det.lift_m)
+    flat[:, 2] = 0.0
+    out = Hybrid("simulated-depth").mix(dataclasses.replace(det, lift_m=flat), capture)
+    rel = np.asarray(capture.observation.lift_m) - np.asarray(capture.observation.lift_m)[PELVIS]
+    assert np.allclose(out.lift_m[:, :2], flat[:, :2])
+    assert np.allclose(out.lift_m[:, 2], 1.1 * rel[:, 2])
+    assert np.array_equal(out.keypoints_px, det.keypoints_px)

@@ -9,6 +9,9 @@ With ``flight_experiment.observations = "detector"`` every frame is rendered and
   configured ``[observation]`` noise) and its confidences, left and right exchanged where the detector's 2D
   joints are (:func:`swapped_against_truth`: a lift that contradicts its own frame's 2D joints throws the
   window off, which no detector's lift does);
+* "simulated-depth": the detector's observation with its lift's depth (camera z) taken from the simulated
+  lift, brought to the detector's lift's scale (a least-squares fit of the two lifts' x and y), exchanged
+  as in "simulated-lift": what the detector's lift costs through its depth alone;
 * "simulated-2d": the world's simulated 2D joints (and confidences) with the detector's lift;
 * "unbiased-2d": the detector's 2D joints less the pixel shift of fixed per-joint torso-frame offsets
   (``detector_offsets_file``, :mod:`core.joint_offsets`) placed on the true joints: the detector without
@@ -28,8 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from core.observation_model import MIRROR
+from core.skeleton import PELVIS
 
-DETECTOR_HYBRIDS = ("none", "simulated-lift", "simulated-2d", "unbiased-2d", "model-confidence")
+DETECTOR_HYBRIDS = ("none", "simulated-lift", "simulated-depth", "simulated-2d", "unbiased-2d", "model-confidence")
 
 
 class HybridError(ValueError):
@@ -89,6 +93,15 @@ class Hybrid:
             if swapped_against_truth(msg, capture):
                 lift, lift_conf = lift[MIRROR], lift_conf[MIRROR]
             return dataclasses.replace(msg, lift_m=lift, lift_confidence=lift_conf)
+        if self.kind == "simulated-depth":
+            sim_lift = np.array(sim.lift_m) - np.asarray(sim.lift_m)[PELVIS]
+            if swapped_against_truth(msg, capture):
+                sim_lift = sim_lift[MIRROR]
+            lift = np.array(msg.lift_m)
+            use = (msg.lift_confidence > 0) & (np.asarray(sim.lift_confidence) > 0)
+            scale = float(np.sum(lift[use, :2] * sim_lift[use, :2]) / max(float(np.sum(sim_lift[use, :2] ** 2)), 1e-12))
+            lift[:, 2] = scale * sim_lift[:, 2]
+            return dataclasses.replace(msg, lift_m=lift, lift_confidence=np.where(use, msg.lift_confidence, 0.0))
         if self.kind == "simulated-2d":
             return dataclasses.replace(msg, keypoints_px=np.array(sim.keypoints_px), confidence=np.array(sim.confidence))
         if self.kind == "unbiased-2d":
