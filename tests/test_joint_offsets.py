@@ -134,3 +134,30 @@ def test_the_detector_takes_its_offsets_off_every_observation():
     before = np.linalg.norm(plain.keypoints_px[HEAD] - truth_px[HEAD])
     assert before > 4.0 and np.linalg.norm(corrected.keypoints_px[HEAD] - truth_px[HEAD]) < 0.2 * before
     assert np.allclose(corrected.lift_m, plain.lift_m)
+
+
+def test_the_bias_benchmark_fits_saved_samples_and_writes_a_file_the_node_reads(tmp_path, capsys):
+    from activemocap.observation_fit import Samples
+    from core.camera import CameraPose
+    from tests.support.benchmarks import load_benchmark
+
+    joints = walk_frames(24)
+    cams = orbit_cameras(joints)
+    k = Intrinsics()
+    rel = joints - joints[:, PELVIS : PELVIS + 1]
+    truth_lift = world_to_camera(rel, CameraPose(np.zeros((24, 3)), cams.rotation))
+    lift_offsets = np.zeros((NUM_JOINTS, 3))
+    lift_offsets[HEAD] = (0.0, 0.0, 0.04)
+    ones = np.ones((24, NUM_JOINTS))
+    samples = Samples(orbit=np.zeros(24, int), camera_position_m=cams.position_m, joints_m=joints,
+                      truth_px=project(joints, cams, k), truth_lift_m=truth_lift,
+                      keypoints_px=project(joints + offsets_world(joints, OFFSETS), cams, k), confidence=ones,
+                      lift_m=truth_lift + offsets_world(truth_lift, lift_offsets), lift_confidence=ones, rate_hz=5.0)
+    samples.save(tmp_path / "samples.npz")
+    out = tmp_path / "offsets.json"
+    assert load_benchmark("detector_bias").main([str(tmp_path / "samples.npz"), "--out", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["train"]["head"]["rms_px"] > 3.0 and report["train"]["head"]["rms_unbiased_px"] < 0.3
+    loaded = load_joint_offsets(out)
+    assert np.allclose(loaded.offsets_m, OFFSETS, atol=0.01)
+    assert np.allclose(loaded.lift_offsets_m[HEAD], lift_offsets[HEAD], atol=0.01)
