@@ -42,3 +42,24 @@ def braking_paths(params: FlightModelParams, position_m, velocity_m_s, prev_acce
     steps = np.concatenate([np.repeat(commands[:, None], n, axis=1), np.zeros((c, k, 3))], axis=1)
     rolled = rollout(params, position_m, velocity_m_s, prev_accel_m_s2, steps).positions_m  # (C, N + K, 3)
     return rolled[:, n:] - rolled[:, n - 1 : n] + positions[:, -1:]
+
+
+def stopping_distances(params: FlightModelParams, speeds_m_s, below_m_s: float = 0.3, max_s: float = 4.0) -> np.ndarray:
+    """(K,) m: how far the model's drone, flying steadily level at each of ``speeds_m_s`` (K,) m/s, travels once it is
+    commanded to a hover, until its speed falls below ``below_m_s`` (or ``max_s`` seconds have passed).
+
+    What the safety envelope keeps clear beyond a request's horizon near an obstacle: the vehicle does not
+    stop where a constant deceleration says (PX4 SIH from 2.2 m/s: 1.4 m in the first second, then a slow
+    tail), and the model, fitted to such flights, knows how it does.
+    """
+    speeds = np.asarray(speeds_m_s, dtype=float).reshape(-1)
+    if not (np.all(np.isfinite(speeds)) and np.all(speeds >= 0)):
+        raise ValueError(f"speeds_m_s: must be finite and >= 0, got {speeds}")
+    steps = max(1, int(math.ceil(max_s / params.dt_s - 1e-9)))
+    velocity = np.zeros((len(speeds), 3))
+    velocity[:, 0] = speeds
+    prediction = rollout(params, np.zeros((len(speeds), 3)), velocity, np.zeros((len(speeds), 3)), np.zeros((len(speeds), steps, 3)))
+    travelled = prediction.positions_m[..., 0]  # (K, S)
+    slow = np.linalg.norm(prediction.velocities_m_s, axis=-1) < below_m_s  # (K, S)
+    first = np.where(slow.any(axis=1), slow.argmax(axis=1), steps - 1)
+    return np.where(speeds < below_m_s, 0.0, np.maximum(travelled[np.arange(len(speeds)), first], 0.0))

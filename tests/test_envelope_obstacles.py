@@ -68,7 +68,7 @@ def test_a_path_that_cuts_a_no_fly_corner_is_refused_though_braking_at_the_neare
     limits = EnvelopeLimits(obstacle_margin_m=1.0, horizon_s=1.0, braking_decel_m_s2=20.0)
 
     class EndOnly(SafetyEnvelope):
-        def _path_clear(self, p, u):
+        def _path_clear(self, p, u, moving=None):
             return True
 
     p, u = np.array([3.09, 6.48, -2.0]), np.array([-3.26, 0.63, 0.0])
@@ -106,3 +106,52 @@ def test_the_daemon_settings_carry_the_scene_and_check_the_margin():
     with pytest.raises(config.ConfigError, match=r"scene.boxes\[0\]: 'width_m' must be > 0"):
         DaemonSettings.from_config(config.load(overrides={"scene.boxes": [
             {"north_m": 1, "east_m": 1, "length_m": 2, "width_m": -1, "height_m": 3}]}))
+
+
+STOPPING = (np.array([0.0, 1.0, 2.0, 3.0, 4.0]), np.array([0.0, 0.7, 1.8, 2.6, 3.5]))
+"""Stopping distances of the order the built-in flight model gives (flightmodel.braking.stopping_distances)."""
+TREE = Scene(cylinders=[[6.0, 0.0, 0.3, 8.0]])
+
+
+def test_near_an_obstacle_the_path_goes_on_by_the_stopping_distance():
+    p, u = np.array([1.0, 0.0, -2.0]), np.array([3.0, 0.0, 0.0])
+    # The horizon alone ends 1.5 m on, 2.2 m short of the margin: the plain envelope lets it pass.
+    assert np.allclose(SafetyEnvelope(LIMITS, TREE).apply(p, HOME, None, u, 0.0).velocity_ned_m_s, u)
+    braking = SafetyEnvelope(LIMITS, TREE, stopping_m=STOPPING)
+    sp = braking.apply(p, HOME, None, u, 0.0)
+    speed = float(np.linalg.norm(sp.velocity_ned_m_s))
+    assert speed < 3.0 and "obstacle" in sp.limited_by
+    reach = LIMITS.horizon_s * speed + float(np.interp(speed, *STOPPING))
+    assert 6.0 - 0.3 - 1.0 - reach >= LIMITS.obstacle_margin_m - 1e-9  # it stops before the margin
+    # Away from the tree nothing changes, and the vehicle's own speed counts where it is the faster.
+    assert np.allclose(braking.apply(p, HOME, None, -u, 0.0).velocity_ned_m_s, -u)
+    slow = np.array([1.0, 0.0, 0.0])
+    assert np.allclose(braking.apply(p, HOME, None, slow, 0.0).velocity_ned_m_s, slow)
+    assert not np.allclose(braking.apply(p, HOME, None, slow, 0.0, velocity_m_s=[4.0, 0.0, 0.0]).velocity_ned_m_s, slow)
+
+
+def test_a_vehicle_coasting_at_an_obstacle_is_braked_not_only_told_to_hover():
+    p = np.array([3.0, 0.0, -2.0])  # 2.7 m from the trunk's surface, 1.7 m from its margin
+    braking = SafetyEnvelope(LIMITS, TREE, stopping_m=STOPPING)
+    sp = braking.apply(p, HOME, None, np.zeros(3), 0.0, velocity_m_s=[2.5, 0.0, 0.0])
+    assert "braking" in sp.limited_by and sp.velocity_ned_m_s[0] == -LIMITS.return_speed_m_s
+    assert braking.apply(p, HOME, None, np.zeros(3), 0.0, velocity_m_s=[0.5, 0.0, 0.0]).limited_by == ()
+    aside = braking.apply(p, HOME, None, np.zeros(3), 0.0, velocity_m_s=[0.0, 2.5, 0.0])  # passing by, clear
+    assert aside.limited_by == () and np.allclose(aside.velocity_ned_m_s, 0.0)
+    assert SafetyEnvelope(LIMITS, TREE).apply(p, HOME, None, np.zeros(3), 0.0, velocity_m_s=[2.5, 0.0, 0.0]).limited_by == ()
+
+
+def test_the_stopping_table_is_checked_and_the_flight_models_grows_with_speed():
+    import pytest
+
+    from flightmodel.braking import stopping_distances
+    from flightmodel.params import FlightModelParams
+
+    with pytest.raises(ValueError, match="stopping_m"):
+        SafetyEnvelope(LIMITS, TREE, stopping_m=(np.array([1.0, 2.0]), np.array([0.5, 1.0])))
+    with pytest.raises(ValueError, match="stopping_m"):
+        SafetyEnvelope(LIMITS, TREE, stopping_m=(np.array([0.0, 1.0]), np.array([0.0, np.nan])))
+    speeds = np.linspace(0.0, 4.0, 9)
+    d = stopping_distances(FlightModelParams(), speeds)
+    assert d[0] == 0.0 and np.all(np.diff(d[1:]) > 0)
+    assert 1.2 < float(np.interp(2.16, speeds, d)) < 2.5  # PX4 SIH coasts 1.7 m from 2.2 m/s to 0.45 m/s

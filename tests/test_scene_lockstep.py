@@ -133,3 +133,16 @@ def test_a_team_among_obstacles_is_refused_not_flown_in_an_open_field(tmp_path, 
     assert code == 2
     assert "team episodes among obstacles are not supported" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_rotation_through_the_grove_stops_short_of_the_trunks_its_lag_would_reach():
+    """The envelope keeps the flight model's stopping distance clear and brakes a coasting vehicle: with only the
+    horizon's path and a constant-deceleration bound, this orbit (walk, rotation-ccw, seed 1) flew into a trunk
+    at 34 s, its vehicle coasting on at 2.4 m/s behind a hover command."""
+    from activemocap.experiments import flight
+
+    cfg = config.load().with_overrides({"scene.procedural": "grove"})
+    exp = flight.FlightExperimentSettings.from_config(cfg)
+    result = flight.run_episode("walk", "rotation-ccw", 1, exp, cfg)
+    assert result.outcome == "completed" and result.collisions == 0
+    assert result.min_obstacle_distance_m > cfg.get_key("scene.body_radius_m") + 0.1

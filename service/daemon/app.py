@@ -84,6 +84,17 @@ class DaemonResult:
     """Why a stop was requested ("signal SIGINT", a harness's limit), or "" when none was."""
 
 
+def _stopping_table(settings: DaemonSettings, flight_params):
+    """Among obstacles: the flight model's stopping distance from 0 to 1.5 times the top speed, for the envelope's
+    path check (:func:`flightmodel.braking.stopping_distances`); None in an open field or without a model."""
+    if flight_params is None or settings.scene is None or settings.scene.empty:
+        return None
+    from flightmodel.braking import stopping_distances
+
+    speeds = np.linspace(0.0, 1.5 * max(settings.safety.max_horizontal_speed_m_s, 1.0), 16)
+    return speeds, stopping_distances(flight_params, speeds)
+
+
 class Daemon:
     """One flight. ``inputs``/``outputs``: :mod:`service.daemon.io` ports; ``planner``: a
     :mod:`service.daemon.worker` backend (a worker process in real time, inline in lockstep);
@@ -106,7 +117,7 @@ class Daemon:
         self.flight_params = flight_params
         self.keep_decisions = keep_decisions
 
-        self.envelope = SafetyEnvelope(settings.safety, settings.scene)
+        self.envelope = SafetyEnvelope(settings.safety, settings.scene, stopping_m=_stopping_table(settings, flight_params))
         self.mission = Mission(clock.now_s())
         self.team = TeamLink(settings) if settings.team.enabled else None
         """A team's link (service.daemon.teamlink): None for a single drone, which then runs exactly as before."""

@@ -19,7 +19,11 @@ is braked, from inside a margin the setpoint leads out of it, and the whole stra
 [0, horizon_s], not only its end, keeps the margin (segment-to-cylinder, -box and -polygon distance): a request
 whose path would enter a margin is slowed to the fastest of 3/4, 1/2 and 1/4 of it whose path does not, else
 refused (hover), as a predicted position outside the geofence is. A hover, the failsafe's included, therefore never
-holds inside a margin. An empty scene changes nothing.
+holds inside a margin. Given the vehicle's stopping distances (``stopping_m``: the flight model's, from
+:func:`flightmodel.braking.stopping_distances`), that path goes on beyond the horizon by the distance the vehicle
+needs to stop from the request's speed: a vehicle lags its commands and stops with a long tail (from 2.2 m/s
+about 1.8 m), more than a constant deceleration says, and a dense grove of trunks left no room for the difference.
+An empty scene changes nothing.
 
 The envelope is the intersection of: an altitude band above the ground (home's down
 coordinate is the ground), a geofence around home (vertical cylinder: radius + ceiling
@@ -134,9 +138,18 @@ def wrap_angle(angle_rad: float) -> float:
 class SafetyEnvelope:
     """Applies :class:`EnvelopeLimits` to setpoints; see the module docstring for the guarantees."""
 
-    def __init__(self, limits: EnvelopeLimits, scene: Scene | None = None):
+    def __init__(self, limits: EnvelopeLimits, scene: Scene | None = None, stopping_m=None):
+        """``stopping_m``: ``(speeds_m_s (K,), distances_m (K,))``, increasing speeds from 0, the distance the vehicle
+        travels to a stop from each (used near obstacles only); None: the path ends at the horizon."""
         self.limits = limits
         self.scene = scene if scene is not None and not scene.empty else None
+        self._stopping = None
+        if stopping_m is not None:
+            speeds, distances = (np.asarray(x, dtype=float).reshape(-1) for x in stopping_m)
+            if (speeds.shape != distances.shape or len(speeds) < 2 or speeds[0] != 0.0 or np.any(np.diff(speeds) <= 0)
+                    or not np.all(np.isfinite(distances)) or np.any(distances < 0)):
+                raise ValueError("envelope: stopping_m must be increasing speeds from 0 and their finite distances >= 0")
+            self._stopping = (speeds, distances)
 
     # --- geometry -------------------------------------------------------------------------
     def _constraints(self, position_m: np.ndarray, home_m: np.ndarray, subject_m: np.ndarray | None):
@@ -172,12 +185,52 @@ class SafetyEnvelope:
         top = float(np.hypot(lim.max_horizontal_speed_m_s, max(lim.max_climb_speed_m_s, lim.max_descent_speed_m_s)))
         return top * lim.horizon_s + 1.0
 
-    def _path_clear(self, p, u) -> bool:
+    def _path_clear(self, p, u, moving=None) -> bool:
         """The straight path ``p + u t``, t in [0, horizon_s], keeps the obstacle margin (always, without a scene)."""
         if self.scene is None:
             return True
         end = p + u * self.limits.horizon_s
+        speed = float(np.linalg.norm(u))
+        if self._stopping is not None and speed > _EPS:
+            ahead = u / speed
+            if moving is not None:  # the vehicle lags its commands: stop from the faster of the two
+                speed = max(speed, float(moving @ ahead))
+            end = end + ahead * self._stopping_distance(speed)
         return float(self.scene.segment_distance(p, end)) >= self.limits.obstacle_margin_m - 1e-9
+
+    @staticmethod
+    def _finite_velocity(velocity_m_s) -> np.ndarray | None:
+        if velocity_m_s is None:
+            return None
+        v = np.asarray(velocity_m_s, dtype=float).reshape(-1)
+        return v if v.shape == (3,) and np.all(np.isfinite(v)) else None
+
+    def _braked(self, p, sp: Setpoint, moving) -> Setpoint:
+        """``sp``, or where the vehicle's own stopping path from its velocity now would enter an obstacle's margin,
+        ``sp`` with its component along that velocity turned against it (at the return speed at most): a hover alone
+        lets the vehicle coast on into the margin."""
+        v = moving
+        if self._stopping is None or self.scene is None or v is None:
+            return sp
+        speed = float(np.linalg.norm(v))
+        if speed < _EPS:
+            return sp
+        ahead = v / speed
+        end = p + ahead * self._stopping_distance(speed)
+        if float(self.scene.segment_distance(p, end)) >= self.limits.obstacle_margin_m - 1e-9:
+            return sp
+        u = np.asarray(sp.velocity_ned_m_s, dtype=float)
+        u = u - float(u @ ahead) * ahead - ahead * min(speed, self.limits.return_speed_m_s)
+        self._clip_speed(u)
+        return Setpoint(u, sp.yaw_rad, tuple(sp.limited_by) + ("braking",))
+
+    def _stopping_distance(self, speed_m_s: float) -> float:
+        """The vehicle's stopping distance from ``speed_m_s``, m: the table's, straight on beyond its last speed."""
+        speeds, distances = self._stopping
+        if speed_m_s <= speeds[-1]:
+            return float(np.interp(speed_m_s, speeds, distances))
+        slope = (distances[-1] - distances[-2]) / (speeds[-1] - speeds[-2])
+        return float(distances[-1] + max(slope, 0.0) * (speed_m_s - speeds[-1]))
 
     def violations(self, position_m, home_m, subject_m=None, tolerance_m: float = 0.0) -> tuple[str, ...]:
         """Names of the boundaries ``position_m`` (3,) lies beyond by more than ``tolerance_m``."""
@@ -189,14 +242,15 @@ class SafetyEnvelope:
 
     # --- the rule -------------------------------------------------------------------------
     def apply(self, position_m, home_m, subject_m, velocity_request_m_s, yaw_request_rad, current_yaw_rad=0.0,
-              others_m=None, others_times_s=None) -> Setpoint:
+              others_m=None, others_times_s=None, velocity_m_s=None) -> Setpoint:
         """The setpoint to send for a planner's request; see the module docstring.
 
         ``position_m``, ``home_m`` (3,) NED m; ``subject_m`` (3,) NED m of the pelvis or None;
         ``velocity_request_m_s`` (3,) NED m/s; yaws in radians. ``others_m``: the other team members,
         (K, T, 3) NED m at ``others_times_s`` (T,) s from now (increasing, the first 0: where they are
         now; e.g. :meth:`service.planning.separation.MemberTracks.horizon`), or (K, 3) where they hold;
-        None (or K = 0): no team. Non-finite or misshapen members give a hover.
+        None (or K = 0): no team. Non-finite or misshapen members give a hover. ``velocity_m_s`` (3,) NED m/s:
+        the vehicle's velocity now, for the stopping distances near obstacles (None: the request's speed only).
         """
         keep_yaw = float(current_yaw_rad) if np.isfinite(current_yaw_rad) else 0.0
         try:
@@ -231,13 +285,14 @@ class SafetyEnvelope:
                       for _, gap, n, receding in gaps]
         self._brake(u, bounds + separation, limited)
         if others is None:
-            if not self._predicted_inside(p, h, s, u):
-                slower = self._slower_clear(p, h, s, u)
+            moving = self._finite_velocity(velocity_m_s)
+            if not self._predicted_inside(p, h, s, u, moving):
+                slower = self._slower_clear(p, h, s, u, moving)
                 if slower is not None:
-                    rule = "obstacle" if not self._path_clear(p, u) else "slowed"
-                    return Setpoint(slower, yaw, tuple(limited) + (() if rule in limited else (rule,)))
-                return Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",))
-            return Setpoint(u, yaw, tuple(limited))
+                    rule = "obstacle" if not self._path_clear(p, u, moving) else "slowed"
+                    return self._braked(p, Setpoint(slower, yaw, tuple(limited) + (() if rule in limited else (rule,))), moving)
+                return self._braked(p, Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",)), moving)
+            return self._braked(p, Setpoint(u, yaw, tuple(limited)), moving)
         return self._keep_separation(p, h, s, u, yaw, limited, bounds, others)
 
     def _brake(self, u: np.ndarray, bounds, limited: list[str]) -> None:
@@ -406,16 +461,16 @@ class SafetyEnvelope:
             changed = True
         return changed
 
-    def _predicted_inside(self, p, h, s, u) -> bool:
+    def _predicted_inside(self, p, h, s, u, moving=None) -> bool:
         future = p + u * self.limits.horizon_s
-        return all(dist >= -1e-9 for _, dist, _ in self._constraints(future, h, s)) and self._path_clear(p, u)
+        return all(dist >= -1e-9 for _, dist, _ in self._constraints(future, h, s)) and self._path_clear(p, u, moving)
 
-    def _slower_clear(self, p, h, s, u):
+    def _slower_clear(self, p, h, s, u, moving=None):
         """With a scene, the fastest of 3/4, 1/2 and 1/4 of ``u`` that stays inside with a clear path; else None."""
         if self.scene is None:
             return None
         for a in (0.75, 0.5, 0.25):
-            if self._predicted_inside(p, h, s, a * u):
+            if self._predicted_inside(p, h, s, a * u, moving):
                 return a * u
         return None
 

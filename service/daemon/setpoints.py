@@ -82,7 +82,8 @@ def compose_setpoint(
     if yaw is None:
         yaw = state.yaw_rad
     if others_m is None:
-        sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad)
+        sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad,
+                            velocity_m_s=state.velocity_m_s)
     else:
         sp = envelope.apply(state.position_m, state.home_m, subject_m, velocity, yaw, current_yaw_rad=state.yaw_rad,
                             others_m=others_m, others_times_s=others_times_s)
