@@ -711,3 +711,32 @@ def test_pilot_takeover_cancels_the_sequence_and_stops_commanding():
     asyncio.run(main())
     assert f.mission.state is State.PILOT_TAKEOVER and not f.streamer.enabled and f.sequence.task.cancelled()
     assert f.craft.calls == ["arm", "takeoff", "start_offboard"] and f.counters["failsafe.pilot_takeover"] == 1
+
+
+def test_a_land_above_an_obstacle_becomes_a_return_to_launch():
+    from core.scene import Scene
+    from service.daemon.commands import VehicleCommands
+    from service.daemon.envelope import EnvelopeLimits, SafetyEnvelope
+    from service.daemon.offboard import OffboardHandshake
+    from service.daemon.setpoints import SetpointStreamer
+
+    class Craft(_Craft):
+        async def return_to_launch(self):
+            self.calls.append("return")
+
+    hedge = Scene(boxes=[[5.0, 0.0, 10.0, 0.4, 0.0, 1.1]])  # along north at east 0, 1.1 m high
+    clock = _VirtualClock()
+
+    def commands_at(position_m, scene):
+        craft = Craft(clock)
+        craft.position_m, craft.in_air, craft.armed = np.asarray(position_m, dtype=float), True, True
+        streamer = SetpointStreamer(craft, clock, SafetyEnvelope(EnvelopeLimits(obstacle_margin_m=1.0), scene), 20.0, 1.0,
+                                    lambda: None)
+        return craft, VehicleCommands(craft, clock, streamer, OffboardHandshake(), Mission(0.0))
+
+    for position, scene, expected in [([5.0, 0.5, -2.0], hedge, "return"),   # over the hedge's edge: PX4 would land on it
+                                      ([5.0, 2.0, -2.0], hedge, "land"),     # 1.8 m beside it: clear
+                                      ([5.0, 0.5, -2.0], None, "land")]:     # an open field: as before
+        craft, commands = commands_at(position, scene)
+        asyncio.run(commands.hand_to_px4("land", "failsafe"))
+        assert craft.calls == [expected], (position, scene, craft.calls)

@@ -84,10 +84,26 @@ class VehicleCommands:
             await sleep(self.clock, dt)
         return False
 
+    def landing_blocked(self) -> bool:
+        """Whether the column below the vehicle, down to home's ground, comes within ``safety.obstacle_margin_m`` of an
+        obstacle of the envelope's scene: PX4's Land comes straight down, outside the envelope, onto whatever is there."""
+        envelope = self.streamer.envelope
+        st = self.vehicle.state()
+        if envelope.scene is None or st is None or not st.in_air:
+            return False
+        position = np.asarray(st.position_m, dtype=float)
+        ground = np.array([position[0], position[1], float(np.asarray(st.home_m, dtype=float)[2])])
+        return float(envelope.scene.segment_distance(position, ground)) < envelope.limits.obstacle_margin_m
+
     async def hand_to_px4(self, action: str, why: str) -> None:
-        """Stop streaming setpoints and ask PX4 for ``action`` (hold: offboard stop into Hold, land, return)."""
+        """Stop streaming setpoints and ask PX4 for ``action`` (hold: offboard stop into Hold, land, return). A land
+        above an obstacle (:meth:`landing_blocked`) becomes a return to launch: home, where it took off, is clear."""
         self.streamer.enabled = False
         self.offboard.requested()
+        if action == "land" and self.landing_blocked():
+            log.warning("%s: an obstacle is below the vehicle (within safety.obstacle_margin_m): returning to launch "
+                        "instead of landing here", why)
+            action = "return"
         if action == "hold":
             await self.safe_call(self.vehicle.stop_offboard(), f"{why}: offboard stop (Hold)")
         elif action == "land":
