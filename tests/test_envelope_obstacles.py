@@ -155,3 +155,18 @@ def test_the_stopping_table_is_checked_and_the_flight_models_grows_with_speed():
     d = stopping_distances(FlightModelParams(), speeds)
     assert d[0] == 0.0 and np.all(np.diff(d[1:]) > 0)
     assert 1.2 < float(np.interp(2.16, speeds, d)) < 2.5  # PX4 SIH coasts 1.7 m from 2.2 m/s to 0.45 m/s
+
+
+BRAKING = SafetyEnvelope(LIMITS, SCENE, stopping_m=STOPPING)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(p=position, s=subject, u=request, v=request)
+def test_with_the_vehicles_velocity_the_whole_path_still_keeps_the_margin(p, s, u, v):
+    if not BRAKING.contains(p, HOME, s):
+        return
+    sp = BRAKING.apply(p, HOME, s, u, 0.0, velocity_m_s=v)
+    t = np.linspace(0.0, LIMITS.horizon_s, 201)[:, None]
+    path = p + t * sp.velocity_ned_m_s
+    assert SCENE.signed_distance(path).min() >= LIMITS.obstacle_margin_m - 1e-6
+    assert BRAKING.contains(path[-1], HOME, s, tolerance_m=1e-6)

@@ -205,10 +205,11 @@ class SafetyEnvelope:
         v = np.asarray(velocity_m_s, dtype=float).reshape(-1)
         return v if v.shape == (3,) and np.all(np.isfinite(v)) else None
 
-    def _braked(self, p, sp: Setpoint, moving) -> Setpoint:
+    def _braked(self, p, h, s, sp: Setpoint, moving) -> Setpoint:
         """``sp``, or where the vehicle's own stopping path from its velocity now would enter an obstacle's margin,
-        ``sp`` with its component along that velocity turned against it (at the return speed at most): a hover alone
-        lets the vehicle coast on into the margin."""
+        ``sp`` with its component along that velocity turned against it (at the return speed at most), or else set to
+        zero, whichever first keeps every boundary over the horizon as ``sp`` does: a hover alone lets the vehicle
+        coast on into the margin."""
         v = moving
         if self._stopping is None or self.scene is None or v is None:
             return sp
@@ -219,10 +220,15 @@ class SafetyEnvelope:
         end = p + ahead * self._stopping_distance(speed)
         if float(self.scene.segment_distance(p, end)) >= self.limits.obstacle_margin_m - 1e-9:
             return sp
-        u = np.asarray(sp.velocity_ned_m_s, dtype=float)
-        u = u - float(u @ ahead) * ahead - ahead * min(speed, self.limits.return_speed_m_s)
-        self._clip_speed(u)
-        return Setpoint(u, sp.yaw_rad, tuple(sp.limited_by) + ("braking",))
+        request = np.asarray(sp.velocity_ned_m_s, dtype=float)
+        across = request - float(request @ ahead) * ahead
+        for against in (min(speed, self.limits.return_speed_m_s), 0.0):  # turned against the motion, else stopped along it
+            u = across - against * ahead
+            self._clip_speed(u)
+            future = p + u * self.limits.horizon_s
+            if all(dist >= -1e-9 for _, dist, _ in self._constraints(future, h, s)) and self._path_clear(p, u):
+                return Setpoint(u, sp.yaw_rad, tuple(sp.limited_by) + ("braking",))
+        return sp
 
     def _stopping_distance(self, speed_m_s: float) -> float:
         """The vehicle's stopping distance from ``speed_m_s``, m: the table's, straight on beyond its last speed."""
@@ -290,9 +296,10 @@ class SafetyEnvelope:
                 slower = self._slower_clear(p, h, s, u, moving)
                 if slower is not None:
                     rule = "obstacle" if not self._path_clear(p, u, moving) else "slowed"
-                    return self._braked(p, Setpoint(slower, yaw, tuple(limited) + (() if rule in limited else (rule,))), moving)
-                return self._braked(p, Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",)), moving)
-            return self._braked(p, Setpoint(u, yaw, tuple(limited)), moving)
+                    return self._braked(p, h, s, Setpoint(slower, yaw, tuple(limited) + (() if rule in limited else (rule,))),
+                                        moving)
+                return self._braked(p, h, s, Setpoint(np.zeros(3), yaw, tuple(limited) + ("hover",)), moving)
+            return self._braked(p, h, s, Setpoint(u, yaw, tuple(limited)), moving)
         return self._keep_separation(p, h, s, u, yaw, limited, bounds, others)
 
     def _brake(self, u: np.ndarray, bounds, limited: list[str]) -> None:
