@@ -6,6 +6,9 @@ both evals share (:func:`activemocap.eval_cli.add_sweep_arguments`). Heavy impor
 
 from __future__ import annotations
 
+import contextlib
+import logging
+
 DEFAULT_POLICIES = "active,rotation-cw,rotation-ccw,random,angle"
 
 
@@ -48,10 +51,26 @@ def register(subparsers) -> None:
     p.set_defaults(func=handler)
 
 
+QUIET_LOGGERS = ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel")
+"""The daemon's loggers an eval quiets to warnings (hundreds of episodes' INFO lines), for its run only."""
+
+
+@contextlib.contextmanager
+def logger_levels_kept(names):
+    """Restore the levels of the loggers ``names`` on exit: a run called in-process (a test, a notebook) leaves the
+    process's logging as it found it."""
+    saved = {name: logging.getLogger(name).level for name in names}
+    try:
+        yield
+    finally:
+        for name, level in saved.items():
+            logging.getLogger(name).setLevel(level)
+
+
 def handler(args) -> int:
     from activemocap.experiments.sweep import SweepStopped, stop_on_signals
 
-    with stop_on_signals():
+    with stop_on_signals(), logger_levels_kept(QUIET_LOGGERS):
         run = _Run()
         try:
             return run(args)
@@ -76,7 +95,6 @@ class _Run:
         return state
 
     def __call__(self, args) -> int:
-        import logging
         from pathlib import Path
 
         import config
@@ -143,7 +161,7 @@ class _Run:
             raise CliError(str(exc)) from None
         seeds = list(range(args.first_seed, args.first_seed + args.seeds))
         record = flight.settings_record(exp, motions, policies, seeds, cfg.source, drones)
-        for name in ("activemocap.daemon", "activemocap.setpoints", "activemocap.io", "activemocap.flightmodel"):
+        for name in QUIET_LOGGERS:
             logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
 
         def write(state, plots: bool = False) -> list:

@@ -75,9 +75,14 @@ def test_eval_flight_among_the_park_trees_reports_collisions_and_occlusion(tmp_p
 
     from activemocap.cli import main
 
+    import logging
+
     out = tmp_path / "park"
+    levels = {name: logging.getLogger(name).level for name in ("activemocap.daemon", "activemocap.setpoints")}
     assert main(["eval", "flight", "--motion", "walk", "--policies", "active", "--frames", "20", "--scene", "park",
                  "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    # It quiets the daemon's loggers for its run only: the docs-commands PX4 test reads their INFO lines afterwards.
+    assert {name: logging.getLogger(name).level for name in levels} == levels
     printed = capsys.readouterr().out
     (episode,) = json.loads((out / "results.json").read_text())["episodes"]
     assert episode["obstacles"] == 28 and episode["collisions"] == 0 and episode["outcome"] == "completed"
