@@ -11,11 +11,11 @@ view. Pure numpy.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
 
+from core.files import read_json_file
 from core.observation import InputError
 from core.skeleton import L_HIP, L_SHOULDER, NECK, NUM_JOINTS, PELVIS, R_HIP, R_SHOULDER
 
@@ -140,12 +140,8 @@ def load_joint_offsets(path) -> JointOffsets:
     from core.skeleton import JOINT_NAMES
 
     file = resolve_model_path(path)
-    try:
-        body = json.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{file}: no such joint offsets file (make one: benchmarks/detector_bias.py --out)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{file}: not a readable JSON joint offsets file: {exc}") from None
+    body = read_json_file(file, InputError, "no such joint offsets file (make one: benchmarks/detector_bias.py --out)",
+                          "not a readable JSON joint offsets file")
     if not isinstance(body, dict) or body.get("schema") != SCHEMA or body.get("version") != VERSION:
         raise InputError(f"{file}: schema/version: expected {SCHEMA!r} version {VERSION}")
     if body.get("joints") != list(JOINT_NAMES):

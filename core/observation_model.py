@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.files import read_json_file
 from core.observation import InputError
 from core.skeleton import (JOINT_NAMES, L_ANKLE, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, L_WRIST, NUM_JOINTS, PELVIS, R_ANKLE,
                            R_ELBOW, R_HIP, R_KNEE, R_SHOULDER, R_WRIST)
@@ -226,12 +227,9 @@ def load_observation_model(path: str | Path = DEFAULT_MODEL_FILE) -> Observation
     """The model in the JSON file ``path`` (relative: from the repository root), validated; ObservationModelError
     naming the file and the field otherwise."""
     file = resolve_model_path(path)
-    try:
-        body = json.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ObservationModelError(f"{file}: no such observation model file (make one: activemocap fit observation-model)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ObservationModelError(f"{file}: not a readable JSON observation model: {exc}") from None
+    body = read_json_file(file, ObservationModelError,
+                          "no such observation model file (make one: activemocap fit observation-model)",
+                          "not a readable JSON observation model")
     if not isinstance(body, dict) or body.get("schema") != SCHEMA:
         raise ObservationModelError(f"{file}: schema: expected {SCHEMA!r}, got {body.get('schema') if isinstance(body, dict) else body!r}")
     if body.get("version") != VERSION:

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from core.camera import CameraPose, project
+from core.files import read_json_file
 from service.fusion.energy import BONE_EPS_M2, NORMALISATIONS, projection_jacobian
 from core.observation import InputError, Observation
 from core.skeleton import BONE_NAMES, BONES, JOINT_NAMES, NUM_BONES, NUM_JOINTS, SYMMETRIC_BONE_PAIRS, bone_lengths
@@ -403,12 +404,7 @@ def write_json_atomic(path: str | Path, doc) -> None:
 def load_calibration(path: str | Path) -> Calibration:
     """Read a file written by :func:`save_calibration`; CalibrationFileError naming the file and field otherwise."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationFileError(f"{path}: calibration file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CalibrationFileError(f"{path}: not a readable JSON calibration file: {exc}") from None
+    doc = read_json_file(path, CalibrationFileError, "calibration file not found", "not a readable JSON calibration file")
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: format: expected {FORMAT!r}")
     if doc.get("version") != VERSION:
