@@ -112,13 +112,11 @@ def _demo(args) -> int:
         except SceneError as exc:
             raise CliError(str(exc)) from None
     if args.observations == "detector":
-        from activemocap.detector_link import PYTHON_VARIABLE, detector_python
+        from activemocap.eval_cli import check_detector_environment
 
         if args.drones != 1:
             raise CliError("--observations detector: the detector films one drone; fly one (--drones 1)")
-        if not detector_python().is_file():
-            raise CliError(f"--observations detector: no detector environment at {detector_python()} "
-                           f"(run `make setup-detect`, or set {PYTHON_VARIABLE})")
+        check_detector_environment()
     if args.calibration_s is not None and not args.calibration_s >= 0:
         raise CliError(f"--calibration-s {args.calibration_s}: must be >= 0")
     if args.motion is not None:

@@ -196,11 +196,9 @@ class _Run:
 
 def _check_detector(drones) -> None:
     """``--observations detector`` needs the detector's environment and flies single drones only."""
-    from activemocap.detector_link import PYTHON_VARIABLE, detector_python
+    from activemocap.eval_cli import check_detector_environment
     from core.arguments import CliError
 
     if any(n > 1 for n in drones):
         raise CliError("--observations detector: team episodes are not supported; fly single drones (--drones 1)")
-    if not detector_python().is_file():
-        raise CliError(f"--observations detector: no detector environment at {detector_python()} "
-                       f"(run `make setup-detect`, or set {PYTHON_VARIABLE} to its python)")
+    check_detector_environment()
